@@ -1,0 +1,264 @@
+"""HandEnv: what every task on the 24-DoF hand shares.
+
+Gymnasium's ``MujocoEnv`` insists on a model file path, and our scenes are built
+in code, so :class:`HandEnv` subclasses :class:`gymnasium.Env` directly and owns
+its ``MjModel``/``MjData``: a copy of a cached compiled scene, never a shared one.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from ptl_gym.hand import DEFAULT_PHYSICS, N_HAND_JOINTS, PhysicsOptions
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A compiled scene and its settled rest state (shared, read-only: copy before use).
+
+    :param model: compiled model; environments deep-copy it.
+    :param rest_qpos: full ``qpos`` of the settled rest state.
+    :param act_mid: actuator targets that hold the rest pose (the zero action).
+    :param act_upper: how far +1 moves each actuator target above ``act_mid``.
+    :param act_lower: how far -1 moves each actuator target below ``act_mid``.
+    """
+
+    model: mujoco.MjModel
+    rest_qpos: np.ndarray
+    act_mid: np.ndarray
+    act_upper: np.ndarray
+    act_lower: np.ndarray
+
+
+def action_ranges(
+    model: mujoco.MjModel, act_mid: np.ndarray, fraction: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Upper/lower reach of a [-1, 1] action around ``act_mid``: ``fraction`` of the range."""
+    low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    return fraction * (high - act_mid), fraction * (act_mid - low)
+
+
+def _has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+class HandEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Base class of the hand tasks: action scaling, substeps, input checks, rendering.
+
+    Subclasses set ``self.task`` and implement ``_get_obs``, ``_reset_task`` and
+    ``_step_info``; they may override ``_before_substeps`` to move targets.
+
+    :param scene: the compiled scene and rest state (copied, not shared).
+    :param render_mode: ``None``, ``"rgb_array"`` (offscreen) or ``"human"`` (viewer).
+    :param width: image width of ``"rgb_array"`` frames.
+    :param height: image height of ``"rgb_array"`` frames.
+    :param camera: name of the camera that renders.
+    :param reset_noise_scale: half-width of the uniform noise added at reset.
+    :param physics: physics options the scene was built with.
+    """
+
+    # "human" is offered only where a display exists, so that checkers which try
+    # every listed mode (gymnasium's check_env) pass on headless machines.
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": (["human"] if _has_display() else []) + ["rgb_array"],
+        "render_fps": 10,
+    }
+
+    def __init__(
+        self,
+        scene: Scene,
+        obs_dim: int,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        camera: str = "palm_view",
+        reset_noise_scale: float = 0.0,
+        physics: PhysicsOptions = DEFAULT_PHYSICS,
+    ) -> None:
+        if render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(
+                f"render_mode must be 'rgb_array', 'human' or None, got {render_mode!r}"
+            )
+        if render_mode == "human" and not _has_display():
+            raise RuntimeError(
+                "render_mode='human' opens the MuJoCo viewer, which needs a display, and "
+                "neither DISPLAY nor WAYLAND_DISPLAY is set. Use render_mode='rgb_array' "
+                "(offscreen, MUJOCO_GL=egl) to get frames without a display."
+            )
+        if not np.isfinite(reset_noise_scale) or reset_noise_scale < 0:
+            raise ValueError(f"reset_noise_scale must be finite and >= 0, got {reset_noise_scale}")
+        self.physics = physics
+        self.frame_skip = physics.frame_skip
+        self.model = copy.deepcopy(scene.model)
+        self.data = mujoco.MjData(self.model)
+        self.rest_qpos = scene.rest_qpos.copy()
+        self.act_mid = scene.act_mid.copy()
+        self._act_upper = scene.act_upper.copy()
+        self._act_lower = scene.act_lower.copy()
+        self.reset_noise_scale = float(reset_noise_scale)
+        self.render_mode = render_mode
+        self.width, self.height, self.camera = int(width), int(height), camera
+        self._renderer: mujoco.Renderer | None = None
+        self._viewer: Any = None
+        self._step_count = 0
+        self._last_obs: np.ndarray | None = None
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(N_HAND_JOINTS,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
+
+    # --- the planner-facing task interface ------------------------------------------
+    task: Any
+
+    def reward_fn(self, obs: Any, action: Any, next_obs: Any) -> tuple[Any, Any]:
+        """Batched reward and termination of the task (numpy or torch, any batch shape)."""
+        return self.task.reward_fn(obs, action, next_obs)
+
+    def score_fn(self, obs: Any) -> Any:
+        """Batched score of the task (numpy or torch, any batch shape)."""
+        return self.task.score_fn(obs)
+
+    @property
+    def score_threshold(self) -> float:
+        """The paper's success threshold ST on the mean final score."""
+        return self.task.score_threshold
+
+    @property
+    def hand_obs_indices(self) -> tuple[int, ...]:
+        """Indices of the hand joint coordinates in the observation."""
+        return self.task.hand_obs_indices
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per control step."""
+        return self.model.opt.timestep * self.frame_skip
+
+    # --- actions --------------------------------------------------------------------
+    def _check_action(self, action: Any) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(
+                f"action must have shape {self.action_space.shape} (one target per hand "
+                f"actuator), got shape {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ValueError(f"action must be finite; entries {bad} are NaN or infinite")
+        return np.clip(a, -1.0, 1.0)
+
+    def action_to_ctrl(self, action: np.ndarray) -> np.ndarray:
+        """Map a clipped [-1, 1] action to actuator targets around the rest pose."""
+        return np.where(
+            action > 0,
+            self.act_mid + action * self._act_upper,
+            self.act_mid + action * self._act_lower,
+        )
+
+    # --- gymnasium API --------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        qpos = self.rest_qpos.copy()
+        if self.reset_noise_scale > 0:
+            qpos = self._perturb_rest(qpos)
+        self.data.qpos[:] = qpos
+        self.data.ctrl[:] = self.act_mid
+        self._step_count = 0
+        self._reset_task()
+        mujoco.mj_forward(self.model, self.data)
+        obs = self._get_obs()
+        self._last_obs = obs
+        self._on_reset(obs)
+        if self.render_mode == "human":
+            self.render()
+        return obs, {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("Call reset() before step().")
+        a = self._check_action(action)
+        self.data.ctrl[:] = self.action_to_ctrl(a)
+        self._step_count += 1
+        self._before_substeps()
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        self._after_substeps()
+        obs = self._get_obs()
+        reward, terminated = self.task.reward_fn(self._last_obs, a, obs)
+        info = self._step_info(self._last_obs, obs)
+        self._last_obs = obs
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(reward), bool(terminated), False, info
+
+    def _common_info(self, next_obs: np.ndarray) -> dict[str, Any]:
+        score = float(self.task.score_fn(next_obs))
+        info: dict[str, Any] = {
+            "score": score,
+            "is_drop": bool(self.task.is_drop(next_obs)),
+            "is_success": bool(score >= self.task.score_threshold),
+        }
+        info.update({k: float(v) for k, v in self.task.reward_terms(next_obs).items()})
+        return info
+
+    # --- hooks ----------------------------------------------------------------------
+    def _perturb_rest(self, qpos: np.ndarray) -> np.ndarray:
+        noise = self.np_random.uniform(-1.0, 1.0, size=N_HAND_JOINTS) * self.reset_noise_scale
+        qpos[:N_HAND_JOINTS] += noise
+        low, high = self.model.jnt_range[:N_HAND_JOINTS].T
+        qpos[:N_HAND_JOINTS] = np.clip(qpos[:N_HAND_JOINTS], low, high)
+        return qpos
+
+    def _before_substeps(self) -> None:
+        """Called after the step counter advanced and before simulating."""
+
+    def _after_substeps(self) -> None:
+        """Called after simulating and before the observation is read."""
+
+    def _on_reset(self, obs: np.ndarray) -> None:
+        """Called with the first observation of an episode."""
+
+    def _reset_task(self) -> None:
+        raise NotImplementedError
+
+    def _get_obs(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray) -> dict[str, Any]:
+        raise NotImplementedError
+
+    # --- rendering ------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() was called without a render_mode; pass render_mode='rgb_array' "
+                "or 'human' to gym.make."
+            )
+            return None
+        if self.render_mode == "rgb_array":
+            if self._renderer is None:
+                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            self._renderer.update_scene(self.data, camera=self.camera)
+            return self._renderer.render()
+        if self._viewer is None:
+            from mujoco import viewer as mujoco_viewer
+
+            self._viewer = mujoco_viewer.launch_passive(self.model, self.data)
+        self._viewer.sync()
+        return None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
