@@ -30,6 +30,7 @@ default of 20 and leaves rest-pose and random-policy behaviour unchanged;
 
 from __future__ import annotations
 
+import copy
 import functools
 import importlib.metadata
 import importlib.util
@@ -204,6 +205,16 @@ def hand_spec(physics: PhysicsOptions = DEFAULT_PHYSICS) -> mujoco.MjSpec:
     return spec
 
 
+def compile_scene(spec: mujoco.MjSpec) -> mujoco.MjModel:
+    """Compile a hand scene; a failure or a changed hand raises :class:`AdroitAssetsError`."""
+    try:
+        model = spec.compile()
+    except Exception as exc:  # mujoco's message names the element that failed
+        raise _assets_error(f"The scene built from its files no longer compiles ({exc}).") from exc
+    check_hand(model)
+    return model
+
+
 def check_hand(model: mujoco.MjModel) -> None:
     """Raise :class:`AdroitAssetsError` unless the first 24 joints are the hand's, in order."""
     names = tuple(model.joint(i).name for i in range(min(model.njnt, N_HAND_JOINTS)))
@@ -221,6 +232,16 @@ def settle(model: mujoco.MjModel, data: mujoco.MjData, ctrl: np.ndarray, seconds
     """Hold ``ctrl`` and simulate for ``seconds`` of simulated time."""
     data.ctrl[:] = ctrl
     mujoco.mj_step(model, data, nstep=int(round(seconds / model.opt.timestep)))
+
+
+def drift_while_holding(
+    model: mujoco.MjModel, data: mujoco.MjData, ctrl: np.ndarray, qpos_index: np.ndarray
+) -> float:
+    """How far (max abs) ``qpos[qpos_index]`` moves in 1 s of holding ``ctrl``, on a copy."""
+    probe = copy.copy(data)
+    start = probe.qpos[qpos_index].copy()
+    settle(model, probe, ctrl, 1.0)
+    return float(np.abs(probe.qpos[qpos_index] - start).max())
 
 
 def add_palm_camera(spec: mujoco.MjSpec) -> None:

@@ -15,7 +15,8 @@ from ptl_gym.hand import (
     N_HAND_JOINTS,
     PhysicsOptions,
     add_palm_camera,
-    check_hand,
+    compile_scene,
+    drift_while_holding,
     hand_spec,
     settle,
 )
@@ -27,7 +28,7 @@ BIG_BALL_MASS = 0.043
 #: Our small ball (see docs/baoding.md for why this size).
 SMALL_BALL_RADIUS = 0.022
 #: Ball radii for which the rest pose holds both balls for 10 s (tested at both ends).
-BALL_RADIUS_RANGE = (0.020, 0.036)
+BALL_RADIUS_RANGE = (0.021, 0.036)
 #: A ball whose centre is this far (m) below its rest height has left the hand.
 DROP_DEPTH = 0.10
 #: PDDM's Baoding rest pose of the hand (its keyframe), before settling.
@@ -55,6 +56,8 @@ BALL_DROP_CENTRE_XY = (0.0005, 0.0045)
 BALL_DROP_Z = 0.22
 #: A ball resting in the hand has its centre at least this high (palm cup ~0.14 m).
 MIN_REST_HEIGHT = 0.1
+#: A resting object moves less than this (m) in a further second of holding still.
+MAX_REST_DRIFT = 0.002
 
 
 def check_ball_radii(radii: Sequence[float]) -> tuple[float, float]:
@@ -115,8 +118,7 @@ def baoding_scene(
         site.rgba = list(_BALL_COLOURS[i - 1][:3]) + [0.6]
         site.pos = [start_xz[i - 1, 0], TARGET_PALM_HEIGHT, start_xz[i - 1, 1]]
     add_palm_camera(spec)
-    model = spec.compile()
-    check_hand(model)
+    model = compile_scene(spec)
 
     data = mujoco.MjData(model)
     low, high = model.actuator_ctrlrange.T
@@ -139,11 +141,13 @@ def baoding_scene(
     settle(model, data, act_mid, _SETTLE_SECONDS)
     rest_qpos = data.qpos.copy()
     for i in (1, 2):
-        z = rest_qpos[model.joint(f"ball{i}_free").qposadr[0] + 2]
-        if z < MIN_REST_HEIGHT:
+        adr = model.joint(f"ball{i}_free").qposadr[0]
+        drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
+        if rest_qpos[adr + 2] < MIN_REST_HEIGHT or drift > MAX_REST_DRIFT:
             raise ValueError(
-                f"ball {i} (radius {radii[i - 1]} m) does not rest in the hand (its centre "
-                f"settled at z={z:.3f} m); allowed radii are {BALL_RADIUS_RANGE} m"
+                f"ball {i} (radius {radii[i - 1]} m) does not rest in the hand (centre at "
+                f"z={rest_qpos[adr + 2]:.3f} m, moving {drift:.4f} m/s); allowed radii are "
+                f"{BALL_RADIUS_RANGE} m"
             )
     upper, lower = action_ranges(model, act_mid, ACTION_RANGE_FRACTION)
     return Scene(model, rest_qpos, act_mid, upper, lower)
@@ -198,7 +202,7 @@ class BaodingEnv(HandEnv):
     Terminated when a ball drops; truncated after 100 steps by ``gym.make``.
 
     ## Arguments
-    :param ball_radii: radii of ball 1 and ball 2 (m), each in [0.018, 0.032].
+    :param ball_radii: radii of ball 1 and ball 2 (m), each in [0.021, 0.036].
     :param ball_masses: masses (kg); default scales PDDM's 0.043 kg at 0.028 m with volume.
     :param direction: ``"ccw"`` (default) or ``"cw"``.
     :param period: control steps per revolution of the targets (default 60).

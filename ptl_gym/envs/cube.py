@@ -14,7 +14,8 @@ from ptl_gym.hand import (
     N_HAND_JOINTS,
     PhysicsOptions,
     add_palm_camera,
-    check_hand,
+    compile_scene,
+    drift_while_holding,
     hand_spec,
     settle,
 )
@@ -32,6 +33,8 @@ CUBE_SIZE_RANGE = (0.045, 0.08)
 DROP_DEPTH = 0.10
 #: A cube resting on the palm has its centre at least this high.
 MIN_REST_HEIGHT = 0.15
+#: A resting cube moves less than this (m) in a further second of holding still.
+MAX_REST_DRIFT = 0.002
 #: PDDM's cube rest pose of the hand (its keyframe), before settling.
 PDDM_REST_POSE = np.array([
     0.0, 0.0, 0.31828, 0.212085, 1.06828, 0.45559, 0.16132, 0.1571, 0.699095, 0.61269,
@@ -144,8 +147,7 @@ def cube_scene(size: float, physics: PhysicsOptions) -> Scene:
     goal.pos = list(GOAL_DISPLAY_POS)
     _add_die(goal, size, material.name, physics.object_friction, solid=False)
     add_palm_camera(spec)
-    model = spec.compile()
-    check_hand(model)
+    model = compile_scene(spec)
 
     data = mujoco.MjData(model)
     low, high = model.actuator_ctrlrange.T
@@ -159,10 +161,12 @@ def cube_scene(size: float, physics: PhysicsOptions) -> Scene:
     act_mid = np.clip(data.qpos[:N_HAND_JOINTS].copy(), low, high)
     settle(model, data, act_mid, _SETTLE_SECONDS)
     rest_qpos = data.qpos.copy()
-    if rest_qpos[adr + 2] < MIN_REST_HEIGHT:
+    drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
+    if rest_qpos[adr + 2] < MIN_REST_HEIGHT or drift > MAX_REST_DRIFT:
         raise ValueError(
-            f"a cube of edge {size} m does not rest in the hand (its centre settled at "
-            f"z={rest_qpos[adr + 2]:.3f} m); allowed edges are {CUBE_SIZE_RANGE} m"
+            f"a cube of edge {size} m does not rest in the hand (centre at "
+            f"z={rest_qpos[adr + 2]:.3f} m, moving {drift:.4f} m/s); allowed edges are "
+            f"{CUBE_SIZE_RANGE} m"
         )
     upper, lower = action_ranges(model, act_mid, ACTION_RANGE_FRACTION)
     return Scene(model, rest_qpos, act_mid, upper, lower)

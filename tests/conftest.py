@@ -1,0 +1,37 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import ptl_gym  # noqa: E402,F401
+
+ALL_IDS = list(ptl_gym.ENV_IDS)
+SIZED_IDS = [i for i in ALL_IDS if i not in ("PTL-Baoding-v0", "PTL-Cube-v0")]
+
+
+def random_actions(n: int, seed: int = 0, scale: float = 1.0) -> np.ndarray:
+    """A fixed sequence of uniform actions in [-scale, scale]."""
+    return np.random.default_rng(seed).uniform(-scale, scale, size=(n, 24)).astype(np.float32)
+
+
+def rollout(env: gym.Env, actions: np.ndarray, seed: int = 0):
+    """Observations, actions, rewards, terminations and infos of one rollout."""
+    obs, _ = env.reset(seed=seed)
+    obs_list, rewards, terms, infos = [obs], [], [], []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        obs_list.append(obs)
+        rewards.append(r)
+        terms.append(term)
+        infos.append(info)
+        if term or trunc:
+            break
+    return np.array(obs_list), actions[: len(rewards)], np.array(rewards), np.array(terms), infos
+
+
+@pytest.fixture(params=SIZED_IDS)
+def env_id(request) -> str:
+    return request.param
