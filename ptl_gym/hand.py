@@ -246,9 +246,13 @@ def drift_while_holding(
 
 def add_palm_camera(spec: mujoco.MjSpec) -> None:
     """A camera above the fingers, looking back down at the palm."""
+    # An empty static body marks the middle of the palm-and-finger cup to look at.
+    anchor = spec.worldbody.add_body()
+    anchor.name = "palm_view_target"
+    anchor.pos = [0.0, -0.04, 0.16]
     camera = spec.worldbody.add_camera()
     camera.name = "palm_view"
-    camera.pos = [0.0, 0.12, 0.45]
+    camera.pos = [0.0, 0.17, 0.42]
     camera.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
-    camera.targetbody = "palm"
+    camera.targetbody = anchor.name
     camera.fovy = 45.0

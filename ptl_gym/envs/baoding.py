@@ -20,7 +20,16 @@ from ptl_gym.hand import (
     hand_spec,
     settle,
 )
-from ptl_gym.tasks.baoding import OBS_DIM, BaodingTask
+from ptl_gym.tasks.baoding import (
+    BALL1_POS,
+    BALL1_VEL,
+    BALL2_POS,
+    BALL2_VEL,
+    OBS_DIM,
+    TARGET1_XY,
+    TARGET2_XY,
+    BaodingTask,
+)
 
 #: PDDM's big ball: radius (m) and mass (kg).
 BIG_BALL_RADIUS = 0.028
@@ -243,14 +252,15 @@ class BaodingEnv(HandEnv):
             period=period,
         )
         self._target_sites = [self.model.site(f"target{i}").id for i in (1, 2)]
+        # Gather indices, resolved once: named lookups per step cost more than the copy.
+        ball_qpos = [self._ball_qpos(i) for i in (0, 1)]
+        ball_qvel = [self.model.joint(f"ball{i}_free").dofadr[0] for i in (1, 2)]
+        self._qpos_index = np.r_[0:N_HAND_JOINTS, ball_qpos[0], ball_qpos[1]]
+        self._qvel_index = np.r_[ball_qvel[0] : ball_qvel[0] + 3, ball_qvel[1] : ball_qvel[1] + 3]
         self._rotation = 0.0
 
     def _ball_qpos(self, i: int) -> slice:
         adr = self.model.joint(f"ball{i + 1}_free").qposadr[0]
-        return slice(adr, adr + 3)
-
-    def _ball_qvel(self, i: int) -> slice:
-        adr = self.model.joint(f"ball{i + 1}_free").dofadr[0]
         return slice(adr, adr + 3)
 
     def _place_targets(self) -> None:
@@ -277,18 +287,19 @@ class BaodingEnv(HandEnv):
         mujoco.mj_kinematics(self.model, self.data)
 
     def _get_obs(self) -> np.ndarray:
-        qpos, qvel = self.data.qpos, self.data.qvel
-        xpos = self.data.site_xpos
-        return np.concatenate([
-            qpos[:N_HAND_JOINTS],
-            qpos[self._ball_qpos(0)], qvel[self._ball_qvel(0)],
-            qpos[self._ball_qpos(1)], qvel[self._ball_qvel(1)],
-            xpos[self._target_sites[0], :2], xpos[self._target_sites[1], :2],
-        ])  # fmt: skip
+        obs = np.empty(OBS_DIM)
+        qpos = self.data.qpos[self._qpos_index]
+        qvel = self.data.qvel[self._qvel_index]
+        obs[:N_HAND_JOINTS] = qpos[:N_HAND_JOINTS]
+        obs[BALL1_POS], obs[BALL2_POS] = qpos[24:27], qpos[27:30]
+        obs[BALL1_VEL], obs[BALL2_VEL] = qvel[0:3], qvel[3:6]
+        obs[TARGET1_XY] = self.data.site_xpos[self._target_sites[0], :2]
+        obs[TARGET2_XY] = self.data.site_xpos[self._target_sites[1], :2]
+        return obs
 
-    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray) -> dict[str, Any]:
+    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
         self._rotation += float(self.task.rotation_increment(obs, next_obs))
-        info = self._common_info(next_obs)
+        info = self._common_info(next_obs, dropped)
         info["rotation"] = self._rotation
         info["target_rotation"] = self.task.target_rotation(self._step_count)
         return info

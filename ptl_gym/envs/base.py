@@ -193,17 +193,17 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         self._after_substeps()
         obs = self._get_obs()
         reward, terminated = self.task.reward_fn(self._last_obs, a, obs)
-        info = self._step_info(self._last_obs, obs)
+        info = self._step_info(self._last_obs, obs, bool(terminated))
         self._last_obs = obs
         if self.render_mode == "human":
             self.render()
         return obs, float(reward), bool(terminated), False, info
 
-    def _common_info(self, next_obs: np.ndarray) -> dict[str, Any]:
+    def _common_info(self, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
         score = float(self.task.score_fn(next_obs))
         info: dict[str, Any] = {
             "score": score,
-            "is_drop": bool(self.task.is_drop(next_obs)),
+            "is_drop": dropped,
             "is_success": bool(score >= self.task.score_threshold),
         }
         info.update({k: float(v) for k, v in self.task.reward_terms(next_obs).items()})
@@ -232,7 +232,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     def _get_obs(self) -> np.ndarray:
         raise NotImplementedError
 
-    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray) -> dict[str, Any]:
+    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
         raise NotImplementedError
 
     # --- rendering ------------------------------------------------------------------

@@ -261,7 +261,7 @@ class CubeEnv(HandEnv):
         v = self.data.qvel[self._qvel_adr : self._qvel_adr + 6]
         return np.concatenate([self.data.qpos[:N_HAND_JOINTS], q, v, self.goal])
 
-    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray) -> dict[str, Any]:
-        info = self._common_info(next_obs)
+    def _step_info(self, obs: np.ndarray, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
+        info = self._common_info(next_obs, dropped)
         info["goal"] = self.goal_name
         return info
