@@ -19,15 +19,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-import ptl_gym  # noqa: F401
+import ptl_gym
 
-VARIANTS = (
-    "PTL-Baoding-Big-v0",
-    "PTL-Baoding-Small-v0",
-    "PTL-Baoding-BigSmall-v0",
-    "PTL-Cube-Big-v0",
-    "PTL-Cube-Small-v0",
-)
+VARIANTS = ptl_gym.SIZED_ENV_IDS
 
 
 def _time_block(fn, n: int) -> float:

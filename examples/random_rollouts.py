@@ -20,15 +20,9 @@ import gymnasium as gym  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 import numpy as np  # noqa: E402
 
-import ptl_gym  # noqa: E402,F401
+import ptl_gym  # noqa: E402
 
-VARIANTS = (
-    "PTL-Baoding-Big-v0",
-    "PTL-Baoding-Small-v0",
-    "PTL-Baoding-BigSmall-v0",
-    "PTL-Cube-Big-v0",
-    "PTL-Cube-Small-v0",
-)
+VARIANTS = ptl_gym.SIZED_ENV_IDS
 
 
 def record(env_id: str, steps: int, seed: int, size: int) -> tuple[list[np.ndarray], dict]:

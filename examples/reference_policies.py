@@ -14,15 +14,9 @@ import argparse
 import gymnasium as gym
 import numpy as np
 
-import ptl_gym  # noqa: F401  (registers the ids)
+import ptl_gym  # registers the ids
 
-VARIANTS = (
-    "PTL-Baoding-Big-v0",
-    "PTL-Baoding-Small-v0",
-    "PTL-Baoding-BigSmall-v0",
-    "PTL-Cube-Big-v0",
-    "PTL-Cube-Small-v0",
-)
+VARIANTS = ptl_gym.SIZED_ENV_IDS
 FINAL_STEPS = 5  # the paper's mean final score averages the last 5 steps
 
 

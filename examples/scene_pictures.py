@@ -14,15 +14,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import gymnasium as gym  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 
-import ptl_gym  # noqa: E402,F401
+import ptl_gym  # noqa: E402
 
-VARIANTS = (
-    "PTL-Baoding-Big-v0",
-    "PTL-Baoding-Small-v0",
-    "PTL-Baoding-BigSmall-v0",
-    "PTL-Cube-Big-v0",
-    "PTL-Cube-Small-v0",
-)
+VARIANTS = ptl_gym.SIZED_ENV_IDS
 
 
 def main() -> None:

@@ -44,6 +44,15 @@ ENV_IDS: dict[str, tuple[str, dict]] = {
     "PTL-Cube-Small-v0": (_CUBE, {"cube_size": SMALL_CUBE_SIZE}),
 }
 
+#: The ids with fixed sizes: the paper's source and target tasks.
+SIZED_ENV_IDS: tuple[str, ...] = (
+    "PTL-Baoding-Big-v0",
+    "PTL-Baoding-Small-v0",
+    "PTL-Baoding-BigSmall-v0",
+    "PTL-Cube-Big-v0",
+    "PTL-Cube-Small-v0",
+)
+
 for _env_id, (_entry_point, _kwargs) in ENV_IDS.items():
     register(
         id=_env_id,
@@ -55,4 +64,4 @@ for _env_id, (_entry_point, _kwargs) in ENV_IDS.items():
         ),
     )
 
-__all__ = ["ENV_IDS", "EPISODE_STEPS", "__version__"]
+__all__ = ["ENV_IDS", "EPISODE_STEPS", "SIZED_ENV_IDS", "__version__"]

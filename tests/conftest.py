@@ -9,7 +9,7 @@ import pytest  # noqa: E402
 import ptl_gym  # noqa: E402,F401
 
 ALL_IDS = list(ptl_gym.ENV_IDS)
-SIZED_IDS = [i for i in ALL_IDS if i not in ("PTL-Baoding-v0", "PTL-Cube-v0")]
+SIZED_IDS = list(ptl_gym.SIZED_ENV_IDS)
 
 
 def random_actions(n: int, seed: int = 0, scale: float = 1.0) -> np.ndarray:
