@@ -1,6 +1,9 @@
 """ptl_agents: model-based agents (PDDM, Progressive Transfer Learning) with the SB3 interface.
 
-The agent arrives with the next issues; this package is a placeholder for now.
+Available so far: :class:`~ptl_agents.models.EnsembleDynamics` and
+:class:`~ptl_agents.models.Normalizer`. ``PTLAgent`` is not implemented yet.
 """
 
-__all__: list[str] = []
+from ptl_agents.models import EnsembleDynamics, Normalizer
+
+__all__ = ["EnsembleDynamics", "Normalizer"]
