@@ -63,9 +63,6 @@ N_HAND_JOINTS = len(HAND_JOINTS)
 MOUNT_POS = (0.0, -0.54, 0.19)
 MOUNT_EULER = (-math.pi / 2, 0.0, 0.0)
 
-#: Half thickness of the Adroit palm collision box (C_palm0), metres.
-PALM_HALF_THICKNESS = 0.0111
-
 
 class AdroitAssetsError(RuntimeError):
     """The Adroit hand files of gymnasium-robotics are missing or not as expected."""
@@ -150,15 +147,6 @@ def _adroit_files() -> tuple[dict[str, bytes], dict[str, bytes]]:
     return include, assets
 
 
-def adroit_texture(name: str) -> bytes:
-    """Bytes of one texture file of the Adroit assets (e.g. ``"dice.png"``)."""
-    key = f"resources/textures/{name}"
-    _, assets = _adroit_files()
-    if key not in assets:
-        raise _assets_error(f"The texture {key} is missing.")
-    return assets[key]
-
-
 _SCENE_XML = """
 <mujoco model="ptl_hand">
   <include file="adroit_assets.xml"/>
@@ -220,12 +208,6 @@ def check_hand(model: mujoco.MjModel) -> None:
     names = tuple(model.joint(i).name for i in range(min(model.njnt, N_HAND_JOINTS)))
     if names != HAND_JOINTS:
         raise _assets_error(f"Its joints changed: {names}.")
-
-
-def palm_point_world(model: mujoco.MjModel, data: mujoco.MjData, local: np.ndarray) -> np.ndarray:
-    """World position of a point given in the palm frame (kinematics must be current)."""
-    palm = model.body("palm").id
-    return data.xpos[palm] + data.xmat[palm].reshape(3, 3) @ np.asarray(local, dtype=float)
 
 
 def settle(model: mujoco.MjModel, data: mujoco.MjData, ctrl: np.ndarray, seconds: float) -> None:
