@@ -216,6 +216,29 @@ def settle(model: mujoco.MjModel, data: mujoco.MjData, ctrl: np.ndarray, seconds
     mujoco.mj_step(model, data, nstep=int(round(seconds / model.opt.timestep)))
 
 
+def set_hand_pose(model: mujoco.MjModel, data: mujoco.MjData, pose: np.ndarray) -> np.ndarray:
+    """Put the hand joints at ``pose`` clipped to their ranges; returns the clipped pose."""
+    low, high = model.jnt_range[:N_HAND_JOINTS].T
+    clipped = np.clip(pose, low, high)
+    data.qpos[:N_HAND_JOINTS] = clipped
+    return clipped
+
+
+def settle_into_rest(
+    model: mujoco.MjModel, data: mujoco.MjData, pose: np.ndarray, seconds: float
+) -> np.ndarray:
+    """Hold ``pose``, then hold the pose the hand settled in; returns that command.
+
+    Reference rest poses can violate the Adroit coupling tendons; commanding the
+    settled pose itself makes the zero action hold what the hand can reach.
+    """
+    low, high = model.actuator_ctrlrange.T
+    settle(model, data, np.clip(pose, low, high), seconds)
+    act_mid = np.clip(data.qpos[:N_HAND_JOINTS].copy(), low, high)
+    settle(model, data, act_mid, seconds)
+    return act_mid
+
+
 def drift_while_holding(
     model: mujoco.MjModel, data: mujoco.MjData, ctrl: np.ndarray, qpos_index: np.ndarray
 ) -> float:

@@ -18,7 +18,8 @@ from ptl_gym.hand import (
     compile_scene,
     drift_while_holding,
     hand_spec,
-    settle,
+    set_hand_pose,
+    settle_into_rest,
 )
 from ptl_gym.tasks.baoding import (
     BALL1_POS,
@@ -130,11 +131,7 @@ def baoding_scene(
     model = compile_scene(spec)
 
     data = mujoco.MjData(model)
-    low, high = model.actuator_ctrlrange.T
-    pose = np.clip(
-        PDDM_REST_POSE, model.jnt_range[:N_HAND_JOINTS, 0], model.jnt_range[:N_HAND_JOINTS, 1]
-    )
-    data.qpos[:N_HAND_JOINTS] = pose
+    pose = set_hand_pose(model, data, PDDM_REST_POSE)
     # Drop the balls side by side (ball 1 on the little-finger side, as PDDM) into
     # the finger cup, 1.5 mm apart, and let them roll into place.
     cx, cy = BALL_DROP_CENTRE_XY
@@ -143,11 +140,7 @@ def baoding_scene(
         adr = model.joint(f"ball{i + 1}_free").qposadr[0]
         data.qpos[adr : adr + 3] = (cx + dx, cy, BALL_DROP_Z)
         data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
-    # The PDDM pose violates the Adroit coupling tendons; settle it, then command
-    # the settled pose itself so that the zero action holds what it found.
-    settle(model, data, np.clip(pose, low, high), _SETTLE_SECONDS)
-    act_mid = np.clip(data.qpos[:N_HAND_JOINTS].copy(), low, high)
-    settle(model, data, act_mid, _SETTLE_SECONDS)
+    act_mid = settle_into_rest(model, data, pose, _SETTLE_SECONDS)
     rest_qpos = data.qpos.copy()
     for i in (1, 2):
         adr = model.joint(f"ball{i}_free").qposadr[0]

@@ -17,7 +17,8 @@ from ptl_gym.hand import (
     compile_scene,
     drift_while_holding,
     hand_spec,
-    settle,
+    set_hand_pose,
+    settle_into_rest,
 )
 from ptl_gym.tasks.cube import CUBE_GOALS, OBS_DIM, CubeTask
 
@@ -150,16 +151,11 @@ def cube_scene(size: float, physics: PhysicsOptions) -> Scene:
     model = compile_scene(spec)
 
     data = mujoco.MjData(model)
-    low, high = model.actuator_ctrlrange.T
-    jlow, jhigh = model.jnt_range[:N_HAND_JOINTS].T
-    pose = np.clip(PDDM_REST_POSE, jlow, jhigh)
-    data.qpos[:N_HAND_JOINTS] = pose
+    pose = set_hand_pose(model, data, PDDM_REST_POSE)
     adr = model.joint("OBJTx").qposadr[0]
     x, y, z = CUBE_SPAWN
     data.qpos[adr : adr + 3] = (x, y, z - (BIG_CUBE_SIZE - size) / 2)
-    settle(model, data, np.clip(pose, low, high), _SETTLE_SECONDS)
-    act_mid = np.clip(data.qpos[:N_HAND_JOINTS].copy(), low, high)
-    settle(model, data, act_mid, _SETTLE_SECONDS)
+    act_mid = settle_into_rest(model, data, pose, _SETTLE_SECONDS)
     rest_qpos = data.qpos.copy()
     drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
     if rest_qpos[adr + 2] < MIN_REST_HEIGHT or drift > MAX_REST_DRIFT:
