@@ -1,12 +1,38 @@
 """ptl_agents: model-based agents (PDDM, Progressive Transfer Learning) with the SB3 interface.
 
-Available so far: :class:`~ptl_agents.models.EnsembleDynamics`,
-:class:`~ptl_agents.models.Normalizer` and
-:class:`~ptl_agents.exploration.VelocityExploration`. ``PTLAgent`` is not
-implemented yet.
+``PTLAgent`` is driven like any stable-baselines3 algorithm::
+
+    agent = PTLAgent("MPCPolicy", env, **QUICK, seed=0)
+    agent.learn(total_timesteps=TOTAL_TIMESTEPS["quick"])
 """
 
+from ptl_agents.buffers import TrajectoryReplayBuffer
 from ptl_agents.exploration import VelocityExploration
+from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
 from ptl_agents.models import EnsembleDynamics, Normalizer
+from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
+from ptl_agents.policies import MPCPolicy
+from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TOTAL_TIMESTEPS, get_preset
+from ptl_agents.ptl import PTLAgent
 
-__all__ = ["EnsembleDynamics", "Normalizer", "VelocityExploration"]
+__all__ = [
+    "CPU",
+    "PAPER",
+    "PRESETS",
+    "QUICK",
+    "TOTAL_TIMESTEPS",
+    "CEMPlanner",
+    "EnsembleDynamics",
+    "EpisodeMetrics",
+    "MPCPolicy",
+    "MPPIPlanner",
+    "Normalizer",
+    "PTLAgent",
+    "RandomShootingPlanner",
+    "TrajectoryReplayBuffer",
+    "VelocityExploration",
+    "evaluate_episodes",
+    "get_preset",
+    "make_planner",
+    "summarize",
+]

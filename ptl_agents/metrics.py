@@ -1,0 +1,134 @@
+"""Rollout metrics: total reward, mean final score, success rates (paper eq. 12-13), drops.
+
+The paper's reward and score cannot tell rotating the Baoding balls from merely
+holding them, so the drop-free fraction and, where the env reports ``rotation``
+and ``target_rotation`` in ``info``, the rotation progress are reported too.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+FINAL_STEPS = 5
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """What one finished rollout scored."""
+
+    total_reward: float
+    #: Mean of ``info["score"]`` over the last 5 steps; NaN if the env reports no score.
+    mean_final_score: float
+    length: int
+    #: ``info["is_drop"]`` at some step, or (without it) a termination before the time limit.
+    dropped: bool
+    #: ``info["rotation"] / info["target_rotation"]`` at the last step; NaN if not reported.
+    rotation_progress: float
+
+
+class EpisodeTracker:
+    """Accumulates per-env step results into :class:`EpisodeMetrics` as episodes end.
+
+    :param n_envs: number of envs stepped together.
+    :param final_steps: steps averaged for the mean final score.
+    """
+
+    def __init__(self, n_envs: int, final_steps: int = FINAL_STEPS) -> None:
+        self.n_envs, self.final_steps = int(n_envs), int(final_steps)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episodes in progress."""
+        self._reward = np.zeros(self.n_envs)
+        self._length = np.zeros(self.n_envs, dtype=np.int64)
+        self._dropped = np.zeros(self.n_envs, dtype=bool)
+        self._scores = [deque(maxlen=self.final_steps) for _ in range(self.n_envs)]
+
+    def update(
+        self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> list[EpisodeMetrics]:
+        """Add one vectorized step; returns the episodes that ended with it."""
+        finished = []
+        for i in range(self.n_envs):
+            info = infos[i]
+            self._reward[i] += float(rewards[i])
+            self._length[i] += 1
+            self._scores[i].append(float(info.get("score", np.nan)))
+            truncated = bool(info.get("TimeLimit.truncated", False))
+            self._dropped[i] |= bool(info.get("is_drop", dones[i] and not truncated))
+            if dones[i]:
+                finished.append(self._finish(i, info))
+        return finished
+
+    def _finish(self, i: int, info: dict[str, Any]) -> EpisodeMetrics:
+        target = info.get("target_rotation")
+        progress = float(info["rotation"]) / target if target and "rotation" in info else np.nan
+        metrics = EpisodeMetrics(
+            total_reward=float(self._reward[i]),
+            mean_final_score=float(np.mean(self._scores[i])),
+            length=int(self._length[i]),
+            dropped=bool(self._dropped[i]),
+            rotation_progress=progress,
+        )
+        self._reward[i], self._length[i], self._dropped[i] = 0.0, 0, False
+        self._scores[i].clear()
+        return metrics
+
+
+def summarize(
+    episodes: list[EpisodeMetrics],
+    reward_threshold: float | None = None,
+    score_threshold: float | None = None,
+) -> dict[str, float]:
+    """Means over rollouts; the success rates are eq. 12 (reward >= RT) and 13 (score >= ST).
+
+    Metrics the env does not provide (scores, rotation, thresholds) are left out.
+    """
+    if not episodes:
+        return {}
+    reward = np.array([e.total_reward for e in episodes])
+    score = np.array([e.mean_final_score for e in episodes])
+    progress = np.array([e.rotation_progress for e in episodes])
+    out = {
+        "episodes": float(len(episodes)),
+        "total_reward_mean": float(reward.mean()),
+        "total_reward_std": float(reward.std()),
+        "length_mean": float(np.mean([e.length for e in episodes])),
+        "drop_free_fraction": float(1.0 - np.mean([e.dropped for e in episodes])),
+    }
+    if reward_threshold is not None:
+        out["success_rate_reward"] = float(np.mean(reward >= reward_threshold))
+    if np.isfinite(score).all():
+        out["mean_final_score"] = float(score.mean())
+        if score_threshold is not None:
+            out["success_rate_score"] = float(np.mean(score >= score_threshold))
+    if np.isfinite(progress).all():
+        out["rotation_progress"] = float(progress.mean())
+    return out
+
+
+def evaluate_episodes(
+    model: Any,
+    env: Any,
+    n_episodes: int = 10,
+    deterministic: bool = True,
+) -> list[EpisodeMetrics]:
+    """Run ``model.predict`` (an SB3 model or policy) on a VecEnv for ``n_episodes`` rollouts."""
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    tracker = EpisodeTracker(env.num_envs)
+    obs = env.reset()
+    state, starts = None, np.ones(env.num_envs, dtype=bool)
+    episodes: list[EpisodeMetrics] = []
+    while len(episodes) < n_episodes:
+        actions, state = model.predict(
+            obs, state=state, episode_start=starts, deterministic=deterministic
+        )
+        obs, rewards, dones, infos = env.step(actions)
+        episodes.extend(tracker.update(rewards, dones, infos))
+        starts = dones
+    return episodes[:n_episodes]

@@ -1,0 +1,292 @@
+"""Sampling-based model-predictive planners, batched over (envs, samples, ensemble members).
+
+All planners share one interface: given the current observations of B envs and
+each env's warm-start mean action sequence (B, H, A), they return the action to
+execute now and the new mean. Candidate sequences are scored by
+:func:`rollout_returns`, which rolls every candidate through every ensemble
+member with the task's batched ``reward_fn``. The only Python loop is over the H
+horizon steps, which depend on each other.
+
+Randomness comes from a ``torch.Generator`` owned by the planner; its state is
+part of the planner's ``state_dict`` (so it is saved with the agent).
+``deterministic=True`` draws the noise of that call from a second generator
+reset to a fixed seed, so the same observation and mean give the same action.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import nn
+
+#: ``reward_fn(obs, action, next_obs)`` returning ``reward`` or ``(reward, terminated)``.
+RewardFn = Callable[[Any, Any, Any], Any]
+#: ``dynamics(obs, actions)`` with a leading ensemble axis: (E, ..., obs) -> (E, ..., obs).
+DynamicsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+_DETERMINISTIC_OFFSET = 0x5EED
+
+
+def split_reward(output: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(reward, terminated)`` from a reward_fn's output (terminated False if not given)."""
+    if isinstance(output, tuple):
+        reward, terminated = output
+        terminated = torch.as_tensor(terminated, device=reward.device).to(torch.bool)
+        return reward, terminated.expand_as(reward)
+    return output, torch.zeros_like(output, dtype=torch.bool)
+
+
+@torch.no_grad()
+def rollout_returns(
+    dynamics: DynamicsFn,
+    reward_fn: RewardFn,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    ensemble_size: int,
+    termination_penalty: float | None = None,
+) -> torch.Tensor:
+    """Predicted return of every candidate sequence, averaged over ensemble members.
+
+    :param dynamics: the ensemble model, called with a leading ensemble axis.
+    :param reward_fn: the task's batched reward; see :data:`RewardFn`.
+    :param obs: current observations, shape (B, obs_dim).
+    :param actions: candidate sequences in [-1, 1], shape (B, N, H, A).
+    :param ensemble_size: number of members E.
+    :param termination_penalty: as PDDM, from the first predicted termination on a
+        candidate gets ``-termination_penalty`` at every remaining step. ``None``
+        repeats the reward of the step that terminated instead.
+    :return: returns of shape (B, N).
+    """
+    batch, n_samples, horizon, _ = actions.shape
+    state = obs[None, :, None, :].expand(ensemble_size, batch, n_samples, obs.shape[-1])
+    member_actions = actions.unsqueeze(0).expand(ensemble_size, -1, -1, -1, -1)
+    total = torch.zeros(ensemble_size, batch, n_samples, device=obs.device, dtype=obs.dtype)
+    done = torch.zeros_like(total, dtype=torch.bool)
+    after_done = torch.zeros_like(total)
+    for t in range(horizon):
+        action_t = member_actions[:, :, :, t]
+        next_state = dynamics(state, action_t)
+        reward, terminated = split_reward(reward_fn(state, action_t, next_state))
+        total += torch.where(done, after_done, reward)
+        if termination_penalty is None:
+            after_done = torch.where(done, after_done, reward)
+        else:
+            after_done = torch.full_like(total, -float(termination_penalty))
+        done = done | terminated
+        state = next_state
+    return total.mean(0)
+
+
+class Planner(nn.Module, ABC):
+    """Common state of the planners: sizes, action bounds and the seeded generators.
+
+    :param action_dim: size A of the (normalized, [-1, 1]) action.
+    :param horizon: planning horizon H.
+    :param n_samples: candidate sequences N per env and call.
+    :param seed: seed of the running generator (and, offset, of the fixed one).
+    """
+
+    def __init__(self, action_dim: int, horizon: int, n_samples: int, seed: int | None = None):
+        super().__init__()
+        if action_dim < 1 or horizon < 1 or n_samples < 1:
+            raise ValueError(
+                f"action_dim, horizon and n_samples must be >= 1, got {action_dim}, "
+                f"{horizon}, {n_samples}"
+            )
+        self.action_dim, self.horizon, self.n_samples = int(action_dim), int(horizon), n_samples
+        self.seed = int(torch.seed() if seed is None else seed) % (2**63)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self._fixed_generator = torch.Generator()
+        self.register_buffer("rng_state", self.generator.get_state())
+
+    # The generator is not a tensor: mirror its state into a buffer when saving and back
+    # after loading, so ``state_dict`` round-trips it.
+    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
+        self.rng_state = self.generator.get_state()
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any) -> None:
+        super()._load_from_state_dict(state_dict, prefix, *args)
+        self.generator.set_state(self.rng_state.cpu().to(torch.uint8))
+
+    def _noise_generator(self, deterministic: bool) -> torch.Generator:
+        if deterministic:
+            return self._fixed_generator.manual_seed(self.seed + _DETERMINISTIC_OFFSET)
+        return self.generator
+
+    def _randn(self, shape: tuple[int, ...], gen: torch.Generator, like: torch.Tensor):
+        # Drawn on the CPU so the same seed gives the same numbers on any device.
+        return torch.randn(shape, generator=gen).to(device=like.device, dtype=like.dtype)
+
+    def _rand(self, shape: tuple[int, ...], gen: torch.Generator, like: torch.Tensor):
+        return torch.rand(shape, generator=gen).to(device=like.device, dtype=like.dtype)
+
+    @staticmethod
+    def shift(mean: torch.Tensor) -> torch.Tensor:
+        """Drop the executed first step of each mean and repeat the last (PDDM)."""
+        return torch.cat([mean[:, 1:], mean[:, -1:]], dim=1)
+
+    @abstractmethod
+    def plan(
+        self,
+        obs: torch.Tensor,
+        mean: torch.Tensor,
+        evaluate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actions (B, A) to execute now and the new warm-start means (B, H, A).
+
+        :param obs: observations (B, obs_dim).
+        :param mean: previous means (B, H, A); zeros at an episode start.
+        :param evaluate: ``evaluate(obs, actions (B, N, H, A)) -> returns (B, N)``.
+        :param deterministic: draw this call's noise from the fixed-seed generator.
+        """
+
+
+class MPPIPlanner(Planner):
+    """PDDM's MPPI (Nagabandi et al. 2019): filtered noise around the shifted mean.
+
+    Noise is N(0, sigma^2) per coordinate, with the last 10% of the samples at 0.3
+    sigma; sample t is ``beta * (mean_t + eps_t) + (1 - beta) * sample_{t-1}``, where
+    sample_{-1} is the action executed last; sequences are clipped to [-1, 1]; the new
+    mean is the average of the samples weighted by ``exp(kappa * (R - max R))``.
+
+    :param kappa: reward-weighting temperature (paper: 20 Baoding, 10 cube).
+    :param sigma: noise scale (paper: 0.9).
+    :param beta: temporal filter coefficient (paper: 0.6).
+    :param low_noise_fraction: share of samples drawn at ``low_noise_scale * sigma``.
+    :param low_noise_scale: their noise scale relative to sigma.
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int = 7,
+        n_samples: int = 700,
+        seed: int | None = None,
+        kappa: float = 20.0,
+        sigma: float = 0.9,
+        beta: float = 0.6,
+        low_noise_fraction: float = 0.1,
+        low_noise_scale: float = 0.3,
+    ) -> None:
+        super().__init__(action_dim, horizon, n_samples, seed)
+        if kappa <= 0 or sigma < 0 or not 0 < beta <= 1 or not 0 <= low_noise_fraction <= 1:
+            raise ValueError(
+                f"MPPI needs kappa > 0, sigma >= 0, 0 < beta <= 1 and 0 <= low_noise_fraction "
+                f"<= 1; got kappa={kappa}, sigma={sigma}, beta={beta}, "
+                f"low_noise_fraction={low_noise_fraction}"
+            )
+        self.kappa, self.sigma, self.beta = float(kappa), float(sigma), float(beta)
+        self.n_low_noise = int(low_noise_fraction * n_samples)
+        scale = torch.full((n_samples, 1, 1), self.sigma)
+        scale[n_samples - self.n_low_noise :] *= low_noise_scale
+        self.register_buffer("noise_scale", scale, persistent=False)
+
+    def sample(self, mean: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Candidate sequences (B, N, H, A) around the shifted means, and those means."""
+        batch = mean.shape[0]
+        shape = (batch, self.n_samples, self.horizon, self.action_dim)
+        eps = self._randn(shape, gen, mean) * self.noise_scale.to(mean)
+        past_action = mean[:, None, 0]
+        shifted = self.shift(mean)
+        targets = self.beta * (shifted.unsqueeze(1) + eps)
+        samples = torch.empty_like(eps)
+        previous = past_action.expand(batch, self.n_samples, self.action_dim)
+        for t in range(self.horizon):
+            previous = targets[:, :, t] + (1.0 - self.beta) * previous
+            samples[:, :, t] = previous
+        return samples.clamp_(-1.0, 1.0), shifted
+
+    def plan(self, obs, mean, evaluate, deterministic=False):
+        samples, _ = self.sample(mean, self._noise_generator(deterministic))
+        returns = evaluate(obs, samples)
+        weights = torch.exp(self.kappa * (returns - returns.max(dim=1, keepdim=True).values))
+        weights = weights / (weights.sum(dim=1, keepdim=True) + 1e-10)
+        new_mean = torch.einsum("bn,bnha->bha", weights, samples)
+        return new_mean[:, 0], new_mean
+
+
+class CEMPlanner(Planner):
+    """Cross-entropy method: refit a Gaussian to the elite sequences a few times.
+
+    :param n_iterations: refits per call.
+    :param n_elites: sequences kept per refit (default: 10% of the samples, at least 2).
+    :param sigma: initial standard deviation of every coordinate.
+    :param alpha: weight of the previous Gaussian in each refit (smoothing).
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int = 7,
+        n_samples: int = 700,
+        seed: int | None = None,
+        n_iterations: int = 3,
+        n_elites: int | None = None,
+        sigma: float = 0.5,
+        alpha: float = 0.1,
+    ) -> None:
+        super().__init__(action_dim, horizon, n_samples, seed)
+        self.n_elites = max(2, n_samples // 10) if n_elites is None else int(n_elites)
+        if not 1 <= self.n_elites <= n_samples or n_iterations < 1 or not 0 <= alpha < 1:
+            raise ValueError(
+                f"CEM needs 1 <= n_elites <= n_samples ({n_samples}), n_iterations >= 1 and "
+                f"0 <= alpha < 1; got n_elites={self.n_elites}, n_iterations={n_iterations}, "
+                f"alpha={alpha}"
+            )
+        self.n_iterations, self.sigma, self.alpha = int(n_iterations), float(sigma), float(alpha)
+
+    def plan(self, obs, mean, evaluate, deterministic=False):
+        gen = self._noise_generator(deterministic)
+        mu = self.shift(mean)
+        std = torch.full_like(mu, self.sigma)
+        shape = (mean.shape[0], self.n_samples, self.horizon, self.action_dim)
+        for _ in range(self.n_iterations):
+            samples = (mu.unsqueeze(1) + std.unsqueeze(1) * self._randn(shape, gen, mean)).clamp(
+                -1.0, 1.0
+            )
+            returns = evaluate(obs, samples)
+            elite_idx = returns.topk(self.n_elites, dim=1).indices
+            elites = samples.gather(1, elite_idx[:, :, None, None].expand(-1, -1, *shape[2:]))
+            mu = self.alpha * mu + (1 - self.alpha) * elites.mean(1)
+            std = self.alpha * std + (1 - self.alpha) * elites.std(1)
+        return mu[:, 0], mu
+
+
+class RandomShootingPlanner(Planner):
+    """Uniform random sequences in [-1, 1]; the best one's first action is executed."""
+
+    def plan(self, obs, mean, evaluate, deterministic=False):
+        shape = (mean.shape[0], self.n_samples, self.horizon, self.action_dim)
+        samples = self._rand(shape, self._noise_generator(deterministic), mean) * 2.0 - 1.0
+        best = evaluate(obs, samples).argmax(dim=1)
+        best_sequence = samples[torch.arange(shape[0], device=mean.device), best]
+        return best_sequence[:, 0], best_sequence
+
+
+PLANNERS: dict[str, type[Planner]] = {
+    "mppi": MPPIPlanner,
+    "cem": CEMPlanner,
+    "random": RandomShootingPlanner,
+}
+
+
+def make_planner(
+    name: str,
+    action_dim: int,
+    horizon: int,
+    n_samples: int,
+    seed: int | None = None,
+    **planner_kwargs: Any,
+) -> Planner:
+    """Build a planner by name (``"mppi"``, ``"cem"`` or ``"random"``)."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose one of {sorted(PLANNERS)}")
+    try:
+        return PLANNERS[name](action_dim, horizon, n_samples, seed, **planner_kwargs)
+    except TypeError as err:
+        raise TypeError(f"bad planner_kwargs for {name!r}: {err}") from err

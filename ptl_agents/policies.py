@@ -1,0 +1,212 @@
+"""MPCPolicy: a learned ensemble dynamics model plus a sampling planner, as an SB3 policy.
+
+``predict`` follows SB3's contract (single or vectorized observations, returns
+``(actions, state)``). The ``state`` it returns is each env's warm-start mean
+action sequence, an array of shape (n_envs, horizon, action_dim): pass it back
+on the next call. Rows whose ``episode_start`` is True start from zeros, and a
+change of batch size starts every row afresh.
+
+The planner works in [-1, 1]. For a ``Box`` action space with other bounds the
+policy sets ``squash_output`` and maps actions with SB3's ``unscale_action``;
+``reward_fn`` always sees actions in the env's own units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import Schedule
+
+from ptl_agents.models import EnsembleDynamics
+from ptl_agents.planners import RewardFn, make_planner, rollout_returns
+
+
+def _is_unit_box(space: spaces.Box) -> bool:
+    return bool(np.all(space.low == -1.0) and np.all(space.high == 1.0))
+
+
+class MPCPolicy(BasePolicy):
+    """Model-predictive control with a learned ensemble (PDDM's controller).
+
+    :param observation_space: a flat ``Box``.
+    :param action_space: a flat ``Box``.
+    :param lr_schedule: learning rate schedule of the model's optimizer (SB3).
+    :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward``
+        or ``(reward, terminated)``, on torch tensors of any leading shape.
+    :param ensemble_size: ensemble members E.
+    :param net_arch: hidden layer sizes of each member.
+    :param planner: ``"mppi"``, ``"cem"`` or ``"random"``.
+    :param horizon: planning horizon H.
+    :param n_samples: candidate sequences N per env and step.
+    :param planner_kwargs: extra planner parameters (MPPI: ``kappa``, ``sigma``, ``beta``;
+        CEM: ``n_elites``, ``n_iterations``, ``sigma``, ``alpha``).
+    :param termination_penalty: per-step penalty after a predicted termination (PDDM);
+        ``None`` repeats the terminating step's reward.
+    :param planner_seed: seed of the planner's generator.
+    :param optimizer_class: optimizer of the model (paper: Adam).
+    :param optimizer_kwargs: its extra keywords.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        reward_fn: RewardFn,
+        ensemble_size: int = 3,
+        net_arch: Sequence[int] = (250, 250),
+        planner: str = "mppi",
+        horizon: int = 7,
+        n_samples: int = 700,
+        planner_kwargs: dict[str, Any] | None = None,
+        termination_penalty: float | None = None,
+        planner_seed: int | None = None,
+        optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        for name, space in (("observation", observation_space), ("action", action_space)):
+            if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+                raise ValueError(f"MPCPolicy needs a flat Box {name} space, got {space}")
+        if not callable(reward_fn):
+            raise TypeError(f"reward_fn must be callable, got {reward_fn!r}")
+        super().__init__(
+            observation_space,
+            action_space,
+            normalize_images=False,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=not _is_unit_box(action_space),
+        )
+        self.reward_fn = reward_fn
+        self.ensemble_size, self.net_arch = int(ensemble_size), [int(h) for h in net_arch]
+        self.planner_name, self.horizon, self.n_samples = planner, int(horizon), int(n_samples)
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.termination_penalty = termination_penalty
+        self.planner_seed = planner_seed
+        self.obs_dim, self.action_dim = observation_space.shape[0], action_space.shape[0]
+        self.dynamics = EnsembleDynamics(
+            self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch
+        )
+        self.planner = make_planner(
+            planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
+            **self.planner_kwargs,
+        )  # fmt: skip
+        low = torch.as_tensor(action_space.low, dtype=torch.float32)
+        high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.register_buffer("action_low", low, persistent=False)
+        self.register_buffer("action_high", high, persistent=False)
+        self.optimizer = self.optimizer_class(
+            self.dynamics.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            reward_fn=self.reward_fn,
+            ensemble_size=self.ensemble_size,
+            net_arch=self.net_arch,
+            planner=self.planner_name,
+            horizon=self.horizon,
+            n_samples=self.n_samples,
+            planner_kwargs=self.planner_kwargs,
+            termination_penalty=self.termination_penalty,
+            planner_seed=self.planner_seed,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
+        return data
+
+    def reset_optimizer(self, learning_rate: float) -> None:
+        """A fresh optimizer over the model (used when the model is re-initialized)."""
+        self.optimizer = self.optimizer_class(
+            self.dynamics.parameters(), lr=learning_rate, **self.optimizer_kwargs
+        )
+
+    # --- planning ----------------------------------------------------------------------
+    def _env_reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        if self.squash_output:
+            action = self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
+        return self.reward_fn(obs, action, next_obs)
+
+    def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1]."""
+        return rollout_returns(
+            self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
+            self.termination_penalty,
+        )  # fmt: skip
+
+    def initial_state(self, n_envs: int) -> np.ndarray:
+        """The warm-start state of ``n_envs`` envs at an episode start (zero means)."""
+        return np.zeros((n_envs, self.horizon, self.action_dim), dtype=np.float32)
+
+    def _warm_start(self, state: Any, episode_start: Any, n_envs: int) -> np.ndarray:
+        expected = (n_envs, self.horizon, self.action_dim)
+        if state is None or np.shape(state) != expected:
+            return self.initial_state(n_envs)
+        state = np.array(state, dtype=np.float32)
+        if episode_start is not None:
+            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+            if starts.size != n_envs:
+                raise ValueError(
+                    f"episode_start has {starts.size} entries for {n_envs} observations"
+                )
+            state[starts] = 0.0
+        return state
+
+    @torch.no_grad()
+    def plan(
+        self,
+        obs: torch.Tensor,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, np.ndarray]:
+        """Actions in [-1, 1] (B, A) for observations (B, obs_dim), and the new state."""
+        obs = obs.to(device=self.device, dtype=torch.float32)
+        mean = self._warm_start(state, episode_start, obs.shape[0])
+        mean_t = torch.as_tensor(mean, device=self.device)
+        actions, new_mean = self.planner.plan(
+            obs, mean_t, self.predicted_returns, deterministic=deterministic
+        )
+        return actions, new_mean.cpu().numpy()
+
+    def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        actions, _ = self.plan(observation, None, None, deterministic)
+        return actions
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's ``predict``; ``state`` is the per-env warm-start mean (see the module doc)."""
+        self.set_training_mode(False)
+        if (
+            isinstance(observation, tuple)
+            and len(observation) == 2
+            and isinstance(observation[1], dict)
+        ):
+            raise ValueError(
+                "You have passed a tuple to predict() instead of a numpy array: you are "
+                "probably mixing Gym API with SB3 VecEnv API: `obs, info = env.reset()` "
+                "(Gym) vs `obs = vec_env.reset()` (SB3 VecEnv). Pass `obs` only."
+            )
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        if not torch.isfinite(obs_tensor).all():
+            raise ValueError("the observation passed to predict() contains NaN or inf")
+        actions, new_state = self.plan(obs_tensor, state, episode_start, deterministic)
+        actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+        if self.squash_output:
+            actions = self.unscale_action(actions)
+        else:
+            actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, new_state

@@ -1,0 +1,74 @@
+"""Named hyperparameter presets: keyword dicts for :class:`~ptl_agents.PTLAgent`.
+
+``PAPER`` is the paper's (and PDDM's) setting, meant for a GPU or a cluster. The
+others shrink it for 2 CPU cores:
+
+- ``QUICK``: a smoke test of the whole pipeline in a couple of minutes; it shows
+  that everything runs, not that anything is learned.
+- ``CPU``: about an hour of learning on Baoding on 2 cores.
+
+Use them as ``PTLAgent("MPCPolicy", env, **QUICK, seed=0)`` and pair each with
+its suggested budget from :data:`TOTAL_TIMESTEPS`. Every key can be overridden.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PAPER: dict[str, Any] = {
+    "planner": "mppi",
+    "horizon": 7,
+    "n_samples": 700,
+    "planner_kwargs": {"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
+    "ensemble_size": 3,
+    "net_arch": [250, 250],
+    "learning_rate": 1e-3,
+    "batch_size": 512,
+    "n_epochs": 40,
+    "n_random_rollouts": 100,
+    "random_rollout_length": 30,
+    "rollouts_per_iteration": 30,
+    "reinitialize_model": True,
+}
+
+QUICK: dict[str, Any] = {
+    **PAPER,
+    "horizon": 5,
+    "n_samples": 200,
+    "n_random_rollouts": 10,
+    "rollouts_per_iteration": 3,
+    "n_initial_epochs": 20,
+    "n_epochs": 10,
+    "reinitialize_model": False,
+}
+
+CPU: dict[str, Any] = {
+    **PAPER,
+    "n_random_rollouts": 30,
+    "rollouts_per_iteration": 6,
+    "n_initial_epochs": 40,
+    "n_epochs": 20,
+    # Training time grows with the data; the cap keeps an iteration's training near
+    # the time of its rollouts (about 15 s here) late in the run.
+    "max_gradient_steps": 1500,
+    "reinitialize_model": False,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "quick": QUICK, "cpu": CPU}
+
+#: Suggested ``total_timesteps`` per preset for 100-step tasks (random phase included).
+TOTAL_TIMESTEPS: dict[str, int] = {
+    "quick": 10 * 30 + 15 * 3 * 100,
+    "cpu": 30 * 30 + 150 * 6 * 100,
+    "paper": 100 * 30 + 300 * 30 * 100,
+}
+
+
+def get_preset(name: str) -> dict[str, Any]:
+    """A copy of a preset's keywords (so callers may edit it)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    preset = dict(PRESETS[name])
+    preset["planner_kwargs"] = dict(preset["planner_kwargs"])
+    preset["net_arch"] = list(preset["net_arch"])
+    return preset

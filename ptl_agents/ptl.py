@@ -1,0 +1,497 @@
+"""PTLAgent: PDDM's model-based agent (paper Sec. III-D/E) with the stable-baselines3 interface.
+
+``learn()`` runs Algorithm 2 of the paper without the transfer parts: first
+``n_random_rollouts`` rollouts of ``random_rollout_length`` steps with PDDM's
+random velocity exploration (stored as truncated), then model training, then
+iterations of ``rollouts_per_iteration`` MPC rollouts, each followed by
+training the model on all the data.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import pathlib
+import time
+import zipfile
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from ptl_agents.buffers import TrajectoryReplayBuffer
+from ptl_agents.exploration import VelocityExploration
+from ptl_agents.metrics import EpisodeMetrics, EpisodeTracker, summarize
+from ptl_agents.planners import RewardFn
+from ptl_agents.policies import MPCPolicy
+
+CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
+#: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
+VALIDATION_EVERY = 10
+_EVAL_CHUNK = 8192
+
+
+class PTLAgent(OffPolicyAlgorithm):
+    """Model-based RL with an ensemble dynamics model and MPPI (PDDM; PTL paper Alg. 2).
+
+    :param policy: ``"MPCPolicy"`` or the class.
+    :param env: the environment (a Gymnasium env, a VecEnv or an env id).
+    :param planner: ``"mppi"`` (paper), ``"cem"`` or ``"random"``.
+    :param horizon: planning horizon H (paper: 7).
+    :param n_samples: candidate sequences N per step (paper: 700 Baoding, 1000 cube).
+    :param planner_kwargs: MPPI: ``kappa`` (20), ``sigma`` (0.9), ``beta`` (0.6);
+        CEM: ``n_elites``, ``n_iterations``, ``sigma``, ``alpha``.
+    :param ensemble_size: ensemble members E (paper: 3).
+    :param net_arch: hidden layers of each member (paper: [250, 250]).
+    :param learning_rate: Adam's learning rate (paper: 1e-3), or an SB3 schedule.
+    :param batch_size: model minibatch size (paper: 512).
+    :param n_epochs: training epochs per iteration (paper: 40).
+    :param n_initial_epochs: epochs of the first training (after the random rollouts);
+        ``None`` means ``n_epochs``.
+    :param max_gradient_steps: cap on the gradient steps of one training; ``None``: no cap.
+    :param reinitialize_model: re-initialize the model (and optimizer) before each
+        training, as PDDM does by default; False warm-starts from the last model.
+    :param n_random_rollouts: random-exploration rollouts before the first training (100).
+    :param random_rollout_length: steps of each random rollout (30).
+    :param rollouts_per_iteration: MPC rollouts between two trainings (paper: 30).
+    :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
+    :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
+        ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
+        through ``env.get_attr("task")`` (or the env's own ``reward_fn``).
+    :param termination_penalty: planner penalty per step after a predicted termination;
+        default: the task's ``drop_penalty`` if it has one, else the terminating
+        step's reward is repeated.
+    :param buffer_size: replay capacity in steps (per env).
+    :param replay_buffer_class: a :class:`~ptl_agents.buffers.TrajectoryReplayBuffer`
+        subclass.
+    :param replay_buffer_kwargs: its extra keywords.
+    :param policy_kwargs: extra keywords of the policy.
+    :param tensorboard_log: TensorBoard log folder (None: no logging).
+    :param verbose: 0 quiet, 1 per-iteration tables, 2 debug.
+    :param seed: seed of everything random (envs, model init, planner, exploration).
+    :param device: torch device ("auto": GPU if there is one).
+    :param _init_setup_model: build the networks now (SB3's loading sets False).
+    """
+
+    policy_aliases = {"MPCPolicy": MPCPolicy}
+    policy: MPCPolicy
+    replay_buffer: TrajectoryReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[MPCPolicy],
+        env: GymEnv | str | None,
+        planner: str = "mppi",
+        horizon: int = 7,
+        n_samples: int = 700,
+        planner_kwargs: dict[str, Any] | None = None,
+        ensemble_size: int = 3,
+        net_arch: Sequence[int] = (250, 250),
+        learning_rate: float | Any = 1e-3,
+        batch_size: int = 512,
+        n_epochs: int = 40,
+        n_initial_epochs: int | None = None,
+        max_gradient_steps: int | None = None,
+        reinitialize_model: bool = True,
+        n_random_rollouts: int = 100,
+        random_rollout_length: int = 30,
+        rollouts_per_iteration: int = 30,
+        exploration_kwargs: dict[str, Any] | None = None,
+        reward_fn: RewardFn | None = None,
+        termination_penalty: float | None = None,
+        buffer_size: int = 200_000,
+        replay_buffer_class: type[TrajectoryReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        checks = {
+            "horizon": horizon,
+            "n_samples": n_samples,
+            "ensemble_size": ensemble_size,
+            "batch_size": batch_size,
+            "n_epochs": n_epochs,
+            "random_rollout_length": random_rollout_length,
+            "rollouts_per_iteration": rollouts_per_iteration,
+            "buffer_size": buffer_size,
+        }
+        bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
+        if n_random_rollouts < 0:
+            bad["n_random_rollouts"] = n_random_rollouts
+        if bad:
+            raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
+                             f"n_random_rollouts): {bad}")  # fmt: skip
+        buffer_class = replay_buffer_class or TrajectoryReplayBuffer
+        if not issubclass(buffer_class, TrajectoryReplayBuffer):
+            raise TypeError(
+                f"replay_buffer_class must subclass TrajectoryReplayBuffer, got {buffer_class}"
+            )
+        model_kwargs = {
+            "ensemble_size": int(ensemble_size),
+            "net_arch": [int(h) for h in net_arch],
+            "planner": planner,
+            "horizon": int(horizon),
+            "n_samples": int(n_samples),
+            "planner_kwargs": dict(planner_kwargs or {}),
+            "termination_penalty": termination_penalty,
+            "reward_fn": reward_fn,
+            "planner_seed": seed,
+        }
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=int(buffer_size),
+            learning_starts=0,
+            batch_size=int(batch_size),
+            train_freq=(1, "episode"),
+            gradient_steps=-1,
+            replay_buffer_class=buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs={**model_kwargs, **(policy_kwargs or {})},
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self.checkpoint_format = CHECKPOINT_FORMAT
+        self.planner, self.horizon, self.n_samples = planner, int(horizon), int(n_samples)
+        self.ensemble_size = int(ensemble_size)
+        self.n_epochs = int(n_epochs)
+        self.n_initial_epochs = int(n_epochs if n_initial_epochs is None else n_initial_epochs)
+        self.max_gradient_steps = max_gradient_steps
+        self.reinitialize_model = bool(reinitialize_model)
+        self.n_random_rollouts = int(n_random_rollouts)
+        self.random_rollout_length = int(random_rollout_length)
+        self.rollouts_per_iteration = int(rollouts_per_iteration)
+        self.exploration_kwargs = dict(exploration_kwargs or {})
+        self.reward_threshold: float | None = None
+        self.score_threshold: float | None = None
+        self.random_rollouts_done = 0
+        self.n_trainings = 0
+        self._train_rng = np.random.default_rng(seed)
+        self._exploration: VelocityExploration | None = None
+        self._mpc_state: np.ndarray | None = None
+        self._iteration_episodes: list[EpisodeMetrics] = []
+        self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
+        if _init_setup_model:
+            self._setup_model()
+
+    # --- set-up ------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        if self.env is not None:
+            self._read_task(self.env)
+        if self.policy_kwargs.get("reward_fn") is None:
+            raise ValueError(
+                "PTLAgent needs a batched reward function for planning: pass reward_fn=... "
+                "(reward_fn(obs, action, next_obs) -> reward or (reward, terminated), on torch "
+                "tensors), or use an env whose `task` (via env.get_attr('task')) or the env "
+                "itself has a `reward_fn`, as the ptl_gym envs do"
+            )
+        super()._setup_model()
+        if self._exploration is None or self._exploration.n_envs != self.n_envs:
+            self._exploration = VelocityExploration(
+                self.action_space.shape[0], self.n_envs, seed=self.seed, **self.exploration_kwargs
+            )
+        self._tracker = EpisodeTracker(self.n_envs)
+
+    def _read_task(self, env: VecEnv) -> None:
+        """Take the reward function, thresholds and drop penalty from the env, once."""
+        task = _first_attr(env, "task")
+        if self.policy_kwargs.get("reward_fn") is None:
+            owner = task if task is not None and hasattr(task, "reward_fn") else None
+            reward_fn = owner.reward_fn if owner is not None else _first_attr(env, "reward_fn")
+            self.policy_kwargs["reward_fn"] = reward_fn
+            if task is not None and self.policy_kwargs.get("termination_penalty") is None:
+                self.policy_kwargs["termination_penalty"] = getattr(task, "drop_penalty", None)
+        spec = _first_attr(env, "spec")
+        rt = getattr(spec, "reward_threshold", None) if spec is not None else None
+        self.reward_threshold = rt if rt is not None else getattr(task, "reward_threshold", None)
+        self.score_threshold = getattr(task, "score_threshold", None)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_iteration_episodes", "_mpc_state", "_tracker"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    # --- learning ----------------------------------------------------------------------
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "PTL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> PTLAgent:
+        """Collect data and train the model (Algorithm 2) until ``total_timesteps`` steps.
+
+        :param total_timesteps: environment steps to take (random rollouts included).
+        :param callback: SB3 callback(s); one returning False stops training.
+        :param log_interval: iterations between two log dumps.
+        :param tb_log_name: name of the TensorBoard run.
+        :param reset_num_timesteps: start counting from zero (False continues a run).
+        :param progress_bar: show a progress bar (tqdm and rich).
+        """
+        env_will_reset = reset_num_timesteps or self._last_obs is None
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        if env_will_reset:
+            self.replay_buffer.end_open_trajectories()
+            self._mpc_state = None
+            self._tracker.reset()
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            random_phase = self.random_rollouts_done < self.n_random_rollouts
+            start = time.perf_counter()
+            if random_phase:
+                keep_going = self._collect_random_rollouts(callback, total_timesteps)
+            else:
+                keep_going = self._collect_mpc_rollouts(callback, total_timesteps)
+            self._timers["collect"] += time.perf_counter() - start
+            if not keep_going:
+                break
+            phase_unfinished = self.random_rollouts_done < self.n_random_rollouts
+            if random_phase and phase_unfinished and self.num_timesteps < total_timesteps:
+                continue
+            self.train()
+            if self.n_trainings % max(1, log_interval) == 0:
+                self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    def _step_env(
+        self, buffer_actions: np.ndarray, callback: BaseCallback, truncate: bool = False
+    ) -> bool:
+        """One vectorized env step: store it, track episodes, call the callback."""
+        env_actions = buffer_actions
+        if self.policy.squash_output:
+            env_actions = self.policy.unscale_action(buffer_actions)
+        new_obs, rewards, dones, infos = self.env.step(env_actions)
+        if truncate:
+            for i in np.flatnonzero(~dones):
+                dones[i] = True
+                infos[i]["TimeLimit.truncated"] = True
+                infos[i]["terminal_observation"] = np.array(new_obs[i])
+        self.num_timesteps += self.env.num_envs
+        self._episode_num += int(dones.sum())
+        self._update_info_buffer(infos, dones)
+        # Stored before the callback runs, so a checkpoint taken there holds this step.
+        self._store_transition(self.replay_buffer, buffer_actions, new_obs, rewards, dones, infos)
+        self._iteration_episodes.extend(self._tracker.update(rewards, dones, infos))
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        self._last_episode_starts = dones
+        callback.update_locals(locals())
+        return bool(callback.on_step())
+
+    def _restart_envs(self) -> None:
+        self._last_obs = self.env.reset()
+        self._last_episode_starts = np.ones(self.env.num_envs, dtype=bool)
+        self.replay_buffer.end_open_trajectories()
+        self._tracker.reset()
+        self._mpc_state = None
+
+    def _collect_random_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
+        """One block of ``n_envs`` random rollouts (an early drop starts a new one)."""
+        callback.on_rollout_start()
+        self._restart_envs()
+        starts = np.ones(self.env.num_envs, dtype=bool)
+        for t in range(self.random_rollout_length):
+            if self.num_timesteps >= total_timesteps:
+                break
+            actions = self._exploration(starts).astype(np.float32)
+            last = t == self.random_rollout_length - 1
+            keep_going = self._step_env(actions, callback, truncate=last)
+            self.random_rollouts_done += int(self._last_episode_starts.sum())
+            if not keep_going:
+                return False
+            starts = self._last_episode_starts
+        else:
+            self._restart_envs()  # the block ended by truncation: MPC starts from a reset
+        callback.on_rollout_end()
+        return True
+
+    def _collect_mpc_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
+        """Step the envs with MPC until ``rollouts_per_iteration`` rollouts have ended."""
+        callback.on_rollout_start()
+        finished = 0
+        while finished < self.rollouts_per_iteration and self.num_timesteps < total_timesteps:
+            start = time.perf_counter()
+            obs = torch.as_tensor(np.asarray(self._last_obs), device=self.device)
+            actions, self._mpc_state = self.policy.plan(
+                obs, self._mpc_state, self._last_episode_starts, deterministic=False
+            )
+            self._timers["plan"] += time.perf_counter() - start
+            self._timers["plan_calls"] += 1
+            if not self._step_env(actions.cpu().numpy(), callback):
+                return False
+            finished += int(self._last_episode_starts.sum())
+        callback.on_rollout_end()
+        return True
+
+    # --- model training ----------------------------------------------------------------
+    def train(self, gradient_steps: int | None = None, batch_size: int | None = None) -> None:
+        """Fit the dynamics model on every valid transition of the buffer (eq. 7).
+
+        Each epoch shuffles the data once and walks it in minibatches shared by all
+        members (PDDM's scheme). Every tenth trajectory is held out for validation.
+
+        :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
+        :param batch_size: minibatch size (default: ``batch_size``).
+        """
+        start = time.perf_counter()
+        data = self.replay_buffer.transitions()
+        if data["obs"].shape[0] < 2:
+            raise RuntimeError("the replay buffer holds fewer than 2 transitions to train on")
+        held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
+        if held_out.all():
+            held_out[:] = False
+
+        def tensors(mask: np.ndarray) -> tuple[torch.Tensor, ...]:
+            return tuple(
+                torch.as_tensor(data[k][mask].reshape(int(mask.sum()), -1),
+                                dtype=torch.float32, device=self.device)
+                for k in ("obs", "action", "next_obs")
+            )  # fmt: skip
+
+        train_obs, train_act, train_next = tensors(~held_out)
+        dynamics = self.policy.dynamics
+        dynamics.normalizer.fit(train_obs, train_act, train_next)
+        first = self.n_trainings == 0
+        if self.reinitialize_model and not first:
+            dynamics.reset_parameters()
+            self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
+        optimizer = self.policy.optimizer
+        self._update_learning_rate(optimizer)
+        cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
+        size = train_obs.shape[0]
+        batch = min(batch_size or self.batch_size, size)
+        n_batches = max(1, size // batch)
+        epochs = self.n_initial_epochs if first else self.n_epochs
+        dynamics.train(True)
+        steps, epochs_done, epoch_losses = 0, 0, []
+        for _ in range(epochs):
+            order = torch.as_tensor(self._train_rng.permutation(size), device=self.device)
+            epoch_losses = []
+            for b in range(n_batches):
+                idx = order[b * batch : (b + 1) * batch]
+                loss = dynamics.loss(train_obs[idx], train_act[idx], train_next[idx])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                epoch_losses.append(loss.item() / dynamics.ensemble_size)
+                steps += 1
+                if cap is not None and steps >= cap:
+                    break
+            epochs_done += 1
+            if cap is not None and steps >= cap:
+                break
+        dynamics.train(False)
+        self.n_trainings += 1
+        self._n_updates += steps
+        log = self.logger.record
+        log("train/model_loss", float(np.mean(epoch_losses)))
+        if held_out.any():
+            log("train/model_val_loss", self._validation_loss(*tensors(held_out)))
+        log("train/iteration", self.n_trainings - 1)
+        log("train/epochs", epochs_done)
+        log("train/gradient_steps", steps)
+        log("train/datapoints", size + int(held_out.sum()))
+        log("train/n_updates", self._n_updates, exclude="tensorboard")
+        log("time/train_s", time.perf_counter() - start)
+
+    @torch.no_grad()
+    def _validation_loss(self, obs, actions, next_obs) -> float:
+        dynamics = self.policy.dynamics
+        total = 0.0
+        for i in range(0, obs.shape[0], _EVAL_CHUNK):
+            chunk = slice(i, i + _EVAL_CHUNK)
+            n = obs[chunk].shape[0]
+            total += dynamics.loss(obs[chunk], actions[chunk], next_obs[chunk]).item() * n
+        return total / obs.shape[0] / dynamics.ensemble_size
+
+    def dump_logs(self) -> None:
+        """Record this iteration's rollout metrics and timings, then write the logs."""
+        summary = summarize(self._iteration_episodes, self.reward_threshold, self.score_threshold)
+        for key, value in summary.items():
+            self.logger.record(f"rollout/{key}", value)
+        calls = self._timers["plan_calls"]
+        self.logger.record("time/collect_s", self._timers["collect"])
+        self.logger.record("time/plan_s", self._timers["plan"])
+        if calls:
+            self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
+        self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
+        self._iteration_episodes = []
+        self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
+        super().dump_logs()
+
+    # --- saving ------------------------------------------------------------------------
+    @classmethod
+    def load(  # type: ignore[override]
+        cls,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: torch.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> PTLAgent:
+        """SB3's ``load``, after checking that ``path`` is a PTLAgent checkpoint."""
+        check_checkpoint(path)
+        return super().load(
+            path, env=env, device=device, custom_objects=custom_objects,
+            print_system_info=print_system_info, force_reset=force_reset, **kwargs,
+        )  # fmt: skip
+
+
+def _first_attr(env: VecEnv, name: str) -> Any:
+    try:
+        return env.get_attr(name, indices=[0])[0]
+    except AttributeError:
+        return None
+
+
+def check_checkpoint(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """Raise ``ValueError`` unless ``path`` is a zip written by :meth:`PTLAgent.save`."""
+    if isinstance(path, str | pathlib.Path):
+        path = pathlib.Path(path)
+        if not path.exists() and path.with_suffix(".zip").exists():
+            path = path.with_suffix(".zip")
+        if not path.exists():
+            raise FileNotFoundError(f"no checkpoint at {path}")
+    position = path.tell() if isinstance(path, io.BufferedIOBase) else None
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+    except (zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not a PTLAgent checkpoint (not an SB3 zip: {err})") from err
+    finally:
+        if position is not None:
+            path.seek(position)
+    found = data.get("checkpoint_format")
+    if found != CHECKPOINT_FORMAT:
+        kind = data.get("policy_class", {}).get(":type:", "unknown") if data else "no SB3 data"
+        raise ValueError(
+            f"{path} is not a PTLAgent checkpoint: expected the marker "
+            f"checkpoint_format={CHECKPOINT_FORMAT!r}, found {found!r} (policy: {kind}). "
+            f"Load other SB3 models with their own class."
+        )
+
+
+__all__ = ["PTLAgent", "check_checkpoint"]
