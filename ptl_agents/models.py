@@ -144,7 +144,7 @@ class EnsembleDynamics(nn.Module):
         """Raw network output (normalized delta) for normalized inputs; shape (E, *batch, obs)."""
         h, batch = self._members_input(norm_inputs)
         for layer in self.layers[:-1]:
-            h = torch.relu(layer(h))
+            h = torch.relu_(layer(h))  # in place: one allocation less per layer
         out = self.layers[-1](h)
         return out.reshape(self.ensemble_size, *batch, self.obs_dim)
 
