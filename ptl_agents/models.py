@@ -9,9 +9,11 @@ The E members' weights are stacked, so a forward pass over all members is a few
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -76,21 +78,27 @@ class EnsembleLinear(nn.Module):
     :param ensemble_size: number of members E.
     :param in_features: input size.
     :param out_features: output size.
+    :param bias: whether the layer has a bias.
     """
 
-    def __init__(self, ensemble_size: int, in_features: int, out_features: int) -> None:
+    def __init__(
+        self, ensemble_size: int, in_features: int, out_features: int, bias: bool = True
+    ) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.empty(ensemble_size, in_features, out_features))
-        self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features))
+        self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features)) if bias else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         """PyTorch's default ``nn.Linear`` initialization, member by member."""
         bound = 1.0 / math.sqrt(self.weight.shape[1])
         nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.bias is None:
+            return torch.bmm(x, self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -148,6 +156,14 @@ class EnsembleDynamics(nn.Module):
         out = self.layers[-1](h)
         return out.reshape(self.ensemble_size, *batch, self.obs_dim)
 
+    def normalized_delta(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The network's output (normalized state change) for raw inputs, (E, *batch, obs)."""
+        return self.forward_normalized(self.normalizer.normalize_inputs(obs, actions))
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """The parameters an optimizer should update."""
+        return [p for p in self.parameters() if p.requires_grad]
+
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted next observations of every member, shape (E, *batch, obs_dim).
 
@@ -155,7 +171,7 @@ class EnsembleDynamics(nn.Module):
         ensemble axis of size E (each member then sees its own rows, as in planning).
         """
         self._check(obs, actions)
-        norm_delta = self.forward_normalized(self.normalizer.normalize_inputs(obs, actions))
+        norm_delta = self.normalized_delta(obs, actions)
         if obs.ndim >= 3 and obs.shape[0] == self.ensemble_size:
             base = obs
         else:
@@ -167,12 +183,12 @@ class EnsembleDynamics(nn.Module):
     ) -> torch.Tensor:
         """Eq. 7: MSE between predicted and true normalized state changes, summed over members.
 
-        Inputs of shape (E, B, dim) give each member its own minibatch (PDDM's scheme);
-        inputs of shape (B, dim) are shared.
+        Inputs of shape (E, B, dim) give each member its own minibatch; inputs of shape
+        (B, dim) are shared by all members (PDDM's scheme).
         """
         self._check(obs, actions)
         target = self.normalizer.normalize_delta(next_obs - obs)
-        pred = self.forward_normalized(self.normalizer.normalize_inputs(obs, actions))
+        pred = self.normalized_delta(obs, actions)
         if target.ndim == pred.ndim - 1:
             target = target.unsqueeze(0)
         per_member = ((pred - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
@@ -189,3 +205,163 @@ class EnsembleDynamics(nn.Module):
                 f"observations and actions need the same leading shape; got "
                 f"{tuple(obs.shape[:-1])} and {tuple(actions.shape[:-1])}"
             )
+
+
+def fit_dynamics(
+    model: EnsembleDynamics,
+    optimizer: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    next_obs: torch.Tensor,
+    epochs: int,
+    batch_size: int,
+    rng: np.random.Generator,
+    max_steps: int | None = None,
+) -> tuple[int, int, list[float]]:
+    """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
+
+    ``floor(N / batch_size)`` minibatches per epoch (at least one), eq. 7 summed over
+    members, one optimizer step each; stops early after ``max_steps`` steps.
+
+    :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
+    """
+    size = obs.shape[0]
+    batch = min(batch_size, size)
+    n_batches = max(1, size // batch)
+    model.train(True)
+    steps, epochs_done, epoch_losses = 0, 0, []
+    for _ in range(epochs):
+        order = torch.as_tensor(rng.permutation(size), device=obs.device)
+        epoch_losses = []
+        epochs_done += 1
+        for b in range(n_batches):
+            idx = order[b * batch : (b + 1) * batch]
+            loss = model.loss(obs[idx], actions[idx], next_obs[idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            epoch_losses.append(loss.item() / model.ensemble_size)
+            steps += 1
+            if max_steps is not None and steps >= max_steps:
+                model.train(False)
+                return steps, epochs_done, epoch_losses
+    model.train(False)
+    return steps, epochs_done, epoch_losses
+
+
+#: Transfer variants of Table I: how a target model is built from a source ensemble.
+TRANSFER_METHODS = ("ptl", "pnn", "pnn_v1", "finetune", "scratch")
+PROGRESSIVE_METHODS = ("ptl", "pnn", "pnn_v1")
+
+
+class ProgressiveDynamics(EnsembleDynamics):
+    """A progressive ensemble: a frozen source column, a new target column, lateral links.
+
+    The target column has the shape of the source ensemble, is randomly initialized
+    and predicts in the target statistics (``self.normalizer``); the source column
+    (``self.source``, an :class:`EnsembleDynamics` with its own normalizer) is frozen
+    and sees the inputs normalized with the source statistics. Target member j is
+    linked to source member j. With ``h^0`` the normalized input, ``h^k`` the
+    post-ReLU output of hidden layer k and ``L`` the number of hidden layers:
+
+    - ``"ptl"`` (paper eq. 5): into each hidden layer k = 1..L of the target,
+      ``h_T^k = ReLU(W_T^k h_T^(k-1) + b_T^k + W_lc^k ReLU(alpha^k h_S^k))``,
+      from the source's layer of the same depth; no lateral into the output.
+    - ``"pnn"`` (Rusu et al. 2016): adapters carry the source's layer k-1 output into
+      target layer k, for k = 2..L+1 (the output layer included):
+      ``+ U^k ReLU(V^k alpha^k h_S^(k-1))``, V^k a square layer with bias.
+    - ``"pnn_v1"`` (Rusu et al. 2017): plain linear laterals from the source's layer
+      k-1 into target layer k, k = 2..L+1: ``+ U^k h_S^(k-1)``.
+
+    The alphas are learnable scalars, one per lateral link, drawn from U(0, 1) at
+    initialization. Lateral weights have no bias (the target layer has one).
+
+    :param source: the trained source ensemble; it is copied and frozen.
+    :param method: ``"ptl"``, ``"pnn"`` or ``"pnn_v1"``.
+    """
+
+    def __init__(self, source: EnsembleDynamics, method: str = "ptl") -> None:
+        if method not in PROGRESSIVE_METHODS:
+            raise ValueError(f"method must be one of {PROGRESSIVE_METHODS}, got {method!r}")
+        super().__init__(source.obs_dim, source.action_dim, source.ensemble_size, source.net_arch)
+        self.method = method
+        self.source = copy.deepcopy(source)
+        self.source.requires_grad_(False)
+        e, widths = self.ensemble_size, self.net_arch
+        if method == "ptl":
+            # target layer k (0-based) gets source hidden k, k < L
+            self.lateral_into = list(range(len(widths)))
+            self.lateral_from = list(range(len(widths)))
+        else:
+            # target layer k gets source hidden k-1, k = 1..L (the last is the output layer)
+            self.lateral_into = list(range(1, len(widths) + 1))
+            self.lateral_from = list(range(len(widths)))
+        out_sizes = [*widths, self.obs_dim]
+        self.laterals = nn.ModuleList(
+            EnsembleLinear(e, widths[src], out_sizes[dst], bias=False)
+            for src, dst in zip(self.lateral_from, self.lateral_into, strict=True)
+        )
+        if method == "pnn":
+            self.adapters = nn.ModuleList(
+                EnsembleLinear(e, widths[src], widths[src]) for src in self.lateral_from
+            )
+        if method in ("ptl", "pnn"):
+            self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
+
+    def reset_parameters(self) -> None:
+        """Re-initialize the target column, the laterals and the alphas (not the source)."""
+        super().reset_parameters()
+        for module in (*self.laterals, *getattr(self, "adapters", ())):
+            module.reset_parameters()
+        if hasattr(self, "alphas"):
+            with torch.no_grad():
+                self.alphas.uniform_(0.0, 1.0)
+
+    @torch.no_grad()
+    def _source_hidden(self, obs: torch.Tensor, actions: torch.Tensor) -> list[torch.Tensor]:
+        x = self.source.normalizer.normalize_inputs(obs, actions)
+        h, _ = self.source._members_input(x)
+        hidden = []
+        for layer in self.source.layers[:-1]:
+            h = torch.relu(layer(h))
+            hidden.append(h)
+        return hidden
+
+    def _lateral(self, i: int, h_source: torch.Tensor) -> torch.Tensor:
+        if self.method == "ptl":
+            return self.laterals[i](torch.relu(self.alphas[i] * h_source))
+        if self.method == "pnn":
+            return self.laterals[i](torch.relu(self.adapters[i](self.alphas[i] * h_source)))
+        return self.laterals[i](h_source)
+
+    def normalized_delta(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        source_hidden = self._source_hidden(obs, actions)
+        h, batch = self._members_input(self.normalizer.normalize_inputs(obs, actions))
+        incoming = dict(zip(self.lateral_into, range(len(self.laterals)), strict=True))
+        last = len(self.layers) - 1
+        for k, layer in enumerate(self.layers):
+            z = layer(h)
+            if k in incoming:
+                i = incoming[k]
+                z = z + self._lateral(i, source_hidden[self.lateral_from[i]])
+            h = z if k == last else torch.relu(z)
+        return h.reshape(self.ensemble_size, *batch, self.obs_dim)
+
+
+def make_dynamics(
+    method: str,
+    obs_dim: int,
+    action_dim: int,
+    ensemble_size: int = 3,
+    net_arch: Sequence[int] = (250, 250),
+) -> EnsembleDynamics:
+    """An untrained model of a transfer variant (its source column, if any, random too).
+
+    Loading a state dict then fills in every weight, source column included.
+    """
+    if method not in TRANSFER_METHODS:
+        raise ValueError(f"unknown transfer method {method!r}; choose one of {TRANSFER_METHODS}")
+    plain = EnsembleDynamics(obs_dim, action_dim, ensemble_size, net_arch)
+    if method in PROGRESSIVE_METHODS:
+        return ProgressiveDynamics(plain, method)
+    return plain

@@ -22,7 +22,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
-from ptl_agents.models import EnsembleDynamics
+from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, make_planner, rollout_returns
 
 
@@ -48,6 +48,9 @@ class MPCPolicy(BasePolicy):
     :param termination_penalty: per-step penalty after a predicted termination (PDDM);
         ``None`` repeats the terminating step's reward.
     :param planner_seed: seed of the planner's generator.
+    :param model_method: the dynamics model's build: ``"scratch"`` or ``"finetune"``
+        (a plain ensemble), ``"ptl"``, ``"pnn"`` or ``"pnn_v1"`` (a progressive model
+        whose source column is filled in by :meth:`PTLAgent.transfer` or loading).
     :param optimizer_class: optimizer of the model (paper: Adam).
     :param optimizer_kwargs: its extra keywords.
     """
@@ -66,6 +69,7 @@ class MPCPolicy(BasePolicy):
         planner_kwargs: dict[str, Any] | None = None,
         termination_penalty: float | None = None,
         planner_seed: int | None = None,
+        model_method: str = "scratch",
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -89,8 +93,9 @@ class MPCPolicy(BasePolicy):
         self.termination_penalty = termination_penalty
         self.planner_seed = planner_seed
         self.obs_dim, self.action_dim = observation_space.shape[0], action_space.shape[0]
-        self.dynamics = EnsembleDynamics(
-            self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch
+        self.model_method = model_method
+        self.dynamics = make_dynamics(
+            model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch
         )
         self.planner = make_planner(
             planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
@@ -100,9 +105,7 @@ class MPCPolicy(BasePolicy):
         high = torch.as_tensor(action_space.high, dtype=torch.float32)
         self.register_buffer("action_low", low, persistent=False)
         self.register_buffer("action_high", high, persistent=False)
-        self.optimizer = self.optimizer_class(
-            self.dynamics.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
-        )
+        self.reset_optimizer(lr_schedule(1))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -116,15 +119,16 @@ class MPCPolicy(BasePolicy):
             planner_kwargs=self.planner_kwargs,
             termination_penalty=self.termination_penalty,
             planner_seed=self.planner_seed,
+            model_method=self.model_method,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )
         return data
 
     def reset_optimizer(self, learning_rate: float) -> None:
-        """A fresh optimizer over the model (used when the model is re-initialized)."""
+        """A fresh optimizer over the model's trainable parameters."""
         self.optimizer = self.optimizer_class(
-            self.dynamics.parameters(), lr=learning_rate, **self.optimizer_kwargs
+            self.dynamics.trainable_parameters(), lr=learning_rate, **self.optimizer_kwargs
         )
 
     # --- planning ----------------------------------------------------------------------

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import pathlib
 import time
 import zipfile
@@ -22,12 +23,14 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from ptl_agents.buffers import TrajectoryReplayBuffer
+from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import EpisodeMetrics, EpisodeTracker, summarize
+from ptl_agents.models import PROGRESSIVE_METHODS, TRANSFER_METHODS, fit_dynamics
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy
 
@@ -182,6 +185,10 @@ class PTLAgent(OffPolicyAlgorithm):
         self.score_threshold: float | None = None
         self.random_rollouts_done = 0
         self.n_trainings = 0
+        #: Wall-clock seconds spent in ``learn()`` so far (the paper's training time).
+        self.training_seconds = 0.0
+        #: Set by :meth:`transfer`: method, selection, source, removal schedule.
+        self.transfer_config: dict[str, Any] | None = None
         self._train_rng = np.random.default_rng(seed)
         self._exploration: VelocityExploration | None = None
         self._mpc_state: np.ndarray | None = None
@@ -256,6 +263,7 @@ class PTLAgent(OffPolicyAlgorithm):
             self._mpc_state = None
             self._tracker.reset()
         callback.on_training_start(locals(), globals())
+        learn_start = time.perf_counter()
         while self.num_timesteps < total_timesteps:
             random_phase = self.random_rollouts_done < self.n_random_rollouts
             start = time.perf_counter()
@@ -269,9 +277,12 @@ class PTLAgent(OffPolicyAlgorithm):
             phase_unfinished = self.random_rollouts_done < self.n_random_rollouts
             if random_phase and phase_unfinished and self.num_timesteps < total_timesteps:
                 continue
+            if not random_phase:
+                self._remove_outdated_source()
             self.train()
             if self.n_trainings % max(1, log_interval) == 0:
                 self.dump_logs()
+        self.training_seconds += time.perf_counter() - learn_start
         callback.on_training_end()
         return self
 
@@ -379,29 +390,10 @@ class PTLAgent(OffPolicyAlgorithm):
         optimizer = self.policy.optimizer
         self._update_learning_rate(optimizer)
         cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
-        size = train_obs.shape[0]
-        batch = min(batch_size or self.batch_size, size)
-        n_batches = max(1, size // batch)
         epochs = self.n_initial_epochs if first else self.n_epochs
-        dynamics.train(True)
-        steps, epochs_done, epoch_losses = 0, 0, []
-        for _ in range(epochs):
-            order = torch.as_tensor(self._train_rng.permutation(size), device=self.device)
-            epoch_losses = []
-            for b in range(n_batches):
-                idx = order[b * batch : (b + 1) * batch]
-                loss = dynamics.loss(train_obs[idx], train_act[idx], train_next[idx])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                epoch_losses.append(loss.item() / dynamics.ensemble_size)
-                steps += 1
-                if cap is not None and steps >= cap:
-                    break
-            epochs_done += 1
-            if cap is not None and steps >= cap:
-                break
-        dynamics.train(False)
+        fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
+                           batch_size or self.batch_size, self._train_rng, cap)  # fmt: skip
+        size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
         log = self.logger.record
@@ -436,9 +428,192 @@ class PTLAgent(OffPolicyAlgorithm):
         if calls:
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
+        if self.transfer_config is not None:
+            self._record_transfer()
         self._iteration_episodes = []
         self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
         super().dump_logs()
+
+    # --- transfer (paper Sec. III-C/D, Algorithms 1-2) ------------------------------------
+    @classmethod
+    def transfer(
+        cls,
+        source: str | pathlib.Path | PTLAgent,
+        env: GymEnv | str,
+        *,
+        method: str = "ptl",
+        selection: str = "priority",
+        source_replay_buffer: str | pathlib.Path | TrajectoryReplayBuffer | None = None,
+        sample_ratio: float = 0.1,
+        source_removal_fraction: float = 0.05,
+        priority_formula: str = "paper",
+        lambda1: float = 0.4,
+        rho: float = 0.1,
+        **agent_kwargs: Any,
+    ) -> PTLAgent:
+        """A target agent built from a trained source agent; it does not step the env.
+
+        The model is built per ``method`` (see :class:`~ptl_agents.models.ProgressiveDynamics`):
+        ``"ptl"``, ``"pnn"``, ``"pnn_v1"`` (frozen source column plus a new target column),
+        ``"finetune"`` (the source weights, all trained) or ``"scratch"`` (random init).
+        The source's replay buffer goes into the target's
+        :class:`~ptl_agents.buffers.PriorityTrajectoryReplayBuffer` tagged ``"source"``,
+        and only the trajectories that ``selection`` picks (``"priority"``: Algorithm 1,
+        ``"uniform"``, or ``"none"``: all) are kept. ``learn()`` then collects random
+        target rollouts and iterates as Algorithm 2; after each MPC iteration the
+        lowest-priority ``source_removal_fraction`` of the selected source trajectories
+        is deleted (so with 0.05 the source data is gone after 20 iterations).
+
+        :param source: a :class:`PTLAgent` or the path of its checkpoint.
+        :param env: the target env (or its id).
+        :param method: how the target model is built.
+        :param selection: how source trajectories are selected.
+        :param source_replay_buffer: the source's buffer or the path of its pickle;
+            None uses no source data.
+        :param sample_ratio: share of source trajectories selected (paper: 0.1).
+        :param source_removal_fraction: share of the selected source trajectories
+            removed after each MPC iteration (0 keeps them all).
+        :param priority_formula: ``"paper"`` (eq. 1) or ``"standardized"``.
+        :param lambda1: reward weight of eq. 1 (paper: 0.4).
+        :param rho: probability spread of eq. 3 (paper: 0.1).
+        :param agent_kwargs: other :class:`PTLAgent` keywords; by default the source's
+            hyperparameters are kept (``reinitialize_model`` defaults to False).
+        """
+        if method not in TRANSFER_METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {TRANSFER_METHODS}")
+        if not 0 < sample_ratio <= 1 or not 0 <= source_removal_fraction <= 1:
+            raise ValueError(
+                f"need 0 < sample_ratio <= 1 and 0 <= source_removal_fraction <= 1, got "
+                f"{sample_ratio} and {source_removal_fraction}"
+            )
+        device = agent_kwargs.get("device", "auto")
+        src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
+        kwargs = {**src._hyperparameters(), "reinitialize_model": False, **agent_kwargs}
+        if method in (*PROGRESSIVE_METHODS, "finetune"):
+            for key in ("ensemble_size", "net_arch"):
+                theirs = src.policy_kwargs[key]
+                if list(np.atleast_1d(kwargs[key])) != list(np.atleast_1d(theirs)):
+                    raise ValueError(
+                        f"method {method!r} reuses the source's networks, so {key} must be the "
+                        f"source's {theirs}, got {kwargs[key]}"
+                    )
+        if method == "finetune" and kwargs["reinitialize_model"]:
+            raise ValueError("method 'finetune' cannot use reinitialize_model=True")
+        policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "model_method": method}
+        buffer_kwargs = {
+            **kwargs.pop("replay_buffer_kwargs", {}),
+            "lambda1": lambda1,
+            "rho": rho,
+            "priority_formula": priority_formula,
+            "selection": selection,
+        }
+        agent = cls(
+            "MPCPolicy",
+            env,
+            replay_buffer_class=kwargs.pop("replay_buffer_class", PriorityTrajectoryReplayBuffer),
+            replay_buffer_kwargs=buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            **kwargs,
+        )
+        _check_same_spaces(src, agent)
+        dynamics, src_dynamics = agent.policy.dynamics, src.policy.dynamics
+        if method in PROGRESSIVE_METHODS:
+            dynamics.source.load_state_dict(src_dynamics.state_dict())
+        elif method == "finetune":
+            dynamics.load_state_dict(src_dynamics.state_dict())
+        agent.policy.reset_optimizer(agent.lr_schedule(1))
+        n_selected = 0
+        if source_replay_buffer is not None:
+            n_selected = agent._take_source_data(source_replay_buffer, sample_ratio)
+        agent.transfer_config = {
+            "method": method,
+            "selection": selection,
+            "source": str(source) if not isinstance(source, PTLAgent) else "PTLAgent",
+            "sample_ratio": sample_ratio,
+            "source_removal_fraction": source_removal_fraction,
+            "selected_source_trajectories": n_selected,
+        }
+        return agent
+
+    def _hyperparameters(self) -> dict[str, Any]:
+        """The constructor keywords this agent was built with (for a transfer)."""
+        pk = self.policy_kwargs
+        return {
+            "planner": pk["planner"],
+            "horizon": pk["horizon"],
+            "n_samples": pk["n_samples"],
+            "planner_kwargs": dict(pk["planner_kwargs"]),
+            "ensemble_size": pk["ensemble_size"],
+            "net_arch": list(pk["net_arch"]),
+            "learning_rate": self.learning_rate,
+            "batch_size": self.batch_size,
+            "n_epochs": self.n_epochs,
+            "n_initial_epochs": self.n_initial_epochs,
+            "max_gradient_steps": self.max_gradient_steps,
+            "n_random_rollouts": self.n_random_rollouts,
+            "random_rollout_length": self.random_rollout_length,
+            "rollouts_per_iteration": self.rollouts_per_iteration,
+            "exploration_kwargs": dict(self.exploration_kwargs),
+            "buffer_size": self.buffer_size,
+        }
+
+    def _take_source_data(self, source_buffer: Any, sample_ratio: float) -> int:
+        """Copy the source trajectories in (tagged "source"), keep the selected ones."""
+        if not isinstance(source_buffer, TrajectoryReplayBuffer):
+            source_buffer = load_from_pkl(source_buffer)
+        if not isinstance(source_buffer, TrajectoryReplayBuffer):
+            raise TypeError(
+                f"source_replay_buffer must be a TrajectoryReplayBuffer (or its pickle), got "
+                f"{type(source_buffer).__name__}"
+            )
+        if source_buffer.obs_shape != self.replay_buffer.obs_shape:
+            raise ValueError(
+                f"the source replay buffer holds observations of shape {source_buffer.obs_shape}, "
+                f"the target env's are {self.replay_buffer.obs_shape}"
+            )
+        buffer = self.replay_buffer
+        buffer.origin = "source"
+        first_new = buffer.n_trajectories
+        for tid in source_buffer.valid_trajectory_ids():
+            buffer.insert_trajectory(source_buffer.trajectory_steps(int(tid)))
+        buffer.origin = "target"
+        inserted = np.arange(first_new, buffer.n_trajectories)
+        if not isinstance(buffer, PriorityTrajectoryReplayBuffer) or inserted.size == 0:
+            return int(inserted.size)
+        selected = buffer.select(sample_ratio, rng=np.random.default_rng(self.seed))
+        buffer.remove_trajectories(np.setdiff1d(inserted, selected))
+        return int(np.intersect1d(inserted, selected).size)
+
+    def _remove_outdated_source(self) -> None:
+        """Algorithm 2's deletion of source data: a fixed share per iteration, lowest PV first."""
+        config = self.transfer_config
+        if config is None or config["source_removal_fraction"] == 0:
+            return
+        summaries = self.replay_buffer.trajectory_summaries()
+        is_source = summaries["origin"] == "source"
+        if not is_source.any():
+            return
+        n_remove = math.ceil(
+            config["source_removal_fraction"] * config["selected_source_trajectories"]
+        )
+        ids = summaries["id"][is_source]
+        if isinstance(self.replay_buffer, PriorityTrajectoryReplayBuffer):
+            order = np.argsort(self.replay_buffer.priority_values()[is_source], kind="stable")
+        else:
+            order = np.arange(ids.size)  # oldest first
+        self.replay_buffer.remove_trajectories(ids[order[:n_remove]])
+
+    def _record_transfer(self) -> None:
+        summaries = self.replay_buffer.trajectory_summaries()
+        is_source = summaries["origin"] == "source"
+        lengths = summaries["length"]
+        self.logger.record("transfer/source_transitions", int(lengths[is_source].sum()))
+        self.logger.record("transfer/target_transitions", int(lengths[~is_source].sum()))
+        self.logger.record("transfer/source_trajectories", int(is_source.sum()))
+        alphas = getattr(self.policy.dynamics, "alphas", None)
+        if alphas is not None:
+            for i, alpha in enumerate(alphas.detach().cpu().tolist()):
+                self.logger.record(f"transfer/alpha_{i + 1}", alpha)
 
     # --- saving ------------------------------------------------------------------------
     @classmethod
@@ -458,6 +633,17 @@ class PTLAgent(OffPolicyAlgorithm):
             path, env=env, device=device, custom_objects=custom_objects,
             print_system_info=print_system_info, force_reset=force_reset, **kwargs,
         )  # fmt: skip
+
+
+def _check_same_spaces(source: PTLAgent, target: PTLAgent) -> None:
+    for name in ("observation_space", "action_space"):
+        src, tgt = getattr(source, name), getattr(target, name)
+        same = src.shape == tgt.shape and np.array_equal(src.low, tgt.low)
+        if not (same and np.array_equal(src.high, tgt.high)):
+            raise ValueError(
+                f"the source agent's {name} {src} does not match the target env's {tgt}: a "
+                f"transfer needs the same observation and action layout"
+            )
 
 
 def _first_attr(env: VecEnv, name: str) -> Any:

@@ -1,0 +1,138 @@
+"""Evaluation in the paper's table format, beside the hold-pose reference.
+
+One agent per training seed; each runs ``n_episodes`` rollouts with deterministic
+planning. A table row gives the mean ± std over the agents of the paper's
+columns (reward, mean final score, SR_reward, SR_score, training time, number of
+target datapoints) plus the rotation progress and the drop-free fraction, which
+the paper lacks and without which holding cannot be told from rotating.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.env_util import make_vec_env
+
+from ptl_agents.metrics import evaluate_episodes, summarize
+
+COLUMNS = (
+    "reward",
+    "mean_final_score",
+    "success_rate_reward",
+    "success_rate_score",
+    "drop_free_fraction",
+    "rotation_progress",
+    "training_time_min",
+    "datapoints",
+)
+_SUMMARY_KEY = {"reward": "total_reward_mean"}
+
+
+class HoldPosePolicy:
+    """The zero action: the hand holds its rest pose (the reference every agent must beat)."""
+
+    def __init__(self, action_dim: int) -> None:
+        self.action_dim = action_dim
+
+    def predict(self, obs: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:  # fmt: skip
+        """Zeros of shape (n_envs, action_dim)."""
+        return np.zeros((len(obs), self.action_dim), dtype=np.float32), None
+
+
+def _thresholds(env_id: str) -> tuple[float | None, float | None]:
+    env = gym.make(env_id)
+    rt = env.spec.reward_threshold if env.spec is not None else None
+    task = getattr(env.unwrapped, "task", None)
+    env.close()
+    return rt, getattr(task, "score_threshold", None)
+
+
+def evaluate_policy_row(
+    policy: Any, env_id: str, n_episodes: int, seed: int, label: str
+) -> dict[str, Any]:
+    """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``."""
+    rt, st = _thresholds(env_id)
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    summary = summarize(evaluate_episodes(policy, env, n_episodes, deterministic=True), rt, st)
+    env.close()
+    row = {"label": label}
+    for column in COLUMNS:
+        row[column] = summary.get(_SUMMARY_KEY.get(column, column), float("nan"))
+    row["training_time_min"] = getattr(policy, "training_seconds", 0.0) / 60.0
+    row["datapoints"] = float(getattr(policy, "num_timesteps", 0))
+    return row
+
+
+def evaluate_agents(
+    agents: Sequence[Any],
+    env_id: str,
+    n_episodes: int = 10,
+    seed: int = 1000,
+    label: str = "agent",
+    include_hold_pose: bool = True,
+) -> list[dict[str, Any]]:
+    """Table rows: the agents (one per training seed) aggregated, and the hold pose.
+
+    :param agents: :class:`~ptl_agents.PTLAgent` objects or checkpoint paths.
+    :param env_id: the evaluation env.
+    :param n_episodes: rollouts per agent (K).
+    :param seed: seed of the evaluation envs (the same start states for every agent).
+    :param label: name of the agents' row.
+    :param include_hold_pose: add the zero-action reference row.
+    :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
+    """
+    from ptl_agents.ptl import PTLAgent
+
+    per_agent = []
+    for agent in agents:
+        if not hasattr(agent, "predict"):
+            agent = PTLAgent.load(agent, env=gym.make(env_id))
+        per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label))
+    rows = [_aggregate(per_agent, label)]
+    if include_hold_pose:
+        action_dim = gym.make(env_id).action_space.shape[0]
+        hold = evaluate_policy_row(HoldPosePolicy(action_dim), env_id, n_episodes, seed, "")
+        rows.append(_aggregate([hold], "hold pose (zero action)"))
+    return rows
+
+
+def _aggregate(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
+    out: dict[str, Any] = {"label": label, "seeds": len(rows)}
+    for column in COLUMNS:
+        values = np.array([r[column] for r in rows], dtype=float)
+        out[column] = float(np.mean(values))
+        out[f"{column}_std"] = float(np.std(values))
+    return out
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """A Markdown table: mean ± std over seeds per column."""
+    header = ["row", "seeds", *COLUMNS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        cells = [row["label"], str(row["seeds"])]
+        for column in COLUMNS:
+            mean, std = row[column], row[f"{column}_std"]
+            digits = 3 if "score" in column or "rate" in column or "fraction" in column else 1
+            cells.append("n/a" if np.isnan(mean) else f"{mean:.{digits}f} ± {std:.{digits}f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_results(rows: list[dict[str, Any]], folder: str | pathlib.Path, name: str) -> None:
+    """Write ``name.md``, ``name.csv`` and ``name.json`` into ``folder``."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.md").write_text(format_table(rows) + "\n")
+    (folder / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    with open(folder / f"{name}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
