@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -164,6 +164,64 @@ class EnsembleDynamics(nn.Module):
         """The parameters an optimizer should update."""
         return [p for p in self.parameters() if p.requires_grad]
 
+    @torch.no_grad()
+    def imagine(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Roll every member along candidate sequences, for planning.
+
+        ``obs`` (B, obs_dim) are the start states, ``actions`` (B, N, H, A) the
+        sequences. Yields ``(state, action, next_state)`` per step, each (E, B, N, dim).
+        Same result as calling :meth:`forward` step by step, but the normalizations
+        are folded into the first and last layers and the action part of the first
+        layer is computed for all H steps in one product, so a step is three matmuls.
+        """
+        e = self.ensemble_size
+        batch, n, horizon, _ = actions.shape
+        norm = self.normalizer
+        first, last = self.layers[0], self.layers[-1]
+        w_obs = first.weight[:, : self.obs_dim]
+        w_act = first.weight[:, self.obs_dim :]
+        bias = (
+            first.bias
+            - torch.matmul(norm.obs_mean / norm.obs_std, w_obs).unsqueeze(1)
+            - torch.matmul(norm.action_mean / norm.action_std, w_act).unsqueeze(1)
+        )
+        w_obs = w_obs / norm.obs_std[None, :, None]
+        w_act = w_act / norm.action_std[None, :, None]
+        clipped = actions.clamp(-1.0, 1.0)
+        per_step = clipped.permute(2, 0, 1, 3).reshape(horizon, 1, batch * n, self.action_dim)
+        action_terms = torch.matmul(per_step, w_act.unsqueeze(0)).add_(bias)  # (H, E, BN, h1)
+        w_out = last.weight * norm.delta_std
+        b_out = last.bias * norm.delta_std + norm.delta_mean
+        state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
+        for t in range(horizon):
+            h = torch.baddbmm(action_terms[t], state, w_obs).relu_()
+            for layer in self.layers[1:-1]:
+                h = layer(h).relu_()
+            next_state = torch.baddbmm(state + b_out, h, w_out)
+            action_t = clipped[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
+            yield (
+                state.view(e, batch, n, self.obs_dim),
+                action_t,
+                next_state.view(e, batch, n, self.obs_dim),
+            )
+            state = next_state
+
+    @torch.no_grad()
+    def imagine_stepwise(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`imagine` by plain :meth:`forward` calls (the reference, and any subclass)."""
+        e = self.ensemble_size
+        batch, n, horizon, _ = actions.shape
+        state = obs[None, :, None, :].expand(e, batch, n, self.obs_dim)
+        for t in range(horizon):
+            action_t = actions[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
+            next_state = self(state, action_t)
+            yield state, action_t.clamp(-1.0, 1.0), next_state
+            state = next_state
+
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted next observations of every member, shape (E, *batch, obs_dim).
 
@@ -307,6 +365,10 @@ class ProgressiveDynamics(EnsembleDynamics):
             )
         if method in ("ptl", "pnn"):
             self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
+
+    def imagine(self, obs: torch.Tensor, actions: torch.Tensor):
+        """Planning rollouts by plain forward calls (no folded fast path for laterals)."""
+        return self.imagine_stepwise(obs, actions)
 
     def reset_parameters(self) -> None:
         """Re-initialize the target column, the laterals and the alphas (not the source)."""

@@ -50,7 +50,8 @@ def rollout_returns(
 ) -> torch.Tensor:
     """Predicted return of every candidate sequence, averaged over ensemble members.
 
-    :param dynamics: the ensemble model, called with a leading ensemble axis.
+    :param dynamics: the ensemble model, called with a leading ensemble axis (its
+        ``imagine`` method is used where it has one).
     :param reward_fn: the task's batched reward; see :data:`RewardFn`.
     :param obs: current observations, shape (B, obs_dim).
     :param actions: candidate sequences in [-1, 1], shape (B, N, H, A).
@@ -60,15 +61,13 @@ def rollout_returns(
         repeats the reward of the step that terminated instead.
     :return: returns of shape (B, N).
     """
-    batch, n_samples, horizon, _ = actions.shape
-    state = obs[None, :, None, :].expand(ensemble_size, batch, n_samples, obs.shape[-1])
-    member_actions = actions.unsqueeze(0).expand(ensemble_size, -1, -1, -1, -1)
+    batch, n_samples, _, _ = actions.shape
+    imagine = getattr(dynamics, "imagine", None)
+    steps = imagine(obs, actions) if imagine else _imagine(dynamics, obs, actions, ensemble_size)
     total = torch.zeros(ensemble_size, batch, n_samples, device=obs.device, dtype=obs.dtype)
     done = torch.zeros_like(total, dtype=torch.bool)
     after_done = torch.zeros_like(total)
-    for t in range(horizon):
-        action_t = member_actions[:, :, :, t]
-        next_state = dynamics(state, action_t)
+    for state, action_t, next_state in steps:
         reward, terminated = split_reward(reward_fn(state, action_t, next_state))
         total += torch.where(done, after_done, reward)
         if termination_penalty is None:
@@ -76,8 +75,18 @@ def rollout_returns(
         else:
             after_done = torch.full_like(total, -float(termination_penalty))
         done = done | terminated
-        state = next_state
     return total.mean(0)
+
+
+def _imagine(dynamics: DynamicsFn, obs: torch.Tensor, actions: torch.Tensor, ensemble_size: int):
+    # Any callable model, step by step (models with an ``imagine`` method use theirs).
+    batch, n_samples, horizon, _ = actions.shape
+    state = obs[None, :, None, :].expand(ensemble_size, batch, n_samples, obs.shape[-1])
+    for t in range(horizon):
+        action_t = actions[:, :, t].unsqueeze(0).expand(ensemble_size, -1, -1, -1)
+        next_state = dynamics(state, action_t)
+        yield state, action_t, next_state
+        state = next_state
 
 
 class Planner(nn.Module, ABC):

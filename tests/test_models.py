@@ -100,3 +100,20 @@ def test_bad_shapes_and_sizes_raise():
         model(torch.zeros(4, 6), torch.zeros(5, 3))
     with pytest.raises(ValueError, match="ensemble_size"):
         EnsembleDynamics(6, 3, ensemble_size=0)
+
+
+def test_fast_planning_rollout_equals_stepwise_forward():
+    torch.manual_seed(0)
+    model = EnsembleDynamics(6, 3, ensemble_size=3, net_arch=(16, 12, 8))
+    obs, act = torch.randn(200, 6), torch.rand(200, 3) * 2 - 1
+    model.normalizer.fit(obs * 3 + 1, act * 0.5, obs * 3 + 1 + torch.randn(200, 6))
+    start = torch.randn(2, 6)
+    actions = torch.randn(2, 5, 4, 3) * 1.5  # some outside [-1, 1]: both paths clip
+    fast = list(model.imagine(start, actions))
+    reference = list(model.imagine_stepwise(start, actions))
+    assert len(fast) == len(reference) == 4
+    for (s1, a1, n1), (s2, a2, n2) in zip(fast, reference, strict=True):
+        assert s1.shape == s2.shape == (3, 2, 5, 6) and a1.shape == a2.shape == (3, 2, 5, 3)
+        torch.testing.assert_close(s1, s2, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(a1, a2)
+        torch.testing.assert_close(n1, n2, rtol=1e-4, atol=1e-4)
