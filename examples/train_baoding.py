@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
@@ -42,8 +43,12 @@ def main() -> None:
                         help="env steps (default: the preset's suggestion)")  # fmt: skip
     parser.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (1 per run when runs share the cores)")  # fmt: skip
     parser.add_argument("--output", type=Path, default=Path("outputs/train_baoding"))
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     args.output.mkdir(parents=True, exist_ok=True)
     env = gym.make(args.env)

@@ -1,0 +1,81 @@
+"""Transfer a trained Baoding source agent (two big balls) to two small balls.
+
+    python examples/train_baoding.py --preset quick --output outputs/train_baoding
+    python examples/transfer_baoding.py --source outputs/train_baoding --method ptl \
+        --preset quick --output outputs/transfer_ptl
+    tensorboard --logdir outputs/transfer_ptl
+
+``--source`` is the folder ``train_baoding.py`` wrote (``agent.zip`` and
+``replay_buffer.pkl``). ``--method scratch --selection none`` without source data
+(``--no-source-data``) is the from-scratch baseline on the same target budget. The
+run ends with an evaluation (deterministic planning) beside the hold-pose policy,
+written as ``results.md``/``.csv``/``.json`` into ``--output``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+
+import ptl_gym  # noqa: F401  (registers the env ids)
+from ptl_agents import PRESETS, TOTAL_TIMESTEPS, PTLAgent, get_preset
+from ptl_agents.evaluation import evaluate_agents, format_table, write_results
+from ptl_agents.models import TRANSFER_METHODS
+
+
+class WallClockLimit(BaseCallback):
+    """Stops ``learn()`` once ``minutes`` of wall-clock time have passed."""
+
+    def __init__(self, minutes: float) -> None:
+        super().__init__()
+        self.deadline = time.monotonic() + 60.0 * minutes
+
+    def _on_step(self) -> bool:
+        return time.monotonic() < self.deadline
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--source", type=Path, required=True, help="folder of the source run")
+    parser.add_argument("--env", default="PTL-Baoding-Small-v0", help="target env id")
+    parser.add_argument("--method", default="ptl", choices=TRANSFER_METHODS)
+    parser.add_argument("--selection", default="priority", choices=["priority", "uniform", "none"])
+    parser.add_argument("--no-source-data", action="store_true", help="use no source samples")
+    parser.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    parser.add_argument("--total-timesteps", type=int, default=None)
+    parser.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (1 per run when runs share the cores)")  # fmt: skip
+    parser.add_argument("--output", type=Path, default=Path("outputs/transfer"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    args.output.mkdir(parents=True, exist_ok=True)
+    preset = get_preset(args.preset)
+    buffer = None if args.no_source_data else args.source / "replay_buffer.pkl"
+    agent = PTLAgent.transfer(args.source / "agent.zip", args.env, method=args.method,
+                              selection=args.selection, source_replay_buffer=buffer,
+                              seed=args.seed, verbose=1, **preset)  # fmt: skip
+    agent.set_logger(configure(str(args.output), ["stdout", "csv", "tensorboard"]))
+    total = args.total_timesteps or TOTAL_TIMESTEPS[args.preset]
+    callback = WallClockLimit(args.minutes) if args.minutes else None
+    agent.learn(total_timesteps=total, callback=callback)
+    agent.save(args.output / "agent.zip")
+    agent.save_replay_buffer(args.output / "replay_buffer.pkl")
+    label = f"{args.method} ({args.selection if buffer else 'no source data'})"
+    rows = evaluate_agents([agent], args.env, n_episodes=args.eval_episodes, label=label)
+    write_results(rows, args.output, "results")
+    print(format_table(rows))
+    print(f"outputs in {args.output}")
+
+
+if __name__ == "__main__":
+    main()

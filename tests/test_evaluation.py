@@ -1,0 +1,47 @@
+"""The paper-format evaluation: rows, the hold-pose reference, written files."""
+
+import json
+
+import numpy as np
+
+from ptl_agents import PTLAgent
+from ptl_agents.evaluation import COLUMNS, HoldPosePolicy, evaluate_agents, write_results
+from ptl_agents.metrics import evaluate_episodes, summarize
+
+TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8, 8], batch_size=32,
+            n_epochs=1, n_random_rollouts=1, random_rollout_length=5,
+            rollouts_per_iteration=1, device="cpu")  # fmt: skip
+
+
+def test_rows_aggregate_over_seeds_and_include_the_hold_pose(tmp_path):
+    agents = []
+    for seed in (0, 1):
+        agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=seed, **TINY)
+        agents.append(agent.learn(total_timesteps=12))
+    agents[1].save(tmp_path / "seed1.zip")
+    rows = evaluate_agents([agents[0], tmp_path / "seed1.zip"], "PTL-Baoding-Big-v0",
+                           n_episodes=1, label="tiny")  # fmt: skip
+    assert [r["label"] for r in rows] == ["tiny", "hold pose (zero action)"]
+    assert rows[0]["seeds"] == 2 and rows[1]["seeds"] == 1
+    assert rows[0]["datapoints"] == 12 and rows[0]["training_time_min"] > 0
+    hold = rows[1]
+    # the hold pose never drops the balls and does not rotate them
+    assert hold["drop_free_fraction"] == 1.0 and abs(hold["rotation_progress"]) < 0.05
+    assert hold["reward_std"] == 0.0 and set(COLUMNS) <= set(hold)
+    write_results(rows, tmp_path, "table")
+    assert json.loads((tmp_path / "table.json").read_text())[0]["label"] == "tiny"
+    assert "± " in (tmp_path / "table.md").read_text()
+    assert (tmp_path / "table.csv").read_text().startswith("label,seeds,reward")
+
+
+def test_hold_pose_matches_a_zero_action_rollout():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=3)
+    episodes = evaluate_episodes(HoldPosePolicy(24), env, n_episodes=1)
+    env = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=3)
+    obs, total, done = env.reset(), 0.0, False
+    while not done:
+        obs, reward, dones, _ = env.step(np.zeros((1, 24), dtype=np.float32))
+        total, done = total + float(reward[0]), bool(dones[0])
+    assert summarize(episodes)["total_reward_mean"] == total
