@@ -9,13 +9,15 @@ training the model on all the data.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
+import os
 import pathlib
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -616,6 +618,25 @@ class PTLAgent(OffPolicyAlgorithm):
                 self.logger.record(f"transfer/alpha_{i + 1}", alpha)
 
     # --- saving ------------------------------------------------------------------------
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """SB3's ``save``, written atomically: a crash mid-write keeps the previous file."""
+        if isinstance(path, io.BufferedIOBase):
+            return super().save(path, exclude=exclude, include=include)
+        with _atomic_file(path, ".zip") as handle:
+            super().save(handle, exclude=exclude, include=include)
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """SB3's ``save_replay_buffer``, written atomically."""
+        if isinstance(path, io.BufferedIOBase):
+            return super().save_replay_buffer(path)
+        with _atomic_file(path, ".pkl") as handle:
+            super().save_replay_buffer(handle)
+
     @classmethod
     def load(  # type: ignore[override]
         cls,
@@ -633,6 +654,24 @@ class PTLAgent(OffPolicyAlgorithm):
             path, env=env, device=device, custom_objects=custom_objects,
             print_system_info=print_system_info, force_reset=force_reset, **kwargs,
         )  # fmt: skip
+
+
+@contextlib.contextmanager
+def _atomic_file(path: str | pathlib.Path, suffix: str) -> Iterator[io.BufferedWriter]:
+    """A temporary file beside ``path`` that replaces it only once fully written."""
+    final = pathlib.Path(path)
+    if final.suffix == "":
+        final = final.with_suffix(suffix)  # as SB3 names it
+    final.parent.mkdir(parents=True, exist_ok=True)
+    temporary = final.with_name(f".{final.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, final)
+    finally:
+        temporary.unlink(missing_ok=True)
 
 
 def _check_same_spaces(source: PTLAgent, target: PTLAgent) -> None:

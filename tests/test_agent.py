@@ -279,3 +279,23 @@ def test_agent_learns_the_point_mass_and_beats_random():
     random = summarize(evaluate_episodes(RandomPolicy(), vec, n_episodes=10))
     # same start states; the learned agent must do clearly better (rewards are negative)
     assert learned["total_reward_mean"] > 0.5 * random["total_reward_mean"], (learned, random)
+
+
+def test_saving_is_atomic_and_a_failed_save_keeps_the_old_file(tmp_path, monkeypatch):
+    agent = tiny_agent()
+    agent.save(tmp_path / "agent")  # SB3 adds the suffix
+    agent.save_replay_buffer(tmp_path / "buffer")
+    assert (tmp_path / "agent.zip").exists() and (tmp_path / "buffer.pkl").exists()
+    before = (tmp_path / "agent.zip").read_bytes()
+
+    import stable_baselines3.common.base_class as base_class
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt("killed while writing")
+
+    monkeypatch.setattr(base_class, "save_to_zip_file", crash)
+    with pytest.raises(KeyboardInterrupt):
+        agent.learn(total_timesteps=5).save(tmp_path / "agent.zip")
+    assert (tmp_path / "agent.zip").read_bytes() == before  # the old checkpoint survives
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "buffer.pkl"]
+    PTLAgent.load(tmp_path / "agent.zip", device="cpu")

@@ -136,7 +136,7 @@ def test_each_method_builds_trains_saves_and_loads(method, source_files, tmp_pat
     assert isinstance(buffer, PriorityTrajectoryReplayBuffer)
     n_source = source.replay_buffer.trajectory_summaries()["id"].size
     origins = buffer.trajectory_summaries()["origin"]
-    assert (origins == "source").sum() == max(1, round(0.5 * n_source))
+    assert (origins == "source").sum() == max(1, int(np.floor(0.5 * n_source + 0.5)))
     src_state = source.policy.dynamics.state_dict()
     if method in PROGRESSIVE_METHODS:
         for key, value in target.policy.dynamics.source.state_dict().items():
