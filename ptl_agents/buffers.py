@@ -333,7 +333,8 @@ class PriorityTrajectoryReplayBuffer(TrajectoryReplayBuffer):
     :param rho: interpolation of the selection probabilities, in [0, 1) (paper: 0.1).
     :param priority_formula: ``"paper"`` (eq. 1) or ``"standardized"`` (see above).
     :param selection: ``"priority"`` (eq. 3-4), ``"uniform"`` (equal probabilities) or
-        ``"none"`` (``select`` returns every stored trajectory), for ablations.
+        ``"none"`` (``select`` returns no trajectory: the paper's Table IV "Scratch", a
+        transfer without source experience), for ablations.
     :param hand_obs_indices: observation coordinates of the hand state used by StateTD;
         default the first 24 (all of them if the observation is shorter).
     """
@@ -462,7 +463,7 @@ class PriorityTrajectoryReplayBuffer(TrajectoryReplayBuffer):
 
         Draws ``k = max(1, round_half_up(sample_ratio * N))`` of the ``N`` stored
         trajectories, each draw with ``selection_probabilities`` renormalized over those
-        not yet drawn. With ``selection="none"`` returns every stored id, in insertion order.
+        not yet drawn. With ``selection="none"`` returns no id (no source experience).
 
         :param sample_ratio: fraction of the stored trajectories to draw, in (0, 1].
         :param rng: numpy ``Generator``, seed, or None for fresh entropy.
@@ -475,7 +476,7 @@ class PriorityTrajectoryReplayBuffer(TrajectoryReplayBuffer):
         if ids.size == 0:
             raise ValueError("the buffer holds no trajectories to select from")
         if self.selection == "none":
-            return ids.copy()
+            return np.zeros(0, dtype=np.int64)
         k = min(ids.size, max(1, int(np.floor(sample_ratio * ids.size + 0.5))))
         p = self._probabilities(self._priority_values(summaries))
         rng = np.random.default_rng(rng)

@@ -6,6 +6,7 @@ others shrink it for 2 CPU cores:
 - ``QUICK``: a smoke test of the whole pipeline in a couple of minutes; it shows
   that everything runs, not that anything is learned.
 - ``CPU``: about an hour of learning on Baoding on 2 cores.
+- ``TINY``: seconds, for tests and CI.
 
 Use them as ``PTLAgent("MPCPolicy", env, **QUICK, seed=0)`` and pair each with
 its suggested budget from :data:`TOTAL_TIMESTEPS`. Every key can be overridden.
@@ -54,13 +55,29 @@ CPU: dict[str, Any] = {
     "reinitialize_model": False,
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "quick": QUICK, "cpu": CPU}
+#: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.
+TINY: dict[str, Any] = {
+    **PAPER,
+    "horizon": 2,
+    "n_samples": 16,
+    "ensemble_size": 2,
+    "net_arch": [16, 16],
+    "batch_size": 64,
+    "n_epochs": 2,
+    "n_random_rollouts": 2,
+    "random_rollout_length": 5,
+    "rollouts_per_iteration": 1,
+    "reinitialize_model": False,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "quick": QUICK, "cpu": CPU, "tiny": TINY}
 
 #: Suggested ``total_timesteps`` per preset for 100-step tasks (random phase included).
 TOTAL_TIMESTEPS: dict[str, int] = {
     "quick": 10 * 30 + 15 * 3 * 100,
     "cpu": 30 * 30 + 150 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,
+    "tiny": 2 * 5 + 2 * 100,
 }
 
 

@@ -460,9 +460,10 @@ class PTLAgent(OffPolicyAlgorithm):
         ``"finetune"`` (the source weights, all trained) or ``"scratch"`` (random init).
         The source's replay buffer goes into the target's
         :class:`~ptl_agents.buffers.PriorityTrajectoryReplayBuffer` tagged ``"source"``,
-        and only the trajectories that ``selection`` picks (``"priority"``: Algorithm 1,
-        ``"uniform"``, or ``"none"``: all) are kept. ``learn()`` then collects random
-        target rollouts and iterates as Algorithm 2; after each MPC iteration the
+        and only the trajectories that ``selection`` picks are kept (``"priority"``:
+        Algorithm 1; ``"uniform"``; ``"none"``: no source experience, Table IV's
+        "Scratch"). ``learn()`` then collects random target rollouts and iterates as
+        Algorithm 2; after each MPC iteration the
         lowest-priority ``source_removal_fraction`` of the selected source trajectories
         is deleted (so with 0.05 the source data is gone after 20 iterations).
 
@@ -525,7 +526,7 @@ class PTLAgent(OffPolicyAlgorithm):
             dynamics.load_state_dict(src_dynamics.state_dict())
         agent.policy.reset_optimizer(agent.lr_schedule(1))
         n_selected = 0
-        if source_replay_buffer is not None:
+        if source_replay_buffer is not None and selection != "none":
             n_selected = agent._take_source_data(source_replay_buffer, sample_ratio)
         agent.transfer_config = {
             "method": method,

@@ -257,12 +257,12 @@ def test_select_inclusion_frequencies_match_sequential_draws(selection):
     np.testing.assert_allclose(counts / n_draws, expected, atol=0.01)
 
 
-def test_selection_none_returns_every_stored_trajectory():
+def test_selection_none_selects_no_source_experience():
     buffer = make(selection="none")
     for reward in (5.0, 1.0, 3.0, 2.0):
         add_trajectory(buffer, reward)
     buffer.remove_trajectories([2])
-    assert buffer.select(0.1, rng=0).tolist() == [0, 1, 3]
+    assert buffer.select(1.0, rng=0).tolist() == []
     np.testing.assert_allclose(buffer.selection_probabilities(), np.full(3, 1 / 3))
 
 

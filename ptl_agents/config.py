@@ -1,0 +1,173 @@
+"""Run configuration: a named preset, then a YAML file, then ``key=value`` overrides.
+
+A resolved configuration is a flat dict of :class:`~ptl_agents.PTLAgent` keywords
+plus run settings (``total_timesteps``, ``seed``, ...). Nested planner settings are
+addressed with a dot: ``planner_kwargs.kappa=10``. Unknown keys and bad values
+raise :class:`ConfigError` saying what is allowed.
+"""
+
+from __future__ import annotations
+
+import inspect
+import pathlib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import yaml
+
+from ptl_agents.planners import PLANNERS
+from ptl_agents.presets import PRESETS, TOTAL_TIMESTEPS, get_preset
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that is not allowed."""
+
+
+def _whole(minimum: int) -> Callable[[Any], bool]:
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+
+
+def _optional(check: Callable[[Any], bool]) -> Callable[[Any], bool]:
+    return lambda v: v is None or check(v)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+#: key -> (check, what is allowed)
+SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "planner": (lambda v: v in PLANNERS, f"one of {sorted(PLANNERS)}"),
+    "horizon": (_whole(1), "a whole number >= 1"),
+    "n_samples": (_whole(1), "a whole number >= 1"),
+    "planner_kwargs": (lambda v: isinstance(v, dict), "a mapping of planner settings"),
+    "ensemble_size": (_whole(1), "a whole number >= 1"),
+    "net_arch": (
+        lambda v: isinstance(v, list) and len(v) > 0 and all(_whole(1)(h) for h in v),
+        "a list of layer widths >= 1",
+    ),
+    "learning_rate": (lambda v: _number(v) and v > 0, "a number > 0"),
+    "batch_size": (_whole(1), "a whole number >= 1"),
+    "n_epochs": (_whole(1), "a whole number >= 1"),
+    "n_initial_epochs": (_optional(_whole(1)), "a whole number >= 1 or null"),
+    "max_gradient_steps": (_optional(_whole(1)), "a whole number >= 1 or null"),
+    "reinitialize_model": (lambda v: isinstance(v, bool), "true or false"),
+    "n_random_rollouts": (_whole(0), "a whole number >= 0"),
+    "random_rollout_length": (_whole(1), "a whole number >= 1"),
+    "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),
+    "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
+    "termination_penalty": (_optional(_number), "a number or null"),
+    "buffer_size": (_whole(1), "a whole number >= 1"),
+    "device": (lambda v: isinstance(v, str), "a torch device name"),
+    # run settings
+    "total_timesteps": (_optional(_whole(1)), "a whole number >= 1 or null (preset's)"),
+    "seed": (_whole(0), "a whole number >= 0"),
+    "eval_episodes": (_whole(1), "a whole number >= 1"),
+    "minutes": (_optional(lambda v: _number(v) and v > 0), "a number of minutes > 0 or null"),
+}
+RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes")
+RUN_DEFAULTS: dict[str, Any] = {
+    "total_timesteps": None,
+    "seed": 0,
+    "eval_episodes": 10,
+    "minutes": None,
+}
+
+
+def planner_keys(planner: str) -> list[str]:
+    """The ``planner_kwargs`` a planner accepts."""
+    params = inspect.signature(PLANNERS[planner].__init__).parameters
+    return [p for p in params if p not in ("self", "action_dim", "horizon", "n_samples", "seed")]
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b=value"`` -> (["a", "b"], value), the value read as YAML (``10``, ``[1, 2]``)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"an override must look like key=value, got {text!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"cannot read the value of {text!r}: {err}") from err
+    return key.strip().split("."), value
+
+
+def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
+    if len(path) == 1:
+        config[path[0]] = value
+    elif len(path) == 2 and path[0] in ("planner_kwargs", "exploration_kwargs"):
+        config.setdefault(path[0], {})
+        config[path[0]] = {**config[path[0]], path[1]: value}
+    else:
+        raise ConfigError(
+            f"unknown key {'.'.join(path)!r}: only planner_kwargs.<name> and "
+            f"exploration_kwargs.<name> may be nested"
+        )
+
+
+def validate(config: dict[str, Any]) -> dict[str, Any]:
+    """Check every key and value; returns the config."""
+    unknown = sorted(set(config) - set(SCHEMA))
+    if unknown:
+        raise ConfigError(f"unknown keys {unknown}; allowed keys: {sorted(SCHEMA)}")
+    for key, value in config.items():
+        check, allowed = SCHEMA[key]
+        if not check(value):
+            raise ConfigError(f"bad value for {key}: {value!r} (allowed: {allowed})")
+    allowed_planner = planner_keys(config["planner"])
+    bad = sorted(set(config["planner_kwargs"]) - set(allowed_planner))
+    if bad:
+        raise ConfigError(
+            f"unknown planner_kwargs {bad} for planner {config['planner']!r}; "
+            f"allowed: {allowed_planner}"
+        )
+    bad = sorted(set(config["exploration_kwargs"]) - {"vel_min", "vel_max", "hold"})
+    if bad:
+        raise ConfigError(f"unknown exploration_kwargs {bad}; allowed: hold, vel_max, vel_min")
+    return config
+
+
+def resolve(
+    preset: str = "quick",
+    config_file: str | pathlib.Path | None = None,
+    overrides: Sequence[str] = (),
+) -> dict[str, Any]:
+    """The preset, updated by the YAML file's keys, then by each ``key=value``.
+
+    A YAML file may name its own ``preset:``; ``--preset`` given explicitly wins.
+    """
+    from_file: dict[str, Any] = {}
+    if config_file is not None:
+        try:
+            from_file = yaml.safe_load(pathlib.Path(config_file).read_text()) or {}
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"cannot read the config file {config_file}: {err}") from err
+        if not isinstance(from_file, dict):
+            raise ConfigError(f"the config file {config_file} must hold a mapping of keys")
+        preset = from_file.pop("preset", preset)
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    config = {"preset": preset, **get_preset(preset), "device": "auto", **RUN_DEFAULTS}
+    for key, value in from_file.items():
+        _set(config, key.split("."), value)
+    for text in overrides:
+        _set(config, *parse_override(text))
+    name = config.pop("preset")
+    validate(config)
+    if config["total_timesteps"] is None:
+        config["total_timesteps"] = TOTAL_TIMESTEPS[name]
+    return {"preset": name, **config}
+
+
+def agent_kwargs(config: dict[str, Any]) -> dict[str, Any]:
+    """The :class:`~ptl_agents.PTLAgent` keywords of a resolved config."""
+    return {k: v for k, v in config.items() if k not in (*RUN_KEYS, "preset")}
+
+
+def save(config: dict[str, Any], folder: str | pathlib.Path, **extra: Any) -> pathlib.Path:
+    """Write the resolved config (plus e.g. the command and env id) as ``config.yaml``."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "config.yaml"
+    path.write_text(yaml.safe_dump({**extra, **config}, sort_keys=False))
+    return path

@@ -1,0 +1,209 @@
+"""One run in one output folder: train or transfer, evaluate, plot, render.
+
+Every run folder holds ``config.yaml`` (the resolved configuration), the agent
+(``agent.zip``), its replay buffer (``replay_buffer.pkl``), the per-iteration
+metrics (``progress.csv``), the TensorBoard events, and ``results.*`` from the
+final evaluation. The CLI and the experiment runner both use these functions.
+"""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+
+from ptl_agents import config as cfg
+from ptl_agents.evaluation import evaluate_agents, write_results
+from ptl_agents.ptl import PTLAgent
+
+AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.pkl", "progress.csv"
+
+
+class WallClockLimit(BaseCallback):
+    """Stops ``learn()`` once ``minutes`` of wall-clock time have passed."""
+
+    def __init__(self, minutes: float) -> None:
+        super().__init__()
+        self.deadline = time.monotonic() + 60.0 * minutes
+
+    def _on_step(self) -> bool:
+        return time.monotonic() < self.deadline
+
+
+class IterationCheckpoint(BaseCallback):
+    """Saves agent and buffer (atomically) into a folder after every training."""
+
+    def __init__(self, folder: pathlib.Path) -> None:
+        super().__init__()
+        self.folder = folder
+        self._saved_at = -1
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        agent = self.model
+        # a rollout starts right after a training: checkpoint the trained model
+        if agent.n_trainings > 0 and agent.n_trainings != self._saved_at:
+            save_run(agent, self.folder)
+            self._saved_at = agent.n_trainings
+
+
+def save_run(agent: PTLAgent, folder: pathlib.Path) -> None:
+    """The agent and its buffer, each written atomically."""
+    agent.save(folder / AGENT_FILE)
+    agent.save_replay_buffer(folder / BUFFER_FILE)
+
+
+def _learn(agent: PTLAgent, folder: pathlib.Path, config: dict[str, Any], progress_bar: bool):
+    callbacks: list[BaseCallback] = [IterationCheckpoint(folder)]
+    if config.get("minutes"):
+        callbacks.append(WallClockLimit(config["minutes"]))
+    remaining = config["total_timesteps"] - agent.num_timesteps
+    if remaining > 0:
+        agent.learn(remaining, callback=callbacks, reset_num_timesteps=False,
+                    progress_bar=progress_bar)  # fmt: skip
+    save_run(agent, folder)
+
+
+def _logger(agent: PTLAgent, folder: pathlib.Path, verbose: bool) -> None:
+    formats = ["csv", "tensorboard", *(["stdout"] if verbose else [])]
+    agent.set_logger(configure(str(folder), formats))
+
+
+def train_run(
+    env_id: str,
+    config: dict[str, Any],
+    folder: str | pathlib.Path,
+    progress_bar: bool = False,
+    verbose: bool = False,
+    resume: bool = True,
+) -> PTLAgent:
+    """Train from scratch on ``env_id`` (continuing a checkpoint in ``folder`` if any)."""
+    folder = pathlib.Path(folder)
+    cfg.save(config, folder, command="train", env=env_id)
+    if resume and (folder / AGENT_FILE).exists():
+        agent = _resume(folder, env_id)
+    else:
+        agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
+    _logger(agent, folder, verbose)
+    _learn(agent, folder, config, progress_bar)
+    return agent
+
+
+def transfer_run(
+    source: str | pathlib.Path,
+    env_id: str,
+    config: dict[str, Any],
+    folder: str | pathlib.Path,
+    method: str = "ptl",
+    selection: str = "priority",
+    source_buffer: str | pathlib.Path | None = None,
+    progress_bar: bool = False,
+    verbose: bool = False,
+    resume: bool = True,
+) -> PTLAgent:
+    """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any)."""
+    folder = pathlib.Path(folder)
+    cfg.save(config, folder, command="transfer", env=env_id, source=str(source),
+             method=method, selection=selection,
+             source_buffer=None if source_buffer is None else str(source_buffer))  # fmt: skip
+    if resume and (folder / AGENT_FILE).exists():
+        agent = _resume(folder, env_id)
+    else:
+        kwargs = cfg.agent_kwargs(config)
+        agent = PTLAgent.transfer(source, env_id, method=method, selection=selection,
+                                  source_replay_buffer=source_buffer, seed=config["seed"],
+                                  **kwargs)  # fmt: skip
+    _logger(agent, folder, verbose)
+    _learn(agent, folder, config, progress_bar)
+    return agent
+
+
+def _resume(folder: pathlib.Path, env_id: str) -> PTLAgent:
+    agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
+    if (folder / BUFFER_FILE).exists():
+        agent.load_replay_buffer(folder / BUFFER_FILE)
+    return agent
+
+
+def evaluate_run(
+    agent: PTLAgent | str | pathlib.Path,
+    env_id: str,
+    folder: str | pathlib.Path,
+    n_episodes: int,
+    label: str,
+) -> list[dict[str, Any]]:
+    """Evaluate beside the hold pose and write ``results.md/.csv/.json`` into ``folder``."""
+    rows = evaluate_agents([agent], env_id, n_episodes=n_episodes, label=label)
+    write_results(rows, folder, "results")
+    return rows
+
+
+def read_progress(folder: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """The per-iteration metrics of a run as arrays (NaN where not logged)."""
+    path = pathlib.Path(folder) / PROGRESS_FILE
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    keys = rows[0].keys() if rows else []
+    return {k: np.array([float(r[k]) if r.get(k) not in ("", None) else np.nan for r in rows])
+            for k in keys}  # fmt: skip
+
+
+def plot_curves(runs: dict[str, str | pathlib.Path], path: str | pathlib.Path) -> None:
+    """Reward and mean final score per iteration of several runs (the paper's Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    keys = (("rollout/total_reward_mean", "rollout reward"),
+            ("rollout/mean_final_score", "mean final score"))  # fmt: skip
+    for label, folder in runs.items():
+        progress = read_progress(folder)
+        for axis, (key, title) in zip(axes, keys, strict=True):
+            if key in progress:
+                axis.plot(progress.get("train/iteration", np.arange(len(progress[key]))),
+                          progress[key], label=label)  # fmt: skip
+            axis.set_title(title)
+            axis.set_xlabel("iteration")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def render_video(
+    agent: PTLAgent | str | pathlib.Path,
+    env_id: str,
+    path: str | pathlib.Path,
+    steps: int = 100,
+    seed: int = 0,
+    fps: int = 10,
+) -> int:
+    """An MP4 of one deterministic rollout; returns the number of frames."""
+    import imageio.v2 as imageio
+
+    env = gym.make(env_id, render_mode="rgb_array")
+    if not isinstance(agent, PTLAgent):
+        agent = PTLAgent.load(agent, env=env)
+    obs, _ = env.reset(seed=seed)
+    frames, state = [env.render()], None
+    for t in range(steps):
+        action, state = agent.predict(obs, state=state, episode_start=[t == 0],
+                                      deterministic=True)  # fmt: skip
+        obs, _, terminated, truncated, _ = env.step(action)
+        frames.append(env.render())
+        if terminated or truncated:
+            break
+    env.close()
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+    return len(frames)
