@@ -115,26 +115,28 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
         if not check(value):
             raise ConfigError(f"bad value for {key}: {value!r} (allowed: {allowed})")
     allowed_planner = planner_keys(config["planner"])
-    bad = sorted(set(config["planner_kwargs"]) - set(allowed_planner))
+    bad = sorted(set(config.get("planner_kwargs", {})) - set(allowed_planner))
     if bad:
         raise ConfigError(
             f"unknown planner_kwargs {bad} for planner {config['planner']!r}; "
             f"allowed: {allowed_planner}"
         )
-    bad = sorted(set(config["exploration_kwargs"]) - {"vel_min", "vel_max", "hold"})
+    bad = sorted(set(config.get("exploration_kwargs", {})) - {"vel_min", "vel_max", "hold"})
     if bad:
         raise ConfigError(f"unknown exploration_kwargs {bad}; allowed: hold, vel_max, vel_min")
     return config
 
 
 def resolve(
-    preset: str = "quick",
+    preset: str | None = None,
     config_file: str | pathlib.Path | None = None,
     overrides: Sequence[str] = (),
+    default_preset: str = "quick",
 ) -> dict[str, Any]:
     """The preset, updated by the YAML file's keys, then by each ``key=value``.
 
-    A YAML file may name its own ``preset:``; ``--preset`` given explicitly wins.
+    The preset is ``preset`` if given, else the file's ``preset:`` key, else
+    ``default_preset``.
     """
     from_file: dict[str, Any] = {}
     if config_file is not None:
@@ -144,7 +146,9 @@ def resolve(
             raise ConfigError(f"cannot read the config file {config_file}: {err}") from err
         if not isinstance(from_file, dict):
             raise ConfigError(f"the config file {config_file} must hold a mapping of keys")
-        preset = from_file.pop("preset", preset)
+        file_preset = from_file.pop("preset", None)
+        preset = preset or file_preset
+    preset = preset or default_preset
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     config = {"preset": preset, **get_preset(preset), "device": "auto", **RUN_DEFAULTS}

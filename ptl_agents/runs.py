@@ -55,16 +55,45 @@ class IterationCheckpoint(BaseCallback):
             self._saved_at = agent.n_trainings
 
 
+class StopAfterIterations(BaseCallback):
+    """Stops at the first step after the model's ``iterations``-th MPC training.
+
+    One training follows the random rollouts, then one per MPC iteration; the step
+    that triggers the stop is stored (one step past the iteration).
+    """
+
+    def __init__(self, iterations: int) -> None:
+        super().__init__()
+        self.iterations = iterations
+        self.reached = False
+
+    def _on_rollout_start(self) -> None:
+        self.reached = self.model.n_trainings >= 1 + self.iterations
+
+    def _on_step(self) -> bool:
+        return not self.reached
+
+
 def save_run(agent: PTLAgent, folder: pathlib.Path) -> None:
     """The agent and its buffer, each written atomically."""
     agent.save(folder / AGENT_FILE)
     agent.save_replay_buffer(folder / BUFFER_FILE)
 
 
-def _learn(agent: PTLAgent, folder: pathlib.Path, config: dict[str, Any], progress_bar: bool):
+def _learn(
+    agent: PTLAgent,
+    folder: pathlib.Path,
+    config: dict[str, Any],
+    progress_bar: bool,
+    iterations: int | None = None,
+) -> None:
     callbacks: list[BaseCallback] = [IterationCheckpoint(folder)]
     if config.get("minutes"):
         callbacks.append(WallClockLimit(config["minutes"]))
+    if iterations is not None:
+        if agent.n_trainings >= 1 + iterations:
+            return
+        callbacks.append(StopAfterIterations(iterations))
     remaining = config["total_timesteps"] - agent.num_timesteps
     if remaining > 0:
         agent.learn(remaining, callback=callbacks, reset_num_timesteps=False,
@@ -84,8 +113,12 @@ def train_run(
     progress_bar: bool = False,
     verbose: bool = False,
     resume: bool = True,
+    iterations: int | None = None,
 ) -> PTLAgent:
-    """Train from scratch on ``env_id`` (continuing a checkpoint in ``folder`` if any)."""
+    """Train from scratch on ``env_id`` (continuing a checkpoint in ``folder`` if any).
+
+    ``iterations`` stops after that many MPC iterations (else ``total_timesteps``).
+    """
     folder = pathlib.Path(folder)
     cfg.save(config, folder, command="train", env=env_id)
     if resume and (folder / AGENT_FILE).exists():
@@ -93,7 +126,7 @@ def train_run(
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
     _logger(agent, folder, verbose)
-    _learn(agent, folder, config, progress_bar)
+    _learn(agent, folder, config, progress_bar, iterations)
     return agent
 
 
@@ -108,6 +141,7 @@ def transfer_run(
     progress_bar: bool = False,
     verbose: bool = False,
     resume: bool = True,
+    iterations: int | None = None,
 ) -> PTLAgent:
     """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any)."""
     folder = pathlib.Path(folder)
@@ -122,7 +156,7 @@ def transfer_run(
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
     _logger(agent, folder, verbose)
-    _learn(agent, folder, config, progress_bar)
+    _learn(agent, folder, config, progress_bar, iterations)
     return agent
 
 

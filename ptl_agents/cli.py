@@ -1,0 +1,293 @@
+"""The ``ptl`` command: train, transfer, evaluate, render, run the paper's experiments, demo.
+
+Hyperparameters come from a named preset (``--preset quick|cpu|paper|tiny``),
+then a YAML file (``--config run.yaml``), then single overrides
+(``--set n_samples=300 --set planner_kwargs.kappa=10``); the resolved
+configuration is saved as ``config.yaml`` in every run's output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+from collections.abc import Sequence
+
+from ptl_agents import config as cfg
+from ptl_agents.presets import PRESETS
+
+DEMO_NOTE = (
+    "The quick preset shows the pipeline end to end; it is far too small to reproduce the "
+    "paper's numbers (its source agent took 110 GPU-hours). See docs/agent.md for presets."
+)
+
+
+def _config_options(parser: argparse.ArgumentParser, default_preset: str = "quick") -> None:
+    group = parser.add_argument_group("configuration")
+    group.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                       help=f"named hyperparameters (default {default_preset}; paper = the "
+                            "paper's numbers, for a GPU or a cluster)")  # fmt: skip
+    group.add_argument(
+        "--config",
+        type=pathlib.Path,
+        default=None,
+        help="YAML file of keys to override the preset (may name 'preset:')",
+    )
+    group.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="KEY=VALUE",
+                       help="override one key, e.g. n_samples=300 or planner_kwargs.kappa=10; "
+                            "repeatable")  # fmt: skip
+    group.add_argument("--seed", type=int, default=None, help="seed of the run (default 0)")
+    group.add_argument("--threads", type=int, default=None,
+                       help="torch threads (default: torch's choice)")  # fmt: skip
+    parser.set_defaults(default_preset=default_preset)
+
+
+def _resolve(args: argparse.Namespace) -> dict:
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    return cfg.resolve(args.preset, args.config, overrides, default_preset=args.default_preset)
+
+
+def _threads(args: argparse.Namespace) -> None:
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``ptl`` (all subcommands)."""
+    parser = argparse.ArgumentParser(prog="ptl", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    train = sub.add_parser("train", help="train an agent from scratch on an env")
+    train.add_argument("env_id", help="a registered env id, e.g. PTL-Baoding-Big-v0")
+    train.add_argument("--output", type=pathlib.Path, default=None,
+                       help="run folder (default outputs/train-ENV_ID)")  # fmt: skip
+    _config_options(train)
+
+    transfer = sub.add_parser("transfer", help="transfer a trained agent to another env")
+    transfer.add_argument("source", type=pathlib.Path, help="the source agent's .zip")
+    transfer.add_argument("env_id", help="the target env id")
+    transfer.add_argument("--method", default="ptl",
+                          choices=["ptl", "pnn", "pnn_v1", "finetune", "scratch"],
+                          help="how the target model is built (docs/transfer.md)")  # fmt: skip
+    transfer.add_argument(
+        "--selection",
+        default="priority",
+        choices=["priority", "uniform", "none"],
+        help="which source trajectories are kept (none: no source data)",
+    )
+    transfer.add_argument("--source-buffer", type=pathlib.Path, default=None,
+                          help="the source's replay buffer (default: replay_buffer.pkl "
+                               "beside SOURCE)")  # fmt: skip
+    transfer.add_argument(
+        "--output",
+        type=pathlib.Path,
+        default=None,
+        help="run folder (default outputs/transfer-ENV_ID-METHOD)",
+    )
+    _config_options(transfer)
+
+    evaluate = sub.add_parser("evaluate", help="evaluate agents beside the hold pose")
+    evaluate.add_argument("agents", type=pathlib.Path, nargs="+",
+                          help="one or more agent .zip (one per training seed)")  # fmt: skip
+    evaluate.add_argument("env_id", help="the evaluation env id")
+    evaluate.add_argument("--episodes", type=int, default=10, help="rollouts per agent")
+    evaluate.add_argument("--label", default="agent", help="name of the agents' row")
+    evaluate.add_argument(
+        "--output",
+        type=pathlib.Path,
+        default=None,
+        help="folder for results.md/.csv/.json (default: beside the agent)",
+    )
+
+    render = sub.add_parser("render", help="write an MP4 of one deterministic rollout")
+    render.add_argument("agent", type=pathlib.Path, help="the agent .zip")
+    render.add_argument("env_id", help="the env id")
+    render.add_argument("-o", "--output", type=pathlib.Path, required=True, help="the .mp4")
+    render.add_argument("--steps", type=int, default=100, help="steps at most")
+    render.add_argument("--seed", type=int, default=0, help="seed of the env reset")
+
+    experiment = sub.add_parser("experiment", help="run one of the paper's tables")
+    experiment.add_argument("name", choices=["table1", "table2", "table3", "table4"])
+    experiment.add_argument("--seeds", type=int, default=5, help="seeds per row")
+    experiment.add_argument(
+        "--workers", type=int, default=None, help="cells at once (default: one per free core)"
+    )
+    experiment.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address (default: RAY_ADDRESS, else a local Ray)",
+    )
+    experiment.add_argument("--cpus-per-cell", type=float, default=1.0, help="Ray CPUs per cell")
+    experiment.add_argument("--gpus-per-cell", type=float, default=0.0, help="Ray GPUs per cell")
+    experiment.add_argument(
+        "--no-ray",
+        action="store_true",
+        help="run cells in local processes even if Ray is installed",
+    )
+    experiment.add_argument(
+        "--rows",
+        type=int,
+        nargs="+",
+        default=None,
+        help="indices of the rows to run (default: all)",
+    )
+    experiment.add_argument(
+        "--output", type=pathlib.Path, default=None, help="experiment folder (default outputs/NAME)"
+    )
+    _config_options(experiment)
+
+    demo = sub.add_parser("demo", help="the pipeline end to end on the quick preset")
+    demo.add_argument("--output", type=pathlib.Path, default=pathlib.Path("outputs/demo"),
+                      help="folder for everything the demo writes")  # fmt: skip
+    demo.add_argument("--eval-episodes", type=int, default=5, help="evaluation rollouts")
+    _config_options(demo)
+    return parser
+
+
+def _print_table(rows: list[dict]) -> None:
+    from ptl_agents.evaluation import format_table
+
+    print(format_table(rows))
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from ptl_agents.runs import evaluate_run, train_run
+
+    config = _resolve(args)
+    output = args.output or pathlib.Path(f"outputs/train-{args.env_id}")
+    agent = train_run(args.env_id, config, output, progress_bar=True)
+    _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], "trained"))
+    print(f"run folder: {output} (agent.zip, replay_buffer.pkl, config.yaml, progress.csv, "
+          f"results.md; TensorBoard: tensorboard --logdir {output})")  # fmt: skip
+
+
+def cmd_transfer(args: argparse.Namespace) -> None:
+    from ptl_agents.runs import evaluate_run, transfer_run
+
+    config = _resolve(args)
+    buffer = args.source_buffer
+    if buffer is None and args.selection != "none":
+        beside = args.source.with_name("replay_buffer.pkl")
+        if not beside.exists():
+            raise cfg.ConfigError(
+                f"no source replay buffer: pass --source-buffer, put replay_buffer.pkl beside "
+                f"{args.source}, or use --selection none"
+            )
+        buffer = beside
+    output = args.output or pathlib.Path(f"outputs/transfer-{args.env_id}-{args.method}")
+    agent = transfer_run(args.source, args.env_id, config, output, method=args.method,
+                         selection=args.selection, source_buffer=buffer,
+                         progress_bar=True)  # fmt: skip
+    label = f"{args.method}, {args.selection}"
+    _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], label))
+    print(f"run folder: {output}")
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from ptl_agents.evaluation import evaluate_agents, write_results
+
+    for path in args.agents:
+        if not path.exists():
+            raise FileNotFoundError(f"no agent at {path}")
+    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=args.label)
+    output = args.output or args.agents[0].parent
+    write_results(rows, output, "results")
+    _print_table(rows)
+    print(f"written: {output}/results.md, results.csv, results.json")
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from ptl_agents.runs import render_video
+
+    frames = render_video(args.agent, args.env_id, args.output, args.steps, args.seed)
+    print(f"wrote {frames} frames to {args.output}")
+
+
+def cmd_experiment(args: argparse.Namespace) -> None:
+    from ptl_agents.experiments import run_experiment
+
+    config = _resolve(args)
+    output = args.output or pathlib.Path(f"outputs/{args.name}")
+    run_experiment(args.name, config, output, seeds=args.seeds, workers=args.workers,
+                   address=args.address, cpus_per_cell=args.cpus_per_cell,
+                   gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
+                   rows=args.rows)  # fmt: skip
+    print((output / "table.md").read_text())
+    print(f"experiment folder: {output} (table.md/.csv/.json, curves.png, cells/)")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from ptl_agents.evaluation import evaluate_agents, write_results
+    from ptl_agents.runs import plot_curves, render_video, train_run, transfer_run
+
+    config = _resolve(args)
+    out = args.output
+    source_env, target_env = "PTL-Baoding-Big-v0", "PTL-Baoding-Small-v0"
+    start = time.perf_counter()
+    print(f"[1/5] training a source agent on {source_env} (preset {config['preset']})")
+    train_run(source_env, config, out / "source", progress_bar=True)
+    runs = {}
+    for step, (name, method, selection) in enumerate(
+        (("ptl", "ptl", "priority"), ("scratch", "scratch", "none")), start=2
+    ):
+        print(f"[{step}/5] {name} on {target_env}, same target budget "
+              f"({config['total_timesteps']} steps)")  # fmt: skip
+        buffer = out / "source" / "replay_buffer.pkl" if selection != "none" else None
+        runs[name] = transfer_run(out / "source" / "agent.zip", target_env, config, out / name,
+                                  method=method, selection=selection, source_buffer=buffer,
+                                  progress_bar=True)  # fmt: skip
+    print("[4/5] evaluating both beside the hold pose")
+    rows = []
+    for name, agent in runs.items():
+        rows += evaluate_agents([agent], target_env, args.eval_episodes, label=name,
+                                include_hold_pose=name == "scratch")  # fmt: skip
+    write_results(rows, out, "results")
+    plot_curves({name: out / name for name in runs}, out / "curves.png")
+    print("[5/5] rendering the transferred agent")
+    render_video(runs["ptl"], target_env, out / "ptl.mp4", steps=100)
+    _print_table(rows)
+    minutes = (time.perf_counter() - start) / 60
+    print(f"\ndone in {minutes:.1f} min. Everything is in {out}/:")
+    print(f"  results.md, results.csv   the table (reward, score, success rates, drop-free, "
+          f"rotation)\n  curves.png                reward and score per iteration\n"
+          f"  ptl.mp4                   the transferred agent on {target_env}\n"
+          f"  source/, ptl/, scratch/   runs (agent.zip, config.yaml, progress.csv, "
+          f"TensorBoard: tensorboard --logdir {out})")  # fmt: skip
+    print(DEMO_NOTE)
+
+
+COMMANDS = {
+    "train": cmd_train,
+    "transfer": cmd_transfer,
+    "evaluate": cmd_evaluate,
+    "render": cmd_render,
+    "experiment": cmd_experiment,
+    "demo": cmd_demo,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ptl`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _threads(args)
+    import gymnasium as gym
+
+    import ptl_gym  # noqa: F401  (registers the env ids the commands name)
+
+    try:
+        COMMANDS[args.command](args)
+    except (cfg.ConfigError, FileNotFoundError, gym.error.Error) as err:
+        print(f"ptl {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
