@@ -93,7 +93,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
-    if len(path) == 1:
+    if len(path) == 1 and isinstance(value, dict) and isinstance(config.get(path[0]), dict):
+        config[path[0]] = {**config[path[0]], **value}  # a mapping updates, not replaces
+    elif len(path) == 1:
         config[path[0]] = value
     elif len(path) == 2 and path[0] in ("planner_kwargs", "exploration_kwargs"):
         config.setdefault(path[0], {})

@@ -116,6 +116,7 @@ def _write_json(path: pathlib.Path, data: Any) -> None:
 
 def run_source(experiment: Experiment, config: dict[str, Any], folder: pathlib.Path) -> None:
     """Train the table's shared source agent once (resumable)."""
+    import ptl_gym  # noqa: F401  (registers the env ids)
     from ptl_agents.runs import train_run
 
     if (folder / DONE_FILE).exists():
@@ -133,6 +134,7 @@ def run_cell(
     """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable."""
     import torch
 
+    import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
     from ptl_agents.runs import evaluate_run, transfer_run
 
     torch.set_num_threads(1)
@@ -254,8 +256,8 @@ def run_experiment(
             results += _run_cells_ray(todo, workers, address, cpus_per_cell, gpus_per_cell,
                                       on_done)  # fmt: skip
         else:
-            log(f"Ray is not installed (pip install .[ray]): running {len(todo)} cells in "
-                f"{workers} local processes")  # fmt: skip
+            why = "Ray is off" if ray_available() else "Ray is not installed (pip install .[ray])"
+            log(f"{why}: running {len(todo)} cells in {workers} local processes")
             results += _run_cells_local(todo, workers, on_done)
     table = summarize_experiment(experiment, results, row_ids)
     write_experiment(experiment, table, root, config)
