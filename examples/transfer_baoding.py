@@ -15,28 +15,16 @@ written as ``results.md``/``.csv``/``.json`` into ``--output``.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import torch
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents import PRESETS, TOTAL_TIMESTEPS, PTLAgent, get_preset
 from ptl_agents.evaluation import evaluate_agents, format_table, write_results
 from ptl_agents.models import TRANSFER_METHODS
-
-
-class WallClockLimit(BaseCallback):
-    """Stops ``learn()`` once ``minutes`` of wall-clock time have passed."""
-
-    def __init__(self, minutes: float) -> None:
-        super().__init__()
-        self.deadline = time.monotonic() + 60.0 * minutes
-
-    def _on_step(self) -> bool:
-        return time.monotonic() < self.deadline
+from ptl_agents.runs import WallClockLimit
 
 
 def main() -> None:
