@@ -119,12 +119,15 @@ def main() -> None:
     parser.add_argument("--source-buffer", default=None, help="a source agent's buffer pickle")
     parser.add_argument("--target-sizes", type=int, nargs="+", default=[1000, 3000, 10000])
     parser.add_argument("--test-transitions", type=int, default=1500)
-    parser.add_argument("--steps", type=int, default=1500, help="gradient steps per model")
+    parser.add_argument("--steps", type=int, default=1000, help="gradient steps per model")
     parser.add_argument("--source-steps", type=int, default=4000)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--horizon", type=int, default=7)
     parser.add_argument("--methods", nargs="+", default=list(METHODS))
+    parser.add_argument("--threads", type=int, default=None, help="torch threads")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     start = time.perf_counter()
     src_obs, src_act, src_next = explore(args.source_env, args.source_random, seed=1)
@@ -133,9 +136,13 @@ def main() -> None:
         from stable_baselines3.common.save_util import load_from_pkl
 
         data = load_from_pkl(args.source_buffer).transitions()
-        s_obs = torch.cat([s_obs, torch.as_tensor(data["obs"].reshape(-1, s_obs.shape[1]))])
-        s_act = torch.cat([s_act, torch.as_tensor(data["action"].reshape(-1, s_act.shape[1]))])
-        s_next = torch.cat([s_next, torch.as_tensor(data["next_obs"].reshape(-1, s_obs.shape[1]))])
+
+        def rows(key: str, like: torch.Tensor) -> torch.Tensor:
+            return torch.as_tensor(data[key].reshape(-1, like.shape[1]), dtype=torch.float32)
+
+        s_obs = torch.cat([s_obs, rows("obs", s_obs)])
+        s_act = torch.cat([s_act, rows("action", s_act)])
+        s_next = torch.cat([s_next, rows("next_obs", s_next)])
     source = EnsembleDynamics(s_obs.shape[1], s_act.shape[1], 3, (250, 250))
     train(source, s_obs, s_act, s_next, args.source_steps, seed=0)
     test = explore(args.target_env, args.test_transitions, seed=2)

@@ -190,25 +190,44 @@ def read_progress(folder: str | pathlib.Path) -> dict[str, np.ndarray]:
             for k in keys}  # fmt: skip
 
 
-def plot_curves(runs: dict[str, str | pathlib.Path], path: str | pathlib.Path) -> None:
-    """Reward and mean final score per iteration of several runs (the paper's Fig. 4)."""
+CURVE_KEYS = (("rollout/total_reward_mean", "rollout reward"),
+              ("rollout/mean_final_score", "mean final score"))  # fmt: skip
+
+
+def plot_curves(
+    runs: dict[str, str | pathlib.Path],
+    path: str | pathlib.Path,
+    keys: tuple[tuple[str, str], ...] = CURVE_KEYS,
+    smooth: int = 1,
+) -> None:
+    """Metrics per iteration of several runs, one panel per key (default: the paper's Fig. 4).
+
+    :param runs: label -> run folder (with ``progress.csv``).
+    :param path: the image to write.
+    :param keys: (progress.csv column, panel title) pairs.
+    :param smooth: width of a trailing moving average (1: raw values).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    keys = (("rollout/total_reward_mean", "rollout reward"),
-            ("rollout/mean_final_score", "mean final score"))  # fmt: skip
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.6), squeeze=False)
     for label, folder in runs.items():
         progress = read_progress(folder)
-        for axis, (key, title) in zip(axes, keys, strict=True):
+        for axis, (key, title) in zip(axes[0], keys, strict=True):
             if key in progress:
-                axis.plot(progress.get("train/iteration", np.arange(len(progress[key]))),
-                          progress[key], label=label)  # fmt: skip
+                values = progress[key]
+                if smooth > 1:
+                    kernel = np.ones(smooth) / smooth
+                    valid = np.convolve(np.nan_to_num(values), kernel, mode="full")[: len(values)]
+                    counts = np.convolve(np.isfinite(values), kernel, mode="full")[: len(values)]
+                    values = valid / np.maximum(counts, 1e-9)
+                x = progress.get("train/iteration", np.arange(len(values)))
+                axis.plot(x, values, label=label)
             axis.set_title(title)
             axis.set_xlabel("iteration")
-    axes[0].legend()
+    axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
