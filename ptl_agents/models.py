@@ -102,6 +102,34 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+def _folded_input_layer(
+    layer: EnsembleLinear, norm: Normalizer, actions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first layer with the input normalization folded in, split for planning.
+
+    Returns the weight applied to raw observations (E, obs, h) and, for the clipped
+    actions (B, N, H, A), the action part plus bias of every step: (H, E, B*N, h).
+    """
+    obs_dim = norm.obs_mean.numel()
+    batch, n, horizon, action_dim = actions.shape
+    w_obs, w_act = layer.weight[:, :obs_dim], layer.weight[:, obs_dim:]
+    bias = (
+        layer.bias
+        - torch.matmul(norm.obs_mean / norm.obs_std, w_obs).unsqueeze(1)
+        - torch.matmul(norm.action_mean / norm.action_std, w_act).unsqueeze(1)
+    )
+    per_step = actions.permute(2, 0, 1, 3).reshape(horizon, 1, batch * n, action_dim)
+    w_act = (w_act / norm.action_std[None, :, None]).unsqueeze(0)
+    return w_obs / norm.obs_std[None, :, None], torch.matmul(per_step, w_act).add_(bias)
+
+
+def _folded_output_layer(
+    layer: EnsembleLinear, norm: Normalizer
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The output layer with the delta denormalization folded in: (weight, bias)."""
+    return layer.weight * norm.delta_std, layer.bias * norm.delta_std + norm.delta_mean
+
+
 class EnsembleDynamics(nn.Module):
     """An ensemble of MLPs predicting the normalized state change (PDDM's model).
 
@@ -178,22 +206,9 @@ class EnsembleDynamics(nn.Module):
         """
         e = self.ensemble_size
         batch, n, horizon, _ = actions.shape
-        norm = self.normalizer
-        first, last = self.layers[0], self.layers[-1]
-        w_obs = first.weight[:, : self.obs_dim]
-        w_act = first.weight[:, self.obs_dim :]
-        bias = (
-            first.bias
-            - torch.matmul(norm.obs_mean / norm.obs_std, w_obs).unsqueeze(1)
-            - torch.matmul(norm.action_mean / norm.action_std, w_act).unsqueeze(1)
-        )
-        w_obs = w_obs / norm.obs_std[None, :, None]
-        w_act = w_act / norm.action_std[None, :, None]
         clipped = actions.clamp(-1.0, 1.0)
-        per_step = clipped.permute(2, 0, 1, 3).reshape(horizon, 1, batch * n, self.action_dim)
-        action_terms = torch.matmul(per_step, w_act.unsqueeze(0)).add_(bias)  # (H, E, BN, h1)
-        w_out = last.weight * norm.delta_std
-        b_out = last.bias * norm.delta_std + norm.delta_mean
+        w_obs, action_terms = _folded_input_layer(self.layers[0], self.normalizer, clipped)
+        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
         state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
         for t in range(horizon):
             h = torch.baddbmm(action_terms[t], state, w_obs).relu_()
@@ -367,7 +382,11 @@ class ProgressiveDynamics(EnsembleDynamics):
             self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
 
     def imagine(self, obs: torch.Tensor, actions: torch.Tensor):
-        """Planning rollouts by plain forward calls (no folded fast path for laterals)."""
+        """Planning rollouts by plain forward calls.
+
+        Folding the normalizers (as the plain model does) measured no faster here: the
+        source column and the laterals add five matmuls per step, which dominate.
+        """
         return self.imagine_stepwise(obs, actions)
 
     def reset_parameters(self) -> None:
