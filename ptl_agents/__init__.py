@@ -4,12 +4,13 @@
 
     agent = PTLAgent("MPCPolicy", env, **QUICK, seed=0)
     agent.learn(total_timesteps=TOTAL_TIMESTEPS["quick"])
+    target = PTLAgent.transfer(agent, "PTL-Baoding-Small-v0", method="ptl")
 """
 
-from ptl_agents.buffers import TrajectoryReplayBuffer
+from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
-from ptl_agents.models import EnsembleDynamics, Normalizer
+from ptl_agents.models import EnsembleDynamics, Normalizer, ProgressiveDynamics, make_dynamics
 from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TOTAL_TIMESTEPS, get_preset
@@ -28,11 +29,14 @@ __all__ = [
     "MPPIPlanner",
     "Normalizer",
     "PTLAgent",
+    "PriorityTrajectoryReplayBuffer",
+    "ProgressiveDynamics",
     "RandomShootingPlanner",
     "TrajectoryReplayBuffer",
     "VelocityExploration",
     "evaluate_episodes",
     "get_preset",
+    "make_dynamics",
     "make_planner",
     "summarize",
 ]
