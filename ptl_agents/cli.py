@@ -217,7 +217,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     run_experiment(args.name, config, output, seeds=args.seeds, workers=args.workers,
                    address=args.address, cpus_per_cell=args.cpus_per_cell,
                    gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
-                   rows=args.rows)  # fmt: skip
+                   rows=args.rows, progress=True)  # fmt: skip
     print((output / "table.md").read_text())
     print(f"experiment folder: {output} (table.md/.csv/.json, curves.png, cells/)")
 

@@ -207,6 +207,7 @@ def run_experiment(
     use_ray: bool | None = None,
     rows: list[int] | None = None,
     log: Callable[[str], None] = print,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
     """Run (or resume) every (row, seed) cell of an experiment and write its table.
 
@@ -221,6 +222,7 @@ def run_experiment(
     :param use_ray: force Ray on or off (default: Ray if installed).
     :param rows: indices of the rows to run (default: all).
     :param log: where progress lines go.
+    :param progress: show a rich progress bar over the cells.
     :return: the table rows.
     """
     if name not in EXPERIMENTS:
@@ -244,24 +246,54 @@ def run_experiment(
     finished = [t for t in tasks if _cell_done(root, experiment, t)]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
+    todo = [t for t in tasks if t not in finished]
+    results = [run_cell(*t) for t in finished]
+    bar = _progress_bar(len(todo)) if progress and todo else None
+
     def on_done(result: dict) -> None:
         log(f"cell done: {result['row']} seed {result['seed']}: reward {result['reward']:.1f}, "
             f"drop-free {result['drop_free_fraction']:.2f}")  # fmt: skip
+        if bar is not None:
+            bar[0].advance(bar[1])
 
-    todo = [t for t in tasks if t not in finished]
-    results = [run_cell(*t) for t in finished]
-    if todo:
-        if use_ray:
-            log(f"running {len(todo)} cells as Ray tasks ({address or 'local Ray'})")
-            results += _run_cells_ray(todo, workers, address, cpus_per_cell, gpus_per_cell,
-                                      on_done)  # fmt: skip
-        else:
-            why = "Ray is off" if ray_available() else "Ray is not installed (pip install .[ray])"
-            log(f"{why}: running {len(todo)} cells in {workers} local processes")
-            results += _run_cells_local(todo, workers, on_done)
+    if bar is not None:
+        bar[0].start()
+    try:
+        results += _run_todo(todo, use_ray, workers, address, cpus_per_cell, gpus_per_cell,
+                             on_done, log)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar[0].stop()
     table = summarize_experiment(experiment, results, row_ids)
     write_experiment(experiment, table, root, config)
     return table
+
+
+def _progress_bar(total: int):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    bar = Progress("cells", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    return bar, bar.add_task("cells", total=total)
+
+
+def _run_todo(
+    todo: list[tuple],
+    use_ray: bool,
+    workers: int,
+    address: str | None,
+    cpus: float,
+    gpus: float,
+    on_done: Callable,
+    log: Callable,
+) -> list[dict]:
+    if not todo:
+        return []
+    if use_ray:
+        log(f"running {len(todo)} cells as Ray tasks ({address or 'local Ray'})")
+        return _run_cells_ray(todo, workers, address, cpus, gpus, on_done)
+    why = "Ray is off" if ray_available() else "Ray is not installed (pip install .[ray])"
+    log(f"{why}: running {len(todo)} cells in {workers} local processes")
+    return _run_cells_local(todo, workers, on_done)
 
 
 def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
