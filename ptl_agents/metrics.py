@@ -27,6 +27,8 @@ class EpisodeMetrics:
     #: ``info["is_drop"]`` at some step, or (without it) a termination before the time limit.
     dropped: bool
     #: ``info["rotation"] / info["target_rotation"]`` at the last step; NaN if not reported.
+    #: Noisy for rollouts that drop within a few steps: the targets have barely turned and
+    #: a falling ball swings the ball line; read it beside ``dropped``.
     rotation_progress: float
 
 
