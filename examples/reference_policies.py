@@ -13,37 +13,37 @@ import argparse
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.env_util import make_vec_env
 
 import ptl_gym  # registers the ids
+from ptl_agents.evaluation import HoldPosePolicy
+from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes
 
 VARIANTS = ptl_gym.SIZED_ENV_IDS
-FINAL_STEPS = 5  # the paper's mean final score averages the last 5 steps
 
 
-def rollout_stats(env: gym.Env, policy: str, seed: int) -> dict[str, float]:
-    """One rollout's total reward, mean final score, drop flag and rotation progress."""
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    total, scores, dropped, info = 0.0, [], False, {}
-    while True:
-        if policy == "zero":
-            action = np.zeros(env.action_space.shape, dtype=np.float32)
-        else:
-            action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
-        total += reward
-        scores.append(info["score"])
-        dropped |= info["is_drop"]
-        if terminated or truncated:
-            break
-    progress = info["rotation"] / info["target_rotation"] if "rotation" in info else np.nan
-    return {
-        "reward": total,
-        "score": float(np.mean(scores[-FINAL_STEPS:])),
-        "dropped": float(dropped),
-        "progress": progress,
-        "steps": float(len(scores)),
-    }
+class UniformRandomPolicy:
+    """Uniform actions in [-1, 1] from a seeded generator."""
+
+    def __init__(self, action_dim: int, seed: int) -> None:
+        self.action_dim, self.rng = action_dim, np.random.default_rng(seed)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        """Uniform actions, one row per env."""
+        shape = (len(obs), self.action_dim)
+        return self.rng.uniform(-1, 1, shape).astype(np.float32), None
+
+
+def rollout_stats(env_id: str, policy: str, seed: int) -> EpisodeMetrics:
+    """One rollout from the reset with ``seed``."""
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    action_dim = env.action_space.shape[0]
+    actor = (
+        HoldPosePolicy(action_dim) if policy == "zero" else UniformRandomPolicy(action_dim, seed)
+    )
+    (episode,) = evaluate_episodes(actor, env, n_episodes=1)
+    env.close()
+    return episode
 
 
 def main() -> None:
@@ -61,8 +61,14 @@ def main() -> None:
         rt = env.spec.reward_threshold
         st = env.unwrapped.score_threshold
         for policy in ("zero", "random"):
-            runs = [rollout_stats(env, policy, seed) for seed in range(args.episodes)]
-            col = {k: np.array([r[k] for r in runs]) for k in runs[0]}
+            runs = [rollout_stats(env_id, policy, seed) for seed in range(args.episodes)]
+            col = {
+                "reward": np.array([r.total_reward for r in runs]),
+                "score": np.array([r.mean_final_score for r in runs]),
+                "dropped": np.array([r.dropped for r in runs], dtype=float),
+                "progress": np.array([r.rotation_progress for r in runs]),
+                "steps": np.array([r.length for r in runs], dtype=float),
+            }
             print(
                 f"| {env_id} | {policy} | {col['reward'].mean():.1f} ± {col['reward'].std():.1f} "
                 f"| {col['score'].mean():.3f} | {np.mean(col['reward'] >= rt):.2f} "

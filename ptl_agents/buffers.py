@@ -23,7 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-FINAL_STEPS = 5
+from ptl_agents.metrics import FINAL_STEPS
 
 
 class TrajectoryReplayBuffer(ReplayBuffer):

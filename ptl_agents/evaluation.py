@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 
-from ptl_agents.metrics import evaluate_episodes, summarize
+from ptl_agents.metrics import evaluate_episodes, success_thresholds, summarize
 
 COLUMNS = (
     "reward",
@@ -46,21 +46,13 @@ class HoldPosePolicy:
         return np.zeros((len(obs), self.action_dim), dtype=np.float32), None
 
 
-def _thresholds(env_id: str) -> tuple[float | None, float | None]:
-    env = gym.make(env_id)
-    rt = env.spec.reward_threshold if env.spec is not None else None
-    task = getattr(env.unwrapped, "task", None)
-    env.close()
-    return rt, getattr(task, "score_threshold", None)
-
-
 def evaluate_policy_row(
     policy: Any, env_id: str, n_episodes: int, seed: int, label: str
 ) -> dict[str, Any]:
     """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``."""
-    rt, st = _thresholds(env_id)
     env = make_vec_env(env_id, n_envs=1, seed=seed)
-    summary = summarize(evaluate_episodes(policy, env, n_episodes, deterministic=True), rt, st)
+    episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True)
+    summary = summarize(episodes, *success_thresholds(env))
     env.close()
     row = {"label": label}
     for column in COLUMNS:

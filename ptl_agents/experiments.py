@@ -132,17 +132,18 @@ def run_cell(
     experiment_name: str, row_index: int, seed: int, config: dict[str, Any], root: str
 ) -> dict[str, Any]:
     """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable."""
+    experiment = EXPERIMENTS[experiment_name]
+    row = experiment.rows[row_index]
+    folder = _cell_folder(pathlib.Path(root), row, seed)
+    if (folder / DONE_FILE).exists():
+        return json.loads((folder / DONE_FILE).read_text())
+
     import torch
 
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
     from ptl_agents.runs import evaluate_run, transfer_run
 
     torch.set_num_threads(1)
-    experiment = EXPERIMENTS[experiment_name]
-    row = experiment.rows[row_index]
-    folder = pathlib.Path(root) / "cells" / slug(row.label) / f"seed{seed}"
-    if (folder / DONE_FILE).exists():
-        return json.loads((folder / DONE_FILE).read_text())
     source = pathlib.Path(root) / "source"
     iterations = scaled(row.iterations, config["preset"])
     run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
@@ -296,10 +297,13 @@ def _run_todo(
     return _run_cells_local(todo, workers, on_done)
 
 
+def _cell_folder(root: pathlib.Path, row: Row, seed: int) -> pathlib.Path:
+    return root / "cells" / slug(row.label) / f"seed{seed}"
+
+
 def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
     _, row_index, seed, _, _ = task
-    row = experiment.rows[row_index]
-    return (root / "cells" / slug(row.label) / f"seed{seed}" / DONE_FILE).exists()
+    return (_cell_folder(root, experiment.rows[row_index], seed) / DONE_FILE).exists()
 
 
 def summarize_experiment(
@@ -356,7 +360,7 @@ def _plot_rows(experiment: Experiment, root: pathlib.Path) -> None:
 
     runs = {}
     for row in experiment.rows:
-        seed0 = root / "cells" / slug(row.label) / "seed0"
+        seed0 = _cell_folder(root, row, 0)
         if (seed0 / "progress.csv").exists():
             runs[row.label] = seed0
     if runs:

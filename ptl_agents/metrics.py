@@ -13,7 +13,26 @@ from typing import Any
 
 import numpy as np
 
+#: Steps averaged for the paper's mean final score.
 FINAL_STEPS = 5
+
+
+def first_env_attr(env: Any, name: str) -> Any:
+    """``env.get_attr(name)`` of a VecEnv's first env, or None if it has no such attribute."""
+    try:
+        return env.get_attr(name, indices=[0])[0]
+    except AttributeError:
+        return None
+
+
+def success_thresholds(env: Any) -> tuple[float | None, float | None]:
+    """RT (``spec.reward_threshold``, else the task's) and ST (``task.score_threshold``)."""
+    task = first_env_attr(env, "task")
+    spec = first_env_attr(env, "spec")
+    rt = getattr(spec, "reward_threshold", None) if spec is not None else None
+    if rt is None:
+        rt = getattr(task, "reward_threshold", None)
+    return rt, getattr(task, "score_threshold", None)
 
 
 @dataclass(frozen=True)

@@ -66,14 +66,15 @@ def rollout_returns(
     steps = imagine(obs, actions) if imagine else _imagine(dynamics, obs, actions, ensemble_size)
     total = torch.zeros(ensemble_size, batch, n_samples, device=obs.device, dtype=obs.dtype)
     done = torch.zeros_like(total, dtype=torch.bool)
-    after_done = torch.zeros_like(total)
+    if termination_penalty is None:
+        after_done = torch.zeros_like(total)  # becomes each sample's terminating reward
+    else:
+        after_done = torch.full_like(total, -float(termination_penalty))
     for state, action_t, next_state in steps:
         reward, terminated = split_reward(reward_fn(state, action_t, next_state))
         total += torch.where(done, after_done, reward)
         if termination_penalty is None:
             after_done = torch.where(done, after_done, reward)
-        else:
-            after_done = torch.full_like(total, -float(termination_penalty))
         done = done | terminated
     return total.mean(0)
 

@@ -31,7 +31,13 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.exploration import VelocityExploration
-from ptl_agents.metrics import EpisodeMetrics, EpisodeTracker, summarize
+from ptl_agents.metrics import (
+    EpisodeMetrics,
+    EpisodeTracker,
+    first_env_attr,
+    success_thresholds,
+    summarize,
+)
 from ptl_agents.models import PROGRESSIVE_METHODS, TRANSFER_METHODS, fit_dynamics
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy
@@ -219,17 +225,14 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
-        task = _first_attr(env, "task")
+        task = first_env_attr(env, "task")
         if self.policy_kwargs.get("reward_fn") is None:
             owner = task if task is not None and hasattr(task, "reward_fn") else None
-            reward_fn = owner.reward_fn if owner is not None else _first_attr(env, "reward_fn")
+            reward_fn = owner.reward_fn if owner is not None else first_env_attr(env, "reward_fn")
             self.policy_kwargs["reward_fn"] = reward_fn
             if task is not None and self.policy_kwargs.get("termination_penalty") is None:
                 self.policy_kwargs["termination_penalty"] = getattr(task, "drop_penalty", None)
-        spec = _first_attr(env, "spec")
-        rt = getattr(spec, "reward_threshold", None) if spec is not None else None
-        self.reward_threshold = rt if rt is not None else getattr(task, "reward_threshold", None)
-        self.score_threshold = getattr(task, "score_threshold", None)
+        self.reward_threshold, self.score_threshold = success_thresholds(env)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_iteration_episodes", "_mpc_state", "_tracker"]
@@ -684,13 +687,6 @@ def _check_same_spaces(source: PTLAgent, target: PTLAgent) -> None:
                 f"the source agent's {name} {src} does not match the target env's {tgt}: a "
                 f"transfer needs the same observation and action layout"
             )
-
-
-def _first_attr(env: VecEnv, name: str) -> Any:
-    try:
-        return env.get_attr(name, indices=[0])[0]
-    except AttributeError:
-        return None
 
 
 def check_checkpoint(path: str | pathlib.Path | io.BufferedIOBase) -> None:
