@@ -4,9 +4,9 @@
     tensorboard --logdir outputs/train_baoding
 
 Writes into ``--output``: the agent (``agent.zip``), its replay buffer
-(``replay_buffer.pkl``), the per-iteration metrics (``progress.csv``) and the
-TensorBoard events. ``--minutes`` stops training after a wall-clock budget (the
-model is still trained on what was collected and saved).
+(``replay_buffer.pkl``), the resolved ``config.yaml``, the per-iteration metrics
+(``progress.csv``) and the TensorBoard events. ``--minutes`` stops training after a
+wall-clock budget. The same as ``ptl train``, written out as a script.
 """
 
 from __future__ import annotations
@@ -15,13 +15,11 @@ import argparse
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import torch
-from stable_baselines3.common.logger import configure
 
-import ptl_gym  # noqa: F401  (registers the env ids)
-from ptl_agents import PRESETS, TOTAL_TIMESTEPS, PTLAgent, get_preset
-from ptl_agents.runs import WallClockLimit
+from ptl_agents import config
+from ptl_agents.presets import PRESETS
+from ptl_agents.runs import train_run
 
 
 def main() -> None:
@@ -39,20 +37,15 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    args.output.mkdir(parents=True, exist_ok=True)
-    env = gym.make(args.env)
-    agent = PTLAgent("MPCPolicy", env, seed=args.seed, verbose=1, **get_preset(args.preset))
-    agent.set_logger(configure(str(args.output), ["stdout", "csv", "tensorboard"]))
-    total = args.total_timesteps or TOTAL_TIMESTEPS[args.preset]
-    callback = WallClockLimit(args.minutes) if args.minutes else None
+    import ptl_gym  # noqa: F401  (registers the env ids)
+
+    overrides = [f"seed={args.seed}", f"minutes={'null' if args.minutes is None else args.minutes}"]
+    if args.total_timesteps:
+        overrides.append(f"total_timesteps={args.total_timesteps}")
+    run_config = config.resolve(args.preset, None, overrides)
     start = time.perf_counter()
-    agent.learn(total_timesteps=total, callback=callback)
-    if callback is not None and agent.num_timesteps < total:
-        agent.train()  # a stop mid-iteration leaves new data: fit the model on it too
-    elapsed = time.perf_counter() - start
-    agent.save(args.output / "agent.zip")
-    agent.save_replay_buffer(args.output / "replay_buffer.pkl")
-    minutes = elapsed / 60
+    agent = train_run(args.env, run_config, args.output, verbose=True)
+    minutes = (time.perf_counter() - start) / 60
     print(f"trained {agent.num_timesteps} steps in {minutes:.1f} min; outputs in {args.output}")
 
 

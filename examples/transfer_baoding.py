@@ -9,7 +9,8 @@
 ``replay_buffer.pkl``). ``--method scratch --selection none`` without source data
 (``--no-source-data``) is the from-scratch baseline on the same target budget. The
 run ends with an evaluation (deterministic planning) beside the hold-pose policy,
-written as ``results.md``/``.csv``/``.json`` into ``--output``.
+written as ``results.md``/``.csv``/``.json`` into ``--output``. The same as
+``ptl transfer``, written out as a script.
 """
 
 from __future__ import annotations
@@ -18,13 +19,13 @@ import argparse
 from pathlib import Path
 
 import torch
-from stable_baselines3.common.logger import configure
 
 import ptl_gym  # noqa: F401  (registers the env ids)
-from ptl_agents import PRESETS, TOTAL_TIMESTEPS, PTLAgent, get_preset
-from ptl_agents.evaluation import evaluate_agents, format_table, write_results
+from ptl_agents import config
+from ptl_agents.evaluation import format_table
 from ptl_agents.models import TRANSFER_METHODS
-from ptl_agents.runs import WallClockLimit
+from ptl_agents.presets import PRESETS
+from ptl_agents.runs import evaluate_run, transfer_run
 
 
 def main() -> None:
@@ -46,22 +47,16 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    args.output.mkdir(parents=True, exist_ok=True)
-    preset = get_preset(args.preset)
+    overrides = [f"seed={args.seed}", f"minutes={'null' if args.minutes is None else args.minutes}"]
+    if args.total_timesteps:
+        overrides.append(f"total_timesteps={args.total_timesteps}")
+    run_config = config.resolve(args.preset, None, overrides)
     buffer = None if args.no_source_data else args.source / "replay_buffer.pkl"
-    agent = PTLAgent.transfer(args.source / "agent.zip", args.env, method=args.method,
-                              selection=args.selection, source_replay_buffer=buffer,
-                              seed=args.seed, verbose=1, **preset)  # fmt: skip
-    agent.set_logger(configure(str(args.output), ["stdout", "csv", "tensorboard"]))
-    total = args.total_timesteps or TOTAL_TIMESTEPS[args.preset]
-    callback = WallClockLimit(args.minutes) if args.minutes else None
-    agent.learn(total_timesteps=total, callback=callback)
-    agent.save(args.output / "agent.zip")
-    agent.save_replay_buffer(args.output / "replay_buffer.pkl")
+    agent = transfer_run(args.source / "agent.zip", args.env, run_config, args.output,
+                         method=args.method, selection=args.selection, source_buffer=buffer,
+                         verbose=True)  # fmt: skip
     label = f"{args.method} ({args.selection if buffer else 'no source data'})"
-    rows = evaluate_agents([agent], args.env, n_episodes=args.eval_episodes, label=label)
-    write_results(rows, args.output, "results")
-    print(format_table(rows))
+    print(format_table(evaluate_run(agent, args.env, args.output, args.eval_episodes, label)))
     print(f"outputs in {args.output}")
 
 
