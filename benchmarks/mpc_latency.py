@@ -1,19 +1,22 @@
-"""Latency of one MPC ``predict`` at the paper's scale, beside its floor and a peer.
+"""Latency of one MPC ``predict`` at the paper's scale, beside its floor, its limit and a peer.
 
 Paper scale: obs 40, action 24, ensemble E=3 of 2x250 MLPs, MPPI with N=700
-samples and horizon H=7. In the same run it times
+samples and horizon H=7. For a plain ensemble and a progressive (PTL) model, in
+float32 and in bfloat16, the same run times
 
 - ours: ``MPCPolicy.predict`` (sampling, filtering, E x N x H model rollout with the
   Baoding reward, weighting), warm-started as in a rollout;
-- the floor: the bare chain of batched matmuls of the same sizes
-  (H steps x 3 layers of ``baddbmm`` over E x N rows), nothing else;
+- the floor: the bare chain of batched matmuls a step of that model needs (one
+  ``baddbmm`` per product of the same shapes, ReLU between), H times, nothing else;
+- the limit: the chain's FLOPs at the large-GEMM rate measured here in that dtype;
 - the peer: ``pytorch_mppi.MPPI`` (``pip install pytorch-mppi``) driving the same
-  ensemble (``rollout_samples=E``) with the same reward at the same N and H;
+  model (``rollout_samples=E``, float32 ``forward``) with the same reward, N and H;
 
-and prints the ratios (targets on 2 CPU cores: ours <= 1.5x the floor, faster than
-the peer), plus model-training throughput (transitions per second at batch 512).
+and prints the ratios. Then model training throughput (transitions per second at
+batch 512, Adam) in both precisions. Targets on 2 cores: ``predict`` at most 1.3x
+the floor of its precision; at least 3x faster than the peer.
 
-    python benchmarks/mpc_latency.py [--repeats 30] [--threads 2]
+    python benchmarks/mpc_latency.py [--repeats 30] [--threads 2] [--peer-repeats 3]
 """
 
 from __future__ import annotations
@@ -21,19 +24,30 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from ptl_agents.models import EnsembleDynamics
+from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
 from ptl_agents.policies import MPCPolicy
+from ptl_agents.precision import describe_precision, native_bfloat16
 from ptl_gym.tasks.baoding import OBS_DIM, BaodingTask
 
 ACT_DIM, E, HIDDEN, N, H = 24, 3, 250, 700, 7
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: (inputs, outputs) of the products of one planning step, per model kind. The plain
+#: step is three layers; the progressive step (ours, fused) is both first layers in
+#: one product, source layer 2 with lateral 1, target layer 2, lateral 2, output.
+STEP_PRODUCTS = {
+    "plain": [(OBS_DIM + ACT_DIM, HIDDEN), (HIDDEN, HIDDEN), (HIDDEN, OBS_DIM)],
+    "ptl": [(OBS_DIM + ACT_DIM, 2 * HIDDEN), (HIDDEN, 2 * HIDDEN), (HIDDEN, HIDDEN),
+            (HIDDEN, HIDDEN), (HIDDEN, OBS_DIM)],
+}  # fmt: skip
 
 
-def median_ms(fn, repeats: int, warmup: int = 5) -> float:
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
     for _ in range(warmup):
         fn()
     times = []
@@ -44,31 +58,40 @@ def median_ms(fn, repeats: int, warmup: int = 5) -> float:
     return 1000 * statistics.median(times)
 
 
-def make_policy(task: BaodingTask) -> MPCPolicy:
+def make_policy(task: BaodingTask, kind: str) -> MPCPolicy:
     obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
     act_space = spaces.Box(-1, 1, (ACT_DIM,), np.float32)
     policy = MPCPolicy(obs_space, act_space, lambda _: 1e-3, task.reward_fn, ensemble_size=E,
                        net_arch=[HIDDEN, HIDDEN], horizon=H, n_samples=N,
                        planner_kwargs={"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
-                       termination_penalty=task.drop_penalty, planner_seed=0)  # fmt: skip
+                       termination_penalty=task.drop_penalty, planner_seed=0,
+                       model_method="scratch" if kind == "plain" else kind)  # fmt: skip
     policy.set_training_mode(False)
     return policy
 
 
-def floor_chain(model: EnsembleDynamics) -> callable:
-    weights = [(layer.weight.detach(), layer.bias.detach()) for layer in model.layers]
-    x0 = torch.randn(E, N, OBS_DIM + ACT_DIM)
+def floor_chain(kind: str, dtype: torch.dtype) -> Callable[[], None]:
+    products = [(torch.randn(E, 1, o, dtype=dtype), torch.randn(E, i, o, dtype=dtype) * 0.05)
+                for i, o in STEP_PRODUCTS[kind]]  # fmt: skip
+    inputs = {i: torch.randn(E, N, i, dtype=dtype) for i, _ in STEP_PRODUCTS[kind]}
 
     def run() -> None:
         with torch.no_grad():
             for _ in range(H):
-                h = x0
-                for i, (w, b) in enumerate(weights):
-                    h = torch.baddbmm(b, h, w)
-                    if i < len(weights) - 1:
-                        h = torch.relu(h)
+                for (bias, weight), (i, _) in zip(products, STEP_PRODUCTS[kind], strict=True):
+                    torch.baddbmm(bias, inputs[i], weight).relu_()
 
     return run
+
+
+def step_flops(kind: str) -> float:
+    return 2.0 * E * N * H * sum(i * o for i, o in STEP_PRODUCTS[kind])
+
+
+def gemm_gflops(dtype: torch.dtype, size: int = 2048) -> float:
+    a = torch.randn(size, size, dtype=dtype)
+    ms = median_ms(lambda: a @ a, 5)
+    return 2 * size**3 / ms / 1e6
 
 
 def peer_mppi(model: EnsembleDynamics, task: BaodingTask):
@@ -87,56 +110,85 @@ def peer_mppi(model: EnsembleDynamics, task: BaodingTask):
                 u_min=-torch.ones(ACT_DIM), u_max=torch.ones(ACT_DIM))  # fmt: skip
 
 
-def training_throughput(model: EnsembleDynamics, repeats: int) -> float:
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    obs, act = torch.randn(512, OBS_DIM), torch.rand(512, ACT_DIM) * 2 - 1
-    nxt = obs + 0.01 * torch.randn(512, OBS_DIM)
-
-    def step() -> None:
-        loss = model.loss(obs, act, nxt)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-
-    return 512 / (median_ms(step, repeats) / 1000)
+def training_throughput(model: EnsembleDynamics, dtype: torch.dtype, steps: int) -> float:
+    """Transitions per second of ``fit_dynamics`` (batch 512 shared by the members)."""
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=1e-3, fused=True)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(512 * steps, OBS_DIM, generator=g)
+    act = torch.rand(512 * steps, ACT_DIM, generator=g) * 2 - 1
+    nxt = obs + 0.01 * torch.randn(512 * steps, OBS_DIM, generator=g)
+    model.normalizer.fit(obs, act, nxt)
+    rng = np.random.default_rng(0)
+    fit_dynamics(model, optimizer, obs, act, nxt, 1, 512, rng, 10, compute_dtype=dtype)  # warm-up
+    start = time.perf_counter()
+    fit_dynamics(model, optimizer, obs, act, nxt, 1, 512, rng, compute_dtype=dtype)
+    return 512 * steps / (time.perf_counter() - start)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--peer-repeats", type=int, default=3,
+                        help="repeats of the (slow) peer; 0 skips it")  # fmt: skip
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--train-steps", type=int, default=200, help="minibatches timed")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     task = BaodingTask(drop_heights=(0.0, 0.0))
-    policy = make_policy(task)
     obs = np.random.default_rng(0).normal(size=OBS_DIM).astype(np.float32)
-    state = [policy.initial_state(1)]
-
-    def ours() -> None:
-        _, state[0] = policy.predict(obs, state=state[0])
-
-    results = {"ours (MPCPolicy.predict)": median_ms(ours, args.repeats)}
-    results["floor (bare baddbmm chain)"] = median_ms(floor_chain(policy.dynamics), args.repeats)
-    try:
-        peer = peer_mppi(policy.dynamics, task)
-        obs_t = torch.as_tensor(obs)
-        results["peer (pytorch-mppi)"] = median_ms(lambda: peer.command(obs_t), args.repeats)
-    except ImportError:
-        print("pytorch-mppi is not installed (pip install pytorch-mppi): peer skipped")
+    native, why = native_bfloat16("cpu")
     print(f"one predict, obs {OBS_DIM}, act {ACT_DIM}, E={E}, 2x{HIDDEN}, N={N}, H={H}, "
-          f"{args.threads} torch threads, median of {args.repeats}")  # fmt: skip
-    print("| what | ms |\n|---|---|")
-    for name, ms in results.items():
-        print(f"| {name} | {ms:.2f} |")
-    ours_ms = results["ours (MPCPolicy.predict)"]
-    print(f"ratio ours / floor: {ours_ms / results['floor (bare baddbmm chain)']:.2f} "
-          f"(target <= 1.5)")  # fmt: skip
-    if "peer (pytorch-mppi)" in results:
-        print(f"ratio ours / pytorch-mppi: {ours_ms / results['peer (pytorch-mppi)']:.2f} "
-              f"(target < 1)")  # fmt: skip
-    rate = training_throughput(EnsembleDynamics(OBS_DIM, ACT_DIM, E, (HIDDEN, HIDDEN)), 30)
-    print(f"model training: {rate:,.0f} transitions/s (batch 512 shared by {E} members, Adam)")
+          f"{args.threads} torch threads, median of {args.repeats}; bfloat16 native: "
+          f"{native} ({why}); 'auto' gives {describe_precision('auto')}")  # fmt: skip
+    rates = {name: gemm_gflops(dtype) for name, dtype in DTYPES.items()}
+    print("large GEMM (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in rates.items()))
+    print("\n| model | precision | predict ms | floor ms | limit ms | predict / floor | "
+          "predict / limit |\n|---|---|---|---|---|---|---|")  # fmt: skip
+    predict_ms: dict[tuple[str, str], float] = {}
+    policies = {}
+    for kind in ("plain", "ptl"):
+        policy = make_policy(task, kind)
+        policies[kind] = policy
+        for name, dtype in DTYPES.items():
+            policy.set_precision(name)
+            state = [policy.initial_state(1)]
+
+            def ours(policy: MPCPolicy = policy, state: list = state) -> None:
+                _, state[0] = policy.predict(obs, state=state[0])
+
+            ms = median_ms(ours, args.repeats)
+            floor = median_ms(floor_chain(kind, dtype), args.repeats)
+            limit = 1000 * step_flops(kind) / (rates[name] * 1e9)
+            predict_ms[kind, name] = ms
+            print(f"| {kind} | {name} | {ms:.2f} | {floor:.2f} | {limit:.2f} | "
+                  f"{ms / floor:.2f} | {ms / limit:.2f} |")  # fmt: skip
+    print()
+    for name in DTYPES:
+        ratio = predict_ms["ptl", name] / predict_ms["plain", name]
+        flops = step_flops("ptl") / step_flops("plain")
+        print(f"{name}: ptl predict / plain predict = {ratio:.2f} (the ptl step has "
+              f"{flops:.2f}x the plain step's FLOPs)")  # fmt: skip
+    if args.peer_repeats > 0:
+        try:
+            for kind, policy in policies.items():
+                peer = peer_mppi(policy.dynamics, task)
+                obs_t = torch.as_tensor(obs)
+                peer_ms = median_ms(lambda p=peer, o=obs_t: p.command(o), args.peer_repeats, 1)
+                best = min(predict_ms[kind, name] for name in DTYPES)
+                print(f"{kind}: pytorch-mppi {peer_ms:.1f} ms; peer / ours (float32) = "
+                      f"{peer_ms / predict_ms[kind, 'float32']:.1f}, peer / ours (best) = "
+                      f"{peer_ms / best:.1f} (target >= 3)")  # fmt: skip
+        except ImportError:
+            print("pytorch-mppi is not installed (pip install pytorch-mppi): peer skipped")
+    print("\n| model | precision | training transitions/s |\n|---|---|---|")
+    for kind in ("plain", "ptl"):
+        for name, dtype in DTYPES.items():
+            model = EnsembleDynamics(OBS_DIM, ACT_DIM, E, (HIDDEN, HIDDEN))
+            if kind == "ptl":
+                model = ProgressiveDynamics(model, "ptl")
+            rate = training_throughput(model, dtype, args.train_steps)
+            print(f"| {kind} | {name} | {rate:,.0f} |")
 
 
 if __name__ == "__main__":

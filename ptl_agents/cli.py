@@ -67,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("env_id", help="a registered env id, e.g. PTL-Baoding-Big-v0")
     train.add_argument("--output", type=pathlib.Path, default=None,
                        help="run folder (default outputs/train-ENV_ID)")  # fmt: skip
+    train.add_argument("--seeds", type=int, default=1,
+                       help="train this many seeds (seed, seed+1, ...) side by side, one torch "
+                            "thread each, into OUTPUT/seed<N> (default 1)")  # fmt: skip
+    train.add_argument("--workers", type=int, default=None,
+                       help="seeds at once with --seeds (default: one per free core)")  # fmt: skip
     _config_options(train)
 
     transfer = sub.add_parser("transfer", help="transfer a trained agent to another env")
@@ -161,10 +166,30 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     config = _resolve(args)
     output = args.output or pathlib.Path(f"outputs/train-{args.env_id}")
+    if args.seeds < 1:
+        raise cfg.ConfigError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.seeds > 1:
+        _train_seeds(args, config, output)
+        return
     agent = train_run(args.env_id, config, output, progress_bar=True)
     _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], "trained"))
     print(f"run folder: {output} (agent.zip, replay_buffer.pkl, config.yaml, progress.csv, "
           f"results.md; TensorBoard: tensorboard --logdir {output})")  # fmt: skip
+
+
+def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -> None:
+    from ptl_agents.evaluation import evaluate_agents, write_results
+    from ptl_agents.runs import train_seeds, usable_cores
+
+    seeds = [config["seed"] + i for i in range(args.seeds)]
+    workers = min(args.workers or usable_cores(), len(seeds))
+    print(f"training seeds {seeds} side by side: {workers} at a time, one torch thread each")
+    runs = train_seeds(args.env_id, config, output, seeds, workers)
+    agents = [pathlib.Path(r["folder"]) / "agent.zip" for r in runs]
+    rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained")
+    write_results(rows, output, "results")
+    _print_table(rows)
+    print(f"run folders: {', '.join(r['folder'] for r in runs)}; results.md in {output}")
 
 
 def cmd_transfer(args: argparse.Namespace) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 
 from ptl_agents.planners import PLANNERS
+from ptl_agents.precision import PRECISIONS
 from ptl_agents.presets import PRESETS, TOTAL_TIMESTEPS, get_preset
 
 
@@ -59,6 +60,7 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),
     "device": (lambda v: isinstance(v, str), "a torch device name"),
+    "precision": (lambda v: v in PRECISIONS, f"one of {list(PRECISIONS)}"),
     # run settings
     "total_timesteps": (_optional(_whole(1)), "a whole number >= 1 or null (preset's)"),
     "seed": (_whole(0), "a whole number >= 0"),

@@ -11,9 +11,7 @@ otherwise in local processes; one torch thread per cell either way.
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
-import multiprocessing
 import os
 import pathlib
 from collections.abc import Callable
@@ -138,12 +136,10 @@ def run_cell(
     if (folder / DONE_FILE).exists():
         return json.loads((folder / DONE_FILE).read_text())
 
-    import torch
-
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
-    from ptl_agents.runs import evaluate_run, transfer_run
+    from ptl_agents.runs import evaluate_run, pin_one_thread, transfer_run
 
-    torch.set_num_threads(1)
+    pin_one_thread()
     source = pathlib.Path(root) / "source"
     iterations = scaled(row.iterations, config["preset"])
     run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
@@ -158,14 +154,9 @@ def run_cell(
 
 
 def _run_cells_local(tasks: list[tuple], workers: int, on_done: Callable) -> list[dict]:
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-        futures = [pool.submit(run_cell, *task) for task in tasks]
-        results = []
-        for future in concurrent.futures.as_completed(futures):
-            results.append(future.result())
-            on_done(results[-1])
-    return results
+    from ptl_agents.runs import run_side_by_side
+
+    return run_side_by_side(run_cell, tasks, workers, on_done)
 
 
 def _run_cells_ray(tasks: list[tuple], workers: int, address: str | None, cpus: float,
@@ -235,7 +226,9 @@ def run_experiment(
     root.mkdir(parents=True, exist_ok=True)
     cfg.save(config, root, command="experiment", experiment=name, seeds=seeds)
     row_ids = list(range(len(experiment.rows))) if rows is None else list(rows)
-    workers = workers or max(1, len(os.sched_getaffinity(0)))
+    from ptl_agents.runs import usable_cores
+
+    workers = workers or usable_cores()
     address = address or os.environ.get("RAY_ADDRESS")
     use_ray = ray_available() if use_ray is None else use_ray
     log(f"{name}: {experiment.title}; {len(row_ids)} rows x {seeds} seeds, preset "

@@ -102,25 +102,52 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
-def _folded_input_layer(
-    layer: EnsembleLinear, norm: Normalizer, actions: torch.Tensor
+def _folded_input_layers(
+    layers: Sequence[EnsembleLinear],
+    norms: Sequence[Normalizer],
+    centre: torch.Tensor,
+    dtype: torch.dtype,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The first layer with the input normalization folded in, split for planning.
+    """First layers of one or more columns as one product, normalizers folded in, for planning.
 
-    Returns the weight applied to raw observations (E, obs, h) and, for the clipped
-    actions (B, N, H, A), the action part plus bias of every step: (H, E, B*N, h).
+    Column ``i`` computes ``W_i [(s - mu_i) / sd_i, (a - mu_a,i) / sd_a,i] + b_i``. Fed the
+    same input ``[s - centre, a]`` (the state centred in float32, so a bfloat16 cast
+    keeps the precision of the deviation rather than of the raw value), all columns
+    are one product with their folded weights concatenated along the output.
+    Precomputing the action half for all H steps at once measured slower here (its
+    per-step addend is as large as the layer's output, in float32 and in bfloat16)
+    than this single product per step.
+
+    :return: weight (E, obs + act, sum of widths) and bias (E, 1, sum of widths), in ``dtype``.
     """
-    obs_dim = norm.obs_mean.numel()
+    weights, biases = [], []
+    for layer, norm in zip(layers, norms, strict=True):
+        obs_dim = norm.obs_mean.numel()
+        w_obs, w_act = layer.weight[:, :obs_dim], layer.weight[:, obs_dim:]
+        scale = torch.cat([norm.obs_std, norm.action_std])
+        weights.append(layer.weight / scale[None, :, None])
+        offset_obs = (centre - norm.obs_mean) / norm.obs_std
+        biases.append(
+            layer.bias
+            + torch.matmul(offset_obs, w_obs).unsqueeze(1)
+            - torch.matmul(norm.action_mean / norm.action_std, w_act).unsqueeze(1)
+        )
+    return torch.cat(weights, dim=-1).to(dtype), torch.cat(biases, dim=-1).to(dtype)
+
+
+def _planning_actions(actions: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Clipped candidate actions (B, N, H, A) as (H, B*N, A) in ``dtype``, one slab per step."""
     batch, n, horizon, action_dim = actions.shape
-    w_obs, w_act = layer.weight[:, :obs_dim], layer.weight[:, obs_dim:]
-    bias = (
-        layer.bias
-        - torch.matmul(norm.obs_mean / norm.obs_std, w_obs).unsqueeze(1)
-        - torch.matmul(norm.action_mean / norm.action_std, w_act).unsqueeze(1)
-    )
-    per_step = actions.permute(2, 0, 1, 3).reshape(horizon, 1, batch * n, action_dim)
-    w_act = (w_act / norm.action_std[None, :, None]).unsqueeze(0)
-    return w_obs / norm.obs_std[None, :, None], torch.matmul(per_step, w_act).add_(bias)
+    per_step = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).reshape(horizon, batch * n, action_dim)
+    return per_step.to(dtype)
+
+
+def _first_input(
+    state: torch.Tensor, centre: torch.Tensor, step_actions: torch.Tensor, dtype: torch.dtype
+) -> torch.Tensor:
+    """``[state - centre, action]`` of every member, (E, B*N, obs + act), in ``dtype``."""
+    e = state.shape[0]
+    return torch.cat([(state - centre).to(dtype), step_actions.expand(e, -1, -1)], dim=-1)
 
 
 def _folded_output_layer(
@@ -128,6 +155,20 @@ def _folded_output_layer(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The output layer with the delta denormalization folded in: (weight, bias)."""
     return layer.weight * norm.delta_std, layer.bias * norm.delta_std + norm.delta_mean
+
+
+def _next_state(
+    state: torch.Tensor, bias: torch.Tensor, h: torch.Tensor, weight: torch.Tensor
+) -> torch.Tensor:
+    """``state + bias + h @ weight`` with the state kept in its own (float32) precision."""
+    if h.dtype == state.dtype:
+        return torch.baddbmm(state + bias, h, weight)
+    return torch.bmm(h, weight).to(state.dtype).add_(state).add_(bias)
+
+
+def _cast(layer: EnsembleLinear, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+    bias = None if layer.bias is None else layer.bias.to(dtype)
+    return layer.weight.to(dtype), bias
 
 
 class EnsembleDynamics(nn.Module):
@@ -161,6 +202,9 @@ class EnsembleDynamics(nn.Module):
             for a, b in zip(sizes[:-1], sizes[1:], strict=True)
         )
         self.normalizer = Normalizer(self.obs_dim, self.action_dim)
+        #: dtype of the matmuls in :meth:`imagine` (see :mod:`ptl_agents.precision`); the
+        #: weights themselves stay float32.
+        self.compute_dtype = torch.float32
 
     def reset_parameters(self) -> None:
         """Re-initialize every member's weights (the normalizer is kept)."""
@@ -201,20 +245,26 @@ class EnsembleDynamics(nn.Module):
         ``obs`` (B, obs_dim) are the start states, ``actions`` (B, N, H, A) the
         sequences. Yields ``(state, action, next_state)`` per step, each (E, B, N, dim).
         Same result as calling :meth:`forward` step by step, but the normalizations
-        are folded into the first and last layers and the action part of the first
-        layer is computed for all H steps in one product, so a step is three matmuls.
+        are folded into the first and last layers, so a step is three matmuls and
+        the state update. The matmuls run in :attr:`compute_dtype` (weights cast once per call); the
+        states stay in the dtype of ``obs``.
         """
-        e = self.ensemble_size
+        e, dtype = self.ensemble_size, self.compute_dtype
         batch, n, horizon, _ = actions.shape
         clipped = actions.clamp(-1.0, 1.0)
-        w_obs, action_terms = _folded_input_layer(self.layers[0], self.normalizer, clipped)
+        step_actions = _planning_actions(clipped, dtype)
+        centre = self.normalizer.obs_mean
+        w_in, b_in = _folded_input_layers([self.layers[0]], [self.normalizer], centre, dtype)
+        hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
         w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
+        w_out = w_out.to(dtype)
         state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
         for t in range(horizon):
-            h = torch.baddbmm(action_terms[t], state, w_obs).relu_()
-            for layer in self.layers[1:-1]:
-                h = layer(h).relu_()
-            next_state = torch.baddbmm(state + b_out, h, w_out)
+            x = _first_input(state, centre, step_actions[t], dtype)
+            h = torch.baddbmm(b_in, x, w_in).relu_()
+            for weight, bias in hidden:
+                h = torch.baddbmm(bias, h, weight).relu_()
+            next_state = _next_state(state, b_out, h, w_out)
             action_t = clipped[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
             yield (
                 state.view(e, batch, n, self.obs_dim),
@@ -264,7 +314,7 @@ class EnsembleDynamics(nn.Module):
         pred = self.normalized_delta(obs, actions)
         if target.ndim == pred.ndim - 1:
             target = target.unsqueeze(0)
-        per_member = ((pred - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
+        per_member = ((pred.float() - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
         return per_member.sum()
 
     def _check(self, obs: torch.Tensor, actions: torch.Tensor) -> None:
@@ -290,11 +340,14 @@ def fit_dynamics(
     batch_size: int,
     rng: np.random.Generator,
     max_steps: int | None = None,
+    compute_dtype: torch.dtype = torch.float32,
 ) -> tuple[int, int, list[float]]:
     """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
 
     ``floor(N / batch_size)`` minibatches per epoch (at least one), eq. 7 summed over
-    members, one optimizer step each; stops early after ``max_steps`` steps.
+    members, one optimizer step each; stops early after ``max_steps`` steps. With
+    ``compute_dtype=torch.bfloat16`` the forward and backward matmuls run under
+    bfloat16 autocast; the weights, their gradients and the optimizer stay float32.
 
     :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
     """
@@ -302,6 +355,9 @@ def fit_dynamics(
     batch = min(batch_size, size)
     n_batches = max(1, size // batch)
     model.train(True)
+    autocast = torch.autocast(
+        obs.device.type, dtype=torch.bfloat16, enabled=compute_dtype == torch.bfloat16
+    )
     steps, epochs_done, epoch_losses = 0, 0, []
     for _ in range(epochs):
         order = torch.as_tensor(rng.permutation(size), device=obs.device)
@@ -309,7 +365,8 @@ def fit_dynamics(
         epochs_done += 1
         for b in range(n_batches):
             idx = order[b * batch : (b + 1) * batch]
-            loss = model.loss(obs[idx], actions[idx], next_obs[idx])
+            with autocast:
+                loss = model.loss(obs[idx], actions[idx], next_obs[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -381,13 +438,108 @@ class ProgressiveDynamics(EnsembleDynamics):
         if method in ("ptl", "pnn"):
             self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
 
-    def imagine(self, obs: torch.Tensor, actions: torch.Tensor):
-        """Planning rollouts by plain forward calls.
+    @torch.no_grad()
+    def imagine(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`EnsembleDynamics.imagine` for the progressive model (same result as stepwise).
 
-        Folding the normalizers (as the plain model does) measured no faster here: the
-        source column and the laterals add five matmuls per step, which dominate.
+        Per step: one product gives the first layers of both columns (normalizers
+        folded in); each source hidden layer
+        then feeds one product that yields both the next source layer and the lateral
+        link it drives; the target column adds the links. ``"ptl"``'s
+        ``W_lc ReLU(alpha h_S)`` is ``relu(alpha) W_lc h_S`` since ``h_S >= 0``, so its
+        links are plain products. Matmuls in :attr:`compute_dtype`, states in float32.
         """
-        return self.imagine_stepwise(obs, actions)
+        e, dtype, widths = self.ensemble_size, self.compute_dtype, self.net_arch
+        batch, n, horizon, _ = actions.shape
+        depth = len(widths)
+        clipped = actions.clamp(-1.0, 1.0)
+        step_actions = _planning_actions(clipped, dtype)
+        centre = self.normalizer.obs_mean
+        w_first, b_first = _folded_input_layers(
+            [self.source.layers[0], self.layers[0]],
+            [self.source.normalizer, self.normalizer],
+            centre,
+            dtype,
+        )
+        source_products = self._source_products(dtype)
+        target_hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
+        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
+        w_out = w_out.to(dtype)
+        state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
+        for t in range(horizon):
+            z = torch.baddbmm(b_first, _first_input(state, centre, step_actions[t], dtype), w_first)
+            h_source, pre = z[..., : widths[0]].relu_(), z[..., widths[0] :]
+            links, h = {}, pre
+            for weight, bias, n_next, into, tail in source_products:
+                out = (
+                    torch.bmm(h_source, weight)
+                    if bias is None
+                    else torch.baddbmm(bias, h_source, weight)
+                )
+                if into is not None:
+                    link = out[..., n_next:]
+                    links[into] = link if tail is None else torch.bmm(link.relu(), tail)
+                h_source = out[..., :n_next].relu_()
+            for k in range(depth):
+                if k > 0:
+                    weight, bias = target_hidden[k - 1]
+                    pre = torch.baddbmm(bias, h, weight)
+                h = (pre + links[k] if k in links else pre).relu_()
+            next_state = _next_state(state, b_out, h, w_out)
+            if depth in links:
+                next_state.add_(links[depth])
+            action_t = clipped[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
+            yield (
+                state.view(e, batch, n, self.obs_dim),
+                action_t,
+                next_state.view(e, batch, n, self.obs_dim),
+            )
+            state = next_state
+
+    def _source_products(self, dtype: torch.dtype) -> list[tuple]:
+        """Per source hidden layer: the fused product of the next source layer and its link.
+
+        Each entry is ``(weight, bias or None, width of the next source layer (0 if none),
+        target layer the link feeds (or None), the link's second product (pnn) or None)``.
+        A link into the output layer is scaled by the delta std, as the folded output is.
+        """
+        depth, e = len(self.net_arch), self.ensemble_size
+        last_needed = max(self.lateral_from)
+        products = []
+        for j in range(last_needed + 1):
+            weights, biases, tail, into = [], [], None, None
+            n_next = 0
+            if j < last_needed:
+                layer = self.source.layers[j + 1]
+                weights.append(layer.weight)
+                biases.append(layer.bias)
+                n_next = layer.weight.shape[-1]
+            if j in self.lateral_from:
+                i = self.lateral_from.index(j)
+                into = self.lateral_into[i]
+                out_scale = self.normalizer.delta_std if into == depth else 1.0
+                if self.method == "ptl":
+                    weights.append(torch.relu(self.alphas[i]) * self.laterals[i].weight)
+                    biases.append(None)
+                elif self.method == "pnn":
+                    adapter = self.adapters[i]
+                    weights.append(self.alphas[i] * adapter.weight)
+                    biases.append(adapter.bias)
+                    tail = (self.laterals[i].weight * out_scale).to(dtype)
+                else:
+                    weights.append(self.laterals[i].weight * out_scale)
+                    biases.append(None)
+            if all(b is None for b in biases):
+                bias = None
+            else:
+                bias = torch.cat(
+                    [w.new_zeros(e, 1, w.shape[-1]) if b is None else b
+                     for w, b in zip(weights, biases, strict=True)], dim=-1,
+                ).to(dtype)  # fmt: skip
+            products.append((torch.cat(weights, dim=-1).to(dtype), bias, n_next, into, tail))
+        return products
 
     def reset_parameters(self) -> None:
         """Re-initialize the target column, the laterals and the alphas (not the source)."""

@@ -24,6 +24,7 @@ from stable_baselines3.common.type_aliases import Schedule
 
 from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, make_planner, rollout_returns
+from ptl_agents.precision import check_precision, resolve_precision
 
 
 def _is_unit_box(space: spaces.Box) -> bool:
@@ -53,6 +54,9 @@ class MPCPolicy(BasePolicy):
         whose source column is filled in by :meth:`PTLAgent.transfer` or loading).
     :param optimizer_class: optimizer of the model (paper: Adam).
     :param optimizer_kwargs: its extra keywords.
+    :param precision: ``"float32"``, ``"bfloat16"`` (the model's matmuls in bfloat16;
+        states, rewards and weights float32) or ``"auto"`` (bfloat16 where the hardware
+        has native bfloat16 matmuls); see :mod:`ptl_agents.precision`.
     """
 
     def __init__(
@@ -72,7 +76,9 @@ class MPCPolicy(BasePolicy):
         model_method: str = "scratch",
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        precision: str = "float32",
     ) -> None:
+        check_precision(precision)
         for name, space in (("observation", observation_space), ("action", action_space)):
             if not isinstance(space, spaces.Box) or len(space.shape) != 1:
                 raise ValueError(f"MPCPolicy needs a flat Box {name} space, got {space}")
@@ -94,6 +100,7 @@ class MPCPolicy(BasePolicy):
         self.planner_seed = planner_seed
         self.obs_dim, self.action_dim = observation_space.shape[0], action_space.shape[0]
         self.model_method = model_method
+        self.precision = precision
         self.dynamics = make_dynamics(
             model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch
         )
@@ -122,13 +129,31 @@ class MPCPolicy(BasePolicy):
             model_method=self.model_method,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
+            precision=self.precision,
         )
         return data
 
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The dtype of the model's matmuls (``precision`` resolved on this device)."""
+        return resolve_precision(self.precision, self.device)
+
+    def set_precision(self, precision: str) -> None:
+        """Plan and train in another precision from now on (the weights are unchanged)."""
+        self.precision = check_precision(precision)
+
     def reset_optimizer(self, learning_rate: float) -> None:
-        """A fresh optimizer over the model's trainable parameters."""
+        """A fresh optimizer over the model's trainable parameters.
+
+        Adam and AdamW use their fused kernel unless ``optimizer_kwargs`` says otherwise:
+        one call per step instead of several per parameter, about 10 % of a training
+        step at the paper's sizes.
+        """
+        kwargs = dict(self.optimizer_kwargs)
+        if self.optimizer_class in (torch.optim.Adam, torch.optim.AdamW):
+            kwargs.setdefault("fused", True)
         self.optimizer = self.optimizer_class(
-            self.dynamics.trainable_parameters(), lr=learning_rate, **self.optimizer_kwargs
+            self.dynamics.trainable_parameters(), lr=learning_rate, **kwargs
         )
 
     # --- planning ----------------------------------------------------------------------
@@ -139,6 +164,7 @@ class MPCPolicy(BasePolicy):
 
     def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1]."""
+        self.dynamics.compute_dtype = self.compute_dtype
         return rollout_returns(
             self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
             self.termination_penalty,

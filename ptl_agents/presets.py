@@ -1,7 +1,8 @@
 """Named hyperparameter presets: keyword dicts for :class:`~ptl_agents.PTLAgent`.
 
-``PAPER`` is the paper's (and PDDM's) setting, meant for a GPU or a cluster. The
-others shrink it for 2 CPU cores:
+``PAPER`` is the paper's (and PDDM's) setting, meant for a GPU or a cluster, in
+float32. The others shrink it for 2 CPU cores; ``QUICK`` and ``CPU`` plan and
+train in bfloat16 where the CPU multiplies it natively (``precision="auto"``):
 
 - ``QUICK``: a smoke test of the whole pipeline in a couple of minutes; it shows
   that everything runs, not that anything is learned.
@@ -30,6 +31,7 @@ PAPER: dict[str, Any] = {
     "random_rollout_length": 30,
     "rollouts_per_iteration": 30,
     "reinitialize_model": True,
+    "precision": "float32",
 }
 
 QUICK: dict[str, Any] = {
@@ -41,6 +43,8 @@ QUICK: dict[str, Any] = {
     "n_initial_epochs": 20,
     "n_epochs": 10,
     "reinitialize_model": False,
+    # bfloat16 matmuls where the CPU has them natively (AMX, AVX512-BF16), else float32
+    "precision": "auto",
 }
 
 CPU: dict[str, Any] = {
@@ -53,6 +57,7 @@ CPU: dict[str, Any] = {
     # the time of its rollouts (about 15 s here) late in the run.
     "max_gradient_steps": 1500,
     "reinitialize_model": False,
+    "precision": "auto",
 }
 
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.

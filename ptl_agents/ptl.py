@@ -41,6 +41,7 @@ from ptl_agents.metrics import (
 from ptl_agents.models import PROGRESSIVE_METHODS, TRANSFER_METHODS, fit_dynamics
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy
+from ptl_agents.precision import check_precision, describe_precision
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
@@ -83,6 +84,12 @@ class PTLAgent(OffPolicyAlgorithm):
         subclass.
     :param replay_buffer_kwargs: its extra keywords.
     :param policy_kwargs: extra keywords of the policy.
+    :param precision: ``"float32"`` (default), ``"bfloat16"`` or ``"auto"``: the dtype of
+        the model's matmuls in planning and training (see :mod:`ptl_agents.precision`).
+        ``"auto"`` picks bfloat16 where the hardware multiplies it natively (AMX or
+        AVX512-BF16 CPUs, bf16-capable CUDA devices). States, rewards, returns, the MPPI
+        weights and the saved weights stay float32, so an agent trained in one
+        precision loads and plans in the other (``PTLAgent.load(..., precision=...)``).
     :param tensorboard_log: TensorBoard log folder (None: no logging).
     :param verbose: 0 quiet, 1 per-iteration tables, 2 debug.
     :param seed: seed of everything random (envs, model init, planner, exploration).
@@ -120,6 +127,7 @@ class PTLAgent(OffPolicyAlgorithm):
         replay_buffer_class: type[TrajectoryReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
+        precision: str = "float32",
         tensorboard_log: str | None = None,
         verbose: int = 0,
         seed: int | None = None,
@@ -142,6 +150,7 @@ class PTLAgent(OffPolicyAlgorithm):
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
                              f"n_random_rollouts): {bad}")  # fmt: skip
+        check_precision(precision)
         buffer_class = replay_buffer_class or TrajectoryReplayBuffer
         if not issubclass(buffer_class, TrajectoryReplayBuffer):
             raise TypeError(
@@ -157,6 +166,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "termination_penalty": termination_penalty,
             "reward_fn": reward_fn,
             "planner_seed": seed,
+            "precision": precision,
         }
         super().__init__(
             policy,
@@ -217,11 +227,28 @@ class PTLAgent(OffPolicyAlgorithm):
                 "itself has a `reward_fn`, as the ptl_gym envs do"
             )
         super()._setup_model()
+        if self.verbose >= 1:
+            print(f"PTLAgent: {self.precision_description()}")
         if self._exploration is None or self._exploration.n_envs != self.n_envs:
             self._exploration = VelocityExploration(
                 self.action_space.shape[0], self.n_envs, seed=self.seed, **self.exploration_kwargs
             )
         self._tracker = EpisodeTracker(self.n_envs)
+
+    @property
+    def precision(self) -> str:
+        """The requested precision (``"auto"``, ``"float32"`` or ``"bfloat16"``)."""
+        return self.policy_kwargs.get("precision", "float32")
+
+    def precision_description(self) -> str:
+        """Which dtype planning and training use on this device, and why (for the log)."""
+        return describe_precision(self.precision, self.device)
+
+    def set_precision(self, precision: str) -> None:
+        """Plan and train in ``precision`` from now on; the weights are unchanged."""
+        check_precision(precision)
+        self.policy_kwargs["precision"] = precision
+        self.policy.set_precision(precision)
 
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
@@ -397,7 +424,8 @@ class PTLAgent(OffPolicyAlgorithm):
         cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
         epochs = self.n_initial_epochs if first else self.n_epochs
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
-                           batch_size or self.batch_size, self._train_rng, cap)  # fmt: skip
+                           batch_size or self.batch_size, self._train_rng, cap,
+                           compute_dtype=self.policy.compute_dtype)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
@@ -433,6 +461,8 @@ class PTLAgent(OffPolicyAlgorithm):
         if calls:
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
+        self.logger.record("train/precision", str(self.policy.compute_dtype).removeprefix("torch."),
+                           exclude=("tensorboard", "csv"))  # fmt: skip
         if self.transfer_config is not None:
             self._record_transfer()
         self._iteration_episodes = []
@@ -561,6 +591,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "rollouts_per_iteration": self.rollouts_per_iteration,
             "exploration_kwargs": dict(self.exploration_kwargs),
             "buffer_size": self.buffer_size,
+            "precision": self.precision,
         }
 
     def _take_source_data(self, source_buffer: Any, sample_ratio: float) -> int:
@@ -650,14 +681,23 @@ class PTLAgent(OffPolicyAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        precision: str | None = None,
         **kwargs: Any,
     ) -> PTLAgent:
-        """SB3's ``load``, after checking that ``path`` is a PTLAgent checkpoint."""
+        """SB3's ``load``, after checking that ``path`` is a PTLAgent checkpoint.
+
+        :param precision: plan and train in this precision instead of the saved one.
+        """
         check_checkpoint(path)
-        return super().load(
+        if precision is not None:
+            check_precision(precision)
+        agent = super().load(
             path, env=env, device=device, custom_objects=custom_objects,
             print_system_info=print_system_info, force_reset=force_reset, **kwargs,
         )  # fmt: skip
+        if precision is not None:
+            agent.set_precision(precision)
+        return agent
 
 
 @contextlib.contextmanager

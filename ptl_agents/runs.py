@@ -8,9 +8,13 @@ final evaluation. The CLI and the experiment runner both use these functions.
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
+import multiprocessing
+import os
 import pathlib
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -158,6 +162,84 @@ def transfer_run(
     _logger(agent, folder, verbose)
     _learn(agent, folder, config, progress_bar, iterations)
     return agent
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def pin_one_thread() -> None:
+    """One torch (and OpenMP/MKL) thread in this process, for runs side by side.
+
+    Two runs of two threads each on two cores ran about ten times slower than one
+    alone; runs of one thread each, one per core, do not get in each other's way.
+    """
+    import torch
+
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[name] = "1"
+    torch.set_num_threads(1)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set once in this process (only allowed before any work)
+        pass
+
+
+def _train_seed(env_id: str, config: dict[str, Any], folder: str) -> dict[str, Any]:
+    import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
+
+    pin_one_thread()
+    agent = train_run(env_id, config, folder)
+    return {"seed": config["seed"], "folder": folder, "timesteps": agent.num_timesteps,
+            "training_seconds": agent.training_seconds}  # fmt: skip
+
+
+def run_side_by_side(
+    function: Callable[..., Any],
+    tasks: Sequence[tuple],
+    workers: int | None = None,
+    on_done: Callable[[Any], None] | None = None,
+) -> list[Any]:
+    """``function(*task)`` for every task in fresh processes, ``workers`` at a time.
+
+    Workers default to one per usable core, never more than there are tasks; each
+    task should call :func:`pin_one_thread` first (the runners here do), so the
+    machine runs as many one-thread jobs as it has cores and no more.
+    """
+    workers = max(1, min(workers or usable_cores(), len(tasks)))
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        futures = [pool.submit(function, *task) for task in tasks]
+        results = []
+        for future in concurrent.futures.as_completed(futures):
+            results.append(future.result())
+            if on_done is not None:
+                on_done(results[-1])
+    return results
+
+
+def train_seeds(
+    env_id: str,
+    config: dict[str, Any],
+    folder: str | pathlib.Path,
+    seeds: Sequence[int],
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """Train one run per seed into ``folder/seed<N>``, side by side, one thread each.
+
+    Each run resumes from its checkpoint like :func:`train_run`. Returns one summary
+    per seed (folder, timesteps, training seconds), in seed order.
+    """
+    folder = pathlib.Path(folder)
+    if not seeds:
+        raise ValueError("train_seeds needs at least one seed")
+    tasks = [(env_id, {**config, "seed": int(s)}, str(folder / f"seed{int(s)}")) for s in seeds]
+    results = run_side_by_side(_train_seed, tasks, workers)
+    return sorted(results, key=lambda r: r["seed"])
 
 
 def _resume(folder: pathlib.Path, env_id: str) -> PTLAgent:
