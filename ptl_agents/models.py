@@ -163,7 +163,7 @@ def _next_state(
     """``state + bias + h @ weight`` with the state kept in its own (float32) precision."""
     if h.dtype == state.dtype:
         return torch.baddbmm(state + bias, h, weight)
-    return torch.bmm(h, weight).to(state.dtype).add_(state).add_(bias)
+    return torch.add(state, bias).add_(torch.bmm(h, weight))  # promotes the bf16 delta
 
 
 def _cast(layer: EnsembleLinear, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -61,22 +61,23 @@ def rollout_returns(
         repeats the reward of the step that terminated instead.
     :return: returns of shape (B, N).
     """
-    batch, n_samples, _, _ = actions.shape
     imagine = getattr(dynamics, "imagine", None)
     steps = imagine(obs, actions) if imagine else _imagine(dynamics, obs, actions, ensemble_size)
-    total = torch.zeros(ensemble_size, batch, n_samples, device=obs.device, dtype=obs.dtype)
-    done = torch.zeros_like(total, dtype=torch.bool)
+    # One reward call over the whole horizon, (H, E, B, N, dim): a few larger ops
+    # instead of the same ops on each step's small slab.
+    states, step_actions, next_states = (torch.stack(x) for x in zip(*steps, strict=True))
+    reward, terminated = split_reward(reward_fn(states, step_actions, next_states))
+    terminations = terminated.to(torch.int32).cumsum(0)
+    done_before = (
+        terminations - terminated.to(torch.int32)
+    ) > 0  # a termination at an earlier step
     if termination_penalty is None:
-        after_done = torch.zeros_like(total)  # becomes each sample's terminating reward
+        # every step after the first termination repeats that step's reward
+        first = (terminations == 0).sum(0, keepdim=True).clamp_max(reward.shape[0] - 1)
+        after_done = reward.gather(0, first).expand_as(reward)
     else:
-        after_done = torch.full_like(total, -float(termination_penalty))
-    for state, action_t, next_state in steps:
-        reward, terminated = split_reward(reward_fn(state, action_t, next_state))
-        total += torch.where(done, after_done, reward)
-        if termination_penalty is None:
-            after_done = torch.where(done, after_done, reward)
-        done = done | terminated
-    return total.mean(0)
+        after_done = torch.full_like(reward, -float(termination_penalty))
+    return torch.where(done_before, after_done, reward).sum(0).mean(0)
 
 
 def _imagine(dynamics: DynamicsFn, obs: torch.Tensor, actions: torch.Tensor, ensemble_size: int):
@@ -201,15 +202,24 @@ class MPPIPlanner(Planner):
         batch = mean.shape[0]
         shape = (batch, self.n_samples, self.horizon, self.action_dim)
         eps = self._randn(shape, gen, mean) * self.noise_scale.to(mean)
-        past_action = mean[:, None, 0]
+        past_action = mean[:, None, None, 0]  # (B, 1, 1, A)
         shifted = self.shift(mean)
         targets = self.beta * (shifted.unsqueeze(1) + eps)
-        samples = torch.empty_like(eps)
-        previous = past_action.expand(batch, self.n_samples, self.action_dim)
-        for t in range(self.horizon):
-            previous = targets[:, :, t] + (1.0 - self.beta) * previous
-            samples[:, :, t] = previous
+        # The filter's recursion unrolled: sample_t = sum_k<=t (1-beta)^(t-k) target_k
+        # + (1-beta)^(t+1) past, one product over the horizon instead of H small steps.
+        weights, decay = self._filter_weights(mean)
+        samples = torch.einsum("tk,bnka->bnta", weights, targets)
+        samples.add_(decay[:, None] * past_action)
         return samples.clamp_(-1.0, 1.0), shifted
+
+    def _filter_weights(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lower-triangular (H, H) weights ``(1-beta)^(t-k)`` and the decay ``(1-beta)^(t+1)``."""
+        steps = torch.arange(self.horizon, dtype=torch.float64)
+        lag = steps[:, None] - steps[None, :]
+        keep = 1.0 - self.beta
+        weights = torch.where(lag >= 0, keep ** lag.clamp_min(0), torch.zeros(()))
+        decay = keep ** (steps + 1)
+        return weights.to(like), decay.to(like)
 
     def plan(self, obs, mean, evaluate, deterministic=False):
         samples, _ = self.sample(mean, self._noise_generator(deterministic))

@@ -157,3 +157,36 @@ def test_experiment_cells_run_as_ray_tasks(tmp_path):
     assert any("Ray tasks" in line for line in lines)
     assert table[0]["label"] == "ptl, priority" and table[0]["seeds"] == 2
     assert len(list(tmp_path.glob("cells/*/seed*/cell.json"))) == 2
+
+
+def _threads_in_worker(tag: str) -> tuple[str, int, str]:
+    import os
+
+    import torch
+
+    from ptl_agents.runs import pin_one_thread
+
+    pin_one_thread()
+    return tag, torch.get_num_threads(), os.environ["OMP_NUM_THREADS"]
+
+
+def test_side_by_side_runs_one_thread_each_at_most_one_per_task():
+    from ptl_agents.runs import run_side_by_side
+
+    done = []
+    results = run_side_by_side(_threads_in_worker, [("a",), ("b",), ("c",)], workers=2,
+                               on_done=done.append)  # fmt: skip
+    assert sorted(results) == [("a", 1, "1"), ("b", 1, "1"), ("c", 1, "1")]
+    assert sorted(done) == sorted(results)
+
+
+def test_train_seeds_side_by_side(tmp_path):
+    out = tmp_path / "seeds"
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--seeds", "2", "--seed", "3",
+                 "--output", str(out)]) == 0  # fmt: skip
+    for seed in (3, 4):
+        saved = yaml.safe_load((out / f"seed{seed}" / "config.yaml").read_text())
+        assert saved["seed"] == seed and (out / f"seed{seed}" / "agent.zip").exists()
+    rows = json.loads((out / "results.json").read_text())
+    assert rows[0]["seeds"] == 2  # one row over both seeds
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--seeds", "0"]) == 2
