@@ -7,7 +7,8 @@ float32 and in bfloat16, the same run times
 - ours: ``MPCPolicy.predict`` (sampling, filtering, E x N x H model rollout with the
   Baoding reward, weighting), warm-started as in a rollout;
 - the floor: the bare chain of batched matmuls a step of that model needs (one
-  ``baddbmm`` per product of the same shapes, ReLU between), H times, nothing else;
+  ``baddbmm`` per product of the same shapes into a reused output, then the same
+  ReLU as ours), H times, nothing else;
 - the limit: the chain's FLOPs at the large-GEMM rate measured here in that dtype;
 - the peer: ``pytorch_mppi.MPPI`` (``pip install pytorch-mppi``) driving the same
   model (``rollout_samples=E``, float32 ``forward``) with the same reward, N and H;
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
+from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, _relu_, fit_dynamics
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.precision import describe_precision, native_bfloat16
 from ptl_gym.tasks.baoding import OBS_DIM, BaodingTask
@@ -74,12 +75,14 @@ def floor_chain(kind: str, dtype: torch.dtype) -> Callable[[], None]:
     products = [(torch.randn(E, 1, o, dtype=dtype), torch.randn(E, i, o, dtype=dtype) * 0.05)
                 for i, o in STEP_PRODUCTS[kind]]  # fmt: skip
     inputs = {i: torch.randn(E, N, i, dtype=dtype) for i, _ in STEP_PRODUCTS[kind]}
+    outputs = [torch.empty(E, N, o, dtype=dtype) for _, o in STEP_PRODUCTS[kind]]
 
     def run() -> None:
         with torch.no_grad():
             for _ in range(H):
-                for (bias, weight), (i, _) in zip(products, STEP_PRODUCTS[kind], strict=True):
-                    torch.baddbmm(bias, inputs[i], weight).relu_()
+                for (bias, weight), (i, _), out in zip(products, STEP_PRODUCTS[kind], outputs,
+                                                       strict=True):  # fmt: skip
+                    _relu_(torch.baddbmm(bias, inputs[i], weight, out=out))
 
     return run
 
@@ -90,7 +93,7 @@ def step_flops(kind: str) -> float:
 
 def gemm_gflops(dtype: torch.dtype, size: int = 2048) -> float:
     a = torch.randn(size, size, dtype=dtype)
-    ms = median_ms(lambda: a @ a, 5)
+    ms = median_ms(lambda: a @ a, 15, warmup=5)
     return 2 * size**3 / ms / 1e6
 
 

@@ -135,19 +135,49 @@ def _folded_input_layers(
     return torch.cat(weights, dim=-1).to(dtype), torch.cat(biases, dim=-1).to(dtype)
 
 
-def _planning_actions(actions: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """Clipped candidate actions (B, N, H, A) as (H, B*N, A) in ``dtype``, one slab per step."""
-    batch, n, horizon, action_dim = actions.shape
-    per_step = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).reshape(horizon, batch * n, action_dim)
-    return per_step.to(dtype)
+class _Scratch:
+    """Output buffers of one planning call, allocated at the first step and reused after.
+
+    Planning makes the same few large tensors at every step; fresh allocations of
+    that size go to the OS (mmap) and back each time, which measured 1.5x slower
+    than the same products written into reused buffers here.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def __call__(
+        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device
+    ) -> torch.Tensor:
+        buffer = self._buffers.get(name)
+        if buffer is None:
+            buffer = self._buffers[name] = torch.empty(shape, dtype=dtype, device=device)
+        return buffer
 
 
-def _first_input(
-    state: torch.Tensor, centre: torch.Tensor, step_actions: torch.Tensor, dtype: torch.dtype
-) -> torch.Tensor:
-    """``[state - centre, action]`` of every member, (E, B*N, obs + act), in ``dtype``."""
-    e = state.shape[0]
-    return torch.cat([(state - centre).to(dtype), step_actions.expand(e, -1, -1)], dim=-1)
+def _next_state_into(
+    out: torch.Tensor, state: torch.Tensor, bias: torch.Tensor, h: torch.Tensor,
+    weight: torch.Tensor, scratch: _Scratch,
+) -> torch.Tensor:  # fmt: skip
+    """``out = state + bias + h @ weight``, the state kept in its own (float32) precision."""
+    torch.add(state, bias, out=out)
+    if h.dtype == out.dtype:
+        return out.baddbmm_(h, weight)
+    delta = scratch("delta", (*h.shape[:-1], weight.shape[-1]), h.dtype, h.device)
+    return out.add_(torch.bmm(h, weight, out=delta))  # promotes the bf16 delta
+
+
+def _relu_(x: torch.Tensor) -> torch.Tensor:
+    """In-place ReLU; for bfloat16 on the int16 view of the same bits.
+
+    A bfloat16's sign is its top bit, so ``max(bits, 0)`` as int16 zeroes exactly the
+    negative values (NaNs with the sign bit set become 0 too). The integer kernel ran
+    4x faster than bfloat16's own ReLU here, which converts to float32 and back.
+    """
+    if x.dtype == torch.bfloat16:
+        x.view(torch.int16).clamp_min_(0)
+        return x
+    return x.relu_()
 
 
 def _folded_output_layer(
@@ -157,18 +187,34 @@ def _folded_output_layer(
     return layer.weight * norm.delta_std, layer.bias * norm.delta_std + norm.delta_mean
 
 
-def _next_state(
-    state: torch.Tensor, bias: torch.Tensor, h: torch.Tensor, weight: torch.Tensor
-) -> torch.Tensor:
-    """``state + bias + h @ weight`` with the state kept in its own (float32) precision."""
-    if h.dtype == state.dtype:
-        return torch.baddbmm(state + bias, h, weight)
-    return torch.add(state, bias).add_(torch.bmm(h, weight))  # promotes the bf16 delta
-
-
 def _cast(layer: EnsembleLinear, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
     bias = None if layer.bias is None else layer.bias.to(dtype)
     return layer.weight.to(dtype), bias
+
+
+def _roll(model: EnsembleDynamics, obs: torch.Tensor, actions: torch.Tensor, step) -> torch.Tensor:
+    """The planning loop shared by the fast paths: inputs and states preallocated.
+
+    ``step(x, state, out, scratch)`` writes the next states of all members into
+    ``out`` from the first-layer input ``x = [state - obs_mean, action]`` (E, B*N,
+    obs + act) in the compute dtype; the action half of every step's input is
+    filled once, the state half at each step (centred in float32, then cast, so a
+    bfloat16 input keeps the precision of the deviation from the mean rather than
+    of the raw value).
+    """
+    e, dtype, obs_dim = model.ensemble_size, model.compute_dtype, model.obs_dim
+    batch, n, horizon, action_dim = actions.shape
+    rows = batch * n
+    inputs = torch.empty(horizon, e, rows, obs_dim + action_dim, dtype=dtype, device=obs.device)
+    per_step = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).reshape(horizon, 1, rows, action_dim)
+    inputs[..., obs_dim:] = per_step
+    states = torch.empty(horizon + 1, e, rows, obs_dim, dtype=obs.dtype, device=obs.device)
+    states[0] = obs.repeat_interleave(n, dim=0)
+    centre, scratch = model.normalizer.obs_mean, _Scratch()
+    for t in range(horizon):
+        torch.sub(states[t], centre, out=inputs[t, ..., :obs_dim])
+        step(inputs[t], states[t], states[t + 1], scratch)
+    return states.view(horizon + 1, e, batch, n, obs_dim)
 
 
 class EnsembleDynamics(nn.Module):
@@ -237,41 +283,44 @@ class EnsembleDynamics(nn.Module):
         return [p for p in self.parameters() if p.requires_grad]
 
     @torch.no_grad()
-    def imagine(
-        self, obs: torch.Tensor, actions: torch.Tensor
-    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """Roll every member along candidate sequences, for planning.
+    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted states of every member along candidate sequences, for planning.
 
         ``obs`` (B, obs_dim) are the start states, ``actions`` (B, N, H, A) the
-        sequences. Yields ``(state, action, next_state)`` per step, each (E, B, N, dim).
-        Same result as calling :meth:`forward` step by step, but the normalizations
-        are folded into the first and last layers, so a step is three matmuls and
-        the state update. The matmuls run in :attr:`compute_dtype` (weights cast once per call); the
-        states stay in the dtype of ``obs``.
+        sequences (clipped to [-1, 1]). Returns the states (H + 1, E, B, N, obs_dim),
+        the start state first, in the dtype of ``obs``. Same result as calling
+        :meth:`forward` step by step, but the normalizations are folded into the
+        first and last layers, so a step is one product per layer, written into
+        buffers reused across steps. The products run in :attr:`compute_dtype`
+        (weights cast once per call); the states never leave float32.
         """
-        e, dtype = self.ensemble_size, self.compute_dtype
-        batch, n, horizon, _ = actions.shape
-        clipped = actions.clamp(-1.0, 1.0)
-        step_actions = _planning_actions(clipped, dtype)
-        centre = self.normalizer.obs_mean
-        w_in, b_in = _folded_input_layers([self.layers[0]], [self.normalizer], centre, dtype)
+        dtype = self.compute_dtype
+        w_in, b_in = _folded_input_layers([self.layers[0]], [self.normalizer],
+                                          self.normalizer.obs_mean, dtype)  # fmt: skip
         hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
         w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
         w_out = w_out.to(dtype)
-        state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
-        for t in range(horizon):
-            x = _first_input(state, centre, step_actions[t], dtype)
-            h = torch.baddbmm(b_in, x, w_in).relu_()
-            for weight, bias in hidden:
-                h = torch.baddbmm(bias, h, weight).relu_()
-            next_state = _next_state(state, b_out, h, w_out)
-            action_t = clipped[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
-            yield (
-                state.view(e, batch, n, self.obs_dim),
-                action_t,
-                next_state.view(e, batch, n, self.obs_dim),
-            )
-            state = next_state
+
+        def step(x: torch.Tensor, state: torch.Tensor, out: torch.Tensor, scratch: _Scratch):
+            rows = (*x.shape[:-1],)
+            buffer = scratch("h0", (*rows, w_in.shape[-1]), dtype, x.device)
+            h = _relu_(torch.baddbmm(b_in, x, w_in, out=buffer))
+            for k, (weight, bias) in enumerate(hidden, start=1):
+                buffer = scratch(f"h{k}", (*rows, weight.shape[-1]), dtype, x.device)
+                h = _relu_(torch.baddbmm(bias, h, weight, out=buffer))
+            _next_state_into(out, state, b_out, h, w_out, scratch)
+
+        return _roll(self, obs, actions, step)
+
+    def imagine(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`rollout` step by step: ``(state, action, next_state)``, each (E, B, N, dim)."""
+        states = self.rollout(obs, actions)
+        clipped = actions.clamp(-1.0, 1.0)
+        for t in range(actions.shape[2]):
+            action_t = clipped[:, :, t].unsqueeze(0).expand(self.ensemble_size, -1, -1, -1)
+            yield states[t], action_t, states[t + 1]
 
     @torch.no_grad()
     def imagine_stepwise(
@@ -439,64 +488,60 @@ class ProgressiveDynamics(EnsembleDynamics):
             self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
 
     @torch.no_grad()
-    def imagine(
-        self, obs: torch.Tensor, actions: torch.Tensor
-    ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """:meth:`EnsembleDynamics.imagine` for the progressive model (same result as stepwise).
+    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """:meth:`EnsembleDynamics.rollout` for the progressive model (same result as stepwise).
 
         Per step: one product gives the first layers of both columns (normalizers
-        folded in); each source hidden layer
-        then feeds one product that yields both the next source layer and the lateral
-        link it drives; the target column adds the links. ``"ptl"``'s
-        ``W_lc ReLU(alpha h_S)`` is ``relu(alpha) W_lc h_S`` since ``h_S >= 0``, so its
-        links are plain products. Matmuls in :attr:`compute_dtype`, states in float32.
+        folded in); each source hidden layer then feeds one product that yields both
+        the next source layer and the lateral link it drives; the target column
+        adds the links. ``"ptl"``'s ``W_lc ReLU(alpha h_S)`` is ``relu(alpha) W_lc h_S``
+        since ``h_S >= 0``, so its links are plain products. Products in
+        :attr:`compute_dtype`, states in float32.
         """
-        e, dtype, widths = self.ensemble_size, self.compute_dtype, self.net_arch
-        batch, n, horizon, _ = actions.shape
+        dtype, widths = self.compute_dtype, self.net_arch
         depth = len(widths)
-        clipped = actions.clamp(-1.0, 1.0)
-        step_actions = _planning_actions(clipped, dtype)
-        centre = self.normalizer.obs_mean
         w_first, b_first = _folded_input_layers(
             [self.source.layers[0], self.layers[0]],
             [self.source.normalizer, self.normalizer],
-            centre,
+            self.normalizer.obs_mean,
             dtype,
         )
         source_products = self._source_products(dtype)
         target_hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
         w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
         w_out = w_out.to(dtype)
-        state = obs.repeat_interleave(n, dim=0).unsqueeze(0).expand(e, -1, -1).contiguous()
-        for t in range(horizon):
-            z = torch.baddbmm(b_first, _first_input(state, centre, step_actions[t], dtype), w_first)
-            h_source, pre = z[..., : widths[0]].relu_(), z[..., widths[0] :]
+
+        def step(x: torch.Tensor, state: torch.Tensor, out: torch.Tensor, scratch: _Scratch):
+            rows, device = (*x.shape[:-1],), x.device
+            buffer = scratch("z", (*rows, w_first.shape[-1]), dtype, device)
+            z = torch.baddbmm(b_first, x, w_first, out=buffer)
+            h_source, pre = _relu_(z[..., : widths[0]]), z[..., widths[0] :]
             links, h = {}, pre
-            for weight, bias, n_next, into, tail in source_products:
-                out = (
-                    torch.bmm(h_source, weight)
-                    if bias is None
-                    else torch.baddbmm(bias, h_source, weight)
-                )
+            for j, (weight, bias, n_next, into, tail) in enumerate(source_products):
+                buffer = scratch(f"s{j}", (*rows, weight.shape[-1]), dtype, device)
+                if bias is None:
+                    product = torch.bmm(h_source, weight, out=buffer)
+                else:
+                    product = torch.baddbmm(bias, h_source, weight, out=buffer)
                 if into is not None:
-                    link = out[..., n_next:]
-                    links[into] = link if tail is None else torch.bmm(link.relu(), tail)
-                h_source = out[..., :n_next].relu_()
+                    link = product[..., n_next:]
+                    if tail is not None:
+                        link = torch.bmm(_relu_(link), tail,
+                                         out=scratch(f"t{j}", (*rows, tail.shape[-1]), dtype,
+                                                     device))  # fmt: skip
+                    links[into] = link
+                h_source = _relu_(product[..., :n_next])
             for k in range(depth):
                 if k > 0:
                     weight, bias = target_hidden[k - 1]
-                    pre = torch.baddbmm(bias, h, weight)
-                h = (pre + links[k] if k in links else pre).relu_()
-            next_state = _next_state(state, b_out, h, w_out)
+                    buffer = scratch(f"h{k}", (*rows, weight.shape[-1]), dtype, device)
+                    pre = torch.baddbmm(bias, h, weight, out=buffer)
+                h = _relu_(pre.add_(links[k]) if k in links else pre)
+            _next_state_into(out, state, b_out, h, w_out, scratch)
             if depth in links:
-                next_state.add_(links[depth])
-            action_t = clipped[:, :, t].unsqueeze(0).expand(e, -1, -1, -1)
-            yield (
-                state.view(e, batch, n, self.obs_dim),
-                action_t,
-                next_state.view(e, batch, n, self.obs_dim),
-            )
-            state = next_state
+                out.add_(links[depth])
+
+        return _roll(self, obs, actions, step)
 
     def _source_products(self, dtype: torch.dtype) -> list[tuple]:
         """Per source hidden layer: the fused product of the next source layer and its link.

@@ -51,7 +51,7 @@ def rollout_returns(
     """Predicted return of every candidate sequence, averaged over ensemble members.
 
     :param dynamics: the ensemble model, called with a leading ensemble axis (its
-        ``imagine`` method is used where it has one).
+        ``rollout`` fast path is used where it has one).
     :param reward_fn: the task's batched reward; see :data:`RewardFn`.
     :param obs: current observations, shape (B, obs_dim).
     :param actions: candidate sequences in [-1, 1], shape (B, N, H, A).
@@ -61,11 +61,16 @@ def rollout_returns(
         repeats the reward of the step that terminated instead.
     :return: returns of shape (B, N).
     """
-    imagine = getattr(dynamics, "imagine", None)
-    steps = imagine(obs, actions) if imagine else _imagine(dynamics, obs, actions, ensemble_size)
     # One reward call over the whole horizon, (H, E, B, N, dim): a few larger ops
     # instead of the same ops on each step's small slab.
-    states, step_actions, next_states = (torch.stack(x) for x in zip(*steps, strict=True))
+    if hasattr(dynamics, "rollout"):
+        trajectory = dynamics.rollout(obs, actions)
+        states, next_states = trajectory[:-1], trajectory[1:]
+        step_actions = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)
+        step_actions = step_actions.expand(-1, ensemble_size, -1, -1, -1)
+    else:
+        steps = _imagine(dynamics, obs, actions, ensemble_size)
+        states, step_actions, next_states = (torch.stack(x) for x in zip(*steps, strict=True))
     reward, terminated = split_reward(reward_fn(states, step_actions, next_states))
     terminations = terminated.to(torch.int32).cumsum(0)
     done_before = (
