@@ -160,11 +160,13 @@ def _next_state_into(
     weight: torch.Tensor, scratch: _Scratch,
 ) -> torch.Tensor:  # fmt: skip
     """``out = state + bias + h @ weight``, the state kept in its own (float32) precision."""
-    torch.add(state, bias, out=out)
     if h.dtype == out.dtype:
-        return out.baddbmm_(h, weight)
+        return torch.add(state, bias, out=out).baddbmm_(h, weight)
+    # The change (bias included) in bfloat16 is as precise as the matmul that makes it;
+    # only the sum with the state must be float32, so the states do not drift.
     delta = scratch("delta", (*h.shape[:-1], weight.shape[-1]), h.dtype, h.device)
-    return out.add_(torch.bmm(h, weight, out=delta))  # promotes the bf16 delta
+    torch.baddbmm(bias.to(h.dtype), h, weight, out=delta)
+    return torch.add(state, delta, out=out)  # promotes the bf16 change to float32
 
 
 def _relu_(x: torch.Tensor) -> torch.Tensor:
