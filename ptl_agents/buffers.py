@@ -79,6 +79,35 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         self._traj_valid = np.zeros(0, dtype=bool)
         self._traj_complete = np.zeros(0, dtype=bool)
 
+    # --- pickling: only the filled rows ---------------------------------------------
+    #: Per-step arrays and the value of their unfilled rows.
+    _STEP_ARRAYS = {"observations": 0, "next_observations": 0, "actions": 0, "rewards": 0,
+                    "dones": 0, "timeouts": 0, "step_trajectory": -1, "scores": np.nan}  # fmt: skip
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The buffer's state with the unfilled rows of its per-step arrays left out.
+
+        A buffer is preallocated to ``buffer_size`` steps; pickling it whole wrote
+        the full capacity (150 MB at 200,000 steps) at every checkpoint however
+        little it held. Until it wraps, only ``pos`` rows are filled.
+        """
+        state = self.__dict__.copy()
+        if not self.full:
+            for name in self._STEP_ARRAYS:
+                if isinstance(state.get(name), np.ndarray):
+                    state[name] = state[name][: self.pos].copy()
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if not state.get("full", True):
+            for name, fill in self._STEP_ARRAYS.items():
+                rows = state.get(name)
+                if isinstance(rows, np.ndarray) and rows.shape[0] < state["buffer_size"]:
+                    full = np.full((state["buffer_size"], *rows.shape[1:]), fill, rows.dtype)
+                    full[: rows.shape[0]] = rows
+                    state[name] = full
+        self.__dict__.update(state)
+
     # --- adding ----------------------------------------------------------------------
     @property
     def n_trajectories(self) -> int:

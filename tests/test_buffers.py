@@ -108,6 +108,28 @@ def test_round_trips_through_pickle(tmp_path):
     assert loaded.n_valid_steps() == 6
 
 
+@pytest.mark.parametrize("capacity, n_steps", [(5000, 0), (5000, 10), (100, 120)])
+def test_pickle_holds_only_the_filled_rows_and_restores_the_capacity(capacity, n_steps):
+    import pickle
+
+    buffer = TrajectoryReplayBuffer(capacity, OBS, ACT, device="cpu", n_envs=2)
+    for _ in range(n_steps // 10):
+        add_trajectory(buffer, 10)
+    data = pickle.dumps(buffer)
+    whole = pickle.dumps(vars(buffer))  # every preallocated row, as before
+    if not buffer.full:  # 10 of 5,000 rows: the pickle is a small share of the whole
+        assert len(data) < len(whole) / 20
+    loaded = pickle.loads(data)
+    for name in ("observations", "next_observations", "actions", "rewards", "dones",
+                 "timeouts", "step_trajectory", "scores"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(buffer, name), err_msg=name)
+    assert (loaded.pos, loaded.full) == (buffer.pos, buffer.full)
+    add_trajectory(loaded, 10)  # the restored buffer keeps filling as the original would
+    add_trajectory(buffer, 10)
+    np.testing.assert_array_equal(loaded.observations, buffer.observations)
+    assert loaded.n_valid_steps() == buffer.n_valid_steps()
+
+
 def test_rejects_memory_optimization_and_empty_sampling():
     with pytest.raises(ValueError, match="optimize_memory_usage"):
         TrajectoryReplayBuffer(10, OBS, ACT, optimize_memory_usage=True)
