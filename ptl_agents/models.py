@@ -159,13 +159,16 @@ def _next_state_into(
     out: torch.Tensor, state: torch.Tensor, bias: torch.Tensor, h: torch.Tensor,
     weight: torch.Tensor, scratch: _Scratch,
 ) -> torch.Tensor:  # fmt: skip
-    """``out = state + bias + h @ weight``, the state kept in its own (float32) precision."""
+    """``out = state + bias + h @ weight``, the state kept in its own (float32) precision.
+
+    ``bias`` and ``weight`` are in the dtype of ``h`` (see :func:`_folded_output_layer`).
+    """
     if h.dtype == out.dtype:
         return torch.add(state, bias, out=out).baddbmm_(h, weight)
     # The change (bias included) in bfloat16 is as precise as the matmul that makes it;
     # only the sum with the state must be float32, so the states do not drift.
     delta = scratch("delta", (*h.shape[:-1], weight.shape[-1]), h.dtype, h.device)
-    torch.baddbmm(bias.to(h.dtype), h, weight, out=delta)
+    torch.baddbmm(bias, h, weight, out=delta)
     return torch.add(state, delta, out=out)  # promotes the bf16 change to float32
 
 
@@ -183,10 +186,11 @@ def _relu_(x: torch.Tensor) -> torch.Tensor:
 
 
 def _folded_output_layer(
-    layer: EnsembleLinear, norm: Normalizer
+    layer: EnsembleLinear, norm: Normalizer, dtype: torch.dtype = torch.float32
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The output layer with the delta denormalization folded in: (weight, bias)."""
-    return layer.weight * norm.delta_std, layer.bias * norm.delta_std + norm.delta_mean
+    """The output layer with the delta denormalization folded in: (weight, bias) in ``dtype``."""
+    weight, bias = layer.weight * norm.delta_std, layer.bias * norm.delta_std + norm.delta_mean
+    return weight.to(dtype), bias.to(dtype)
 
 
 def _cast(layer: EnsembleLinear, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -300,8 +304,7 @@ class EnsembleDynamics(nn.Module):
         w_in, b_in = _folded_input_layers([self.layers[0]], [self.normalizer],
                                           self.normalizer.obs_mean, dtype)  # fmt: skip
         hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
-        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
-        w_out = w_out.to(dtype)
+        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer, dtype)
 
         def step(x: torch.Tensor, state: torch.Tensor, out: torch.Tensor, scratch: _Scratch):
             rows = (*x.shape[:-1],)
@@ -510,8 +513,7 @@ class ProgressiveDynamics(EnsembleDynamics):
         )
         source_products = self._source_products(dtype)
         target_hidden = [_cast(layer, dtype) for layer in self.layers[1:-1]]
-        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer)
-        w_out = w_out.to(dtype)
+        w_out, b_out = _folded_output_layer(self.layers[-1], self.normalizer, dtype)
 
         def step(x: torch.Tensor, state: torch.Tensor, out: torch.Tensor, scratch: _Scratch):
             rows, device = (*x.shape[:-1],), x.device
