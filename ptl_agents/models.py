@@ -147,8 +147,9 @@ class _Scratch:
         self._buffers: dict[str, torch.Tensor] = {}
 
     def __call__(
-        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device
+        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
     ) -> torch.Tensor:
+        """The buffer called ``name``, made with this shape and dtype at the first call."""
         buffer = self._buffers.get(name)
         if buffer is None:
             buffer = self._buffers[name] = torch.empty(shape, dtype=dtype, device=device)
@@ -254,7 +255,7 @@ class EnsembleDynamics(nn.Module):
             for a, b in zip(sizes[:-1], sizes[1:], strict=True)
         )
         self.normalizer = Normalizer(self.obs_dim, self.action_dim)
-        #: dtype of the matmuls in :meth:`imagine` (see :mod:`ptl_agents.precision`); the
+        #: dtype of the matmuls in :meth:`rollout` (see :mod:`ptl_agents.precision`); the
         #: weights themselves stay float32.
         self.compute_dtype = torch.float32
 

@@ -86,7 +86,7 @@ def rollout_returns(
 
 
 def _imagine(dynamics: DynamicsFn, obs: torch.Tensor, actions: torch.Tensor, ensemble_size: int):
-    # Any callable model, step by step (models with an ``imagine`` method use theirs).
+    # Any callable model, step by step (models with a ``rollout`` fast path use theirs).
     batch, n_samples, horizon, _ = actions.shape
     state = obs[None, :, None, :].expand(ensemble_size, batch, n_samples, obs.shape[-1])
     for t in range(horizon):
