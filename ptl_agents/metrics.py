@@ -138,18 +138,34 @@ def evaluate_episodes(
     n_episodes: int = 10,
     deterministic: bool = True,
 ) -> list[EpisodeMetrics]:
-    """Run ``model.predict`` (an SB3 model or policy) on a VecEnv for ``n_episodes`` rollouts."""
+    """Run ``model.predict`` (an SB3 model or policy) on a VecEnv for ``n_episodes`` rollouts.
+
+    For a planning model (one with a ``planner``, as :class:`~ptl_agents.PTLAgent` and
+    :class:`~ptl_agents.MPCPolicy`), deterministic episodes each draw their own fixed
+    planner noise (``planner.deterministic_episode`` is the number of episodes
+    finished so far): the same start state would otherwise repeat one episode
+    ``n_episodes`` times. The run is reproducible, and its first episode is the one
+    plain ``predict(..., deterministic=True)`` calls give.
+    """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    planner = getattr(getattr(model, "policy", model), "planner", None)
+    previous = getattr(planner, "deterministic_episode", 0)
     tracker = EpisodeTracker(env.num_envs)
     obs = env.reset()
     state, starts = None, np.ones(env.num_envs, dtype=bool)
     episodes: list[EpisodeMetrics] = []
-    while len(episodes) < n_episodes:
-        actions, state = model.predict(
-            obs, state=state, episode_start=starts, deterministic=deterministic
-        )
-        obs, rewards, dones, infos = env.step(actions)
-        episodes.extend(tracker.update(rewards, dones, infos))
-        starts = dones
+    try:
+        while len(episodes) < n_episodes:
+            if planner is not None:
+                planner.deterministic_episode = len(episodes)
+            actions, state = model.predict(
+                obs, state=state, episode_start=starts, deterministic=deterministic
+            )
+            obs, rewards, dones, infos = env.step(actions)
+            episodes.extend(tracker.update(rewards, dones, infos))
+            starts = dones
+    finally:
+        if planner is not None:
+            planner.deterministic_episode = previous
     return episodes[:n_episodes]

@@ -10,7 +10,9 @@ horizon steps, which depend on each other.
 Randomness comes from a ``torch.Generator`` owned by the planner; its state is
 part of the planner's ``state_dict`` (so it is saved with the agent).
 ``deterministic=True`` draws the noise of that call from a second generator
-reset to a fixed seed, so the same observation and mean give the same action.
+reset to a fixed seed, so the same observation and mean give the same action;
+``deterministic_episode`` picks one of a family of such fixed seeds (evaluation
+uses one per episode, so deterministic episodes from the same start differ).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ RewardFn = Callable[[Any, Any, Any], Any]
 DynamicsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 _DETERMINISTIC_OFFSET = 0x5EED
+_EPISODE_STRIDE = 7919  # a prime: the fixed seeds of evaluation episodes never coincide
 
 
 def split_reward(output: Any) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,6 +119,9 @@ class Planner(nn.Module, ABC):
         self.seed = int(torch.seed() if seed is None else seed) % (2**63)
         self.generator = torch.Generator().manual_seed(self.seed)
         self._fixed_generator = torch.Generator()
+        #: Which fixed noise ``deterministic=True`` draws: evaluation sets one per episode so
+        #: that deterministic episodes from the same start differ (0 is the default).
+        self.deterministic_episode = 0
         self.register_buffer("rng_state", self.generator.get_state())
 
     # The generator is not a tensor: mirror its state into a buffer when saving and back
@@ -130,7 +136,8 @@ class Planner(nn.Module, ABC):
 
     def _noise_generator(self, deterministic: bool) -> torch.Generator:
         if deterministic:
-            return self._fixed_generator.manual_seed(self.seed + _DETERMINISTIC_OFFSET)
+            offset = _DETERMINISTIC_OFFSET + _EPISODE_STRIDE * int(self.deterministic_episode)
+            return self._fixed_generator.manual_seed((self.seed + offset) % (2**63))
         return self.generator
 
     def _randn(self, shape: tuple[int, ...], gen: torch.Generator, like: torch.Tensor):

@@ -45,3 +45,27 @@ def test_hold_pose_matches_a_zero_action_rollout():
         obs, reward, dones, _ = env.step(np.zeros((1, 24), dtype=np.float32))
         total, done = total + float(reward[0]), bool(dones[0])
     assert summarize(episodes)["total_reward_mean"] == total
+
+
+def test_deterministic_agent_episodes_differ_yet_repeat_exactly():
+    """A noise-free reset and deterministic planning used to repeat one episode K times."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+
+    def evaluate():
+        env = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=3)
+        return [e.total_reward for e in evaluate_episodes(agent, env, n_episodes=3)]
+
+    first = evaluate()
+    assert len(set(first)) == 3  # three distinct episodes from the same start state
+    assert evaluate() == first  # and the evaluation is reproducible
+    assert agent.policy.planner.deterministic_episode == 0  # restored afterwards
+    # its first episode is what plain deterministic predict calls give
+    env = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=3)
+    obs, state, starts, total, done = env.reset(), None, np.ones(1, bool), 0.0, False
+    while not done:
+        action, state = agent.predict(obs, state=state, episode_start=starts, deterministic=True)
+        obs, reward, dones, _ = env.step(action)
+        total, done, starts = total + float(reward[0]), bool(dones[0]), dones
+    assert total == first[0]
