@@ -9,6 +9,7 @@
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.exploration import VelocityExploration
+from ptl_agents.ground_truth import GroundTruthPolicy, SimulatorDynamics
 from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
 from ptl_agents.models import EnsembleDynamics, Normalizer, ProgressiveDynamics, make_dynamics
 from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
@@ -25,6 +26,7 @@ __all__ = [
     "CEMPlanner",
     "EnsembleDynamics",
     "EpisodeMetrics",
+    "GroundTruthPolicy",
     "MPCPolicy",
     "MPPIPlanner",
     "Normalizer",
@@ -32,6 +34,7 @@ __all__ = [
     "PriorityTrajectoryReplayBuffer",
     "ProgressiveDynamics",
     "RandomShootingPlanner",
+    "SimulatorDynamics",
     "TrajectoryReplayBuffer",
     "VelocityExploration",
     "evaluate_episodes",

@@ -49,8 +49,14 @@ class HoldPosePolicy:
 def evaluate_policy_row(
     policy: Any, env_id: str, n_episodes: int, seed: int, label: str
 ) -> dict[str, Any]:
-    """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``."""
+    """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``.
+
+    ``policy`` may also be a function of the evaluation VecEnv that returns one (for
+    a policy that plans in the env, as :func:`ground_truth_row` uses).
+    """
     env = make_vec_env(env_id, n_envs=1, seed=seed)
+    if not hasattr(policy, "predict") and callable(policy):
+        policy = policy(env)
     episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True)
     summary = summarize(episodes, *success_thresholds(env))
     env.close()
@@ -89,10 +95,35 @@ def evaluate_agents(
         per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label))
     rows = [_aggregate(per_agent, label)]
     if include_hold_pose:
-        action_dim = gym.make(env_id).action_space.shape[0]
-        hold = evaluate_policy_row(HoldPosePolicy(action_dim), env_id, n_episodes, seed, "")
-        rows.append(_aggregate([hold], "hold pose (zero action)"))
+        rows.append(hold_pose_row(env_id, n_episodes, seed))
     return rows
+
+
+def hold_pose_row(env_id: str, n_episodes: int = 10, seed: int = 1000) -> dict[str, Any]:
+    """The reference row of the zero action (the hand holds its rest pose)."""
+    action_dim = gym.make(env_id).action_space.shape[0]
+    hold = evaluate_policy_row(HoldPosePolicy(action_dim), env_id, n_episodes, seed, "")
+    return _aggregate([hold], "hold pose (zero action)")
+
+
+def ground_truth_row(
+    env_id: str,
+    n_episodes: int = 10,
+    seed: int = 1000,
+    label: str = "ground truth (simulator as model)",
+    **planner_settings: Any,
+) -> dict[str, Any]:
+    """The oracle row: :class:`~ptl_agents.GroundTruthPolicy` evaluated as the agents are.
+
+    :param planner_settings: :class:`~ptl_agents.GroundTruthPolicy` keywords
+        (``horizon``, ``n_samples``, ``planner_kwargs``, ``n_threads``, ...).
+    """
+    from ptl_agents.ground_truth import GroundTruthPolicy
+
+    def build(env: Any) -> GroundTruthPolicy:
+        return GroundTruthPolicy(env, **planner_settings)
+
+    return _aggregate([evaluate_policy_row(build, env_id, n_episodes, seed, label)], label)
 
 
 def _aggregate(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:

@@ -256,10 +256,14 @@ class BaodingEnv(HandEnv):
         adr = self.model.joint(f"ball{i + 1}_free").qposadr[0]
         return slice(adr, adr + 3)
 
-    def _place_targets(self) -> None:
-        xz = self.task.target_palm_xz(self._step_count)
+    def _place_targets(self, model: mujoco.MjModel | None = None, step: int | None = None) -> None:
+        model = self.model if model is None else model
+        xz = self.task.target_palm_xz(self._step_count if step is None else step)
         for i, site in enumerate(self._target_sites):
-            self.model.site_pos[site] = (xz[i, 0], TARGET_PALM_HEIGHT, xz[i, 1])
+            model.site_pos[site] = (xz[i, 0], TARGET_PALM_HEIGHT, xz[i, 1])
+
+    def _prepare_obs_model(self, model: mujoco.MjModel, step: int) -> None:
+        self._place_targets(model, step)
 
     def _perturb_rest(self, qpos: np.ndarray) -> np.ndarray:
         qpos = super()._perturb_rest(qpos)
@@ -279,15 +283,16 @@ class BaodingEnv(HandEnv):
         # mj_step leaves kinematics one substep old; targets are read in world frame.
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _get_obs(self) -> np.ndarray:
+    def _get_obs(self, data: mujoco.MjData | None = None) -> np.ndarray:
+        data = self.data if data is None else data
         obs = np.empty(OBS_DIM)
-        qpos = self.data.qpos[self._qpos_index]
-        qvel = self.data.qvel[self._qvel_index]
+        qpos = data.qpos[self._qpos_index]
+        qvel = data.qvel[self._qvel_index]
         obs[:N_HAND_JOINTS] = qpos[:N_HAND_JOINTS]
         obs[BALL1_POS], obs[BALL2_POS] = qpos[24:27], qpos[27:30]
         obs[BALL1_VEL], obs[BALL2_VEL] = qvel[0:3], qvel[3:6]
-        obs[TARGET1_XY] = self.data.site_xpos[self._target_sites[0], :2]
-        obs[TARGET2_XY] = self.data.site_xpos[self._target_sites[1], :2]
+        obs[TARGET1_XY] = data.site_xpos[self._target_sites[0], :2]
+        obs[TARGET2_XY] = data.site_xpos[self._target_sites[1], :2]
         return obs
 
     def _step_info(self, obs: np.ndarray, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:

@@ -46,6 +46,13 @@ def action_ranges(
     return fraction * (high - act_mid), fraction * (act_mid - low)
 
 
+def _usable_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -110,6 +117,9 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         self._viewer: Any = None
         self._step_count = 0
         self._last_obs: np.ndarray | None = None
+        self._sim_datas: list[mujoco.MjData] = []
+        self._obs_model: mujoco.MjModel | None = None
+        self._obs_data: mujoco.MjData | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(N_HAND_JOINTS,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
@@ -208,6 +218,63 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         }
         info.update({k: float(v) for k, v in self.task.reward_terms(next_obs).items()})
         return info
+
+    # --- the simulator as a model (ground-truth planning) ------------------------------
+    def simulate(self, actions: np.ndarray, n_threads: int | None = None) -> np.ndarray:
+        """Observations after each step of N action sequences from the current state.
+
+        The ground truth a learned model approximates (PDDM's
+        ``use_ground_truth_dynamics``): every sequence of ``actions`` (N, H, 24) in
+        [-1, 1] is simulated from the env's present full physics state with
+        ``mujoco.rollout`` (``n_threads`` threads, default: the usable cores),
+        exactly as ``step`` would, and the observation after each of its H steps is
+        returned, shape (N, H, obs_dim). The env itself is left as it was.
+        """
+        a = np.asarray(actions, dtype=np.float64)
+        if a.ndim != 3 or a.shape[-1] != self.action_space.shape[0] or 0 in a.shape[:2]:
+            raise ValueError(
+                f"actions must have shape (N, H, {self.action_space.shape[0]}) with N, H >= 1, "
+                f"got {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions must be finite; got NaN or infinite entries")
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("Call reset() before simulate().")
+        from mujoco import rollout
+
+        n, horizon = a.shape[:2]
+        control = np.repeat(self.action_to_ctrl(np.clip(a, -1.0, 1.0)), self.frame_skip, axis=1)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        start = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, start, spec)
+        threads = n_threads or _usable_cores()
+        if len(self._sim_datas) != threads:
+            self._sim_datas = [mujoco.MjData(self.model) for _ in range(threads)]
+        states, _ = rollout.rollout(
+            self.model, self._sim_datas, start[None], control,
+            initial_warmstart=self.data.qacc_warmstart[None].copy(),
+        )  # fmt: skip
+        step_ends = states[:, self.frame_skip - 1 :: self.frame_skip]  # (N, H, nstate)
+        return self._observe_states(step_ends, spec)
+
+    def _observe_states(self, states: np.ndarray, spec: int) -> np.ndarray:
+        """Observations of full physics states (N, H, nstate) reached at steps 1..H from now."""
+        if self._obs_model is None:
+            self._obs_model = copy.deepcopy(self.model)
+            self._obs_data = mujoco.MjData(self._obs_model)
+        model, data = self._obs_model, self._obs_data
+        n, horizon = states.shape[:2]
+        out = np.empty((n, horizon, self.observation_space.shape[0]))
+        for t in range(horizon):
+            self._prepare_obs_model(model, self._step_count + t + 1)
+            for i in range(n):
+                mujoco.mj_setState(model, data, states[i, t], spec)
+                mujoco.mj_kinematics(model, data)
+                out[i, t] = self._get_obs(data)
+        return out
+
+    def _prepare_obs_model(self, model: mujoco.MjModel, step: int) -> None:
+        """Set what the observation at ``step`` depends on beyond the state (Baoding: targets)."""
 
     # --- hooks ----------------------------------------------------------------------
     def _perturb_rest(self, qpos: np.ndarray) -> np.ndarray:

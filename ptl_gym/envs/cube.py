@@ -252,10 +252,11 @@ class CubeEnv(HandEnv):
         self.goal = np.asarray(CUBE_GOALS[self.goal_name], dtype=np.float64)
         self.data.mocap_quat[self._goal_mocap] = hinge_quat(self.goal)
 
-    def _get_obs(self) -> np.ndarray:
-        q = self.data.qpos[self._qpos_adr : self._qpos_adr + 6]
-        v = self.data.qvel[self._qvel_adr : self._qvel_adr + 6]
-        return np.concatenate([self.data.qpos[:N_HAND_JOINTS], q, v, self.goal])
+    def _get_obs(self, data: mujoco.MjData | None = None) -> np.ndarray:
+        data = self.data if data is None else data
+        q = data.qpos[self._qpos_adr : self._qpos_adr + 6]
+        v = data.qvel[self._qvel_adr : self._qvel_adr + 6]
+        return np.concatenate([data.qpos[:N_HAND_JOINTS], q, v, self.goal])
 
     def _step_info(self, obs: np.ndarray, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
         info = self._common_info(next_obs, dropped)

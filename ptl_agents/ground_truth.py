@@ -1,0 +1,147 @@
+"""The simulator as the planner's model: the ceiling a learned dynamics model aims at.
+
+PDDM has this as ``use_ground_truth_dynamics``. :class:`GroundTruthPolicy` plans
+with the same planners as :class:`~ptl_agents.MPCPolicy`, but scores candidates
+by simulating them exactly from the env's present state (``HandEnv.simulate``,
+batched over candidates with ``mujoco.rollout`` and threads). It needs no
+training, so it answers "is this task, at this size, solvable by this planner?"
+before hours of learning, and gives every results table an oracle row beside the
+hold pose. It is slow: each candidate step is 40 physics substeps.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ptl_agents.planners import make_planner, rollout_returns
+
+
+class SimulatorDynamics:
+    """An env's simulator behind the planner's model interface (an ensemble of one).
+
+    :param env: a ptl_gym env (anything whose unwrapped env has ``simulate``).
+    :param n_threads: threads of ``mujoco.rollout`` (default: the usable cores).
+    """
+
+    ensemble_size = 1
+
+    def __init__(self, env: gym.Env, n_threads: int | None = None) -> None:
+        self.env = _simulating_env(env)
+        self.n_threads = n_threads
+
+    @torch.no_grad()
+    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """States (H + 1, 1, 1, N, obs_dim) of candidates (1, N, H, A) from the env's state.
+
+        ``obs`` must be the env's current observation (it is the first state returned);
+        the simulation starts from the env's full physics state, not from ``obs``.
+        """
+        if obs.shape[0] != 1 or actions.shape[0] != 1:
+            raise ValueError(
+                f"the simulator plans for its one env: expected obs (1, obs_dim) and actions "
+                f"(1, N, H, A), got {tuple(obs.shape)} and {tuple(actions.shape)}"
+            )
+        predicted = self.env.simulate(actions[0].cpu().numpy(), self.n_threads)  # (N, H, D)
+        start = np.broadcast_to(obs.cpu().numpy()[:, None], (predicted.shape[0], 1, obs.shape[-1]))
+        states = np.concatenate([start, predicted], axis=1).transpose(1, 0, 2)  # (H + 1, N, D)
+        return torch.as_tensor(states, dtype=obs.dtype, device=obs.device)[:, None, None]
+
+
+def _simulating_env(env: gym.Env) -> Any:
+    inner = getattr(env, "unwrapped", env)
+    if not callable(getattr(inner, "simulate", None)) or not hasattr(inner, "task"):
+        raise TypeError(
+            f"ground-truth planning needs a ptl_gym env (with simulate() and a task), got "
+            f"{type(inner).__name__}"
+        )
+    return inner
+
+
+class GroundTruthPolicy:
+    """Model-predictive control with the true simulator as the model (SB3's ``predict``).
+
+    The policy plans in the env it was given: call ``predict`` with that env's
+    current observation, step that env with the action, and pass the returned
+    state (the warm-start mean, (1, H, A)) back, as with
+    :class:`~ptl_agents.MPCPolicy`. With a ``DummyVecEnv`` of one env, give it the
+    VecEnv (it plans in ``envs[0]``).
+
+    :param env: the ptl_gym env to plan in (or a one-env ``DummyVecEnv``).
+    :param planner: ``"mppi"`` (PDDM's), ``"cem"`` or ``"random"``.
+    :param horizon: planning horizon H.
+    :param n_samples: candidate sequences N per step.
+    :param planner_kwargs: planner settings (MPPI: ``kappa``, ``sigma``, ``beta``).
+    :param seed: seed of the planner's noise.
+    :param termination_penalty: per-step penalty after a simulated drop (default: the
+        task's ``drop_penalty``, as :class:`~ptl_agents.PTLAgent` plans).
+    :param n_threads: threads of the batched simulation (default: the usable cores).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env | Any,
+        planner: str = "mppi",
+        horizon: int = 7,
+        n_samples: int = 200,
+        planner_kwargs: dict[str, Any] | None = None,
+        seed: int = 0,
+        termination_penalty: float | None = None,
+        n_threads: int | None = None,
+    ) -> None:
+        envs = getattr(env, "envs", None)
+        if envs is not None:
+            if len(envs) != 1:
+                raise ValueError(f"GroundTruthPolicy plans in one env; the VecEnv has {len(envs)}")
+            env = envs[0]
+        self.dynamics = SimulatorDynamics(env, n_threads)
+        task = self.dynamics.env.task
+        self.action_space = self.dynamics.env.action_space
+        self.action_dim, self.horizon = int(self.action_space.shape[0]), int(horizon)
+        self.planner = make_planner(planner, self.action_dim, self.horizon, int(n_samples), seed,
+                                    **(planner_kwargs or {}))  # fmt: skip
+        self.reward_fn = task.reward_fn
+        self.termination_penalty = (
+            getattr(task, "drop_penalty", None) if termination_penalty is None
+            else termination_penalty
+        )  # fmt: skip
+
+    def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Exact returns (1, N) of candidate sequences (1, N, H, A) from the env's state."""
+        return rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
+                               self.termination_penalty)  # fmt: skip
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's ``predict`` for the one env: ``(action, warm-start mean)``."""
+        obs = np.asarray(observation, dtype=np.float32)
+        vectorized = obs.ndim == 2
+        if obs.shape[-1] != self.dynamics.env.observation_space.shape[0] or (
+            vectorized and obs.shape[0] != 1
+        ) or obs.ndim > 2:  # fmt: skip
+            raise ValueError(
+                f"GroundTruthPolicy.predict takes the env's observation, shape "
+                f"{self.dynamics.env.observation_space.shape} or (1, ...); got {obs.shape}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("the observation passed to predict() contains NaN or inf")
+        expected = (1, self.horizon, self.action_dim)
+        restart = episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0])
+        if state is None or np.shape(state) != expected or restart:
+            state = np.zeros(expected, dtype=np.float32)
+        obs_t = torch.as_tensor(obs.reshape(1, -1))
+        mean = torch.as_tensor(np.asarray(state, dtype=np.float32))
+        action, new_mean = self.planner.plan(obs_t, mean, self.predicted_returns, deterministic)
+        action = np.clip(action.numpy(), self.action_space.low, self.action_space.high)
+        return (action if vectorized else action[0]), new_mean.numpy()
+
+
+__all__ = ["GroundTruthPolicy", "SimulatorDynamics"]

@@ -1,0 +1,85 @@
+"""The simulator as the planner's model: HandEnv.simulate and GroundTruthPolicy."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from point_mass import PointMassEnv
+from stable_baselines3.common.env_util import make_vec_env
+
+from ptl_agents import GroundTruthPolicy, evaluate_episodes
+
+
+def _advanced_env(env_id, steps=3, seed=0):
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        env.step(rng.uniform(-0.3, 0.3, 24).astype(np.float32))
+    return env, rng
+
+
+@pytest.mark.parametrize("env_id", ["PTL-Baoding-Big-v0", "PTL-Cube-Big-v0"])
+def test_simulate_equals_env_step_and_leaves_the_env_unchanged(env_id):
+    env, rng = _advanced_env(env_id)
+    inner = env.unwrapped
+    sequences = rng.uniform(-0.3, 0.3, (4, 5, 24)).astype(np.float32)
+    qpos, qvel, last = inner.data.qpos.copy(), inner.data.qvel.copy(), inner._last_obs.copy()
+    predicted = inner.simulate(sequences, n_threads=2)
+    assert predicted.shape == (4, 5, env.observation_space.shape[0])
+    np.testing.assert_array_equal(inner.data.qpos, qpos)  # nothing of the env moved
+    np.testing.assert_array_equal(inner.data.qvel, qvel)
+    np.testing.assert_array_equal(inner._last_obs, last)
+    for action, expected in zip(sequences[2], predicted[2], strict=True):
+        obs, *_ = env.step(action)
+        np.testing.assert_array_equal(obs, expected)  # bit for bit, targets included
+
+
+def test_simulate_rejects_bad_input():
+    env = gym.make("PTL-Baoding-Big-v0")
+    with pytest.raises(gym.error.ResetNeeded):
+        env.unwrapped.simulate(np.zeros((1, 2, 24)))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(N, H, 24\)"):
+        env.unwrapped.simulate(np.zeros((2, 24)))
+    bad = np.zeros((1, 2, 24))
+    bad[0, 1, 3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        env.unwrapped.simulate(bad)
+
+
+def test_predicted_returns_are_the_rewards_the_env_pays():
+    env, rng = _advanced_env("PTL-Baoding-Big-v0")
+    policy = GroundTruthPolicy(env, horizon=4, n_samples=8, n_threads=2)
+    obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
+    candidates = torch.as_tensor(rng.uniform(-0.2, 0.2, (1, 3, 4, 24)), dtype=torch.float32)
+    returns = policy.predicted_returns(obs, candidates)
+    total = 0.0
+    for action in candidates[0, 1].numpy():
+        _, reward, terminated, _, _ = env.step(action)
+        total += reward
+        assert not terminated
+    assert returns.shape == (1, 3)
+    assert returns[0, 1].item() == pytest.approx(total, rel=1e-5)  # float32 reward vs float64
+
+
+def test_predict_follows_the_sb3_contract_and_plans_reproducibly():
+    vec = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=0)
+    policy = GroundTruthPolicy(vec, horizon=2, n_samples=8, seed=1, n_threads=1)
+    obs = vec.reset()
+    action, state = policy.predict(obs, deterministic=True)
+    assert action.shape == (1, 24) and state.shape == (1, 2, 24)
+    assert np.all(np.abs(action) <= 1.0)
+    again, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, again)
+    single, _ = policy.predict(obs[0], state=state, episode_start=np.array([True]),
+                               deterministic=True)  # fmt: skip
+    np.testing.assert_array_equal(single, action[0])  # a restart ignores the old state
+    episodes = evaluate_episodes(policy, vec, n_episodes=1)
+    assert len(episodes) == 1 and episodes[0].length >= 1
+    with pytest.raises(ValueError, match="one env"):
+        GroundTruthPolicy(make_vec_env("PTL-Baoding-Big-v0", n_envs=2))
+    with pytest.raises(TypeError, match="ptl_gym env"):
+        GroundTruthPolicy(PointMassEnv())
+    with pytest.raises(ValueError, match="observation"):
+        policy.predict(np.zeros(5, dtype=np.float32))
