@@ -10,8 +10,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from ptl_agents import GroundTruthPolicy, evaluate_episodes
 
 
-def _advanced_env(env_id, steps=3, seed=0):
-    env = gym.make(env_id)
+def _advanced_env(env_id, steps=3, seed=0, **env_kwargs):
+    env = gym.make(env_id, **env_kwargs)
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -20,10 +20,11 @@ def _advanced_env(env_id, steps=3, seed=0):
 
 
 @pytest.mark.parametrize("env_id", ["PTL-Baoding-Big-v0", "PTL-Cube-Big-v0"])
-def test_simulate_equals_env_step_and_leaves_the_env_unchanged(env_id):
-    env, rng = _advanced_env(env_id)
+@pytest.mark.parametrize("rate_limit", [0.3, None])
+def test_simulate_equals_env_step_and_leaves_the_env_unchanged(env_id, rate_limit):
+    env, rng = _advanced_env(env_id, command_rate_limit=rate_limit)
     inner = env.unwrapped
-    sequences = rng.uniform(-0.3, 0.3, (4, 5, 24)).astype(np.float32)
+    sequences = rng.uniform(-1.0, 1.0, (4, 5, 24)).astype(np.float32)  # the limit binds
     qpos, qvel, last = inner.data.qpos.copy(), inner.data.qvel.copy(), inner._last_obs.copy()
     predicted = inner.simulate(sequences, n_threads=2)
     assert predicted.shape == (4, 5, env.observation_space.shape[0])
@@ -32,7 +33,10 @@ def test_simulate_equals_env_step_and_leaves_the_env_unchanged(env_id):
     np.testing.assert_array_equal(inner._last_obs, last)
     for action, expected in zip(sequences[2], predicted[2], strict=True):
         obs, *_ = env.step(action)
-        np.testing.assert_array_equal(obs, expected)  # bit for bit, targets included
+        if rate_limit is None:
+            np.testing.assert_array_equal(obs, expected)  # bit for bit, targets included
+        else:  # one rollout per step: equal to the solver's tolerance
+            np.testing.assert_allclose(obs, expected, rtol=0, atol=1e-9)
 
 
 def test_simulate_rejects_bad_input():
@@ -83,3 +87,23 @@ def test_predict_follows_the_sb3_contract_and_plans_reproducibly():
         GroundTruthPolicy(PointMassEnv())
     with pytest.raises(ValueError, match="observation"):
         policy.predict(np.zeros(5, dtype=np.float32))
+
+
+def test_commanded_targets_stay_within_the_rate_limit_of_the_joints():
+    env = gym.make("PTL-Baoding-Big-v0")
+    inner = env.unwrapped
+    env.reset(seed=0)
+    assert inner.command_rate_limit == 0.3  # PDDM's default
+    for action in (np.ones(24), -np.ones(24), np.zeros(24)):
+        before = inner.data.qpos[:24].copy()
+        env.step(action.astype(np.float32))
+        assert np.abs(inner.data.ctrl - before).max() <= 0.3 + 1e-12
+    wanted = inner.action_to_ctrl(np.ones(24))
+    assert np.abs(wanted - inner.data.qpos[:24]).max() > 0.3  # so the limit did bind
+    free = gym.make("PTL-Baoding-Big-v0", command_rate_limit=None)
+    free.reset(seed=0)
+    free.step(np.ones(24, dtype=np.float32))
+    np.testing.assert_allclose(free.unwrapped.data.ctrl, free.unwrapped.action_to_ctrl(np.ones(24)))
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="command_rate_limit"):
+            gym.make("PTL-Baoding-Big-v0", command_rate_limit=bad)

@@ -25,7 +25,10 @@ def _episode(env, actions) -> tuple[int, np.ndarray]:
 
 @pytest.mark.parametrize("make", [BaodingEnv, CubeEnv])
 def test_noslip_off_keeps_rest_and_random_behaviour(make):
-    ours, adroit = make(), make(physics=ADROIT_NOSLIP)
+    # measured (DESIGN.md) with targets written as mapped: without PDDM's rate limit,
+    # random actions drop the objects within a few steps, which is what is compared here
+    ours = make(command_rate_limit=None)
+    adroit = make(physics=ADROIT_NOSLIP, command_rate_limit=None)
     assert ours.model.opt.noslip_iterations == 0 and adroit.model.opt.noslip_iterations == 20
     still = np.zeros((100, 24))
     for env in (ours, adroit):

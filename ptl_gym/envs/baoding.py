@@ -9,7 +9,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ptl_gym.envs.base import HandEnv, Scene, action_ranges
+from ptl_gym.envs.base import COMMAND_RATE_LIMIT, HandEnv, Scene, action_ranges
 from ptl_gym.hand import (
     DEFAULT_PHYSICS,
     N_HAND_JOINTS,
@@ -209,13 +209,16 @@ class BaodingEnv(HandEnv):
     :param direction: ``"ccw"`` (default) or ``"cw"``.
     :param period: control steps per revolution of the targets (default 60).
     :param reset_noise_scale: see Starting State (default 0).
+    :param command_rate_limit: PDDM's rate limit: each commanded joint target within this
+        many radians of the joint's position (default 0.3); ``None`` turns it off.
     :param render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
     :param width: frame width for ``"rgb_array"``.
     :param height: frame height for ``"rgb_array"``.
     :param physics: :class:`ptl_gym.hand.PhysicsOptions` (the documented defaults).
 
     ## Version History
-    * v0: first version.
+    * v0: first version; since 2026-12-15 with PDDM's commanded-position rate limit
+      (``command_rate_limit=0.3``) on by default.
     """
 
     def __init__(
@@ -225,6 +228,7 @@ class BaodingEnv(HandEnv):
         direction: str = "ccw",
         period: int = 60,
         reset_noise_scale: float = 0.0,
+        command_rate_limit: float | None = COMMAND_RATE_LIMIT,
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
@@ -235,7 +239,7 @@ class BaodingEnv(HandEnv):
         scene = baoding_scene(radii, masses, physics)
         super().__init__(
             scene, OBS_DIM, render_mode, width, height, reset_noise_scale=reset_noise_scale,
-            physics=physics,
+            physics=physics, command_rate_limit=command_rate_limit,
         )  # fmt: skip
         self.ball_radii, self.ball_masses = radii, masses
         ball_z = [self.rest_qpos[self._ball_qpos(i)][2] for i in (0, 1)]

@@ -38,6 +38,11 @@ class Scene:
     act_lower: np.ndarray
 
 
+#: PDDM's commanded-position rate limit: each joint target within this many radians of
+#: the joint's position when the command is given (its ``vel_bounds`` of 3 rad/s x 0.1 s).
+COMMAND_RATE_LIMIT = 0.3
+
+
 def action_ranges(
     model: mujoco.MjModel, act_mid: np.ndarray, fraction: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -70,6 +75,9 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     :param camera: name of the camera that renders.
     :param reset_noise_scale: half-width of the uniform noise added at reset.
     :param physics: physics options the scene was built with.
+    :param command_rate_limit: each commanded joint target is clipped to within this
+        many radians of the joint's present position (PDDM's rate limit, 0.3 per
+        0.1 s step); ``None`` writes the targets as mapped.
     """
 
     # "human" is offered only where a display exists, so that checkers which try
@@ -89,7 +97,15 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         camera: str = "palm_view",
         reset_noise_scale: float = 0.0,
         physics: PhysicsOptions = DEFAULT_PHYSICS,
+        command_rate_limit: float | None = COMMAND_RATE_LIMIT,
     ) -> None:
+        if command_rate_limit is not None and not (
+            np.isfinite(command_rate_limit) and command_rate_limit > 0
+        ):
+            raise ValueError(
+                f"command_rate_limit must be a number of radians > 0, or None for no limit; "
+                f"got {command_rate_limit}"
+            )
         if render_mode not in (None, "human", "rgb_array"):
             raise ValueError(
                 f"render_mode must be 'rgb_array', 'human' or None, got {render_mode!r}"
@@ -111,6 +127,9 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         self._act_upper = scene.act_upper.copy()
         self._act_lower = scene.act_lower.copy()
         self.reset_noise_scale = float(reset_noise_scale)
+        self.command_rate_limit = None if command_rate_limit is None else float(command_rate_limit)
+        # the qpos entry each actuator drives (all hand actuators act on one joint each)
+        self._actuated_qpos = self.model.jnt_qposadr[self.model.actuator_trnid[:, 0]]
         self.render_mode = render_mode
         self.width, self.height, self.camera = int(width), int(height), camera
         self._renderer: mujoco.Renderer | None = None
@@ -171,6 +190,18 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
             self.act_mid + action * self._act_lower,
         )
 
+    def command(self, action: np.ndarray, joint_positions: np.ndarray) -> np.ndarray:
+        """The actuator targets written for ``action`` when the joints are at ``joint_positions``.
+
+        :meth:`action_to_ctrl`, then PDDM's rate limit if ``command_rate_limit`` is set.
+        Batched: any leading shape shared by both arguments.
+        """
+        ctrl = self.action_to_ctrl(action)
+        if self.command_rate_limit is None:
+            return ctrl
+        limit = self.command_rate_limit
+        return np.clip(ctrl, joint_positions - limit, joint_positions + limit)
+
     # --- gymnasium API --------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -196,7 +227,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._last_obs is None:
             raise gym.error.ResetNeeded("Call reset() before step().")
         a = self._check_action(action)
-        self.data.ctrl[:] = self.action_to_ctrl(a)
+        self.data.ctrl[:] = self.command(a, self.data.qpos[self._actuated_qpos])
         self._step_count += 1
         self._before_substeps()
         mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
@@ -226,9 +257,10 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         The ground truth a learned model approximates (PDDM's
         ``use_ground_truth_dynamics``): every sequence of ``actions`` (N, H, 24) in
         [-1, 1] is simulated from the env's present full physics state with
-        ``mujoco.rollout`` (``n_threads`` threads, default: the usable cores),
-        exactly as ``step`` would, and the observation after each of its H steps is
-        returned, shape (N, H, obs_dim). The env itself is left as it was.
+        ``mujoco.rollout`` (``n_threads`` threads, default: the usable cores), as
+        ``step`` would (bit for bit without the rate limit; to the solver's tolerance
+        with it), and the observation after each of its H steps is returned, shape
+        (N, H, obs_dim). The env itself is left as it was.
         """
         a = np.asarray(actions, dtype=np.float64)
         if a.ndim != 3 or a.shape[-1] != self.action_space.shape[0] or 0 in a.shape[:2]:
@@ -243,18 +275,33 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         from mujoco import rollout
 
         n, horizon = a.shape[:2]
-        control = np.repeat(self.action_to_ctrl(np.clip(a, -1.0, 1.0)), self.frame_skip, axis=1)
+        a = np.clip(a, -1.0, 1.0)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         start = np.empty(mujoco.mj_stateSize(self.model, spec))
         mujoco.mj_getState(self.model, self.data, start, spec)
         threads = n_threads or _usable_cores()
         if len(self._sim_datas) != threads:
             self._sim_datas = [mujoco.MjData(self.model) for _ in range(threads)]
-        states, _ = rollout.rollout(
-            self.model, self._sim_datas, start[None], control,
-            initial_warmstart=self.data.qacc_warmstart[None].copy(),
-        )  # fmt: skip
-        step_ends = states[:, self.frame_skip - 1 :: self.frame_skip]  # (N, H, nstate)
+        warmstart = self.data.qacc_warmstart[None].copy()
+        if self.command_rate_limit is None:  # open loop: every step's targets known now
+            control = np.repeat(self.action_to_ctrl(a), self.frame_skip, axis=1)
+            states, _ = rollout.rollout(self.model, self._sim_datas, start[None], control,
+                                        initial_warmstart=warmstart)  # fmt: skip
+            step_ends = states[:, self.frame_skip - 1 :: self.frame_skip]  # (N, H, nstate)
+            return self._observe_states(step_ends, spec)
+        # The rate limit depends on the joints' positions when each command is given: one
+        # rollout per control step, each from the states the previous one reached. Later
+        # steps start from the first step's solver warm start, so they match env.step to
+        # the solver's tolerance rather than bit for bit.
+        qpos_in_state = 1 + self._actuated_qpos  # FULLPHYSICS: time, qpos, qvel, act
+        step_ends = np.empty((n, horizon, start.size))
+        current = np.repeat(start[None], n, axis=0)
+        for t in range(horizon):
+            ctrl = self.command(a[:, t], current[:, qpos_in_state])
+            control = np.repeat(ctrl[:, None], self.frame_skip, axis=1)
+            states, _ = rollout.rollout(self.model, self._sim_datas, current, control,
+                                        initial_warmstart=warmstart)  # fmt: skip
+            current = step_ends[:, t] = states[:, -1]
         return self._observe_states(step_ends, spec)
 
     def _observe_states(self, states: np.ndarray, spec: int) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ptl_gym.envs.base import HandEnv, Scene, action_ranges
+from ptl_gym.envs.base import COMMAND_RATE_LIMIT, HandEnv, Scene, action_ranges
 from ptl_gym.hand import (
     DEFAULT_PHYSICS,
     N_HAND_JOINTS,
@@ -215,19 +215,23 @@ class CubeEnv(HandEnv):
     ## Arguments
     :param cube_size: edge length (m) in [0.045, 0.08]; 0.067 is PDDM's die.
     :param reset_noise_scale: see Starting State (default 0).
+    :param command_rate_limit: PDDM's rate limit: each commanded joint target within this
+        many radians of the joint's position (default 0.3); ``None`` turns it off.
     :param render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
     :param width: frame width for ``"rgb_array"``.
     :param height: frame height for ``"rgb_array"``.
     :param physics: :class:`ptl_gym.hand.PhysicsOptions` (the documented defaults).
 
     ## Version History
-    * v0: first version.
+    * v0: first version; since 2026-12-15 with PDDM's commanded-position rate limit
+      (``command_rate_limit=0.3``) on by default.
     """
 
     def __init__(
         self,
         cube_size: float = BIG_CUBE_SIZE,
         reset_noise_scale: float = 0.0,
+        command_rate_limit: float | None = COMMAND_RATE_LIMIT,
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
@@ -237,7 +241,7 @@ class CubeEnv(HandEnv):
         scene = cube_scene(self.cube_size, physics)
         super().__init__(
             scene, OBS_DIM, render_mode, width, height, reset_noise_scale=reset_noise_scale,
-            physics=physics,
+            physics=physics, command_rate_limit=command_rate_limit,
         )  # fmt: skip
         self._qpos_adr = self.model.joint("OBJTx").qposadr[0]
         self._qvel_adr = self.model.joint("OBJTx").dofadr[0]
