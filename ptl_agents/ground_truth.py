@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ptl_agents.planners import make_planner, rollout_returns
+from ptl_agents.policies import warm_start_means
 
 
 class SimulatorDynamics:
@@ -133,12 +134,10 @@ class GroundTruthPolicy:
             )
         if not np.all(np.isfinite(obs)):
             raise ValueError("the observation passed to predict() contains NaN or inf")
-        expected = (1, self.horizon, self.action_dim)
-        restart = episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0])
-        if state is None or np.shape(state) != expected or restart:
-            state = np.zeros(expected, dtype=np.float32)
         obs_t = torch.as_tensor(obs.reshape(1, -1))
-        mean = torch.as_tensor(np.asarray(state, dtype=np.float32))
+        mean = torch.as_tensor(
+            warm_start_means(state, episode_start, 1, self.horizon, self.action_dim)
+        )
         action, new_mean = self.planner.plan(obs_t, mean, self.predicted_returns, deterministic)
         action = np.clip(action.numpy(), self.action_space.low, self.action_space.high)
         return (action if vectorized else action[0]), new_mean.numpy()

@@ -76,9 +76,7 @@ def rollout_returns(
         states, step_actions, next_states = (torch.stack(x) for x in zip(*steps, strict=True))
     reward, terminated = split_reward(reward_fn(states, step_actions, next_states))
     terminations = terminated.to(torch.int32).cumsum(0)
-    done_before = (
-        terminations - terminated.to(torch.int32)
-    ) > 0  # a termination at an earlier step
+    done_before = terminations > terminated  # some earlier step terminated
     if termination_penalty is None:
         # every step after the first termination repeats that step's reward
         first = (terminations == 0).sum(0, keepdim=True).clamp_max(reward.shape[0] - 1)

@@ -31,6 +31,26 @@ def _is_unit_box(space: spaces.Box) -> bool:
     return bool(np.all(space.low == -1.0) and np.all(space.high == 1.0))
 
 
+def warm_start_means(
+    state: Any, episode_start: Any, n_envs: int, horizon: int, action_dim: int
+) -> np.ndarray:
+    """Each env's warm-start mean (n_envs, horizon, action_dim) for the next plan.
+
+    ``state`` as ``predict`` returned it; rows whose ``episode_start`` is True, or all
+    rows if ``state`` is missing or of another shape, start from zeros.
+    """
+    expected = (n_envs, horizon, action_dim)
+    if state is None or np.shape(state) != expected:
+        return np.zeros(expected, dtype=np.float32)
+    state = np.array(state, dtype=np.float32)
+    if episode_start is not None:
+        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+        if starts.size != n_envs:
+            raise ValueError(f"episode_start has {starts.size} entries for {n_envs} observations")
+        state[starts] = 0.0
+    return state
+
+
 class MPCPolicy(BasePolicy):
     """Model-predictive control with a learned ensemble (PDDM's controller).
 
@@ -175,18 +195,7 @@ class MPCPolicy(BasePolicy):
         return np.zeros((n_envs, self.horizon, self.action_dim), dtype=np.float32)
 
     def _warm_start(self, state: Any, episode_start: Any, n_envs: int) -> np.ndarray:
-        expected = (n_envs, self.horizon, self.action_dim)
-        if state is None or np.shape(state) != expected:
-            return self.initial_state(n_envs)
-        state = np.array(state, dtype=np.float32)
-        if episode_start is not None:
-            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            if starts.size != n_envs:
-                raise ValueError(
-                    f"episode_start has {starts.size} entries for {n_envs} observations"
-                )
-            state[starts] = 0.0
-        return state
+        return warm_start_means(state, episode_start, n_envs, self.horizon, self.action_dim)
 
     @torch.no_grad()
     def plan(

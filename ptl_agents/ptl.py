@@ -246,9 +246,8 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def set_precision(self, precision: str) -> None:
         """Plan and train in ``precision`` from now on; the weights are unchanged."""
-        check_precision(precision)
+        self.policy.set_precision(precision)  # checks the value
         self.policy_kwargs["precision"] = precision
-        self.policy.set_precision(precision)
 
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""

@@ -25,6 +25,7 @@ from stable_baselines3.common.logger import configure
 from ptl_agents import config as cfg
 from ptl_agents.evaluation import evaluate_agents, write_results
 from ptl_agents.ptl import PTLAgent
+from ptl_gym.envs.base import usable_cores
 
 AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.pkl", "progress.csv"
 
@@ -162,14 +163,6 @@ def transfer_run(
     _logger(agent, folder, verbose)
     _learn(agent, folder, config, progress_bar, iterations)
     return agent
-
-
-def usable_cores() -> int:
-    """Cores this process may run on (its CPU affinity), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def pin_one_thread() -> None:

@@ -51,7 +51,8 @@ def action_ranges(
     return fraction * (high - act_mid), fraction * (act_mid - low)
 
 
-def _usable_cores() -> int:
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -279,7 +280,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         start = np.empty(mujoco.mj_stateSize(self.model, spec))
         mujoco.mj_getState(self.model, self.data, start, spec)
-        threads = n_threads or _usable_cores()
+        threads = n_threads or usable_cores()
         if len(self._sim_datas) != threads:
             self._sim_datas = [mujoco.MjData(self.model) for _ in range(threads)]
         warmstart = self.data.qacc_warmstart[None].copy()
