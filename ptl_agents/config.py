@@ -15,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from ptl_agents.models import NORMALIZER_UPDATES, WEIGHT_INITS
 from ptl_agents.planners import PLANNERS
 from ptl_agents.precision import PRECISIONS
 from ptl_agents.presets import PRESETS, TOTAL_TIMESTEPS, get_preset
@@ -56,6 +57,17 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "n_random_rollouts": (_whole(0), "a whole number >= 0"),
     "random_rollout_length": (_whole(1), "a whole number >= 1"),
     "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),
+    "random_phase_in_steps": (lambda v: isinstance(v, bool), "true or false"),
+    "random_steps_per_iteration": (_whole(0), "a whole number >= 0"),
+    "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
+    "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    "weight_init": (lambda v: v in WEIGHT_INITS, f"one of {list(WEIGHT_INITS)}"),
+    "normalizer_update": (
+        _optional(lambda v: v in NORMALIZER_UPDATES),
+        f"null or one of {list(NORMALIZER_UPDATES)}",
+    ),
+    "known_targets": (lambda v: isinstance(v, bool), "true or false"),
+    "risk_aversion": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),

@@ -22,6 +22,10 @@ from torch import nn
 torch.set_flush_denormal(True)
 
 _MIN_STD = 1e-6
+#: Weight initializations of :class:`EnsembleLinear` (``"xavier"`` is PDDM's).
+WEIGHT_INITS = ("torch", "xavier")
+#: What :meth:`EnsembleDynamics.refit_normalizer` does with the statistics.
+NORMALIZER_UPDATES = ("refit", "preserve", "freeze")
 
 
 class Normalizer(nn.Module):
@@ -57,6 +61,11 @@ class Normalizer(nn.Module):
             getattr(self, f"{name}_mean").copy_(value.mean(0))
             getattr(self, f"{name}_std").copy_(value.std(0).clamp_min(_MIN_STD))
 
+    def input_statistics(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of the network input ``[s, a]`` (copies)."""
+        mean = torch.cat([self.obs_mean, self.action_mean])
+        return mean, torch.cat([self.obs_std, self.action_std])
+
     def normalize_inputs(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Normalized ``[s, a]`` (actions clipped to [-1, 1] first), any leading shape."""
         norm_obs = (obs - self.obs_mean) / self.obs_std
@@ -89,9 +98,19 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features)) if bias else None
         self.reset_parameters()
 
-    def reset_parameters(self) -> None:
-        """PyTorch's default ``nn.Linear`` initialization, member by member."""
-        bound = 1.0 / math.sqrt(self.weight.shape[1])
+    def reset_parameters(self, weight_init: str = "torch") -> None:
+        """Re-draw every member's weights: ``"torch"`` (``nn.Linear``'s default) or
+        ``"xavier"`` (Glorot-uniform weights and zero biases, PDDM's TensorFlow init)."""
+        fan_in, fan_out = self.weight.shape[1], self.weight.shape[2]
+        if weight_init == "xavier":
+            bound = math.sqrt(6.0 / (fan_in + fan_out))
+            nn.init.uniform_(self.weight, -bound, bound)
+            if self.bias is not None:
+                nn.init.zeros_(self.bias)
+            return
+        if weight_init != "torch":
+            raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
+        bound = 1.0 / math.sqrt(fan_in)
         nn.init.uniform_(self.weight, -bound, bound)
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
@@ -239,8 +258,11 @@ class EnsembleDynamics(nn.Module):
         action_dim: int,
         ensemble_size: int = 3,
         net_arch: Sequence[int] = (250, 250),
+        weight_init: str = "torch",
     ) -> None:
         super().__init__()
+        if weight_init not in WEIGHT_INITS:
+            raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
         if ensemble_size < 1 or any(int(h) < 1 for h in net_arch):
             raise ValueError(
                 f"ensemble_size must be >= 1 and every net_arch entry >= 1, got "
@@ -254,6 +276,10 @@ class EnsembleDynamics(nn.Module):
             EnsembleLinear(self.ensemble_size, a, b)
             for a, b in zip(sizes[:-1], sizes[1:], strict=True)
         )
+        self.weight_init = weight_init
+        if weight_init != "torch":
+            for layer in self.layers:
+                layer.reset_parameters(weight_init)
         self.normalizer = Normalizer(self.obs_dim, self.action_dim)
         #: dtype of the matmuls in :meth:`rollout` (see :mod:`ptl_agents.precision`); the
         #: weights themselves stay float32.
@@ -262,7 +288,52 @@ class EnsembleDynamics(nn.Module):
     def reset_parameters(self) -> None:
         """Re-initialize every member's weights (the normalizer is kept)."""
         for layer in self.layers:
-            layer.reset_parameters()
+            layer.reset_parameters(self.weight_init)
+
+    def _output_layers(self) -> list[EnsembleLinear]:
+        # Every product that adds into the output (the normalized delta).
+        return [self.layers[-1]]
+
+    @torch.no_grad()
+    def refit_normalizer(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        update: str = "refit",
+    ) -> None:
+        """Update the normalizer from training data (N, dim).
+
+        ``"refit"`` takes the new statistics (PDDM, which re-initializes the weights
+        each iteration); ``"preserve"`` takes them and re-expresses the first and last
+        layers in the new units, so a warm-started model computes exactly the same
+        function of raw inputs as before; ``"freeze"`` keeps the first fit's.
+        """
+        if update not in NORMALIZER_UPDATES:
+            raise ValueError(
+                f"normalizer update must be one of {NORMALIZER_UPDATES}, got {update!r}"
+            )
+        norm = self.normalizer
+        fitted = bool((norm.obs_std != 1).any() or (norm.obs_mean != 0).any())
+        if update == "freeze" and fitted:
+            return
+        old_in_mean, old_in_std = norm.input_statistics()
+        old_delta_mean, old_delta_std = norm.delta_mean.clone(), norm.delta_std.clone()
+        norm.fit(obs, actions, next_obs)
+        if update != "preserve" or not fitted:
+            return
+        new_in_mean, new_in_std = norm.input_statistics()
+        # x_old = (s1 x_new + m1 - m0) / s0, so W x_old + b = (W s1/s0) x_new + b + W (m1-m0)/s0
+        first = self.layers[0]
+        shift = ((new_in_mean - old_in_mean) / old_in_std) @ first.weight  # (E, out)
+        first.bias += shift.unsqueeze(1)
+        first.weight *= (new_in_std / old_in_std)[None, :, None]
+        # out_new = (out_old * d0 + m0 - m1) / d1 for every product adding into the output
+        scale = old_delta_std / norm.delta_std
+        for layer in self._output_layers():
+            layer.weight *= scale
+        last = self.layers[-1]
+        last.bias.mul_(scale).add_((old_delta_mean - norm.delta_mean) / norm.delta_std)
 
     def _members_input(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         # (E, *batch, in) or (*batch, in) shared by all members -> (E, B, in)
@@ -396,6 +467,7 @@ def fit_dynamics(
     rng: np.random.Generator,
     max_steps: int | None = None,
     compute_dtype: torch.dtype = torch.float32,
+    noise_to_signal: float = 0.0,
 ) -> tuple[int, int, list[float]]:
     """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
 
@@ -404,9 +476,24 @@ def fit_dynamics(
     ``compute_dtype=torch.bfloat16`` the forward and backward matmuls run under
     bfloat16 autocast; the weights, their gradients and the optimizer stay float32.
 
+    With ``noise_to_signal > 0`` (PDDM: 0.01) every minibatch gets fresh Gaussian noise
+    of that fraction of each dimension's std (the normalizer's) on the observations,
+    the actions and the state changes it is trained to predict.
+
     :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
     """
+    if not math.isfinite(noise_to_signal) or noise_to_signal < 0:
+        raise ValueError(f"noise_to_signal must be a finite number >= 0, got {noise_to_signal}")
     size = obs.shape[0]
+    norm = model.normalizer
+    noise_gen = torch.Generator(device=obs.device)
+    if noise_to_signal > 0:  # drawn only then, so noise-free training shuffles as before
+        noise_gen.manual_seed(int(rng.integers(2**63 - 1)))
+
+    def noisy(x: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(x.shape, generator=noise_gen, device=x.device, dtype=x.dtype)
+        return x + noise_to_signal * std * noise
+
     batch = min(batch_size, size)
     n_batches = max(1, size // batch)
     model.train(True)
@@ -420,8 +507,14 @@ def fit_dynamics(
         epochs_done += 1
         for b in range(n_batches):
             idx = order[b * batch : (b + 1) * batch]
+            batch_obs, batch_act, batch_next = obs[idx], actions[idx], next_obs[idx]
+            if noise_to_signal > 0:
+                delta = noisy(batch_next - batch_obs, norm.delta_std)
+                batch_obs = noisy(batch_obs, norm.obs_std)
+                batch_act = noisy(batch_act, norm.action_std)
+                batch_next = batch_obs + delta
             with autocast:
-                loss = model.loss(obs[idx], actions[idx], next_obs[idx])
+                loss = model.loss(batch_obs, batch_act, batch_next)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -465,10 +558,15 @@ class ProgressiveDynamics(EnsembleDynamics):
     :param method: ``"ptl"``, ``"pnn"`` or ``"pnn_v1"``.
     """
 
-    def __init__(self, source: EnsembleDynamics, method: str = "ptl") -> None:
+    def __init__(
+        self, source: EnsembleDynamics, method: str = "ptl", weight_init: str | None = None
+    ) -> None:
         if method not in PROGRESSIVE_METHODS:
             raise ValueError(f"method must be one of {PROGRESSIVE_METHODS}, got {method!r}")
-        super().__init__(source.obs_dim, source.action_dim, source.ensemble_size, source.net_arch)
+        weight_init = source.weight_init if weight_init is None else weight_init
+        super().__init__(
+            source.obs_dim, source.action_dim, source.ensemble_size, source.net_arch, weight_init
+        )
         self.method = method
         self.source = copy.deepcopy(source)
         self.source.requires_grad_(False)
@@ -492,6 +590,9 @@ class ProgressiveDynamics(EnsembleDynamics):
             )
         if method in ("ptl", "pnn"):
             self.alphas = nn.Parameter(torch.rand(len(self.laterals)))
+        if weight_init != "torch":
+            for module in (*self.laterals, *getattr(self, "adapters", ())):
+                module.reset_parameters(weight_init)
 
     @torch.no_grad()
     def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -595,10 +696,15 @@ class ProgressiveDynamics(EnsembleDynamics):
         """Re-initialize the target column, the laterals and the alphas (not the source)."""
         super().reset_parameters()
         for module in (*self.laterals, *getattr(self, "adapters", ())):
-            module.reset_parameters()
+            module.reset_parameters(self.weight_init)
         if hasattr(self, "alphas"):
             with torch.no_grad():
                 self.alphas.uniform_(0.0, 1.0)
+
+    def _output_layers(self) -> list[EnsembleLinear]:
+        last = len(self.layers) - 1
+        links = zip(self.laterals, self.lateral_into, strict=True)
+        return [self.layers[-1], *(lateral for lateral, k in links if k == last)]
 
     @torch.no_grad()
     def _source_hidden(self, obs: torch.Tensor, actions: torch.Tensor) -> list[torch.Tensor]:
@@ -637,6 +743,7 @@ def make_dynamics(
     action_dim: int,
     ensemble_size: int = 3,
     net_arch: Sequence[int] = (250, 250),
+    weight_init: str = "torch",
 ) -> EnsembleDynamics:
     """An untrained model of a transfer variant (its source column, if any, random too).
 
@@ -644,7 +751,7 @@ def make_dynamics(
     """
     if method not in TRANSFER_METHODS:
         raise ValueError(f"unknown transfer method {method!r}; choose one of {TRANSFER_METHODS}")
-    plain = EnsembleDynamics(obs_dim, action_dim, ensemble_size, net_arch)
+    plain = EnsembleDynamics(obs_dim, action_dim, ensemble_size, net_arch, weight_init)
     if method in PROGRESSIVE_METHODS:
         return ProgressiveDynamics(plain, method)
     return plain

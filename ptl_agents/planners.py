@@ -28,6 +28,8 @@ from torch import nn
 RewardFn = Callable[[Any, Any, Any], Any]
 #: ``dynamics(obs, actions)`` with a leading ensemble axis: (E, ..., obs) -> (E, ..., obs).
 DynamicsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+#: ``correct(trajectory) -> trajectory`` on predicted states (H + 1, E, B, N, obs_dim).
+StateCorrection = Callable[[torch.Tensor], torch.Tensor]
 
 _DETERMINISTIC_OFFSET = 0x5EED
 _EPISODE_STRIDE = 7919  # a prime: the fixed seeds of evaluation episodes never coincide
@@ -50,6 +52,8 @@ def rollout_returns(
     actions: torch.Tensor,
     ensemble_size: int,
     termination_penalty: float | None = None,
+    correct_states: StateCorrection | None = None,
+    risk_aversion: float = 0.0,
 ) -> torch.Tensor:
     """Predicted return of every candidate sequence, averaged over ensemble members.
 
@@ -62,18 +66,28 @@ def rollout_returns(
     :param termination_penalty: as PDDM, from the first predicted termination on a
         candidate gets ``-termination_penalty`` at every remaining step. ``None``
         repeats the reward of the step that terminated instead.
+    :param correct_states: replaces what the task knows exactly in the predicted
+        states before they are scored (e.g. Baoding's future targets); called on the
+        trajectory (H + 1, E, B, N, obs_dim) whose first state is the real one.
+    :param risk_aversion: k in ``mean - k * std`` over the members' returns; 0 is the
+        paper's mean, k > 0 prefers candidates the members agree on.
     :return: returns of shape (B, N).
     """
     # One reward call over the whole horizon, (H, E, B, N, dim): a few larger ops
     # instead of the same ops on each step's small slab.
     if hasattr(dynamics, "rollout"):
         trajectory = dynamics.rollout(obs, actions)
+        if correct_states is not None:
+            trajectory = correct_states(trajectory)
         states, next_states = trajectory[:-1], trajectory[1:]
         step_actions = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)
         step_actions = step_actions.expand(-1, ensemble_size, -1, -1, -1)
     else:
         steps = _imagine(dynamics, obs, actions, ensemble_size)
         states, step_actions, next_states = (torch.stack(x) for x in zip(*steps, strict=True))
+        if correct_states is not None:
+            trajectory = correct_states(torch.cat([states[:1], next_states]))
+            states, next_states = trajectory[:-1], trajectory[1:]
     reward, terminated = split_reward(reward_fn(states, step_actions, next_states))
     terminations = terminated.to(torch.int32).cumsum(0)
     done_before = terminations > terminated  # some earlier step terminated
@@ -83,7 +97,11 @@ def rollout_returns(
         after_done = reward.gather(0, first).expand_as(reward)
     else:
         after_done = torch.full_like(reward, -float(termination_penalty))
-    return torch.where(done_before, after_done, reward).sum(0).mean(0)
+    member_returns = torch.where(done_before, after_done, reward).sum(0)  # (E, B, N)
+    if risk_aversion == 0.0 or member_returns.shape[0] == 1:
+        return member_returns.mean(0)
+    std, mean = torch.std_mean(member_returns, dim=0, correction=0)
+    return mean - risk_aversion * std
 
 
 def _imagine(dynamics: DynamicsFn, obs: torch.Tensor, actions: torch.Tensor, ensemble_size: int):

@@ -13,6 +13,7 @@ policy sets ``squash_output`` and maps actions with SB3's ``unscale_action``;
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,7 +24,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
 from ptl_agents.models import make_dynamics
-from ptl_agents.planners import RewardFn, make_planner, rollout_returns
+from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout_returns
 from ptl_agents.precision import check_precision, resolve_precision
 
 
@@ -77,6 +78,11 @@ class MPCPolicy(BasePolicy):
     :param precision: ``"float32"``, ``"bfloat16"`` (the model's matmuls in bfloat16;
         states, rewards and weights float32) or ``"auto"`` (bfloat16 where the hardware
         has native bfloat16 matmuls); see :mod:`ptl_agents.precision`.
+    :param weight_init: the model's initialization, ``"torch"`` or ``"xavier"`` (PDDM).
+    :param state_correction: exact quantities written into predicted states before
+        scoring (see :func:`~ptl_agents.planners.rollout_returns`); the agent sets the
+        task's known targets here.
+    :param risk_aversion: scores candidates by ``mean - k * std`` of the members' returns.
     """
 
     def __init__(
@@ -97,8 +103,15 @@ class MPCPolicy(BasePolicy):
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         precision: str = "float32",
+        weight_init: str = "torch",
+        state_correction: StateCorrection | None = None,
+        risk_aversion: float = 0.0,
     ) -> None:
         check_precision(precision)
+        if not math.isfinite(risk_aversion) or risk_aversion < 0:
+            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion}")
+        if state_correction is not None and not callable(state_correction):
+            raise TypeError(f"state_correction must be callable, got {state_correction!r}")
         for name, space in (("observation", observation_space), ("action", action_space)):
             if not isinstance(space, spaces.Box) or len(space.shape) != 1:
                 raise ValueError(f"MPCPolicy needs a flat Box {name} space, got {space}")
@@ -121,9 +134,13 @@ class MPCPolicy(BasePolicy):
         self.obs_dim, self.action_dim = observation_space.shape[0], action_space.shape[0]
         self.model_method = model_method
         self.precision = precision
+        self.weight_init = weight_init
+        self.state_correction = state_correction
+        self.risk_aversion = float(risk_aversion)
         self.dynamics = make_dynamics(
-            model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch
-        )
+            model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch,
+            weight_init,
+        )  # fmt: skip
         self.planner = make_planner(
             planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
             **self.planner_kwargs,
@@ -150,6 +167,9 @@ class MPCPolicy(BasePolicy):
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             precision=self.precision,
+            weight_init=self.weight_init,
+            state_correction=self.state_correction,
+            risk_aversion=self.risk_aversion,
         )
         return data
 
@@ -187,7 +207,7 @@ class MPCPolicy(BasePolicy):
         self.dynamics.compute_dtype = self.compute_dtype
         return rollout_returns(
             self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
-            self.termination_penalty,
+            self.termination_penalty, self.state_correction, self.risk_aversion,
         )  # fmt: skip
 
     def initial_state(self, n_envs: int) -> np.ndarray:

@@ -38,7 +38,13 @@ from ptl_agents.metrics import (
     success_thresholds,
     summarize,
 )
-from ptl_agents.models import PROGRESSIVE_METHODS, TRANSFER_METHODS, fit_dynamics
+from ptl_agents.models import (
+    NORMALIZER_UPDATES,
+    PROGRESSIVE_METHODS,
+    TRANSFER_METHODS,
+    WEIGHT_INITS,
+    fit_dynamics,
+)
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.precision import check_precision, describe_precision
@@ -72,6 +78,27 @@ class PTLAgent(OffPolicyAlgorithm):
     :param n_random_rollouts: random-exploration rollouts before the first training (100).
     :param random_rollout_length: steps of each random rollout (30).
     :param rollouts_per_iteration: MPC rollouts between two trainings (paper: 30).
+    :param random_phase_in_steps: the random phase lasts ``n_random_rollouts *
+        random_rollout_length`` steps, a dropped rollout restarting (PDDM's sampler);
+        False counts rollouts, so early drops shorten it (the old behaviour).
+    :param random_steps_per_iteration: random-exploration steps added to every
+        iteration before its MPC rollouts (PDDM adds a few; default 0).
+    :param symmetry_augmentation: train on each transition and its images under the
+        task's ``observation_symmetries`` (Baoding with equal balls: the ball swap,
+        which doubles the data; none for the cube or unequal balls).
+    :param train_noise: Gaussian noise added to each minibatch's observations, actions
+        and state changes, as a fraction of each dimension's std (PDDM: 0.01).
+    :param weight_init: ``"xavier"`` (PDDM: Glorot-uniform weights, zero biases) or
+        ``"torch"`` (``nn.Linear``'s default).
+    :param normalizer_update: how each training updates the normalizer: ``"refit"``,
+        ``"preserve"`` (refit, and re-express the warm-started weights so the model
+        computes the same function) or ``"freeze"`` (keep the first fit); ``None``:
+        ``"refit"`` with ``reinitialize_model``, else ``"preserve"``.
+    :param known_targets: score planned states against the targets the task knows
+        exactly (Baoding: from the step and the predicted wrist), not the model's
+        predicted targets; False scores the prediction (the paper's PDDM).
+    :param risk_aversion: k of the planner's ``mean - k * std`` over members' returns
+        (0: the paper's mean).
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
         ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
@@ -120,6 +147,14 @@ class PTLAgent(OffPolicyAlgorithm):
         n_random_rollouts: int = 100,
         random_rollout_length: int = 30,
         rollouts_per_iteration: int = 30,
+        random_phase_in_steps: bool = True,
+        random_steps_per_iteration: int = 0,
+        symmetry_augmentation: bool = True,
+        train_noise: float = 0.01,
+        weight_init: str = "xavier",
+        normalizer_update: str | None = None,
+        known_targets: bool = True,
+        risk_aversion: float = 0.0,
         exploration_kwargs: dict[str, Any] | None = None,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
@@ -145,11 +180,22 @@ class PTLAgent(OffPolicyAlgorithm):
             "buffer_size": buffer_size,
         }
         bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
-        if n_random_rollouts < 0:
-            bad["n_random_rollouts"] = n_random_rollouts
+        for name, value in (
+            ("n_random_rollouts", n_random_rollouts),
+            ("random_steps_per_iteration", random_steps_per_iteration),
+        ):
+            if int(value) != value or value < 0:
+                bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
-                             f"n_random_rollouts): {bad}")  # fmt: skip
+                             f"n_random_rollouts, random_steps_per_iteration): {bad}")  # fmt: skip
+        if not math.isfinite(train_noise) or train_noise < 0:
+            raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
+        if weight_init not in WEIGHT_INITS:
+            raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
+        if normalizer_update is not None and normalizer_update not in NORMALIZER_UPDATES:
+            raise ValueError(f"normalizer_update must be None or one of {NORMALIZER_UPDATES}, "
+                             f"got {normalizer_update!r}")  # fmt: skip
         check_precision(precision)
         buffer_class = replay_buffer_class or TrajectoryReplayBuffer
         if not issubclass(buffer_class, TrajectoryReplayBuffer):
@@ -167,6 +213,8 @@ class PTLAgent(OffPolicyAlgorithm):
             "reward_fn": reward_fn,
             "planner_seed": seed,
             "precision": precision,
+            "weight_init": weight_init,
+            "risk_aversion": float(risk_aversion),
         }
         super().__init__(
             policy,
@@ -198,10 +246,20 @@ class PTLAgent(OffPolicyAlgorithm):
         self.n_random_rollouts = int(n_random_rollouts)
         self.random_rollout_length = int(random_rollout_length)
         self.rollouts_per_iteration = int(rollouts_per_iteration)
+        self.random_phase_in_steps = bool(random_phase_in_steps)
+        self.random_steps_per_iteration = int(random_steps_per_iteration)
+        self.symmetry_augmentation = bool(symmetry_augmentation)
+        self.train_noise = float(train_noise)
+        self.normalizer_update = normalizer_update
+        self.known_targets = bool(known_targets)
+        #: Index permutations of the observation that map a transition to another valid
+        #: one (the task's ``observation_symmetries``), used when ``symmetry_augmentation``.
+        self.observation_symmetries: list[np.ndarray] = []
         self.exploration_kwargs = dict(exploration_kwargs or {})
         self.reward_threshold: float | None = None
         self.score_threshold: float | None = None
         self.random_rollouts_done = 0
+        self.random_steps_done = 0
         self.n_trainings = 0
         #: Wall-clock seconds spent in ``learn()`` so far (the paper's training time).
         self.training_seconds = 0.0
@@ -259,6 +317,13 @@ class PTLAgent(OffPolicyAlgorithm):
             if task is not None and self.policy_kwargs.get("termination_penalty") is None:
                 self.policy_kwargs["termination_penalty"] = getattr(task, "drop_penalty", None)
         self.reward_threshold, self.score_threshold = success_thresholds(env)
+        symmetries = getattr(task, "observation_symmetries", None)
+        self.observation_symmetries = [np.asarray(p) for p in symmetries()] if symmetries else []
+        correction = None
+        exact = getattr(task, "known_target_states", None)
+        if self.known_targets and exact is not None and task.known_targets_available:
+            correction = exact
+        self.policy_kwargs["state_correction"] = correction
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_iteration_episodes", "_mpc_state", "_tracker"]
@@ -296,17 +361,16 @@ class PTLAgent(OffPolicyAlgorithm):
         callback.on_training_start(locals(), globals())
         learn_start = time.perf_counter()
         while self.num_timesteps < total_timesteps:
-            random_phase = self.random_rollouts_done < self.n_random_rollouts
+            random_phase = not self.random_phase_done
             start = time.perf_counter()
             if random_phase:
                 keep_going = self._collect_random_rollouts(callback, total_timesteps)
             else:
-                keep_going = self._collect_mpc_rollouts(callback, total_timesteps)
+                keep_going = self._collect_iteration(callback, total_timesteps)
             self._timers["collect"] += time.perf_counter() - start
             if not keep_going:
                 break
-            phase_unfinished = self.random_rollouts_done < self.n_random_rollouts
-            if random_phase and phase_unfinished and self.num_timesteps < total_timesteps:
+            if random_phase and not self.random_phase_done and self.num_timesteps < total_timesteps:
                 continue
             if not random_phase:
                 self._remove_outdated_source()
@@ -348,18 +412,42 @@ class PTLAgent(OffPolicyAlgorithm):
         self._tracker.reset()
         self._mpc_state = None
 
-    def _collect_random_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
-        """One block of ``n_envs`` random rollouts (an early drop starts a new one)."""
+    @property
+    def random_phase_done(self) -> bool:
+        """Whether the random phase before the first training is over.
+
+        With ``random_phase_in_steps`` it lasts ``n_random_rollouts *
+        random_rollout_length`` steps, a rollout that drops early restarting (PDDM's
+        sampler); otherwise ``n_random_rollouts`` rollouts, however short.
+        """
+        if self.n_trainings > 0:  # the phase ends with the first training
+            return True
+        if self.random_phase_in_steps:
+            return self.random_steps_done >= self.n_random_rollouts * self.random_rollout_length
+        return self.random_rollouts_done >= self.n_random_rollouts
+
+    def _collect_random_rollouts(
+        self, callback: BaseCallback, total_timesteps: int, n_steps: int | None = None
+    ) -> bool:
+        """One block of ``n_envs`` random rollouts (an early drop starts a new one).
+
+        :param n_steps: steps of the block in all (default: ``random_rollout_length`` per env).
+        """
         callback.on_rollout_start()
         self._restart_envs()
         starts = np.ones(self.env.num_envs, dtype=bool)
-        for t in range(self.random_rollout_length):
+        length = self.random_rollout_length
+        if n_steps is not None:
+            length = min(length, -(-n_steps // self.env.num_envs))
+        for t in range(length):
             if self.num_timesteps >= total_timesteps:
                 break
             actions = self._exploration(starts).astype(np.float32)
-            last = t == self.random_rollout_length - 1
+            last = t == length - 1
             keep_going = self._step_env(actions, callback, truncate=last)
-            self.random_rollouts_done += int(self._last_episode_starts.sum())
+            if n_steps is None:
+                self.random_rollouts_done += int(self._last_episode_starts.sum())
+                self.random_steps_done += self.env.num_envs
             if not keep_going:
                 return False
             starts = self._last_episode_starts
@@ -367,6 +455,16 @@ class PTLAgent(OffPolicyAlgorithm):
             self._restart_envs()  # the block ended by truncation: MPC starts from a reset
         callback.on_rollout_end()
         return True
+
+    def _collect_iteration(self, callback: BaseCallback, total_timesteps: int) -> bool:
+        """An iteration's data: ``random_steps_per_iteration`` random steps, then MPC."""
+        remaining = self.random_steps_per_iteration
+        while remaining > 0 and self.num_timesteps < total_timesteps:
+            before = self.num_timesteps
+            if not self._collect_random_rollouts(callback, total_timesteps, remaining):
+                return False
+            remaining -= self.num_timesteps - before
+        return self._collect_mpc_rollouts(callback, total_timesteps)
 
     def _collect_mpc_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
         """Step the envs with MPC until ``rollouts_per_iteration`` rollouts have ended."""
@@ -411,9 +509,10 @@ class PTLAgent(OffPolicyAlgorithm):
                 for k in ("obs", "action", "next_obs")
             )  # fmt: skip
 
-        train_obs, train_act, train_next = tensors(~held_out)
+        train_obs, train_act, train_next = self._augmented(*tensors(~held_out))
         dynamics = self.policy.dynamics
-        dynamics.normalizer.fit(train_obs, train_act, train_next)
+        update = self.normalizer_update or ("refit" if self.reinitialize_model else "preserve")
+        dynamics.refit_normalizer(train_obs, train_act, train_next, update)
         first = self.n_trainings == 0
         if self.reinitialize_model and not first:
             dynamics.reset_parameters()
@@ -424,7 +523,8 @@ class PTLAgent(OffPolicyAlgorithm):
         epochs = self.n_initial_epochs if first else self.n_epochs
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
-                           compute_dtype=self.policy.compute_dtype)  # fmt: skip
+                           compute_dtype=self.policy.compute_dtype,
+                           noise_to_signal=self.train_noise)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
@@ -438,6 +538,17 @@ class PTLAgent(OffPolicyAlgorithm):
         log("train/datapoints", size + int(held_out.sum()))
         log("train/n_updates", self._n_updates, exclude="tensorboard")
         log("time/train_s", time.perf_counter() - start)
+
+    def _augmented(
+        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The transitions plus their images under the task's symmetries (PDDM's ball swap)."""
+        if not self.symmetry_augmentation or not self.observation_symmetries:
+            return obs, actions, next_obs
+        perms = [torch.as_tensor(p, device=obs.device) for p in self.observation_symmetries]
+        obs_all = torch.cat([obs, *(obs[:, p] for p in perms)])
+        next_all = torch.cat([next_obs, *(next_obs[:, p] for p in perms)])
+        return obs_all, actions.repeat(len(perms) + 1, 1), next_all
 
     @torch.no_grad()
     def _validation_loss(self, obs, actions, next_obs) -> float:
@@ -588,6 +699,14 @@ class PTLAgent(OffPolicyAlgorithm):
             "n_random_rollouts": self.n_random_rollouts,
             "random_rollout_length": self.random_rollout_length,
             "rollouts_per_iteration": self.rollouts_per_iteration,
+            "random_phase_in_steps": self.random_phase_in_steps,
+            "random_steps_per_iteration": self.random_steps_per_iteration,
+            "symmetry_augmentation": self.symmetry_augmentation,
+            "train_noise": self.train_noise,
+            "weight_init": pk.get("weight_init", "torch"),
+            "normalizer_update": self.normalizer_update,
+            "known_targets": self.known_targets,
+            "risk_aversion": pk.get("risk_aversion", 0.0),
             "exploration_kwargs": dict(self.exploration_kwargs),
             "buffer_size": self.buffer_size,
             "precision": self.precision,

@@ -30,6 +30,9 @@ from ptl_gym.tasks.baoding import (
     TARGET1_XY,
     TARGET2_XY,
     BaodingTask,
+    ChainBody,
+    Hinge,
+    PalmKinematics,
 )
 
 #: PDDM's big ball: radius (m) and mass (kg).
@@ -94,6 +97,61 @@ def _check_masses(
     if len(values) != 2 or not all(np.isfinite(m) and 0 < m <= 1.0 for m in values):
         raise ValueError(f"ball_masses must be two masses in (0, 1] kg, got {masses!r}")
     return values  # type: ignore[return-value]
+
+
+def palm_kinematics(
+    model: mujoco.MjModel,
+    hand_qpos: Sequence[int],
+    sites: Sequence[str] = ("target1", "target2"),
+) -> PalmKinematics:
+    """The kinematic chain from the world to the body carrying the target ``sites``.
+
+    :param model: the compiled scene.
+    :param hand_qpos: ``qpos`` address of each observed hand joint, in observation
+        order (obs[i] = qpos[hand_qpos[i]]), to map each hinge to its obs entry.
+    :param sites: the target sites; they must share one body and one body-frame y.
+    :raises ValueError: if the chain has a mocap body or a joint other than a hinge on
+        an observed coordinate, or the sites disagree.
+    """
+    site_ids = [model.site(name).id for name in sites]
+    bodies = {int(model.site_bodyid[s]) for s in site_ids}
+    if len(bodies) != 1:
+        raise ValueError(f"target sites {tuple(sites)} are on different bodies")
+    heights = model.site_pos[site_ids, 1]
+    if not np.all(heights == heights[0]):
+        raise ValueError(f"target sites {tuple(sites)} sit at different palm heights {heights}")
+    obs_of_qpos = {int(adr): i for i, adr in enumerate(hand_qpos)}
+    chain = []
+    body = bodies.pop()
+    while body != 0:  # the world body is the identity frame
+        name = model.body(body).name
+        if model.body_mocapid[body] >= 0:
+            raise ValueError(f"body {name!r} on the palm's chain is a mocap body")
+        hinges = []
+        for j in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
+            qpos_adr = int(model.jnt_qposadr[j])
+            if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE or qpos_adr not in obs_of_qpos:
+                raise ValueError(
+                    f"joint {model.joint(j).name!r} on the palm's chain is not a hinge "
+                    "on an observed joint angle"
+                )
+            hinges.append(
+                Hinge(
+                    axis=tuple(float(v) for v in model.jnt_axis[j]),
+                    anchor=tuple(float(v) for v in model.jnt_pos[j]),
+                    obs_index=obs_of_qpos[qpos_adr],
+                    ref=float(model.qpos0[qpos_adr]),
+                )
+            )
+        chain.append(
+            ChainBody(
+                pos=tuple(float(v) for v in model.body_pos[body]),
+                quat=tuple(float(v) for v in model.body_quat[body]),
+                hinges=tuple(hinges),
+            )
+        )
+        body = int(model.body_parentid[body])
+    return PalmKinematics(chain=tuple(reversed(chain)), target_palm_y=float(heights[0]))
 
 
 @functools.lru_cache(maxsize=16)
@@ -242,18 +300,20 @@ class BaodingEnv(HandEnv):
             physics=physics, command_rate_limit=command_rate_limit,
         )  # fmt: skip
         self.ball_radii, self.ball_masses = radii, masses
-        ball_z = [self.rest_qpos[self._ball_qpos(i)][2] for i in (0, 1)]
-        self.task = BaodingTask(
-            drop_heights=(ball_z[0] - DROP_DEPTH, ball_z[1] - DROP_DEPTH),
-            direction=direction,
-            period=period,
-        )
         self._target_sites = [self.model.site(f"target{i}").id for i in (1, 2)]
         # Gather indices, resolved once: named lookups per step cost more than the copy.
         ball_qpos = [self._ball_qpos(i) for i in (0, 1)]
         ball_qvel = [self.model.joint(f"ball{i}_free").dofadr[0] for i in (1, 2)]
         self._qpos_index = np.r_[0:N_HAND_JOINTS, ball_qpos[0], ball_qpos[1]]
         self._qvel_index = np.r_[ball_qvel[0] : ball_qvel[0] + 3, ball_qvel[1] : ball_qvel[1] + 3]
+        ball_z = [self.rest_qpos[self._ball_qpos(i)][2] for i in (0, 1)]
+        self.task = BaodingTask(
+            drop_heights=(ball_z[0] - DROP_DEPTH, ball_z[1] - DROP_DEPTH),
+            direction=direction,
+            period=period,
+            palm_kinematics=palm_kinematics(self.model, self._qpos_index[:N_HAND_JOINTS]),
+            interchangeable_balls=radii[0] == radii[1] and masses[0] == masses[1],
+        )
         self._rotation = 0.0
 
     def _ball_qpos(self, i: int) -> slice:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,130 @@ TARGET1_XY = slice(36, 38)
 TARGET2_XY = slice(38, 40)
 OBS_DIM = 40
 WRIST_INDEX = 1  # WRJ0, the wrist's flexion joint
+#: The wrist angles (WRJ1, WRJ0): the only observed joints between the world and the palm.
+WRIST_OBS = slice(0, 2)
+
+
+# --- numpy/torch dual helpers ----------------------------------------------------------
+def _is_torch(x: Any) -> bool:
+    # torch is only looked up, never imported: the task must not need it for numpy callers
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def _float_array(x: Any, like: Any = None) -> Any:
+    """``x`` as a float array of ``like``'s kind (torch dtype/device, or numpy dtype)."""
+    if like is not None and _is_torch(like):
+        import torch
+
+        dtype = like.dtype if like.is_floating_point() else torch.get_default_dtype()
+        return torch.as_tensor(x, dtype=dtype, device=like.device)
+    if _is_torch(x):
+        return x if x.is_floating_point() else x.to(sys.modules["torch"].get_default_dtype())
+    x = np.asarray(x)
+    if like is not None and np.issubdtype(np.asarray(like).dtype, np.floating):
+        return x.astype(np.asarray(like).dtype, copy=False)
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
+
+
+def _xp(x: Any) -> Any:
+    if _is_torch(x):
+        import torch
+
+        return torch
+    return np
+
+
+def _quat_to_matrix(quat: tuple[float, float, float, float]) -> np.ndarray:
+    w, x, y, z = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Hinge:
+    """A hinge joint of a body: rotation about ``axis`` through ``anchor`` (MuJoCo's).
+
+    :param axis: unit axis in the body frame.
+    :param anchor: a point on the axis in the body frame (m).
+    :param obs_index: observation entry that holds the joint angle (rad).
+    :param ref: joint angle of the body's reference pose (MuJoCo's ``qpos0``).
+    """
+
+    axis: tuple[float, float, float]
+    anchor: tuple[float, float, float]
+    obs_index: int
+    ref: float = 0.0
+
+
+@dataclass(frozen=True)
+class ChainBody:
+    """One body of a kinematic chain: its pose in its parent's frame and its hinges."""
+
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]  # MuJoCo order (w, x, y, z)
+    hinges: tuple[Hinge, ...] = ()
+
+
+@dataclass(frozen=True)
+class PalmKinematics:
+    """World pose of the palm as a function of the wrist angles, and where the targets sit.
+
+    Built from the compiled model by :func:`ptl_gym.envs.baoding.palm_kinematics`;
+    plain tuples, so a task holding it stays picklable, hashable and simulator-free.
+
+    :param chain: the bodies from the world's child down to the palm, in order.
+    :param target_palm_y: palm-frame y of both target sites (m).
+    """
+
+    chain: tuple[ChainBody, ...]
+    target_palm_y: float
+
+    def __post_init__(self) -> None:
+        for body in self.chain:
+            for hinge in body.hinges:
+                if not WRIST_OBS.start <= hinge.obs_index < WRIST_OBS.stop:
+                    raise ValueError(
+                        f"a hinge between the world and the palm is driven by "
+                        f"obs[{hinge.obs_index}]; known targets assume only the wrist "
+                        f"angles obs[{WRIST_OBS.start}:{WRIST_OBS.stop}] move the palm"
+                    )
+
+    def palm_pose(self, wrist: Any) -> tuple[Any, Any]:
+        """World rotation (..., 3, 3) and position (..., 3) of the palm.
+
+        :param wrist: wrist angles (..., 2) = ``obs[..., 0:2]``, numpy or torch.
+        """
+        wrist = _float_array(wrist)
+        xp = _xp(wrist)
+        rot: Any = _float_array(np.eye(3), wrist)
+        pos: Any = _float_array(np.zeros(3), wrist)
+        # Composed as MuJoCo's mj_kinematics does, so the result matches it to rounding.
+        for body in self.chain:
+            pos = pos + rot @ _float_array(body.pos, wrist)
+            rot = rot @ _float_array(_quat_to_matrix(body.quat), wrist)
+            for hinge in body.hinges:
+                anchor_local = _float_array(hinge.anchor, wrist)
+                anchor = pos + rot @ anchor_local
+                angle = wrist[..., hinge.obs_index - WRIST_OBS.start] - hinge.ref
+                axis = np.asarray(hinge.axis, dtype=np.float64)
+                axis = axis / np.linalg.norm(axis)
+                k = np.array([
+                    [0.0, -axis[2], axis[1]],
+                    [axis[2], 0.0, -axis[0]],
+                    [-axis[1], axis[0], 0.0],
+                ])  # fmt: skip
+                s = xp.sin(angle)[..., None, None]
+                c = xp.cos(angle)[..., None, None]
+                eye = _float_array(np.eye(3), wrist)
+                # Rodrigues' formula
+                turn = eye + s * _float_array(k, wrist) + (1 - c) * _float_array(k @ k, wrist)
+                rot = rot @ turn
+                pos = anchor - rot @ anchor_local
+        return rot, pos
 
 
 @dataclass(frozen=True)
@@ -31,6 +156,8 @@ class BaodingTask:
     :param drop_heights: world height (m) of each ball's centre below which it has dropped.
     :param direction: ``"ccw"`` (targets turn with increasing angle) or ``"cw"``.
     :param period: control steps per revolution of the targets.
+    :param palm_kinematics: the palm's kinematic chain, which :meth:`target_phase` and
+        :meth:`targets_xy` need; :class:`~ptl_gym.envs.baoding.BaodingEnv` sets it.
     """
 
     drop_heights: tuple[float, float]
@@ -48,8 +175,19 @@ class BaodingTask:
     reward_threshold: float = -20.0
     score_threshold: float = -0.02
     hand_obs_indices: tuple[int, ...] = field(default=tuple(range(N_HAND)))
+    #: Palm kinematics for exact target prediction; set by the env, ``None`` otherwise.
+    palm_kinematics: PalmKinematics | None = None
+    #: The two balls have the same radius and mass, so swapping them is a symmetry.
+    interchangeable_balls: bool = False
 
     def __post_init__(self) -> None:
+        if self.palm_kinematics is not None and not isinstance(
+            self.palm_kinematics, PalmKinematics
+        ):
+            raise TypeError(
+                f"palm_kinematics must be a PalmKinematics or None, got "
+                f"{type(self.palm_kinematics).__name__}"
+            )
         if self.direction not in ("ccw", "cw"):
             raise ValueError(f"direction must be 'ccw' or 'cw', got {self.direction!r}")
         if int(self.period) != self.period or self.period < 1:
@@ -76,6 +214,109 @@ class BaodingTask:
     def target_rotation(self, step: int) -> float:
         """Angle (rad) the targets have turned after ``step`` steps, in the commanded sense."""
         return 2.0 * math.pi * step / self.period
+
+    # --- known targets: exact future targets from the wrist angles --------------------
+    @property
+    def known_targets_available(self) -> bool:
+        """Whether this task can compute exact targets (it holds the palm kinematics)."""
+        return self.palm_kinematics is not None
+
+    def _kinematics(self) -> PalmKinematics:
+        if self.palm_kinematics is None:
+            raise RuntimeError(
+                "known targets need the env-built task: this BaodingTask has no palm "
+                "kinematics (palm_kinematics=None). Use the task of a BaodingEnv "
+                "(env.unwrapped.task or VecEnv.get_attr('task')), which reads them from "
+                "its MuJoCo model."
+            )
+        return self.palm_kinematics
+
+    def phase_step(self, steps: Any) -> Any:
+        """Angle (rad) target 1 advances on the ellipse in ``steps`` control steps."""
+        return self.sign * 2.0 * math.pi * steps / self.period
+
+    def target_phase(self, obs: Any) -> Any:
+        """Ellipse angle (rad, in [-pi, pi]) of target 1 in observations (..., 40).
+
+        Inverts the observed world xy of target 1 through the palm pose of the same
+        observation's wrist angles. numpy or torch, any leading shape.
+        """
+        kin = self._kinematics()
+        obs = _float_array(obs)
+        rot, pos = kin.palm_pose(obs[..., WRIST_OBS])
+        # World xy = pos_xy + R[:2, 0] x + R[:2, 1] y + R[:2, 2] z with y known: solve
+        # the 2x2 system for (x, z) by Cramer's rule, batched.
+        u = obs[..., TARGET1_XY] - pos[..., :2] - rot[..., :2, 1] * kin.target_palm_y
+        a, b = rot[..., 0, 0], rot[..., 0, 2]
+        c, d = rot[..., 1, 0], rot[..., 1, 2]
+        det = a * d - b * c
+        x = (d * u[..., 0] - b * u[..., 1]) / det
+        z = (a * u[..., 1] - c * u[..., 0]) / det
+        (cx, cz), (rx, rz) = self.ellipse_center, self.ellipse_radii
+        return _xp(obs).arctan2((z - cz) / rz, (x - cx) / rx)
+
+    def targets_xy(self, phase: Any, wrist: Any) -> Any:
+        """World xy (..., 4) = [t1x, t1y, t2x, t2y] of the targets, as in ``obs[..., 36:40]``.
+
+        :param phase: ellipse angle of target 1 (...,), e.g.
+            ``target_phase(obs0) + phase_step(k)``; target 2 keeps its start offset.
+        :param wrist: wrist angles (..., 2) = ``obs[..., 0:2]`` at the same step.
+            Leading shapes broadcast; numpy or torch, computed in ``wrist``'s float
+            dtype (torch wins over numpy).
+        """
+        kin = self._kinematics()
+        if _is_torch(phase) and not _is_torch(wrist):
+            wrist = _float_array(wrist, phase)
+        wrist = _float_array(wrist)
+        phase = _float_array(phase, wrist)
+        xp = _xp(wrist)
+        rot, pos = kin.palm_pose(wrist)
+        offsets = (0.0, self.start_angles[1] - self.start_angles[0])
+        angles = phase[..., None] + _float_array(offsets, wrist)  # (..., 2 targets)
+        (cx, cz), (rx, rz) = self.ellipse_center, self.ellipse_radii
+        x = (cx + rx * xp.cos(angles))[..., None]
+        z = (cz + rz * xp.sin(angles))[..., None]
+        axes = rot[..., None, :2, :]  # (..., 1, xy, palm axis)
+        xy = (
+            pos[..., None, :2]
+            + axes[..., 0] * x
+            + axes[..., 1] * kin.target_palm_y
+            + axes[..., 2] * z
+        )  # (..., 2 targets, xy)
+        return xy.reshape(tuple(xy.shape[:-2]) + (4,))
+
+    def known_target_states(self, trajectory: Any) -> Any:
+        """Predicted states with the exact targets written in (for a planner).
+
+        ``trajectory`` (H + 1, ..., 40) starts with the real observation; the targets
+        of every later state become those of that many steps on, placed with that
+        state's (predicted) wrist angles. Writes in place and returns ``trajectory``.
+        """
+        start = trajectory[0]
+        phase = self.target_phase(start)  # (...)
+        horizon = trajectory.shape[0] - 1
+        steps = _float_array(np.arange(1, horizon + 1), start)
+        steps = steps.reshape((horizon,) + (1,) * phase.ndim)
+        wrist = trajectory[1:, ..., WRIST_OBS]
+        trajectory[1:, ..., TARGET1_XY.start : TARGET2_XY.stop] = self.targets_xy(
+            phase + self.phase_step(steps), wrist
+        )
+        return trajectory
+
+    # --- symmetry --------------------------------------------------------------------
+    def observation_symmetries(self) -> list[np.ndarray]:
+        """Index permutations of the observation under which the dynamics are unchanged.
+
+        With interchangeable balls, swapping the balls' position and velocity blocks
+        and the two targets maps a transition to another valid one (PDDM's
+        ``duplicateData_switchObjs``); the action is unchanged. None otherwise.
+        """
+        if not self.interchangeable_balls:
+            return []
+        perm = np.arange(OBS_DIM)
+        for a, b in ((BALL1_POS, BALL2_POS), (BALL1_VEL, BALL2_VEL), (TARGET1_XY, TARGET2_XY)):
+            perm[a], perm[b] = np.arange(OBS_DIM)[b], np.arange(OBS_DIM)[a]
+        return [perm]
 
     # --- reward, score, termination --------------------------------------------------
     def distances(self, obs: Any) -> tuple[Any, Any]:

@@ -1,0 +1,216 @@
+"""PDDM's pieces behind keywords: Xavier init, training noise, the normalizer policy,
+the random phase counted in steps, random steps per iteration, risk-aware scoring."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from point_mass import PointMassEnv
+from stable_baselines3.common.callbacks import BaseCallback
+
+from ptl_agents import PTLAgent
+from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
+from ptl_agents.planners import rollout_returns
+
+OBS, ACT = 6, 3
+
+
+def _data(n: int, seed: int, scale: float = 1.0, shift: float = 0.0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, OBS, generator=g) * scale + shift
+    act = torch.rand(n, ACT, generator=g) * 2 - 1
+    next_obs = obs + 0.1 * torch.tanh(obs[:, :1] * act[:, :1]) + 0.05 * scale
+    return obs, act, next_obs
+
+
+def test_xavier_init_is_glorot_uniform_with_zero_biases():
+    torch.manual_seed(0)
+    model = EnsembleDynamics(OBS, ACT, 2, [64, 32], weight_init="xavier")
+    for layer in model.layers:
+        fan_in, fan_out = layer.weight.shape[1:]
+        bound = math.sqrt(6.0 / (fan_in + fan_out))
+        assert layer.weight.abs().max() <= bound
+        assert layer.weight.abs().max() > 0.9 * bound  # uniform, not a narrower draw
+        assert torch.all(layer.bias == 0)
+    torch_init = EnsembleDynamics(OBS, ACT, 2, [64, 32])
+    assert torch_init.layers[0].bias.abs().max() > 0
+    with pytest.raises(ValueError, match="weight_init must be one of"):
+        EnsembleDynamics(OBS, ACT, 2, [8], weight_init="he")
+
+
+def _progressive(method: str) -> ProgressiveDynamics:
+    torch.manual_seed(1)
+    source = EnsembleDynamics(OBS, ACT, 2, [16, 16])
+    source.normalizer.fit(*_data(200, 5, scale=3.0, shift=1.0))
+    return ProgressiveDynamics(source, method)
+
+
+@pytest.mark.parametrize("kind", ["plain", "ptl", "pnn", "pnn_v1"])
+def test_preserving_refit_keeps_the_function_of_raw_inputs(kind):
+    model = EnsembleDynamics(OBS, ACT, 2, [16, 16]) if kind == "plain" else _progressive(kind)
+    model.refit_normalizer(*_data(300, 0), update="preserve")  # first fit: plain fit
+    probe_obs, probe_act, _ = _data(50, 9, scale=2.0)
+    before = model(probe_obs, probe_act)
+    # new data with other statistics: the stats change a lot, the function must not
+    model.refit_normalizer(*_data(300, 1, scale=4.0, shift=2.0), update="preserve")
+    assert not torch.allclose(model.normalizer.obs_std, torch.ones(OBS), atol=0.5)
+    torch.testing.assert_close(model(probe_obs, probe_act), before, rtol=1e-4, atol=1e-5)
+    # a plain refit of the same data changes what the kept weights compute
+    model.refit_normalizer(*_data(300, 2, scale=0.5, shift=-1.0), update="refit")
+    assert not torch.allclose(model(probe_obs, probe_act), before, rtol=1e-3, atol=1e-3)
+
+
+def test_frozen_normalizer_keeps_the_first_statistics():
+    model = EnsembleDynamics(OBS, ACT, 2, [8])
+    model.refit_normalizer(*_data(100, 0), update="freeze")
+    first = model.normalizer.obs_std.clone()
+    model.refit_normalizer(*_data(100, 1, scale=5.0), update="freeze")
+    torch.testing.assert_close(model.normalizer.obs_std, first)
+    with pytest.raises(ValueError, match="normalizer update must be one of"):
+        model.refit_normalizer(*_data(100, 1), update="sometimes")
+
+
+def _fit(noise: float, seed: int):
+    torch.manual_seed(0)
+    model = EnsembleDynamics(OBS, ACT, 2, [16])
+    obs, act, next_obs = _data(256, 3)
+    model.normalizer.fit(obs, act, next_obs)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    rng = np.random.default_rng(seed)
+    fit_dynamics(model, opt, obs, act, next_obs, 3, 64, rng, noise_to_signal=noise)
+    return torch.cat([p.detach().ravel() for p in model.parameters()])
+
+
+def test_training_noise_is_seeded_and_changes_the_fit():
+    torch.testing.assert_close(_fit(0.01, 0), _fit(0.01, 0))  # reproducible
+    assert not torch.allclose(_fit(0.01, 0), _fit(0.0, 0))  # the noise is applied
+    assert not torch.allclose(_fit(0.01, 0), _fit(0.01, 1))  # and drawn from the seed
+    with pytest.raises(ValueError, match="noise_to_signal"):
+        _fit(-0.1, 0)
+
+
+class _DropsAfter(PointMassEnv):
+    """A point mass whose episode terminates after ``life`` steps (an early 'drop')."""
+
+    def __init__(self, life: int = 3) -> None:
+        super().__init__()
+        self.life, self._t = life, 0
+
+    def reset(self, *, seed=None, options=None):
+        self._t = 0
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self._t += 1
+        return obs, reward, terminated or self._t >= self.life, truncated, info
+
+
+TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=16,
+            n_epochs=1, n_random_rollouts=3, random_rollout_length=6,
+            rollouts_per_iteration=1, device="cpu", termination_penalty=None)  # fmt: skip
+
+
+class _StopAtFirstTraining(BaseCallback):
+    """Stops learning at the first step after the model's first training."""
+
+    def _on_step(self) -> bool:
+        return self.model.n_trainings == 0
+
+
+def _first_training_step(**kwargs) -> tuple[PTLAgent, int]:
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, **kwargs})
+    agent.learn(total_timesteps=200, callback=_StopAtFirstTraining())
+    return agent, agent.num_timesteps
+
+
+def test_random_phase_counts_steps_and_restarts_dropped_rollouts():
+    agent, steps = _first_training_step(random_phase_in_steps=True)
+    # 3 x 6 = 18 random steps before the first training, in rollouts of at most 3 steps
+    assert agent.random_steps_done == 18
+    assert steps == 18 + 1  # the first MPC step, after which the callback stopped
+    lengths = agent.replay_buffer.trajectory_summaries()["length"]
+    assert lengths[:-1].sum() == 18 and lengths.max() <= 3
+    # counting rollouts instead: 3 rollouts that each drop after 3 steps end the phase
+    old, old_steps = _first_training_step(random_phase_in_steps=False)
+    assert old.random_rollouts_done >= 3 and old_steps - 1 < 18
+
+
+def test_random_steps_are_added_to_every_iteration():
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
+    plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(total_timesteps=4 + 10 + 10)
+    mixed = PTLAgent("MPCPolicy", env, seed=0, random_steps_per_iteration=5, **kwargs)
+    mixed.learn(total_timesteps=4 + 15 + 15)
+    # plain: 1 random rollout + 2 MPC rollouts; mixed: each iteration is 2 random
+    # rollouts (4 + 1 steps) and then one MPC rollout
+    assert plain.replay_buffer.trajectory_summaries()["length"].tolist() == [4, 10, 10]
+    assert mixed.replay_buffer.trajectory_summaries()["length"].tolist() == [4, 4, 1, 10, 4, 1, 10]
+    assert mixed.n_trainings == plain.n_trainings == 3
+    with pytest.raises(ValueError, match="random_steps_per_iteration"):
+        PTLAgent("MPCPolicy", env, random_steps_per_iteration=-1, **kwargs)
+
+
+def test_risk_aversion_scores_mean_minus_k_std_over_members():
+    # member e predicts state + (e + 1) * action: returns (reward = next state) differ by member
+    def dynamics(state, action):
+        scale = torch.arange(1, state.shape[0] + 1, dtype=state.dtype).view(-1, 1, 1, 1)
+        return state + scale * action[..., :1]
+
+    def reward(obs, action, next_obs):
+        return next_obs[..., 0]
+
+    obs = torch.zeros(1, 1)
+    actions = torch.tensor([0.5, -0.2]).view(1, 2, 1, 1).expand(1, 2, 3, 1).contiguous()
+    # the state after t + 1 steps is (e + 1) * a * (t + 1); the return sums those
+    per_member = torch.tensor(
+        [[sum((e + 1) * a * (t + 1) for t in range(3)) for a in (0.5, -0.2)] for e in range(3)]
+    )
+    mean = rollout_returns(dynamics, reward, obs, actions, 3)
+    averse = rollout_returns(dynamics, reward, obs, actions, 3, risk_aversion=2.0)
+    torch.testing.assert_close(mean[0], per_member.mean(0))
+    expected = per_member.mean(0) - 2.0 * per_member.std(0, correction=0)
+    torch.testing.assert_close(averse[0], expected)
+
+
+BAODING_TINY = {**TINY, "termination_penalty": None, "n_random_rollouts": 2,
+                "random_rollout_length": 5}  # fmt: skip
+
+
+def test_baoding_agent_scores_against_known_targets_and_trains_on_the_ball_swap():
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **BAODING_TINY)
+    task = agent.env.get_attr("task")[0]
+    assert agent.policy.state_correction == task.known_target_states
+    (perm,) = agent.observation_symmetries
+    data = agent.replay_buffer
+    agent.learn(total_timesteps=10)
+    t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in data.transitions().items()
+         if k in ("obs", "action", "next_obs")}  # fmt: skip
+    obs, act, next_obs = agent._augmented(t["obs"], t["action"], t["next_obs"])
+    n = t["obs"].shape[0]
+    assert obs.shape[0] == 2 * n
+    torch.testing.assert_close(obs[n:], t["obs"][:, perm])
+    torch.testing.assert_close(next_obs[n:], t["next_obs"][:, perm])
+    torch.testing.assert_close(act[n:], t["action"])
+    # the paper's scoring and no augmentation, on request; none for unequal balls
+    plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, known_targets=False,
+                     symmetry_augmentation=False, **BAODING_TINY)  # fmt: skip
+    assert plain.policy.state_correction is None
+    assert plain._augmented(t["obs"], t["action"], t["next_obs"])[0].shape[0] == n
+    mixed = PTLAgent("MPCPolicy", "PTL-Baoding-BigSmall-v0", seed=0, **BAODING_TINY)
+    assert mixed.observation_symmetries == []
+
+
+def test_known_targets_survive_save_and_load(tmp_path):
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **BAODING_TINY)
+    agent.learn(total_timesteps=10)
+    agent.save(tmp_path / "agent.zip")
+    loaded = PTLAgent.load(tmp_path / "agent.zip")
+    assert loaded.policy.state_correction is not None
+    assert loaded.policy.weight_init == "xavier" and loaded.train_noise == 0.01
+    obs = agent.env.reset()
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0],
+                               agent.predict(obs, deterministic=True)[0], atol=1e-6)  # fmt: skip
