@@ -32,6 +32,8 @@ PAPER: dict[str, Any] = {
     "rollouts_per_iteration": 30,
     "reinitialize_model": True,
     "precision": "float32",
+    # the paper's PDDM scores the model's predicted targets
+    "known_targets": False,
 }
 
 QUICK: dict[str, Any] = {
@@ -45,6 +47,7 @@ QUICK: dict[str, Any] = {
     "reinitialize_model": False,
     # bfloat16 matmuls where the CPU has them natively (AMX, AVX512-BF16), else float32
     "precision": "auto",
+    "known_targets": True,
 }
 
 CPU: dict[str, Any] = {
@@ -58,6 +61,7 @@ CPU: dict[str, Any] = {
     "max_gradient_steps": 1500,
     "reinitialize_model": False,
     "precision": "auto",
+    "known_targets": True,
 }
 
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from dataclasses import dataclass, field
@@ -64,6 +65,17 @@ def _quat_to_matrix(quat: tuple[float, float, float, float]) -> np.ndarray:
     ])  # fmt: skip
 
 
+def _trig_basis(wrist: Any) -> Any:
+    """(..., 9): the products of (1, cos q, sin q) of the two wrist angles."""
+    xp = _xp(wrist)
+    if xp is not np:
+        wrist = wrist.contiguous()  # torch's cos and sin run ~30x slower on strided views
+    join = xp.concatenate if xp is np else xp.cat
+    trig = join([xp.ones_like(wrist), xp.cos(wrist), xp.sin(wrist)], -1)  # (..., 6)
+    a, b = trig[..., 0::2], trig[..., 1::2]  # (1, cos, sin) of each angle
+    return (a[..., :, None] * b[..., None, :]).reshape(tuple(wrist.shape[:-1]) + (9,))
+
+
 @dataclass(frozen=True)
 class Hinge:
     """A hinge joint of a body: rotation about ``axis`` through ``anchor`` (MuJoCo's).
@@ -116,8 +128,30 @@ class PalmKinematics:
     def palm_pose(self, wrist: Any) -> tuple[Any, Any]:
         """World rotation (..., 3, 3) and position (..., 3) of the palm.
 
+        One product per element instead of the chain's small matrix products: every
+        entry of the pose is bilinear in ``(1, cos q, sin q)`` of the two hinges
+        (Rodrigues' formula is affine in them), so it is ``basis @ coefficients``
+        with the 9 products as the basis; the coefficients are fitted once, exactly
+        (to rounding), on the chain's own poses (:meth:`chain_pose`).
+
         :param wrist: wrist angles (..., 2) = ``obs[..., 0:2]``, numpy or torch.
         """
+        wrist = _float_array(wrist)
+        flat = _trig_basis(wrist) @ _float_array(self._pose_coefficients, wrist)
+        lead = tuple(wrist.shape[:-1])
+        return flat[..., :9].reshape(lead + (3, 3)), flat[..., 9:]
+
+    @functools.cached_property
+    def _pose_coefficients(self) -> np.ndarray:
+        # (9, 12): rotation entries then position, from 32 random wrist poses
+        wrist = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(32, 2))
+        rot, pos = self.chain_pose(wrist)
+        targets = np.concatenate([rot.reshape(-1, 9), pos], axis=1)
+        coefficients, *_ = np.linalg.lstsq(_trig_basis(wrist), targets, rcond=None)
+        return coefficients
+
+    def chain_pose(self, wrist: Any) -> tuple[Any, Any]:
+        """:meth:`palm_pose` composed body by body, as MuJoCo's ``mj_kinematics`` does."""
         wrist = _float_array(wrist)
         xp = _xp(wrist)
         rot: Any = _float_array(np.eye(3), wrist)
@@ -264,26 +298,40 @@ class BaodingTask:
             Leading shapes broadcast; numpy or torch, computed in ``wrist``'s float
             dtype (torch wins over numpy).
         """
-        kin = self._kinematics()
         if _is_torch(phase) and not _is_torch(wrist):
             wrist = _float_array(wrist, phase)
         wrist = _float_array(wrist)
         phase = _float_array(phase, wrist)
         xp = _xp(wrist)
-        rot, pos = kin.palm_pose(wrist)
-        offsets = (0.0, self.start_angles[1] - self.start_angles[0])
-        angles = phase[..., None] + _float_array(offsets, wrist)  # (..., 2 targets)
+        lead = tuple(np.broadcast_shapes(tuple(phase.shape), tuple(wrist.shape[:-1])))
+        # Element-major rows (one contiguous row per quantity): every op below is one
+        # pass over contiguous memory (torch's trig runs ~30x slower on strided views).
+        q = xp.broadcast_to(wrist, lead + (2,)).reshape(-1, 2).T
+        q = q.contiguous() if xp is not np else np.ascontiguousarray(q)
+        c1, s1, c2, s2 = xp.cos(q[0]), xp.sin(q[0]), xp.cos(q[1]), xp.sin(q[1])
+        basis = xp.stack([xp.ones_like(c1), c2, s2, c1, c1 * c2, c1 * s2, s1, s1 * c2, s1 * s2])
+        # A target's world xy is v0 + cos(angle) vc + sin(angle) vs, each v linear in
+        # the wrist's trig basis: one product gives all three.
+        v = _float_array(self._target_coefficients.T, wrist) @ basis  # (6, M)
+        angle = xp.broadcast_to(phase, lead).reshape(-1)
+        offset = self.start_angles[1] - self.start_angles[0]
+        rows = []
+        for target_angle in (angle, angle + offset):
+            cos, sin = xp.cos(target_angle), xp.sin(target_angle)
+            rows += [v[0] + cos * v[2] + sin * v[4], v[1] + cos * v[3] + sin * v[5]]
+        return xp.stack(rows, -1).reshape(lead + (4,))
+
+    @functools.cached_property
+    def _target_coefficients(self) -> np.ndarray:
+        # (9, 6): v0, vc, vs of a target at palm (cx + rx cos, y, cz + rz sin)
+        kin = self._kinematics()
+        coefficients = kin._pose_coefficients  # (9, 12): rot row-major, then pos
+        rot = coefficients[:, :9].reshape(9, 3, 3)
+        pos = coefficients[:, 9:]
         (cx, cz), (rx, rz) = self.ellipse_center, self.ellipse_radii
-        x = (cx + rx * xp.cos(angles))[..., None]
-        z = (cz + rz * xp.sin(angles))[..., None]
-        axes = rot[..., None, :2, :]  # (..., 1, xy, palm axis)
-        xy = (
-            pos[..., None, :2]
-            + axes[..., 0] * x
-            + axes[..., 1] * kin.target_palm_y
-            + axes[..., 2] * z
-        )  # (..., 2 targets, xy)
-        return xy.reshape(tuple(xy.shape[:-2]) + (4,))
+        v0 = pos[:, :2] + rot[:, :2, 0] * cx + rot[:, :2, 1] * kin.target_palm_y
+        v0 = v0 + rot[:, :2, 2] * cz
+        return np.concatenate([v0, rot[:, :2, 0] * rx, rot[:, :2, 2] * rz], axis=1)
 
     def known_target_states(self, trajectory: Any) -> Any:
         """Predicted states with the exact targets written in (for a planner).
