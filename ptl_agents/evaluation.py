@@ -32,6 +32,11 @@ COLUMNS = (
     "datapoints",
 )
 _SUMMARY_KEY = {"reward": "total_reward_mean"}
+#: Reset noise of evaluation envs (``reset_noise_scale``: hand joints +-0.02 rad, Baoding
+#: balls +-2 % of their radius in xy): small, so the task is unchanged, but every
+#: episode starts elsewhere; a noise-free reset with deterministic planning repeats
+#: one episode for the hold pose and the ground-truth planner.
+EVAL_RESET_NOISE = 0.02
 
 
 class HoldPosePolicy:
@@ -47,14 +52,22 @@ class HoldPosePolicy:
 
 
 def evaluate_policy_row(
-    policy: Any, env_id: str, n_episodes: int, seed: int, label: str
+    policy: Any,
+    env_id: str,
+    n_episodes: int,
+    seed: int,
+    label: str,
+    reset_noise: float = EVAL_RESET_NOISE,
 ) -> dict[str, Any]:
     """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``.
 
     ``policy`` may also be a function of the evaluation VecEnv that returns one (for
-    a policy that plans in the env, as :func:`ground_truth_row` uses).
+    a policy that plans in the env, as :func:`ground_truth_row` uses). The env
+    resets with ``reset_noise_scale=reset_noise`` (0: the noise-free rest state).
+    ``reward_episode_std`` is the spread of the rollout rewards over episodes.
     """
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    env_kwargs = {"reset_noise_scale": reset_noise} if reset_noise else None
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
     if not hasattr(policy, "predict") and callable(policy):
         policy = policy(env)
     episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True)
@@ -65,6 +78,8 @@ def evaluate_policy_row(
         row[column] = summary.get(_SUMMARY_KEY.get(column, column), float("nan"))
     row["training_time_min"] = getattr(policy, "training_seconds", 0.0) / 60.0
     row["datapoints"] = float(getattr(policy, "num_timesteps", 0))
+    row["episodes"] = summary["episodes"]
+    row["reward_episode_std"] = summary["total_reward_std"]
     return row
 
 
@@ -75,6 +90,7 @@ def evaluate_agents(
     seed: int = 1000,
     label: str = "agent",
     include_hold_pose: bool = True,
+    reset_noise: float = EVAL_RESET_NOISE,
 ) -> list[dict[str, Any]]:
     """Table rows: the agents (one per training seed) aggregated, and the hold pose.
 
@@ -84,6 +100,7 @@ def evaluate_agents(
     :param seed: seed of the evaluation envs (the same start states for every agent).
     :param label: name of the agents' row.
     :param include_hold_pose: add the zero-action reference row.
+    :param reset_noise: the evaluation envs' ``reset_noise_scale``.
     :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
     """
     from ptl_agents.ptl import PTLAgent
@@ -92,18 +109,23 @@ def evaluate_agents(
     for agent in agents:
         if not hasattr(agent, "predict"):
             agent = PTLAgent.load(agent, env=gym.make(env_id))
-        per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label))
+        per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label, reset_noise))
     rows = [_aggregate(per_agent, label)]
     if include_hold_pose:
-        rows.append(hold_pose_row(env_id, n_episodes, seed))
+        rows.append(hold_pose_row(env_id, n_episodes, seed, reset_noise))
     return rows
 
 
-def hold_pose_row(env_id: str, n_episodes: int = 10, seed: int = 1000) -> dict[str, Any]:
+def hold_pose_row(
+    env_id: str, n_episodes: int = 10, seed: int = 1000, reset_noise: float = EVAL_RESET_NOISE
+) -> dict[str, Any]:
     """The reference row of the zero action (the hand holds its rest pose)."""
     action_dim = gym.make(env_id).action_space.shape[0]
-    hold = evaluate_policy_row(HoldPosePolicy(action_dim), env_id, n_episodes, seed, "")
-    return _aggregate([hold], "hold pose (zero action)")
+    hold = HoldPosePolicy(action_dim)
+    return _aggregate(
+        [evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise)],
+        "hold pose (zero action)",
+    )
 
 
 def ground_truth_row(
@@ -111,6 +133,7 @@ def ground_truth_row(
     n_episodes: int = 10,
     seed: int = 1000,
     label: str = "ground truth (simulator as model)",
+    reset_noise: float = EVAL_RESET_NOISE,
     **planner_settings: Any,
 ) -> dict[str, Any]:
     """The oracle row: :class:`~ptl_agents.GroundTruthPolicy` evaluated as the agents are.
@@ -123,7 +146,8 @@ def ground_truth_row(
     def build(env: Any) -> GroundTruthPolicy:
         return GroundTruthPolicy(env, **planner_settings)
 
-    return _aggregate([evaluate_policy_row(build, env_id, n_episodes, seed, label)], label)
+    row = evaluate_policy_row(build, env_id, n_episodes, seed, label, reset_noise)
+    return _aggregate([row], label)
 
 
 def _aggregate(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
@@ -132,19 +156,29 @@ def _aggregate(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
         values = np.array([r[column] for r in rows], dtype=float)
         out[column] = float(np.mean(values))
         out[f"{column}_std"] = float(np.std(values))
+    out["episodes"] = float(np.sum([r.get("episodes", np.nan) for r in rows]))
+    out["reward_episode_std"] = float(np.mean([r.get("reward_episode_std", np.nan) for r in rows]))
     return out
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    """A Markdown table: mean ± std over seeds per column."""
-    header = ["row", "seeds", *COLUMNS]
+    """A Markdown table: per column the mean, ``± std over seeds`` where there are several.
+
+    ``reward sd (episodes)`` is the spread of the rollout rewards over episodes.
+    """
+    header = ["row", "seeds", "episodes", *COLUMNS, "reward sd (episodes)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
-        cells = [row["label"], str(row["seeds"])]
+        episodes = row.get("episodes", float("nan"))
+        count = "n/a" if np.isnan(episodes) else f"{episodes:.0f}"
+        cells = [row["label"], str(row["seeds"]), count]
         for column in COLUMNS:
             mean, std = row[column], row[f"{column}_std"]
             digits = 3 if "score" in column or "rate" in column or "fraction" in column else 1
-            cells.append("n/a" if np.isnan(mean) else f"{mean:.{digits}f} ± {std:.{digits}f}")
+            spread = f" ± {std:.{digits}f}" if row["seeds"] > 1 else ""
+            cells.append("n/a" if np.isnan(mean) else f"{mean:.{digits}f}{spread}")
+        episode_sd = row.get("reward_episode_std", float("nan"))
+        cells.append("n/a" if np.isnan(episode_sd) else f"{episode_sd:.1f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

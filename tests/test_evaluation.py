@@ -69,3 +69,17 @@ def test_deterministic_agent_episodes_differ_yet_repeat_exactly():
         obs, reward, dones, _ = env.step(action)
         total, done, starts = total + float(reward[0]), bool(dones[0]), dones
     assert total == first[0]
+
+
+def test_evaluation_episodes_start_from_distinct_noisy_resets_by_default():
+    from ptl_agents.evaluation import EVAL_RESET_NOISE, format_table, hold_pose_row
+
+    assert EVAL_RESET_NOISE > 0
+    noisy = hold_pose_row("PTL-Baoding-Big-v0", n_episodes=3)
+    still = hold_pose_row("PTL-Baoding-Big-v0", n_episodes=3, reset_noise=0.0)
+    assert noisy["episodes"] == 3 and noisy["reward_episode_std"] > 0  # three episodes
+    assert still["reward_episode_std"] == 0.0  # one episode, three times
+    assert noisy["drop_free_fraction"] == 1.0  # the noise leaves the task as it was
+    table = format_table([noisy])
+    assert "± " not in table  # no spread over seeds is shown for one seed
+    assert "| hold pose (zero action) | 1 | 3 |" in table
