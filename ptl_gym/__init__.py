@@ -20,12 +20,11 @@ if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
 from gymnasium.envs.registration import register  # noqa: E402
 
 from ptl_gym.envs.baoding import BIG_BALL_RADIUS, SMALL_BALL_RADIUS  # noqa: E402
+from ptl_gym.envs.base import EPISODE_STEPS  # noqa: E402
 from ptl_gym.envs.cube import BIG_CUBE_SIZE, SMALL_CUBE_SIZE  # noqa: E402
 
 __version__ = "0.1.0"
 
-#: Steps per rollout (T in the paper).
-EPISODE_STEPS = 100
 #: The paper's reward thresholds RT (per rollout), passed to ``register``.
 BAODING_REWARD_THRESHOLD = -20.0
 CUBE_REWARD_THRESHOLD = -250.0

@@ -63,6 +63,10 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+#: Steps per rollout (T in the paper); the registered ids' ``max_episode_steps``.
+EPISODE_STEPS = 100
+
+
 class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     """Base class of the hand tasks: action scaling, substeps, input checks, rendering.
 
@@ -236,10 +240,17 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         obs = self._get_obs()
         reward, terminated = self.task.reward_fn(self._last_obs, a, obs)
         info = self._step_info(self._last_obs, obs, bool(terminated))
+        if terminated:
+            reward = self._charge_termination(float(reward), info)
         self._last_obs = obs
         if self.render_mode == "human":
             self.render()
         return obs, float(reward), bool(terminated), False, info
+
+    def _charge_termination(self, reward: float, info: dict[str, Any]) -> float:
+        """The reward of a terminating step (a task may charge the steps it cuts off)."""
+        del info
+        return reward
 
     def _common_info(self, next_obs: np.ndarray, dropped: bool) -> dict[str, Any]:
         score = float(self.task.score_fn(next_obs))

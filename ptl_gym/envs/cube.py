@@ -8,7 +8,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ptl_gym.envs.base import COMMAND_RATE_LIMIT, HandEnv, Scene, action_ranges
+from ptl_gym.envs.base import COMMAND_RATE_LIMIT, EPISODE_STEPS, HandEnv, Scene, action_ranges
 from ptl_gym.hand import (
     DEFAULT_PHYSICS,
     N_HAND_JOINTS,
@@ -30,6 +30,8 @@ BIG_CUBE_INERTIA = 6.48e-5
 SMALL_CUBE_SIZE = 0.055
 #: Cube edges for which the rest pose holds the cube for 10 s (tested at both ends).
 CUBE_SIZE_RANGE = (0.045, 0.08)
+#: How a drop is charged in the episode return (see :class:`CubeEnv`).
+DROP_CHARGES = ("remaining", "once")
 #: The cube has dropped when its centre is this far (m) below its rest height (PDDM: 0.1).
 DROP_DEPTH = 0.10
 #: A cube resting on the palm has its centre at least this high.
@@ -204,6 +206,14 @@ class CubeEnv(HandEnv):
     than 0.10 m below its rest height. The score (eq. 11) is ``-|rpy - goal|``;
     ``info["is_success"]`` is ``score >= ST = -0.5``.
 
+    A drop ends the episode, so with eq. 10 charged once a policy that drops at
+    once out-scores one that holds the cube (-100 against about -10 a step for
+    100 steps), and a learner maximizing the return learns to drop. By default
+    (``drop_charge="remaining"``) the dropping step therefore also costs the
+    penalty for every step the drop cuts off: a drop at step t of T costs
+    ``-100 * (T - t + 1)``, as the planner's termination penalty already counts
+    it. ``drop_charge="once"`` is the paper's eq. 10 as written.
+
     ## Starting State
     The settled rest state (PDDM's cube rest pose settled under the coupling
     tendons, the die dropped on the palm). With ``reset_noise_scale > 0`` the hand
@@ -215,6 +225,11 @@ class CubeEnv(HandEnv):
     ## Arguments
     :param cube_size: edge length (m) in [0.045, 0.08]; 0.067 is PDDM's die.
     :param reset_noise_scale: see Starting State (default 0).
+    :param drop_charge: ``"remaining"`` (default: a drop costs the penalty for every
+        step it cuts off too) or ``"once"`` (the paper's eq. 10); see Rewards.
+    :param episode_steps: the episode's step budget T that a drop is charged against
+        (default 100, the registered ids' ``max_episode_steps``; pass the same value
+        when ``gym.make(..., max_episode_steps=...)`` changes it).
     :param command_rate_limit: PDDM's rate limit: each commanded joint target within this
         many radians of the joint's position (default 0.3); ``None`` turns it off.
     :param render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
@@ -224,19 +239,27 @@ class CubeEnv(HandEnv):
 
     ## Version History
     * v0: first version; since 2026-12-15 with PDDM's commanded-position rate limit
-      (``command_rate_limit=0.3``) on by default.
+      (``command_rate_limit=0.3``) on by default, and a drop charged for the steps it
+      cuts off (``drop_charge="remaining"``).
     """
 
     def __init__(
         self,
         cube_size: float = BIG_CUBE_SIZE,
         reset_noise_scale: float = 0.0,
+        drop_charge: str = "remaining",
+        episode_steps: int = EPISODE_STEPS,
         command_rate_limit: float | None = COMMAND_RATE_LIMIT,
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
         physics: PhysicsOptions = DEFAULT_PHYSICS,
     ) -> None:
+        if drop_charge not in DROP_CHARGES:
+            raise ValueError(f"drop_charge must be one of {DROP_CHARGES}, got {drop_charge!r}")
+        if int(episode_steps) != episode_steps or episode_steps < 1:
+            raise ValueError(f"episode_steps must be a whole number >= 1, got {episode_steps}")
+        self.drop_charge, self.episode_steps = drop_charge, int(episode_steps)
         self.cube_size = check_cube_size(cube_size)
         scene = cube_scene(self.cube_size, physics)
         super().__init__(
@@ -266,3 +289,11 @@ class CubeEnv(HandEnv):
         info = self._common_info(next_obs, dropped)
         info["goal"] = self.goal_name
         return info
+
+    def _charge_termination(self, reward: float, info: dict[str, Any]) -> float:
+        if self.drop_charge == "once":
+            return reward
+        cut_off = max(0, self.episode_steps - self._step_count)
+        charge = -self.task.drop_penalty * cut_off
+        info["reward_drop"] += charge
+        return reward + charge
