@@ -79,6 +79,7 @@ def evaluate_policy_row(
     row["training_time_min"] = getattr(policy, "training_seconds", 0.0) / 60.0
     row["datapoints"] = float(getattr(policy, "num_timesteps", 0))
     row["episodes"] = summary["episodes"]
+    row["length_mean"] = summary["length_mean"]
     row["reward_episode_std"] = summary["total_reward_std"]
     return row
 

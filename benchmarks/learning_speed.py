@@ -1,0 +1,498 @@
+"""How fast does an agent learn? Evaluation curves against wall-clock training minutes.
+
+For one env and a preset, ``--seeds`` runs train side by side (one process and one
+torch thread each, at most one per usable core) for ``--minutes`` of training. Every
+``--eval-every`` minutes of training each run is evaluated on ``--episodes`` distinct
+deterministic episodes of a fresh env with reset noise; the evaluation's own time does
+not count against the budget (``learn()`` stops at each point and continues after it,
+and only time inside ``learn()`` counts). The hold pose, and optionally the simulator
+as the model (ground truth), are evaluated on the same episodes as references.
+
+``--ablate`` repeats this for rows of :data:`ABLATIONS` (each the preset plus a few
+keywords; ``--rows a,b`` selects some), one row at a time, same budget and seeds.
+
+Outputs in ``--output`` (default ``runs/learning_speed/<env>``): ``points.csv`` (every
+evaluation point), ``results.md``/``results.json`` (the final point per row, mean ±
+std over seeds, beside the references), ``curves.png`` (the metrics against minutes
+and env steps), ``reference.json`` (the cached reference rows) and one folder per run,
+``<row>/seed<N>/``, with ``points.json``, ``config.yaml`` and the checkpoint
+(``agent.zip``, ``replay_buffer.pkl``). Rerun with the same arguments to continue a
+killed run: finished points are reused and unfinished runs resume from their last
+checkpoint (a larger ``--minutes`` extends finished runs).
+
+    python benchmarks/learning_speed.py [--env PTL-Baoding-Big-v0] [--preset cpu]
+        [--minutes 30] [--eval-every 10] [--episodes 10] [--seeds 2] [--reset-noise 0.02]
+        [--ground-truth-episodes 0] [--set KEY=VALUE ...] [--ablate [--rows a,b]]
+        [--output DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import inspect
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Any
+
+import numpy as np
+
+from ptl_agents import config as cfg
+from ptl_agents import runs
+from ptl_agents.evaluation import COLUMNS, HoldPosePolicy, evaluate_policy_row, format_table
+from ptl_gym.envs.base import usable_cores
+
+#: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
+#: row turns one lever off or on relative to the preset.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "preset": {},
+    "no_known_targets": {"known_targets": False},
+    "no_symmetry": {"symmetry_augmentation": False},
+    "no_train_noise": {"train_noise": 0.0},
+    "torch_init": {"weight_init": "torch"},
+    "refit_normalizer": {"normalizer_update": "refit"},
+    "rollout_random_phase": {"random_phase_in_steps": False},
+    "random_steps_per_iteration": {"random_steps_per_iteration": 30},
+    "risk_averse": {"risk_aversion": 1.0},
+}
+
+#: The evaluation metrics (the paper's table columns without time and data).
+METRICS = tuple(c for c in COLUMNS if c not in ("training_time_min", "datapoints"))
+TITLES = {
+    "reward": "reward",
+    "mean_final_score": "mean final score",
+    "success_rate_reward": "SR_reward",
+    "success_rate_score": "SR_score",
+    "drop_free_fraction": "drop-free fraction",
+    "rotation_progress": "rotation progress",
+}
+POINT_COLUMNS = ("row", "seed", "target_minutes", "training_minutes", "env_steps",
+                 "n_trainings", "eval_seconds", "episodes", *METRICS, "reward_std",
+                 "length_mean")  # fmt: skip
+POINTS_FILE, REFERENCE_FILE = "points.json", "reference.json"
+#: Start-state seed of every evaluation env: all points, seeds and rows see the same episodes.
+EVAL_SEED = 1000
+_EPS = 1e-9
+
+
+# --- configuration ---------------------------------------------------------------------
+def _apply(config: dict[str, Any], overrides: dict[str, Any]) -> None:
+    """Set ``key`` (or ``planner_kwargs.name``) -> value, as ``--set`` does."""
+    for key, value in overrides.items():
+        cfg._set(config, key.split("."), copy.deepcopy(value))
+
+
+def check_config(config: dict[str, Any]) -> None:
+    """The config's schema keys through :func:`ptl_agents.config.validate`; others must
+    be :class:`~ptl_agents.PTLAgent` keywords (new levers may predate their schema entry).
+    """
+    from ptl_agents.ptl import PTLAgent
+
+    known = {k: v for k, v in config.items() if k in cfg.SCHEMA}
+    cfg.validate(known)
+    keywords = set(inspect.signature(PTLAgent.__init__).parameters)
+    unknown = sorted(set(config) - set(cfg.SCHEMA) - {"preset"} - keywords)
+    if unknown:
+        raise cfg.ConfigError(f"{unknown} are neither config keys nor PTLAgent keywords")
+
+
+def row_configs(
+    preset: str, overrides: list[str], rows: dict[str, dict[str, Any]]
+) -> dict[str, dict[str, Any]]:
+    """One resolved config per row: the preset, ``--set`` overrides, then the row's keys.
+
+    Every row is checked before anything trains, so a bad row fails at once.
+    """
+    base = cfg.resolve(preset)
+    for text in overrides:
+        cfg._set(base, *cfg.parse_override(text))
+    configs, errors = {}, []
+    for name, keys in rows.items():
+        config = copy.deepcopy(base)
+        _apply(config, keys)
+        try:
+            check_config(config)
+        except cfg.ConfigError as err:
+            errors.append(f"row {name!r}: {err}")
+        configs[name] = config
+    if errors:
+        raise cfg.ConfigError("; ".join(errors) + " (select rows with --rows)")
+    return configs
+
+
+def targets(minutes: float, every: float) -> list[float]:
+    """Training minutes of the evaluation points: every ``every`` minutes, and the budget."""
+    count = max(1, math.ceil(minutes / every - _EPS))
+    return [min(k * every, minutes) for k in range(1, count + 1)]
+
+
+# --- evaluation ------------------------------------------------------------------------
+def evaluate(policy: Any, env_id: str, episodes: int, reset_noise: float,
+             seed: int = EVAL_SEED) -> dict[str, float]:  # fmt: skip
+    """Metrics of ``policy`` over ``episodes`` deterministic episodes of a fresh env
+    (:func:`ptl_agents.evaluation.evaluate_policy_row`; ``policy`` may be a function
+    of the VecEnv), the env reset with ``reset_noise`` so the episodes start apart."""
+    row = evaluate_policy_row(policy, env_id, episodes, seed, "", reset_noise)
+    out = {m: row[m] for m in METRICS}
+    out["reward_std"] = row["reward_episode_std"]
+    out["length_mean"] = row["length_mean"]
+    return out
+
+
+def _write_json(path: pathlib.Path, data: Any) -> None:
+    """Atomically: a kill mid-write keeps the previous file."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(temporary, path)
+
+
+def run_identity(config: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
+    """What a run folder must match to be continued: a longer budget may extend a run,
+    anything else must be what trained there."""
+    return {**{k: v for k, v in settings.items() if k != "minutes"}, "config": config}
+
+
+def check_folder(path: pathlib.Path, same: dict[str, Any]) -> dict[str, Any] | None:
+    """The stored state of a run folder (None if new); raises if it trained otherwise."""
+    store = path / POINTS_FILE
+    if not store.exists():
+        return None
+    state = json.loads(store.read_text())
+    # Through JSON, so that tuples and lists compare as the stored file holds them.
+    same = json.loads(json.dumps(same))
+    old, new = state["settings"], same
+    diff = {k: (old.get(k), new.get(k)) for k in {*old, *new} if old.get(k) != new.get(k)}
+    if "config" in diff:
+        a, b = diff.pop("config")
+        diff.update({f"config.{k}": (a.get(k), b.get(k)) for k in {*a, *b} if a.get(k) != b.get(k)})
+    if diff:
+        text = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in sorted(diff.items()))
+        raise ValueError(f"{path} holds a run with other settings ({text}); use another "
+                         f"--output or remove that folder")  # fmt: skip
+    return state
+
+
+def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[str, Any],
+             row: str) -> list[dict[str, Any]]:  # fmt: skip
+    """Train one (row, seed) run to its budget with evaluation points; returns the points.
+
+    Resumes from ``folder``: points already in ``points.json`` are kept, the agent comes
+    from its last checkpoint. ``settings`` must match the folder's (``minutes`` may grow).
+    """
+    import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
+    from ptl_agents.ptl import PTLAgent
+
+    runs.pin_one_thread()
+    path = pathlib.Path(folder)
+    store = path / POINTS_FILE
+    same = run_identity(config, settings)
+    state = check_folder(path, same)
+    if state is None:
+        cfg.save(config, path, command="learning_speed", env=env_id)
+        state = {"settings": same, "done_minutes": 0.0, "points": []}
+        _write_json(store, state)
+    todo = [t for t in targets(settings["minutes"], settings["eval_every"])
+            if t > state["done_minutes"] + _EPS]  # fmt: skip
+    if not todo:
+        return state["points"]
+    if (path / runs.AGENT_FILE).exists():
+        agent = runs._resume(path, env_id)
+    else:
+        agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
+    for target in todo:
+        # The limit is what is left to the target, so an overshoot (a training runs to
+        # its end past the deadline) is taken from the next segment, not added up.
+        left = target - agent.training_seconds / 60.0
+        # A checkpoint written after its segment but before its point is not trained again.
+        if left > min(1.0 / 60.0, 0.05 * settings["eval_every"]):
+            callbacks = [runs.IterationCheckpoint(path), runs.WallClockLimit(left)]
+            agent.learn(10**12, callback=callbacks, reset_num_timesteps=False)
+            runs.save_run(agent, path)
+        last_steps = state["points"][-1]["env_steps"] if state["points"] else 0
+        if agent.num_timesteps > last_steps:  # else nothing new to evaluate
+            start = time.perf_counter()
+            metrics = evaluate(agent, env_id, settings["episodes"], settings["reset_noise"])
+            point = {"row": row, "seed": config["seed"], "target_minutes": target,
+                     "training_minutes": agent.training_seconds / 60.0,
+                     "env_steps": int(agent.num_timesteps), "n_trainings": agent.n_trainings,
+                     "eval_seconds": time.perf_counter() - start,
+                     "episodes": settings["episodes"], **metrics}  # fmt: skip
+            state["points"].append(point)
+            print(f"{row} seed {config['seed']}: {point['training_minutes']:.2f} min, "
+                  f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
+                  f"{point['mean_final_score']:.3f}, drop-free "
+                  f"{point['drop_free_fraction']:.2f}", flush=True)  # fmt: skip
+        state["done_minutes"] = target
+        _write_json(store, state)
+    return state["points"]
+
+
+def train_row(env_id: str, row: str, config: dict[str, Any], folder: pathlib.Path,
+              seeds: list[int], settings: dict[str, Any], workers: int) -> None:  # fmt: skip
+    """All seeds of one row side by side (in this process when there is one worker)."""
+    tasks = [(env_id, {**config, "seed": s}, str(folder / row / f"seed{s}"), settings, row)
+             for s in seeds]  # fmt: skip
+    workers = max(1, min(workers, usable_cores(), len(tasks)))
+    if workers == 1 and len(tasks) == 1:
+        run_seed(*tasks[0])  # no worker process to start: the main one would only wait
+    else:
+        runs.run_side_by_side(run_seed, tasks, workers)
+
+
+def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
+               config: dict[str, Any], workers: int) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Hold pose (and ground truth) on the agents' episodes, cached in ``reference.json``."""
+    from ptl_agents.ground_truth import GroundTruthPolicy
+
+    path = folder / REFERENCE_FILE
+    cache = json.loads(path.read_text()) if path.exists() else {}
+    common = {"env": env_id, "episodes": args.episodes, "reset_noise": args.reset_noise,
+              "eval_seed": EVAL_SEED}  # fmt: skip
+    wanted: dict[str, tuple[dict[str, Any], Any]] = {}
+    import gymnasium as gym
+
+    action_dim = gym.make(env_id).action_space.shape[0]
+    wanted["hold pose (zero action)"] = (common, HoldPosePolicy(action_dim))
+    if args.ground_truth_episodes > 0:
+        planner = {k: config[k] for k in ("planner", "horizon", "n_samples", "planner_kwargs")}
+        key = {**common, "episodes": args.ground_truth_episodes, **planner}
+
+        def build(env: Any) -> GroundTruthPolicy:
+            return GroundTruthPolicy(env, seed=0, n_threads=workers, **planner)
+
+        wanted["ground truth (simulator as model)"] = (key, build)
+    out = {}
+    for label, (key, policy) in wanted.items():
+        if cache.get(label, {}).get("key") != key:
+            metrics = evaluate(policy, env_id, key["episodes"], args.reset_noise)
+            cache[label] = {"key": key, "metrics": metrics}
+            _write_json(path, cache)
+        out[label] = cache[label]["metrics"]
+    return out
+
+
+# --- tables and plots ------------------------------------------------------------------
+def read_points(folder: pathlib.Path, rows: list[str], seeds: list[int]) -> list[dict[str, Any]]:
+    """Every evaluation point of the given rows and seeds, in row and seed order."""
+    points = []
+    for row in rows:
+        for seed in seeds:
+            store = folder / row / f"seed{seed}" / POINTS_FILE
+            if store.exists():
+                points.extend(json.loads(store.read_text())["points"])
+    return points
+
+
+def write_points_csv(points: list[dict[str, Any]], path: pathlib.Path) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(POINT_COLUMNS), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(points)
+
+
+def table_rows(points: list[dict[str, Any]], rows: dict[str, str],
+               reference: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:  # fmt: skip
+    """Rows of :func:`~ptl_agents.evaluation.format_table`: each row's final point per seed
+    (mean ± std over seeds), then the references (one evaluation each, std 0)."""
+    table = []
+    for row, label in rows.items():
+        last: dict[int, dict[str, Any]] = {}
+        for p in points:
+            if p["row"] == row:
+                last[p["seed"]] = p  # points are in training order: the last one stays
+        if not last:
+            continue
+        finals = list(last.values())
+        entry: dict[str, Any] = {"label": label, "seeds": len(finals)}
+        for column in COLUMNS:
+            key = {"training_time_min": "training_minutes", "datapoints": "env_steps"}.get(
+                column, column
+            )
+            values = np.array([f[key] for f in finals], dtype=float)
+            entry[column], entry[f"{column}_std"] = float(np.mean(values)), float(np.std(values))
+        table.append(entry)
+    for label, metrics in reference.items():
+        entry = {"label": label, "seeds": 1}
+        for column in COLUMNS:
+            untrained = column in ("training_time_min", "datapoints")
+            entry[column] = metrics.get(column, 0.0 if untrained else np.nan)
+            entry[f"{column}_std"] = 0.0
+        table.append(entry)
+    return table
+
+
+def plot(points: list[dict[str, Any]], rows: dict[str, str],
+         reference: dict[str, dict[str, Any]], path: pathlib.Path, title: str) -> None:  # fmt: skip
+    """The metrics against training minutes (top) and env steps (bottom): per seed thin,
+    the mean over seeds thick, the references as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(METRICS), figsize=(3.9 * len(METRICS), 6.8), squeeze=False)
+    for index, (row, label) in enumerate(rows.items()):
+        color = f"C{index}"
+        mine = [p for p in points if p["row"] == row]
+        by_target: dict[float, list[dict[str, Any]]] = {}
+        for seed in sorted({p["seed"] for p in mine}):
+            seed_points = [p for p in mine if p["seed"] == seed]
+            for p in seed_points:
+                by_target.setdefault(round(p["target_minutes"], 9), []).append(p)
+            for axis_row, x_key in enumerate(("training_minutes", "env_steps")):
+                x = [p[x_key] for p in seed_points]
+                for axis, metric in zip(axes[axis_row], METRICS, strict=True):
+                    axis.plot(x, [p[metric] for p in seed_points], color=color, lw=0.7, alpha=0.4)
+        # Mean over the seeds that reached each point (the same targets for all seeds).
+        groups = [by_target[t] for t in sorted(by_target)]
+        for axis_row, x_key in enumerate(("training_minutes", "env_steps")):
+            x = [np.mean([p[x_key] for p in g]) for g in groups]
+            for axis, metric in zip(axes[axis_row], METRICS, strict=True):
+                y = [np.mean([p[metric] for p in g]) for g in groups]
+                axis.plot(x, y, color=color, lw=2, marker="o", ms=3, label=label)
+    styles = {"hold pose (zero action)": ("gray", "--"),
+              "ground truth (simulator as model)": ("black", ":")}  # fmt: skip
+    for label, metrics in reference.items():
+        color, style = styles.get(label, ("gray", "-."))
+        for axis_row in axes:
+            for axis, metric in zip(axis_row, METRICS, strict=True):
+                if np.isfinite(metrics.get(metric, np.nan)):
+                    axis.axhline(metrics[metric], color=color, ls=style, lw=1.2, label=label)
+    for axis_row, x_label in zip(axes, ("training wall-clock minutes", "env steps"), strict=True):
+        for axis, metric in zip(axis_row, METRICS, strict=True):
+            axis.set_xlabel(x_label)
+            axis.set_ylabel(TITLES[metric])
+            axis.set_title(TITLES[metric])
+            axis.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --- command line ----------------------------------------------------------------------
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text}")
+    return value
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="PTL-Baoding-Big-v0")
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument(
+        "--minutes",
+        type=_positive,
+        default=30.0,
+        help="training budget per run, wall-clock minutes (fractions allowed)",
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=_positive,
+        default=10.0,
+        help="minutes of training between evaluation points",
+    )
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per evaluation")
+    parser.add_argument("--seeds", type=int, default=2, help="runs per row (seeds 0..N-1)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="runs side by side (default: one per usable core)"
+    )
+    parser.add_argument(
+        "--reset-noise",
+        type=float,
+        default=0.02,
+        help="reset_noise_scale of the evaluation env (episodes start apart)",
+    )
+    parser.add_argument(
+        "--ground-truth-episodes",
+        type=int,
+        default=0,
+        help="episodes of the ground-truth reference (slow: 1-3 s a step "
+        "at the paper's planner size); 0 skips it",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a preset key (repeatable)",
+    )
+    parser.add_argument("--ablate", action="store_true", help="run the rows of ABLATIONS")
+    parser.add_argument("--rows", default=None, help="comma-separated ABLATIONS rows")
+    parser.add_argument("--output", type=pathlib.Path, default=None)  # fmt: skip
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.seeds < 1:
+        parser.error("--episodes and --seeds must be >= 1")
+    if args.rows is not None and not args.ablate:
+        parser.error("--rows selects ablation rows: add --ablate")
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    """Run the benchmark; returns the rows of the printed table."""
+    import ptl_gym  # noqa: F401
+
+    args = parse_args(argv)
+    if args.ablate:
+        names = list(ABLATIONS) if args.rows is None else args.rows.split(",")
+        unknown = [n for n in names if n not in ABLATIONS]
+        if unknown:
+            raise SystemExit(f"unknown rows {unknown}; choose from {list(ABLATIONS)}")
+        rows = {n: ABLATIONS[n] for n in names}
+    else:
+        rows = {"preset": {}}
+    try:
+        configs = row_configs(args.preset, args.overrides, rows)
+    except cfg.ConfigError as err:
+        raise SystemExit(f"error: {err}") from err
+    folder = args.output or pathlib.Path("runs/learning_speed") / args.env
+    folder.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.seeds))
+    workers = max(1, min(args.workers or usable_cores(), usable_cores()))
+    settings = {"env": args.env, "minutes": args.minutes, "eval_every": args.eval_every,
+                "episodes": args.episodes, "reset_noise": args.reset_noise,
+                "eval_seed": EVAL_SEED}  # fmt: skip
+    extra = "".join(f", {o}" for o in args.overrides)
+    labels = {n: (f"{n} ({args.preset}{extra})" if n == "preset" else n) for n in rows}
+    try:  # every folder before any training: a mismatch found late would waste the others
+        for name, config in configs.items():
+            for seed in seeds:
+                same = run_identity({**config, "seed": seed}, settings)
+                check_folder(folder / name / f"seed{seed}", same)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from err
+    for name, config in configs.items():
+        print(f"row {name}: {rows[name] or 'the preset'}, {args.seeds} seeds, "
+              f"{args.minutes:g} min each", flush=True)  # fmt: skip
+        train_row(args.env, name, config, folder, seeds, settings, workers)
+    reference = references(args.env, folder, args, next(iter(configs.values())), workers)
+    points = read_points(folder, list(rows), seeds)
+    write_points_csv(points, folder / "points.csv")
+    table = table_rows(points, labels, reference)
+    caption = (f"{args.env}, preset {args.preset}{extra}: final point after {args.minutes:g} "
+               f"min of training, mean ± std over {args.seeds} seeds (spread over seeds; "
+               f"each seed {args.episodes} deterministic episodes, reset noise "
+               f"{args.reset_noise:g}); references: one evaluation on the same start "
+               f"states, std 0. training_time_min = minutes in learn(), datapoints = env "
+               f"steps.")  # fmt: skip
+    markdown = caption + "\n\n" + format_table(table) + "\n"
+    (folder / "results.md").write_text(markdown)
+    (folder / "results.json").write_text(json.dumps(table, indent=1) + "\n")
+    plot(points, labels, reference, folder / "curves.png",
+         f"{args.env}, preset {args.preset}{extra}: {args.seeds} seeds x {args.episodes} "
+         f"episodes per point")  # fmt: skip
+    print("\n" + markdown)
+    print(f"points: {folder / 'points.csv'}, curves: {folder / 'curves.png'}")
+    return table
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""benchmarks/learning_speed.py in seconds: points, table, curves, ablation rows, resuming."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import pathlib
+import types
+
+import numpy as np
+import pytest
+import yaml
+
+from ptl_agents.presets import get_preset
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = ["--preset", "tiny", "--episodes", "2", "--seeds", "1", "--workers", "1"]
+EXPECTED_COLUMNS = ["row", "seed", "target_minutes", "training_minutes", "env_steps",
+                    "n_trainings", "eval_seconds", "episodes", "reward", "mean_final_score",
+                    "success_rate_reward", "success_rate_score", "drop_free_fraction",
+                    "rotation_progress"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def bench() -> types.ModuleType:
+    """The benchmark script as a module (benchmarks/ is no package)."""
+    spec = importlib.util.spec_from_file_location("learning_speed", ROOT / "benchmarks" /
+                                                  "learning_speed.py")  # fmt: skip
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def read_csv(path: pathlib.Path) -> tuple[list[str], list[dict[str, str]]]:
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def check_points(rows: list[dict[str, str]], row: str, minutes: float, every: float) -> None:
+    """At least two points per seed, in training order, each at its training target."""
+    mine = [r for r in rows if r["row"] == row]
+    assert mine, f"no points of row {row}"
+    for seed in {r["seed"] for r in mine}:
+        points = [r for r in mine if r["seed"] == seed]
+        assert len(points) >= 2
+        steps = [int(p["env_steps"]) for p in points]
+        assert all(b > a for a, b in zip(steps, steps[1:], strict=False)), steps
+        targets = [float(p["target_minutes"]) for p in points]
+        assert targets[-1] == pytest.approx(minutes)
+        assert targets[0] == pytest.approx(every)
+        for p in points:
+            # Only time in learn() counts: the evaluations do not push the training time up.
+            assert float(p["training_minutes"]) == pytest.approx(float(p["target_minutes"]),
+                                                                 abs=0.02)  # fmt: skip
+            assert float(p["eval_seconds"]) > 0
+            assert int(p["episodes"]) == 2
+            assert np.isfinite(float(p["reward"]))
+            assert 0.0 <= float(p["drop_free_fraction"]) <= 1.0
+
+
+def test_targets(bench: types.ModuleType) -> None:
+    assert bench.targets(0.1, 0.05) == pytest.approx([0.05, 0.1])
+    assert bench.targets(0.12, 0.05) == pytest.approx([0.05, 0.1, 0.12])
+    assert bench.targets(30, 10) == pytest.approx([10, 20, 30])
+    assert bench.targets(0.01, 10) == pytest.approx([0.01])
+
+
+def test_curve_table_plot_and_rerun(bench: types.ModuleType, tmp_path: pathlib.Path) -> None:
+    args = [*TINY, "--minutes", "0.1", "--eval-every", "0.05", "--output", str(tmp_path)]
+    table = bench.main(args)
+    columns, rows = read_csv(tmp_path / "points.csv")
+    assert all(c in columns for c in EXPECTED_COLUMNS), columns
+    check_points(rows, "preset", 0.1, 0.05)
+    assert [r["label"] for r in table] == ["preset (tiny)", "hold pose (zero action)"]
+    markdown = (tmp_path / "results.md").read_text()
+    assert "| hold pose (zero action) | 1 |" in markdown
+    assert "| preset (tiny) | 1 |" in markdown and "spread over seeds" in markdown
+    image = (tmp_path / "curves.png").read_bytes()
+    assert image.startswith(b"\x89PNG") and len(image) > 10_000
+    run = tmp_path / "preset" / "seed0"
+    assert (run / "agent.zip").exists() and (run / "replay_buffer.pkl").exists()
+
+    # The same arguments again: every point is reused, nothing trains or saves.
+    before = (tmp_path / "points.csv").read_text()
+    stamps = {p.name: p.stat().st_mtime_ns for p in run.iterdir()}
+    bench.main(args)
+    assert (tmp_path / "points.csv").read_text() == before
+    assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == stamps
+
+    # Other settings in the same folder are refused before anything trains.
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.main([*args, "--episodes", "3"])
+    assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == stamps
+
+
+def test_ablation_rows(bench: types.ModuleType, tmp_path: pathlib.Path,
+                       monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    rows = {"preset": {}, "fewer_samples": {"n_samples": 8}, "bad": {"no_such_keyword": 1}}
+    monkeypatch.setattr(bench, "ABLATIONS", rows)
+    base = [*TINY, "--minutes", "0.06", "--eval-every", "0.03", "--output", str(tmp_path)]
+    with pytest.raises(SystemExit, match="no_such_keyword"):
+        bench.main([*base, "--ablate", "--rows", "preset,bad"])
+    assert not (tmp_path / "preset").exists()  # refused before training anything
+
+    table = bench.main([*base, "--ablate", "--rows", "preset,fewer_samples",
+                        "--ground-truth-episodes", "1"])  # fmt: skip
+    _, points = read_csv(tmp_path / "points.csv")
+    for row in ("preset", "fewer_samples"):
+        check_points(points, row, 0.06, 0.03)
+    labels = [r["label"] for r in table]
+    assert labels == ["preset (tiny)", "fewer_samples", "hold pose (zero action)",
+                      "ground truth (simulator as model)"]  # fmt: skip
+    markdown = (tmp_path / "results.md").read_text()
+    assert all(f"| {label} |" in markdown for label in labels)
+    config = yaml.safe_load((tmp_path / "fewer_samples" / "seed0" / "config.yaml").read_text())
+    assert config["n_samples"] == 8
+    preset = yaml.safe_load((tmp_path / "preset" / "seed0" / "config.yaml").read_text())
+    assert preset["n_samples"] == get_preset("tiny")["n_samples"] != 8
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
