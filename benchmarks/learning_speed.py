@@ -58,6 +58,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "rollout_random_phase": {"random_phase_in_steps": False},
     "random_steps_per_iteration": {"random_steps_per_iteration": 30},
     "risk_averse": {"risk_aversion": 1.0},
+    "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
+    "include_mean": {"planner_kwargs.include_mean": True},
 }
 
 #: The evaluation metrics (the paper's table columns without time and data).

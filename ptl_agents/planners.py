@@ -17,6 +17,7 @@ uses one per episode, so deterministic episodes from the same start differ).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any
@@ -185,6 +186,31 @@ class Planner(nn.Module, ABC):
         """
 
 
+def colored_noise_matrix(horizon: int, exponent: float) -> torch.Tensor:
+    """(H, H) map from white to colored noise along the horizon (iCEM's power law).
+
+    Row t gives step t as a combination of H unit Gaussians: the real Fourier basis
+    of length H, each frequency f (in cycles per horizon, the constant term counted
+    as f = 1 as iCEM cuts off) weighted by ``f^(-exponent / 2)``; rows are
+    normalized so every step keeps unit variance. Exponent 0 gives an orthogonal
+    matrix (white noise); larger exponents give smoother sequences.
+    """
+    steps = torch.arange(horizon, dtype=torch.float64)
+    columns, frequencies = [torch.ones(horizon)], [1.0]
+    for k in range(1, horizon // 2 + 1):
+        angle = 2 * math.pi * k * steps / horizon
+        columns.append(torch.cos(angle))
+        frequencies.append(float(k))
+        if 2 * k != horizon:  # the Nyquist term has no sine
+            columns.append(torch.sin(angle))
+            frequencies.append(float(k))
+    basis = torch.stack(columns, dim=1).to(torch.float64)  # (H, H), orthogonal columns
+    basis = basis / basis.norm(dim=0, keepdim=True)
+    weights = torch.tensor(frequencies, dtype=torch.float64) ** (-exponent / 2)
+    matrix = basis * weights
+    return (matrix / matrix.norm(dim=1, keepdim=True)).to(torch.float32)
+
+
 class MPPIPlanner(Planner):
     """PDDM's MPPI (Nagabandi et al. 2019): filtered noise around the shifted mean.
 
@@ -198,6 +224,11 @@ class MPPIPlanner(Planner):
     :param beta: temporal filter coefficient (paper: 0.6).
     :param low_noise_fraction: share of samples drawn at ``low_noise_scale * sigma``.
     :param low_noise_scale: their noise scale relative to sigma.
+    :param noise_exponent: iCEM's colored noise (Pinneri et al. 2020): the noise along
+        the horizon has power spectral density ~ 1/f^exponent, each step still of
+        variance sigma^2; 0 (default) is PDDM's white noise, iCEM uses 2 to 3.
+    :param include_mean: make the first candidate noise-free (the shifted mean,
+        filtered as every sample), so the planner always scores its own plan (iCEM).
     """
 
     def __init__(
@@ -211,8 +242,12 @@ class MPPIPlanner(Planner):
         beta: float = 0.6,
         low_noise_fraction: float = 0.1,
         low_noise_scale: float = 0.3,
+        noise_exponent: float = 0.0,
+        include_mean: bool = False,
     ) -> None:
         super().__init__(action_dim, horizon, n_samples, seed)
+        if not math.isfinite(noise_exponent) or noise_exponent < 0:
+            raise ValueError(f"noise_exponent must be a finite number >= 0, got {noise_exponent}")
         if kappa <= 0 or sigma < 0 or not 0 < beta <= 1 or not 0 <= low_noise_fraction <= 1:
             raise ValueError(
                 f"MPPI needs kappa > 0, sigma >= 0, 0 < beta <= 1 and 0 <= low_noise_fraction "
@@ -223,13 +258,22 @@ class MPPIPlanner(Planner):
         self.n_low_noise = int(low_noise_fraction * n_samples)
         scale = torch.full((n_samples, 1, 1), self.sigma)
         scale[n_samples - self.n_low_noise :] *= low_noise_scale
+        if include_mean:
+            scale[0] = 0.0
         self.register_buffer("noise_scale", scale, persistent=False)
+        self.noise_exponent, self.include_mean = float(noise_exponent), bool(include_mean)
+        self.register_buffer(
+            "noise_colouring", colored_noise_matrix(horizon, noise_exponent), persistent=False
+        )
 
     def sample(self, mean: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Candidate sequences (B, N, H, A) around the shifted means, and those means."""
         batch = mean.shape[0]
         shape = (batch, self.n_samples, self.horizon, self.action_dim)
-        eps = self._randn(shape, gen, mean) * self.noise_scale.to(mean)
+        eps = self._randn(shape, gen, mean)
+        if self.noise_exponent > 0:
+            eps = torch.einsum("tk,bnka->bnta", self.noise_colouring.to(mean), eps)
+        eps = eps * self.noise_scale.to(mean)
         past_action = mean[:, None, None, 0]  # (B, 1, 1, A)
         shifted = self.shift(mean)
         targets = self.beta * (shifted.unsqueeze(1) + eps)

@@ -131,3 +131,32 @@ def test_bad_planner_settings_raise():
         CEMPlanner(2, 3, 10, n_elites=20)
     with pytest.raises(ValueError, match=">= 1"):
         RandomShootingPlanner(2, 0, 10)
+
+
+def test_mppi_can_always_score_its_own_plan_and_draw_colored_noise():
+    from ptl_agents.planners import MPPIPlanner, colored_noise_matrix
+
+    mean = torch.rand(2, 7, 3) * 2 - 1
+    planner = MPPIPlanner(3, horizon=7, n_samples=64, seed=0, include_mean=True)
+    samples, shifted = planner.sample(mean, planner.generator)
+    # candidate 0 is the noise-free filtered shifted mean; the others are perturbed
+    noiseless = MPPIPlanner(3, horizon=7, n_samples=64, seed=0, sigma=0.0)
+    expected, _ = noiseless.sample(mean, noiseless.generator)
+    torch.testing.assert_close(samples[:, 0], expected[:, 0])
+    assert not torch.allclose(samples[:, 1], expected[:, 1])
+    # colored noise: unit variance per step, correlated neighbours; white when exponent 0
+    for exponent, lag_one in ((0.0, (-0.05, 0.05)), (2.5, (0.4, 0.9))):
+        colouring = colored_noise_matrix(7, exponent)
+        torch.testing.assert_close((colouring @ colouring.T).diag(), torch.ones(7))
+        eps = torch.einsum("tk,nk->nt", colouring, torch.randn(20000, 7))
+        corr = torch.corrcoef(eps.T)[0, 1].item()
+        assert lag_one[0] < corr < lag_one[1]
+        assert abs(eps.var(0).mean().item() - 1.0) < 0.05
+    colored = MPPIPlanner(3, horizon=7, n_samples=2000, seed=0, sigma=0.5, beta=1.0,
+                          noise_exponent=2.5, low_noise_fraction=0.0)  # fmt: skip
+    zero = torch.zeros(1, 7, 3)
+    draws, _ = colored.sample(zero, colored.generator)  # beta = 1: the samples are the noise
+    steps = draws[0].permute(0, 2, 1).reshape(-1, 7)
+    assert torch.corrcoef(steps.T)[0, 1].item() > 0.3
+    with pytest.raises(ValueError, match="noise_exponent"):
+        MPPIPlanner(3, noise_exponent=-1.0)
