@@ -60,6 +60,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "risk_averse": {"risk_aversion": 1.0},
     "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
     "include_mean": {"planner_kwargs.include_mean": True},
+    "drop_risk": {"drop_risk_weight": 0.2},
 }
 
 #: The evaluation metrics (the paper's table columns without time and data).

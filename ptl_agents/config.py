@@ -68,6 +68,8 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     ),
     "known_targets": (lambda v: isinstance(v, bool), "true or false"),
     "risk_aversion": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "drop_risk_weight": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "drop_risk_lookahead": (_whole(1), "a whole number >= 1"),
     "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),

@@ -31,6 +31,8 @@ RewardFn = Callable[[Any, Any, Any], Any]
 DynamicsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 #: ``correct(trajectory) -> trajectory`` on predicted states (H + 1, E, B, N, obs_dim).
 StateCorrection = Callable[[torch.Tensor], torch.Tensor]
+#: ``penalty(states (H, E, B, N, obs_dim)) -> (H, E, B, N)``, added to the rewards.
+StatePenalty = Callable[[torch.Tensor], torch.Tensor]
 
 _DETERMINISTIC_OFFSET = 0x5EED
 _EPISODE_STRIDE = 7919  # a prime: the fixed seeds of evaluation episodes never coincide
@@ -55,6 +57,7 @@ def rollout_returns(
     termination_penalty: float | None = None,
     correct_states: StateCorrection | None = None,
     risk_aversion: float = 0.0,
+    state_penalty: StatePenalty | None = None,
 ) -> torch.Tensor:
     """Predicted return of every candidate sequence, averaged over ensemble members.
 
@@ -72,6 +75,8 @@ def rollout_returns(
         trajectory (H + 1, E, B, N, obs_dim) whose first state is the real one.
     :param risk_aversion: k in ``mean - k * std`` over the members' returns; 0 is the
         paper's mean, k > 0 prefers candidates the members agree on.
+    :param state_penalty: a penalty (<= 0) per predicted state (H, E, B, N) added to
+        each step's reward, e.g. the learned drop risk (:mod:`ptl_agents.drop_risk`).
     :return: returns of shape (B, N).
     """
     # One reward call over the whole horizon, (H, E, B, N, dim): a few larger ops
@@ -90,6 +95,8 @@ def rollout_returns(
             trajectory = correct_states(torch.cat([states[:1], next_states]))
             states, next_states = trajectory[:-1], trajectory[1:]
     reward, terminated = split_reward(reward_fn(states, step_actions, next_states))
+    if state_penalty is not None:
+        reward = reward + state_penalty(next_states)
     terminations = terminated.to(torch.int32).cumsum(0)
     done_before = terminations > terminated  # some earlier step terminated
     if termination_penalty is None:

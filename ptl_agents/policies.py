@@ -23,6 +23,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
+from ptl_agents.drop_risk import DropRiskClassifier
 from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout_returns
 from ptl_agents.precision import check_precision, resolve_precision
@@ -83,6 +84,10 @@ class MPCPolicy(BasePolicy):
         scoring (see :func:`~ptl_agents.planners.rollout_returns`); the agent sets the
         task's known targets here.
     :param risk_aversion: scores candidates by ``mean - k * std`` of the members' returns.
+    :param drop_risk_weight: w > 0 adds ``-w * termination_penalty * p(drop soon)`` for
+        every predicted state, p from a classifier learned on the buffer's real drops
+        (:mod:`ptl_agents.drop_risk`); 0 (default) has no classifier.
+    :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
     """
 
     def __init__(
@@ -106,10 +111,16 @@ class MPCPolicy(BasePolicy):
         weight_init: str = "torch",
         state_correction: StateCorrection | None = None,
         risk_aversion: float = 0.0,
+        drop_risk_weight: float = 0.0,
+        drop_risk_lookahead: int = 5,
     ) -> None:
         check_precision(precision)
         if not math.isfinite(risk_aversion) or risk_aversion < 0:
             raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion}")
+        if not math.isfinite(drop_risk_weight) or drop_risk_weight < 0:
+            raise ValueError(
+                f"drop_risk_weight must be a finite number >= 0, got {drop_risk_weight}"
+            )
         if state_correction is not None and not callable(state_correction):
             raise TypeError(f"state_correction must be callable, got {state_correction!r}")
         for name, space in (("observation", observation_space), ("action", action_space)):
@@ -137,6 +148,16 @@ class MPCPolicy(BasePolicy):
         self.weight_init = weight_init
         self.state_correction = state_correction
         self.risk_aversion = float(risk_aversion)
+        self.drop_risk_weight = float(drop_risk_weight)
+        self.drop_risk_lookahead = int(drop_risk_lookahead)
+        #: The learned drop-risk classifier (with ``drop_risk_weight > 0``), else None.
+        self.drop_risk = (
+            DropRiskClassifier(observation_space.shape[0], lookahead=drop_risk_lookahead)
+            if drop_risk_weight > 0
+            else None
+        )
+        #: Set once the classifier has been fitted on data with drops (saved).
+        self.register_buffer("drop_risk_fitted", torch.zeros((), dtype=torch.bool))
         self.dynamics = make_dynamics(
             model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch,
             weight_init,
@@ -170,6 +191,8 @@ class MPCPolicy(BasePolicy):
             weight_init=self.weight_init,
             state_correction=self.state_correction,
             risk_aversion=self.risk_aversion,
+            drop_risk_weight=self.drop_risk_weight,
+            drop_risk_lookahead=self.drop_risk_lookahead,
         )
         return data
 
@@ -195,6 +218,8 @@ class MPCPolicy(BasePolicy):
         self.optimizer = self.optimizer_class(
             self.dynamics.trainable_parameters(), lr=learning_rate, **kwargs
         )
+        if self.drop_risk is not None:
+            self.drop_risk_optimizer = torch.optim.Adam(self.drop_risk.parameters(), lr=1e-3)
 
     # --- planning ----------------------------------------------------------------------
     def _env_reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
@@ -208,7 +233,12 @@ class MPCPolicy(BasePolicy):
         return rollout_returns(
             self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
             self.termination_penalty, self.state_correction, self.risk_aversion,
+            self._drop_risk_penalty if bool(self.drop_risk_fitted) else None,
         )  # fmt: skip
+
+    def _drop_risk_penalty(self, states: torch.Tensor) -> torch.Tensor:
+        scale = self.drop_risk_weight * float(self.termination_penalty or 1.0)
+        return -scale * self.drop_risk(states)
 
     def initial_state(self, n_envs: int) -> np.ndarray:
         """The warm-start state of ``n_envs`` envs at an episode start (zero means)."""

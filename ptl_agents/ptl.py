@@ -30,6 +30,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
+from ptl_agents.drop_risk import drop_labels
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import (
     EpisodeMetrics,
@@ -53,6 +54,8 @@ CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
 VALIDATION_EVERY = 10
 _EVAL_CHUNK = 8192
+#: Gradient steps of the drop-risk classifier per training (a small MLP: about 0.3 s).
+DROP_RISK_STEPS = 300
 
 
 class PTLAgent(OffPolicyAlgorithm):
@@ -99,6 +102,10 @@ class PTLAgent(OffPolicyAlgorithm):
         predicted targets; False scores the prediction (the paper's PDDM).
     :param risk_aversion: k of the planner's ``mean - k * std`` over members' returns
         (0: the paper's mean).
+    :param drop_risk_weight: w > 0 learns a drop-risk classifier on the buffer's real
+        drops at every training and adds ``-w * termination_penalty * p(drop within
+        drop_risk_lookahead steps)`` per predicted state (see :mod:`ptl_agents.drop_risk`).
+    :param drop_risk_lookahead: steps ahead within which a drop counts (5).
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
         ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
@@ -155,6 +162,8 @@ class PTLAgent(OffPolicyAlgorithm):
         normalizer_update: str | None = None,
         known_targets: bool = True,
         risk_aversion: float = 0.0,
+        drop_risk_weight: float = 0.0,
+        drop_risk_lookahead: int = 5,
         exploration_kwargs: dict[str, Any] | None = None,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
@@ -215,6 +224,8 @@ class PTLAgent(OffPolicyAlgorithm):
             "precision": precision,
             "weight_init": weight_init,
             "risk_aversion": float(risk_aversion),
+            "drop_risk_weight": float(drop_risk_weight),
+            "drop_risk_lookahead": int(drop_risk_lookahead),
         }
         super().__init__(
             policy,
@@ -537,7 +548,27 @@ class PTLAgent(OffPolicyAlgorithm):
         log("train/gradient_steps", steps)
         log("train/datapoints", size + int(held_out.sum()))
         log("train/n_updates", self._n_updates, exclude="tensorboard")
+        if self.policy.drop_risk is not None:
+            self._fit_drop_risk(data, ~held_out)
         log("time/train_s", time.perf_counter() - start)
+
+    def _fit_drop_risk(self, data: dict[str, np.ndarray], mask: np.ndarray) -> None:
+        """Fit the drop-risk classifier on the real drops of the training trajectories."""
+        policy = self.policy
+        labels = drop_labels(data["done"], data["trajectory"], policy.drop_risk.lookahead)
+        states = torch.as_tensor(data["next_obs"][mask].reshape(int(mask.sum()), -1),
+                                 dtype=torch.float32, device=self.device)  # fmt: skip
+        targets = torch.as_tensor(labels[mask], device=self.device)
+        if self.symmetry_augmentation and self.observation_symmetries:
+            perms = [torch.as_tensor(p, device=self.device) for p in self.observation_symmetries]
+            states = torch.cat([states, *(states[:, p] for p in perms)])
+            targets = targets.repeat(len(perms) + 1)
+        loss = policy.drop_risk.fit(states, targets, policy.drop_risk_optimizer,
+                                    DROP_RISK_STEPS, self.batch_size, self._train_rng)  # fmt: skip
+        if math.isfinite(loss):
+            policy.drop_risk_fitted.fill_(True)
+        self.logger.record("train/drop_risk_loss", loss)
+        self.logger.record("train/drop_fraction", float(targets.mean()))
 
     def _augmented(
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
@@ -707,6 +738,8 @@ class PTLAgent(OffPolicyAlgorithm):
             "normalizer_update": self.normalizer_update,
             "known_targets": self.known_targets,
             "risk_aversion": pk.get("risk_aversion", 0.0),
+            "drop_risk_weight": pk.get("drop_risk_weight", 0.0),
+            "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
             "exploration_kwargs": dict(self.exploration_kwargs),
             "buffer_size": self.buffer_size,
             "precision": self.precision,

@@ -1,0 +1,76 @@
+"""The learned drop-risk classifier: labels from real drops, class-balanced fit, planning."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from test_pddm_fidelity import TINY, _DropsAfter
+
+from ptl_agents import PTLAgent
+from ptl_agents.drop_risk import DropRiskClassifier, drop_labels
+from ptl_agents.planners import rollout_returns
+
+
+def test_labels_mark_the_steps_before_a_real_drop_only():
+    # two envs interleaved: trajectory 0 drops at its 5th step, 1 is truncated at 4
+    trajectory = np.array([0, 1, 0, 1, 0, 1, 0, 1, 0])
+    done = np.array([0, 0, 0, 0, 0, 0, 0, 0, 1])  # truncation is not a done here
+    labels = drop_labels(done, trajectory, lookahead=2)
+    np.testing.assert_array_equal(labels[trajectory == 0], [0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(labels[trajectory == 1], [0, 0, 0, 0])
+    assert drop_labels(done, trajectory, lookahead=10)[trajectory == 0].all()
+    with pytest.raises(ValueError, match="lookahead"):
+        drop_labels(done, trajectory, lookahead=0)
+
+
+def test_classifier_learns_a_rare_drop_region_with_balanced_classes():
+    torch.manual_seed(0)
+    obs = torch.randn(4000, 3) * torch.tensor([1.0, 5.0, 0.1]) + 2.0
+    labels = (obs[:, 0] < 0.7).float()  # about 9 % positives
+    assert 0.05 < labels.mean() < 0.15
+    model = DropRiskClassifier(3, hidden=(32,))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    model.fit(obs, labels, optimizer, 400, 256, np.random.default_rng(0))
+    probe = torch.tensor([[-0.5, 2.0, 2.0], [4.0, 2.0, 2.0]])
+    risk = model(probe)
+    assert risk[0] > 0.9 and risk[1] < 0.1
+    # one class only: nothing to learn, and the model says so
+    assert np.isnan(model.fit(obs, torch.zeros(4000), optimizer, 5, 64, np.random.default_rng(0)))
+
+
+def test_state_penalty_is_added_to_every_predicted_step():
+    def dynamics(state, action):
+        return state + action
+
+    def reward(obs, action, next_obs):
+        return next_obs[..., 0]
+
+    obs = torch.zeros(1, 1)
+    actions = torch.full((1, 4, 3, 1), 0.5)
+    plain = rollout_returns(dynamics, reward, obs, actions, 2)
+    penalised = rollout_returns(dynamics, reward, obs, actions, 2,
+                                state_penalty=lambda s: -2.0 * s[..., 0])  # fmt: skip
+    torch.testing.assert_close(penalised, plain - 2.0 * plain)
+
+
+def test_agent_learns_the_risk_of_its_real_drops_and_plans_with_it(tmp_path):
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_weight=0.5, drop_risk_lookahead=1,
+                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    assert agent.policy.drop_risk is not None and not agent.policy.drop_risk_fitted
+    agent.learn(total_timesteps=30)
+    assert bool(agent.policy.drop_risk_fitted)
+    obs = torch.zeros(1, 4)  # the point mass: position and velocity in 2-d
+    actions = torch.zeros(1, 3, 2, 2)
+    with_risk = agent.policy.predicted_returns(obs, actions)
+    risk = agent.policy.drop_risk(torch.zeros(4))
+    agent.policy.drop_risk_weight = 0.0
+    without = agent.policy.predicted_returns(obs, actions)
+    assert torch.all(with_risk < without) and risk > 0
+    agent.policy.drop_risk_weight = 0.5
+    agent.save(tmp_path / "agent.zip")
+    loaded = PTLAgent.load(tmp_path / "agent.zip")
+    assert bool(loaded.policy.drop_risk_fitted)
+    torch.testing.assert_close(loaded.policy.drop_risk(torch.zeros(4)), risk)
+    plain = PTLAgent("MPCPolicy", env, seed=0, **TINY)
+    assert plain.policy.drop_risk is None
