@@ -50,6 +50,16 @@ from ptl_gym.envs.base import usable_cores
 #: row turns one lever off or on relative to the preset.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "preset": {},
+    # the preset as it was before PDDM's pieces and known targets (2026-12-15)
+    "pre_fidelity": {
+        "known_targets": False,
+        "symmetry_augmentation": False,
+        "train_noise": 0.0,
+        "weight_init": "torch",
+        "normalizer_update": "refit",
+        "random_phase_in_steps": False,
+    },
+    "sigma_0.3": {"planner_kwargs.sigma": 0.3},
     "no_known_targets": {"known_targets": False},
     "no_symmetry": {"symmetry_augmentation": False},
     "no_train_noise": {"train_noise": 0.0},

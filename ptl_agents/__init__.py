@@ -7,21 +7,58 @@
     target = PTLAgent.transfer(agent, "PTL-Baoding-Small-v0", method="ptl")
 """
 
-from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
-from ptl_agents.exploration import VelocityExploration
-from ptl_agents.ground_truth import GroundTruthPolicy, SimulatorDynamics
-from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
-from ptl_agents.models import EnsembleDynamics, Normalizer, ProgressiveDynamics, make_dynamics
-from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
-from ptl_agents.policies import MPCPolicy
-from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TOTAL_TIMESTEPS, get_preset
-from ptl_agents.ptl import PTLAgent
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # for type checkers and editors; at run time the names load on first use
+    from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
+    from ptl_agents.exploration import VelocityExploration
+    from ptl_agents.ground_truth import GroundTruthPolicy, SimulatorDynamics
+    from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
+    from ptl_agents.models import EnsembleDynamics, Normalizer, ProgressiveDynamics, make_dynamics
+    from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
+    from ptl_agents.policies import MPCPolicy
+    from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TINY, TOTAL_TIMESTEPS, get_preset
+    from ptl_agents.ptl import PTLAgent
+
+# Public name -> the submodule defining it. They are imported lazily (PEP 562) so that
+# the ``ptl`` command, which lives in this package, starts without importing torch.
+_EXPORTS: dict[str, str] = {
+    "CPU": "presets",
+    "PAPER": "presets",
+    "PRESETS": "presets",
+    "QUICK": "presets",
+    "TINY": "presets",
+    "TOTAL_TIMESTEPS": "presets",
+    "get_preset": "presets",
+    "CEMPlanner": "planners",
+    "MPPIPlanner": "planners",
+    "RandomShootingPlanner": "planners",
+    "make_planner": "planners",
+    "EnsembleDynamics": "models",
+    "Normalizer": "models",
+    "ProgressiveDynamics": "models",
+    "make_dynamics": "models",
+    "EpisodeMetrics": "metrics",
+    "evaluate_episodes": "metrics",
+    "summarize": "metrics",
+    "GroundTruthPolicy": "ground_truth",
+    "SimulatorDynamics": "ground_truth",
+    "MPCPolicy": "policies",
+    "PTLAgent": "ptl",
+    "PriorityTrajectoryReplayBuffer": "buffers",
+    "TrajectoryReplayBuffer": "buffers",
+    "VelocityExploration": "exploration",
+}
 
 __all__ = [
     "CPU",
     "PAPER",
     "PRESETS",
     "QUICK",
+    "TINY",
     "TOTAL_TIMESTEPS",
     "CEMPlanner",
     "EnsembleDynamics",
@@ -43,3 +80,23 @@ __all__ = [
     "make_planner",
     "summarize",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """Import an exported name (or a submodule, as the eager imports used to) on first use."""
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    if name.startswith("__"):  # probes such as __wrapped__ are not submodules
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    try:
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as err:
+        if err.name != f"{__name__}.{name}":
+            raise  # the submodule exists but one of its own imports is missing
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -4,18 +4,34 @@ Hyperparameters come from a named preset (``--preset quick|cpu|paper|tiny``),
 then a YAML file (``--config run.yaml``), then single overrides
 (``--set n_samples=300 --set planner_kwargs.kappa=10``); the resolved
 configuration is saved as ``config.yaml`` in every run's output folder.
+
+Only the standard library and the presets are imported at start, so ``ptl --help``
+is quick; each command imports torch, the envs and SB3 when it runs. Errors a user
+can cause end with exit status 2 and one line ``ptl COMMAND: error: ...``
+(``--debug`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 import time
+import zipfile
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
-from ptl_agents import config as cfg
 from ptl_agents.presets import PRESETS
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+#: ``ptl --help``'s description (the docstring's first line carries reST markup).
+DESCRIPTION = (
+    "ptl: train, transfer, evaluate and render PTL agents, run the paper's experiments, "
+    "or the end-to-end demo. 'ptl COMMAND --help' describes each command."
+)
 
 DEMO_NOTE = (
     "The quick preset shows the pipeline end to end; it is far too small to reproduce the "
@@ -40,30 +56,132 @@ def _config_options(parser: argparse.ArgumentParser, default_preset: str = "quic
                             "repeatable")  # fmt: skip
     group.add_argument("--seed", type=int, default=None, help="seed of the run (default 0)")
     group.add_argument("--threads", type=int, default=None,
-                       help="torch threads (default: torch's choice)")  # fmt: skip
+                       help="torch threads, >= 1 (default: torch's choice)")  # fmt: skip
     parser.set_defaults(default_preset=default_preset)
 
 
+def _run_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--overwrite", action="store_true",
+                        help="start afresh: remove the run files (agent, buffer, config, logs, "
+                             "results) already in the output folder. Without it a run there is "
+                             "continued if its config.yaml matches (total_timesteps, minutes and "
+                             "eval_episodes may change) and refused otherwise")  # fmt: skip
+
+
+def _usage_error(message: str) -> Exception:
+    from ptl_agents.config import ConfigError
+
+    return ConfigError(message)
+
+
+def _at_least(args: argparse.Namespace, name: str, minimum: int = 1) -> None:
+    """A numeric option the command would only fail on later (or silently misuse)."""
+    value = getattr(args, name.replace("-", "_"), None)
+    if value is not None and value < minimum:
+        raise _usage_error(f"--{name} must be >= {minimum}, got {value}")
+
+
+def _check_device(config: dict[str, Any]) -> None:
+    """Refuse a CUDA device that is not there (torch would quietly not use it)."""
+    device = str(config.get("device", "auto"))
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise _usage_error(
+                f"device {device!r} requested but torch.cuda.is_available() is False; "
+                f"use device=cpu or auto"
+            )
+
+
 def _resolve(args: argparse.Namespace) -> dict:
+    from ptl_agents import config as cfg
+
     overrides = list(args.overrides)
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    return cfg.resolve(args.preset, args.config, overrides, default_preset=args.default_preset)
+    config = cfg.resolve(args.preset, args.config, overrides, default_preset=args.default_preset)
+    _check_device(config)
+    return config
 
 
 def _threads(args: argparse.Namespace) -> None:
-    if getattr(args, "threads", None):
+    if getattr(args, "threads", None) is not None:
+        _at_least(args, "threads")
         import torch
 
         torch.set_num_threads(args.threads)
 
 
+def _env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """Make ``env_id`` once, before anything is written: an unknown id fails here."""
+    import gymnasium as gym
+
+    import ptl_gym  # noqa: F401  (registers the env ids the commands name)
+
+    env = gym.make(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def _check_trainable(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """PTLAgent plans continuous actions from vector observations: say so up front."""
+    from gymnasium import spaces
+
+    observation_space, action_space = _env_spaces(env_id)
+    if not isinstance(action_space, spaces.Box):
+        raise _usage_error(
+            f"{env_id} has a {type(action_space).__name__} action space ({action_space}); "
+            f"the agent needs a continuous Box action space"
+        )
+    if not isinstance(observation_space, spaces.Box):
+        raise _usage_error(
+            f"{env_id} has a {type(observation_space).__name__} observation space; "
+            f"the agent needs a Box observation space"
+        )
+    return observation_space, action_space
+
+
+def _checkpoint_shapes(path: pathlib.Path) -> tuple[tuple | None, tuple | None]:
+    """The observation and action shapes a checkpoint was trained on, without unpickling."""
+    from ptl_agents.ptl import check_checkpoint
+
+    check_checkpoint(path)  # FileNotFoundError or ValueError with a message
+    if not path.exists():
+        path = path.with_suffix(".zip")  # as check_checkpoint and PTLAgent.load accept
+    with zipfile.ZipFile(path) as archive:
+        data = json.loads(archive.read("data"))
+    # SB3 writes each space's attributes beside its pickle; _shape is Box's
+    return tuple(
+        tuple(shape) if (shape := data.get(key, {}).get("_shape")) is not None else None
+        for key in ("observation_space", "action_space")
+    )  # type: ignore[return-value]
+
+
+def _check_agent_on(path: pathlib.Path, env_id: str) -> None:
+    """Refuse an agent whose spaces differ from ``env_id``'s, saying both shapes."""
+    obs_shape, action_shape = _checkpoint_shapes(path)
+    env_obs, env_action = _env_spaces(env_id)
+    ours = (getattr(env_obs, "shape", None), getattr(env_action, "shape", None))
+    if None not in (obs_shape, action_shape) and (obs_shape, action_shape) != ours:
+        raise _usage_error(
+            f"{path} was trained on observations of shape {obs_shape} and actions of shape "
+            f"{action_shape}, but {env_id} has observations of shape {ours[0]} and actions "
+            f"of shape {ours[1]}"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ptl`` (all subcommands)."""
-    parser = argparse.ArgumentParser(prog="ptl", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="ptl", description=DESCRIPTION)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error instead of one line")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    train = sub.add_parser("train", help="train an agent from scratch on an env")
+    train = sub.add_parser("train", parents=[common], help="train an agent from scratch on an env")
     train.add_argument("env_id", help="a registered env id, e.g. PTL-Baoding-Big-v0")
     train.add_argument("--output", type=pathlib.Path, default=None,
                        help="run folder (default outputs/train-ENV_ID)")  # fmt: skip
@@ -72,9 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
                             "thread each, into OUTPUT/seed<N> (default 1)")  # fmt: skip
     train.add_argument("--workers", type=int, default=None,
                        help="seeds at once with --seeds (default: one per free core)")  # fmt: skip
+    _run_options(train)
     _config_options(train)
 
-    transfer = sub.add_parser("transfer", help="transfer a trained agent to another env")
+    transfer = sub.add_parser(
+        "transfer", parents=[common], help="transfer a trained agent to another env"
+    )
     transfer.add_argument("source", type=pathlib.Path, help="the source agent's .zip")
     transfer.add_argument("env_id", help="the target env id")
     transfer.add_argument("--method", default="ptl",
@@ -95,13 +216,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run folder (default outputs/transfer-ENV_ID-METHOD)",
     )
+    _run_options(transfer)
     _config_options(transfer)
 
-    evaluate = sub.add_parser("evaluate", help="evaluate agents beside the hold pose")
+    evaluate = sub.add_parser(
+        "evaluate", parents=[common], help="evaluate agents beside the hold pose"
+    )
     evaluate.add_argument("agents", type=pathlib.Path, nargs="+",
                           help="one or more agent .zip (one per training seed)")  # fmt: skip
     evaluate.add_argument("env_id", help="the evaluation env id")
-    evaluate.add_argument("--episodes", type=int, default=10, help="rollouts per agent")
+    evaluate.add_argument("--episodes", type=int, default=10, help="rollouts per agent (>= 1)")
     evaluate.add_argument("--label", default="agent", help="name of the agents' row")
     evaluate.add_argument(
         "--output",
@@ -110,14 +234,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for results.md/.csv/.json (default: beside the agent)",
     )
 
-    render = sub.add_parser("render", help="write an MP4 of one deterministic rollout")
+    render = sub.add_parser(
+        "render", parents=[common], help="write an MP4 of one deterministic rollout"
+    )
     render.add_argument("agent", type=pathlib.Path, help="the agent .zip")
     render.add_argument("env_id", help="the env id")
     render.add_argument("-o", "--output", type=pathlib.Path, required=True, help="the .mp4")
-    render.add_argument("--steps", type=int, default=100, help="steps at most")
+    render.add_argument("--steps", type=int, default=100, help="steps at most (>= 1)")
     render.add_argument("--seed", type=int, default=0, help="seed of the env reset")
 
-    experiment = sub.add_parser("experiment", help="run one of the paper's tables")
+    experiment = sub.add_parser(
+        "experiment", parents=[common], help="run one of the paper's tables"
+    )
     experiment.add_argument("name", choices=["table1", "table2", "table3", "table4"])
     experiment.add_argument("--seeds", type=int, default=5, help="seeds per row")
     experiment.add_argument(
@@ -147,10 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _config_options(experiment)
 
-    demo = sub.add_parser("demo", help="the pipeline end to end on the quick preset")
+    demo = sub.add_parser(
+        "demo", parents=[common], help="the pipeline end to end on the quick preset"
+    )
     demo.add_argument("--output", type=pathlib.Path, default=pathlib.Path("outputs/demo"),
                       help="folder for everything the demo writes")  # fmt: skip
     demo.add_argument("--eval-episodes", type=int, default=5, help="evaluation rollouts")
+    _run_options(demo)
     _config_options(demo)
     return parser
 
@@ -166,12 +297,14 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     config = _resolve(args)
     output = args.output or pathlib.Path(f"outputs/train-{args.env_id}")
-    if args.seeds < 1:
-        raise cfg.ConfigError(f"--seeds must be >= 1, got {args.seeds}")
+    _at_least(args, "seeds")
+    _at_least(args, "workers")
+    _check_trainable(args.env_id)
     if args.seeds > 1:
         _train_seeds(args, config, output)
         return
-    agent = train_run(args.env_id, config, output, progress_bar=True)
+    agent = train_run(args.env_id, config, output, progress_bar=True, overwrite=args.overwrite,
+                      log=print)  # fmt: skip
     _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], "trained"))
     print(f"run folder: {output} (agent.zip, replay_buffer.pkl, config.yaml, progress.csv, "
           f"results.md; TensorBoard: tensorboard --logdir {output})")  # fmt: skip
@@ -184,7 +317,7 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
     seeds = [config["seed"] + i for i in range(args.seeds)]
     workers = min(args.workers or usable_cores(), len(seeds))
     print(f"training seeds {seeds} side by side: {workers} at a time, one torch thread each")
-    runs = train_seeds(args.env_id, config, output, seeds, workers)
+    runs = train_seeds(args.env_id, config, output, seeds, workers, overwrite=args.overwrite)
     agents = [pathlib.Path(r["folder"]) / "agent.zip" for r in runs]
     rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained")
     write_results(rows, output, "results")
@@ -196,19 +329,23 @@ def cmd_transfer(args: argparse.Namespace) -> None:
     from ptl_agents.runs import evaluate_run, transfer_run
 
     config = _resolve(args)
+    _check_trainable(args.env_id)
+    _check_agent_on(args.source, args.env_id)
     buffer = args.source_buffer
+    if buffer is not None and not buffer.exists():
+        raise FileNotFoundError(f"no source replay buffer at {buffer}")
     if buffer is None and args.selection != "none":
         beside = args.source.with_name("replay_buffer.pkl")
         if not beside.exists():
-            raise cfg.ConfigError(
+            raise _usage_error(
                 f"no source replay buffer: pass --source-buffer, put replay_buffer.pkl beside "
                 f"{args.source}, or use --selection none"
             )
         buffer = beside
     output = args.output or pathlib.Path(f"outputs/transfer-{args.env_id}-{args.method}")
     agent = transfer_run(args.source, args.env_id, config, output, method=args.method,
-                         selection=args.selection, source_buffer=buffer,
-                         progress_bar=True)  # fmt: skip
+                         selection=args.selection, source_buffer=buffer, progress_bar=True,
+                         overwrite=args.overwrite, log=print)  # fmt: skip
     label = f"{args.method}, {args.selection}"
     _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], label))
     print(f"run folder: {output}")
@@ -217,9 +354,9 @@ def cmd_transfer(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from ptl_agents.evaluation import evaluate_agents, write_results
 
+    _at_least(args, "episodes")
     for path in args.agents:
-        if not path.exists():
-            raise FileNotFoundError(f"no agent at {path}")
+        _check_agent_on(path, args.env_id)
     rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=args.label)
     output = args.output or args.agents[0].parent
     write_results(rows, output, "results")
@@ -230,6 +367,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 def cmd_render(args: argparse.Namespace) -> None:
     from ptl_agents.runs import render_video
 
+    _at_least(args, "steps")
+    _check_agent_on(args.agent, args.env_id)
     frames = render_video(args.agent, args.env_id, args.output, args.steps, args.seed)
     print(f"wrote {frames} frames to {args.output}")
 
@@ -238,6 +377,8 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     from ptl_agents.experiments import run_experiment
 
     config = _resolve(args)
+    _at_least(args, "seeds")
+    _at_least(args, "workers")
     output = args.output or pathlib.Path(f"outputs/{args.name}")
     run_experiment(args.name, config, output, seeds=args.seeds, workers=args.workers,
                    address=args.address, cpus_per_cell=args.cpus_per_cell,
@@ -248,15 +389,18 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    import ptl_gym  # noqa: F401  (registers the env ids)
     from ptl_agents.evaluation import evaluate_agents, write_results
     from ptl_agents.runs import plot_curves, render_video, train_run, transfer_run
 
     config = _resolve(args)
+    _at_least(args, "eval-episodes")
     out = args.output
     source_env, target_env = "PTL-Baoding-Big-v0", "PTL-Baoding-Small-v0"
     start = time.perf_counter()
     print(f"[1/5] training a source agent on {source_env} (preset {config['preset']})")
-    train_run(source_env, config, out / "source", progress_bar=True)
+    train_run(source_env, config, out / "source", progress_bar=True, overwrite=args.overwrite,
+              log=print)  # fmt: skip
     runs = {}
     for step, (name, method, selection) in enumerate(
         (("ptl", "ptl", "priority"), ("scratch", "scratch", "none")), start=2
@@ -266,7 +410,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
         buffer = out / "source" / "replay_buffer.pkl" if selection != "none" else None
         runs[name] = transfer_run(out / "source" / "agent.zip", target_env, config, out / name,
                                   method=method, selection=selection, source_buffer=buffer,
-                                  progress_bar=True)  # fmt: skip
+                                  progress_bar=True, overwrite=args.overwrite,
+                                  log=print)  # fmt: skip
     print("[4/5] evaluating both beside the hold pose")
     rows = []
     for name, agent in runs.items():
@@ -297,19 +442,30 @@ COMMANDS = {
 }
 
 
+def _is_usage_error(err: BaseException) -> bool:
+    """Errors a user's input causes (bad values, files, env ids), not internal faults.
+
+    ConfigError is a ValueError. AssertionError, RuntimeError and the like are left
+    to traceback: they mean a bug here, not a wrong argument.
+    """
+    if isinstance(err, ValueError | TypeError | FileNotFoundError | zipfile.BadZipFile):
+        return True
+    gymnasium = sys.modules.get("gymnasium")  # imported by now if it raised
+    return gymnasium is not None and isinstance(err, gymnasium.error.Error)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``ptl`` console script."""
+    """Entry point of the ``ptl`` console script; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    _threads(args)
-    import gymnasium as gym
-
-    import ptl_gym  # noqa: F401  (registers the env ids the commands name)
-
     try:
+        _threads(args)
         COMMANDS[args.command](args)
-    except (cfg.ConfigError, FileNotFoundError, gym.error.Error) as err:
-        print(f"ptl {args.command}: error: {err}", file=sys.stderr)
+    except Exception as err:
+        if args.debug or not _is_usage_error(err):
+            raise
+        message = " ".join(str(err).split())  # one line, even for multi-line messages
+        print(f"ptl {args.command}: error: {message}", file=sys.stderr)
         return 2
     return 0
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
@@ -28,6 +29,18 @@ from ptl_agents.ptl import PTLAgent
 from ptl_gym.envs.base import usable_cores
 
 AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.pkl", "progress.csv"
+CONFIG_FILE = "config.yaml"
+#: The files a run writes into its folder (besides TensorBoard's events.out.tfevents.*),
+#: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
+RUN_FILES = (AGENT_FILE, BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
+             "results.md", "results.csv", "results.json")  # fmt: skip
+#: Keys a continued run may change: how long it runs and how it is evaluated. Any other
+#: difference would describe an agent other than the checkpoint's.
+CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes")
+
+
+class RunConflict(cfg.ConfigError):
+    """A run folder holds a run that the new configuration does not describe."""
 
 
 class WallClockLimit(BaseCallback):
@@ -106,9 +119,73 @@ def _learn(
     save_run(agent, folder)
 
 
-def _logger(agent: PTLAgent, folder: pathlib.Path, verbose: bool) -> None:
+def _logger(agent: PTLAgent, folder: pathlib.Path, verbose: bool, resumed: bool = False) -> None:
+    path = folder / PROGRESS_FILE
+    # SB3's CSV writer truncates the file: keep a resumed run's earlier rows (only
+    # then: rows without a checkpoint belong to no agent)
+    earlier = path.read_text() if resumed and path.exists() else ""
     formats = ["csv", "tensorboard", *(["stdout"] if verbose else [])]
-    agent.set_logger(configure(str(folder), formats))
+    logger = configure(str(folder), formats)
+    if earlier.strip():
+        from stable_baselines3.common.logger import CSVOutputFormat
+
+        for output in logger.output_formats:
+            if isinstance(output, CSVOutputFormat):
+                output.file.write(earlier if earlier.endswith("\n") else earlier + "\n")
+                output.file.flush()
+                # the writer extends this header (and pads the old rows) when keys appear
+                output.keys = next(csv.reader([earlier.splitlines()[0]]))
+    agent.set_logger(logger)
+
+
+def config_differences(saved: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """``key: old -> new`` for every key but :data:`CONTINUABLE_KEYS` that differs."""
+    # compare like with like: the saved side went through YAML (tuples became lists)
+    new = yaml.safe_load(yaml.safe_dump(new, sort_keys=False))
+    missing = object()
+    keys = [k for k in (*saved, *(k for k in new if k not in saved))
+            if k not in CONTINUABLE_KEYS]  # fmt: skip
+    return [f"{k}: {saved.get(k, '(unset)')!r} -> {new.get(k, '(unset)')!r}" for k in keys
+            if saved.get(k, missing) != new.get(k, missing)]  # fmt: skip
+
+
+def clear_run(folder: pathlib.Path) -> None:
+    """Remove the files a run writes (:data:`RUN_FILES`, its events), nothing else."""
+    for name in RUN_FILES:
+        (folder / name).unlink(missing_ok=True)
+    for events in folder.glob("events.out.tfevents.*"):
+        events.unlink()
+
+
+def prepare_folder(
+    folder: pathlib.Path, record: dict[str, Any], resume: bool = True, overwrite: bool = False
+) -> bool:
+    """Check ``folder`` against the run ``record`` describes, write its ``config.yaml``.
+
+    Returns True when there is a checkpoint to continue. A checkpoint whose saved
+    config differs from ``record`` in anything but :data:`CONTINUABLE_KEYS` raises
+    :class:`RunConflict` before anything is written, so ``config.yaml`` always
+    describes the agent beside it; ``overwrite`` removes the old run first.
+    """
+    if overwrite:
+        clear_run(folder)
+    continuing = resume and (folder / AGENT_FILE).exists()
+    if continuing:
+        config_path = folder / CONFIG_FILE
+        if not config_path.exists():
+            raise RunConflict(
+                f"{folder}/ holds {AGENT_FILE} but no {CONFIG_FILE} to check the new "
+                f"configuration against; start afresh with --overwrite or use another output"
+            )
+        saved = yaml.safe_load(config_path.read_text()) or {}
+        differences = config_differences(saved, record)
+        if differences:
+            raise RunConflict(
+                f"{folder}/ holds a run with another configuration ({'; '.join(differences)}); "
+                f"start afresh with --overwrite, or use another output folder"
+            )
+    cfg.save(record, folder)
+    return continuing
 
 
 def train_run(
@@ -119,18 +196,25 @@ def train_run(
     verbose: bool = False,
     resume: bool = True,
     iterations: int | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
 ) -> PTLAgent:
     """Train from scratch on ``env_id`` (continuing a checkpoint in ``folder`` if any).
 
     ``iterations`` stops after that many MPC iterations (else ``total_timesteps``).
+    A checkpoint is continued only if its saved config matches (see
+    :func:`prepare_folder`); ``overwrite`` starts afresh; ``log`` gets a line saying
+    that a run is resumed.
     """
     folder = pathlib.Path(folder)
-    cfg.save(config, folder, command="train", env=env_id)
-    if resume and (folder / AGENT_FILE).exists():
-        agent = _resume(folder, env_id)
+    resumed = prepare_folder(
+        folder, {"command": "train", "env": env_id, **config}, resume, overwrite
+    )
+    if resumed:
+        agent = _resume(folder, env_id, log)
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
-    _logger(agent, folder, verbose)
+    _logger(agent, folder, verbose, resumed)
     _learn(agent, folder, config, progress_bar, iterations)
     return agent
 
@@ -147,20 +231,26 @@ def transfer_run(
     verbose: bool = False,
     resume: bool = True,
     iterations: int | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
 ) -> PTLAgent:
-    """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any)."""
+    """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any).
+
+    Resuming, ``overwrite`` and ``log`` work as in :func:`train_run`.
+    """
     folder = pathlib.Path(folder)
-    cfg.save(config, folder, command="transfer", env=env_id, source=str(source),
-             method=method, selection=selection,
-             source_buffer=None if source_buffer is None else str(source_buffer))  # fmt: skip
-    if resume and (folder / AGENT_FILE).exists():
-        agent = _resume(folder, env_id)
+    buffer = None if source_buffer is None else str(source_buffer)
+    record = {"command": "transfer", "env": env_id, "source": str(source), "method": method,
+              "selection": selection, "source_buffer": buffer, **config}  # fmt: skip
+    resumed = prepare_folder(folder, record, resume, overwrite)
+    if resumed:
+        agent = _resume(folder, env_id, log)
     else:
         kwargs = cfg.agent_kwargs(config)
         agent = PTLAgent.transfer(source, env_id, method=method, selection=selection,
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
-    _logger(agent, folder, verbose)
+    _logger(agent, folder, verbose, resumed)
     _learn(agent, folder, config, progress_bar, iterations)
     return agent
 
@@ -182,11 +272,13 @@ def pin_one_thread() -> None:
         pass
 
 
-def _train_seed(env_id: str, config: dict[str, Any], folder: str) -> dict[str, Any]:
+def _train_seed(
+    env_id: str, config: dict[str, Any], folder: str, overwrite: bool = False
+) -> dict[str, Any]:
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
 
     pin_one_thread()
-    agent = train_run(env_id, config, folder)
+    agent = train_run(env_id, config, folder, overwrite=overwrite, log=print)
     return {"seed": config["seed"], "folder": folder, "timesteps": agent.num_timesteps,
             "training_seconds": agent.training_seconds}  # fmt: skip
 
@@ -221,24 +313,31 @@ def train_seeds(
     folder: str | pathlib.Path,
     seeds: Sequence[int],
     workers: int | None = None,
+    overwrite: bool = False,
 ) -> list[dict[str, Any]]:
     """Train one run per seed into ``folder/seed<N>``, side by side, one thread each.
 
-    Each run resumes from its checkpoint like :func:`train_run`. Returns one summary
-    per seed (folder, timesteps, training seconds), in seed order.
+    Each run resumes from its checkpoint like :func:`train_run` (``overwrite``: each
+    starts afresh). Returns one summary per seed (folder, timesteps, training
+    seconds), in seed order.
     """
     folder = pathlib.Path(folder)
     if not seeds:
         raise ValueError("train_seeds needs at least one seed")
-    tasks = [(env_id, {**config, "seed": int(s)}, str(folder / f"seed{int(s)}")) for s in seeds]
+    tasks = [(env_id, {**config, "seed": int(s)}, str(folder / f"seed{int(s)}"), overwrite)
+             for s in seeds]  # fmt: skip
     results = run_side_by_side(_train_seed, tasks, workers)
     return sorted(results, key=lambda r: r["seed"])
 
 
-def _resume(folder: pathlib.Path, env_id: str) -> PTLAgent:
+def _resume(
+    folder: pathlib.Path, env_id: str, log: Callable[[str], None] | None = None
+) -> PTLAgent:
     agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
     if (folder / BUFFER_FILE).exists():
         agent.load_replay_buffer(folder / BUFFER_FILE)
+    if log is not None:
+        log(f"resuming run in {folder}/ at {agent.num_timesteps:,} steps")
     return agent
 
 

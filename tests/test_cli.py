@@ -1,8 +1,10 @@
 """The ptl command and its configuration: every command on the tiny preset, resuming, Ray."""
 
 import json
+import shutil
 import subprocess
 import sys
+import zipfile
 
 import pytest
 import yaml
@@ -118,6 +120,177 @@ def test_demo_writes_table_plots_video_and_logs(tmp_path):
     assert "| ptl |" in table and "| scratch |" in table and "hold pose" in table
     for run in ("source", "ptl", "scratch"):
         assert list((out / run).glob("events.out.tfevents.*")), run
+
+
+# --- errors a user can cause: exit 2, one line, nothing written ---------------------------
+def _fails(capsys, argv: list[str], *facts: str) -> str:
+    """Run ``ptl argv``; assert exit 2 and one ``ptl CMD: error:`` line naming ``facts``."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"ptl {argv[0]}: error: "), err
+    assert "Traceback" not in err
+    for fact in facts:
+        assert fact in lines[0], (fact, lines[0])
+    return lines[0]
+
+
+def test_a_file_that_is_no_checkpoint(tmp_path, capsys):
+    bad = tmp_path / "agent.zip"
+    bad.write_text("not a zip")
+    _fails(capsys, ["evaluate", str(bad), "PTL-Baoding-Big-v0", "--output", str(tmp_path / "e")],
+           str(bad), "is not a PTLAgent checkpoint")  # fmt: skip
+    _fails(capsys, ["render", str(bad), "PTL-Baoding-Big-v0", "-o", str(tmp_path / "v.mp4")],
+           "is not a PTLAgent checkpoint")  # fmt: skip
+    _fails(capsys, ["evaluate", str(tmp_path / "missing.zip"), "PTL-Baoding-Big-v0"],
+           "no checkpoint at", "missing.zip")  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip"]
+
+
+def test_the_console_script_shows_no_traceback(tmp_path):
+    bad = tmp_path / "agent.zip"
+    bad.write_text("not a zip")
+    done = subprocess.run([sys.executable, "-m", "ptl_agents.cli", "evaluate", str(bad),
+                           "PTL-Baoding-Big-v0"], capture_output=True, text=True)  # fmt: skip
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert (
+        done.stderr.strip().startswith("ptl evaluate: error: ") and "\n" not in done.stderr.strip()
+    )
+
+
+def test_zero_episodes_and_steps(trained, tmp_path, capsys):
+    agent = str(trained / "agent.zip")
+    out = tmp_path / "eval"
+    _fails(capsys, ["evaluate", agent, "PTL-Baoding-Big-v0", "--episodes", "0", "--output",
+                    str(out)], "--episodes must be >= 1, got 0")  # fmt: skip
+    _fails(capsys, ["render", agent, "PTL-Baoding-Big-v0", "-o", str(tmp_path / "v.mp4"),
+                    "--steps", "0"], "--steps must be >= 1")  # fmt: skip
+    assert not out.exists() and not (tmp_path / "v.mp4").exists()
+
+
+def test_a_baoding_agent_on_a_cube_env_names_both_shapes(trained, tmp_path, capsys):
+    import gymnasium as gym
+
+    cube = gym.make("PTL-Cube-Small-v0")
+    baoding = gym.make("PTL-Baoding-Big-v0")
+    facts = (f"observations of shape {baoding.observation_space.shape}",
+             f"observations of shape {cube.observation_space.shape}")  # fmt: skip
+    assert facts[0] != facts[1]
+    agent = str(trained / "agent.zip")
+    out = tmp_path / "out"
+    _fails(capsys, ["evaluate", agent, "PTL-Cube-Small-v0", "--output", str(out)], *facts)
+    _fails(capsys, ["transfer", agent, "PTL-Cube-Small-v0", *FAST, "--output", str(out)], *facts)
+    _fails(capsys, ["render", agent, "PTL-Cube-Small-v0", "-o", str(out / "v.mp4")], *facts)
+    assert not out.exists()
+
+
+def test_a_discrete_action_env_is_refused_before_writing(tmp_path, capsys):
+    out = tmp_path / "run"
+    _fails(capsys, ["train", "CartPole-v1", *FAST, "--output", str(out)],
+           "CartPole-v1", "Discrete", "continuous Box action space")  # fmt: skip
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("threads", ["-1", "0"])
+def test_bad_threads(tmp_path, capsys, threads):
+    out = tmp_path / "run"
+    _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--threads", threads, "--output",
+                    str(out)], f"--threads must be >= 1, got {threads}")  # fmt: skip
+    assert not out.exists()
+
+
+def test_an_unknown_env_id_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the default output folder is relative: outputs/train-ENV_ID
+    _fails(capsys, ["train", "PTL-Nope-v0", *FAST], "PTL-Nope", "doesn't exist")
+    _fails(capsys, ["train", "PTL-Nope-v0", *FAST, "--output", "run"], "doesn't exist")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cuda_requested_without_cuda(tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--set", "device=cuda", "--output",
+                    str(tmp_path / "run")],
+           "device 'cuda' requested but torch.cuda.is_available() is False")  # fmt: skip
+    assert not (tmp_path / "run").exists()
+
+
+# --- resuming ----------------------------------------------------------------------------
+def test_resume_says_so_refuses_another_config_and_overwrite_starts_afresh(
+    trained, tmp_path, capsys
+):
+    run = tmp_path / "rs"
+    shutil.copytree(trained, run)
+    with zipfile.ZipFile(run / "agent.zip") as archive:
+        steps = json.loads(archive.read("data"))["num_timesteps"]
+    rows = len((run / "progress.csv").read_text().splitlines())
+    # the same config (a longer budget is allowed): continued, and it says so
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--output", str(run)]) == 0
+    assert f"resuming run in {run}/ at {steps:,} steps" in capsys.readouterr().out
+    assert len((run / "progress.csv").read_text().splitlines()) >= rows  # earlier rows kept
+    # another agent: refused, naming each key with its old and new value; nothing rewritten
+    agent_stamp = (run / "agent.zip").stat().st_mtime_ns
+    config_text = (run / "config.yaml").read_text()
+    line = _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--set", "n_samples=64",
+                           "--set", "horizon=4", "--output", str(run)],
+                  f"horizon: {TINY['horizon']} -> 4", f"n_samples: {TINY['n_samples']} -> 64",
+                  "--overwrite")  # fmt: skip
+    assert "total_timesteps" not in line
+    assert (run / "config.yaml").read_text() == config_text
+    assert (run / "agent.zip").stat().st_mtime_ns == agent_stamp
+    # --overwrite: the run's own files go, the user's stay, config.yaml is the new agent's
+    (run / "notes.txt").write_text("mine")
+    old_events = set(run.glob("events.out.tfevents.*"))
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", "n_samples=64", "--output",
+                 str(run), "--overwrite"]) == 0  # fmt: skip
+    assert "resuming" not in capsys.readouterr().out
+    assert yaml.safe_load((run / "config.yaml").read_text())["n_samples"] == 64
+    assert (run / "notes.txt").read_text() == "mine"
+    assert not old_events & set(run.glob("events.out.tfevents.*"))
+
+
+def test_a_checkpoint_without_its_config_is_not_guessed(trained, tmp_path, capsys):
+    run = tmp_path / "rs"
+    shutil.copytree(trained, run)
+    (run / "config.yaml").unlink()
+    _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--output", str(run)],
+           "no config.yaml", "--overwrite")  # fmt: skip
+    assert not (run / "config.yaml").exists()
+
+
+def test_config_differences_ignore_only_the_run_length():
+    from ptl_agents.runs import config_differences
+
+    saved = {"env": "A", "horizon": 2, "net_arch": [16, 16], "total_timesteps": 10, "minutes": None}
+    same = {"env": "A", "horizon": 2, "net_arch": (16, 16), "total_timesteps": 99, "minutes": 5}
+    assert config_differences(saved, same) == []
+    assert config_differences(saved, {**same, "env": "B", "seed": 1}) == [
+        "env: 'A' -> 'B'", "seed: '(unset)' -> 1"]  # fmt: skip
+
+
+# --- the package's face ------------------------------------------------------------------
+def test_tiny_is_exported_like_quick_and_cpu():
+    import ptl_agents
+    from ptl_agents import CPU, QUICK, presets
+    from ptl_agents import TINY as exported
+
+    assert exported is presets.TINY and QUICK is presets.QUICK and CPU is presets.CPU
+    assert {"TINY", "QUICK", "CPU"} <= set(ptl_agents.__all__)
+
+
+def test_help_has_no_markup_and_starts_without_heavy_imports():
+    code = ("import sys; from ptl_agents.cli import build_parser; p = build_parser(); "
+            "subs = p._subparsers._group_actions[0].choices; "
+            "print(p.format_help()); [print(s.format_help()) for s in subs.values()]; "
+            "heavy = ('torch', 'mujoco', 'stable_baselines3', 'ptl_gym', 'gymnasium'); "
+            "print('HEAVY', sorted(m for m in heavy if m in sys.modules))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout  # fmt: skip
+    assert "``" not in out and ":class:" not in out and ":func:" not in out
+    assert "--overwrite" in out and "--debug" in out
+    assert out.strip().endswith("HEAVY []")
 
 
 # --- experiments ---------------------------------------------------------------------------
