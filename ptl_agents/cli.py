@@ -33,6 +33,10 @@ DESCRIPTION = (
     "or the end-to-end demo. 'ptl COMMAND --help' describes each command."
 )
 
+#: MPC iterations of each demo stage: the quick preset's budget was sized for 15
+#: iterations of 100-step rollouts, and counting steps instead let agents that drop
+#: early run about 12 times as many trainings.
+DEMO_ITERATIONS = 15
 DEMO_NOTE = (
     "The quick preset shows the pipeline end to end; it is far too small to reproduce the "
     "paper's numbers (its source agent took 110 GPU-hours). See docs/agent.md for presets."
@@ -390,7 +394,13 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> None:
     import ptl_gym  # noqa: F401  (registers the env ids)
-    from ptl_agents.evaluation import evaluate_agents, write_results
+    from ptl_agents.evaluation import (
+        HOLD_POSE_LABEL,
+        caption,
+        evaluate_agents,
+        verdict,
+        write_results,
+    )
     from ptl_agents.runs import plot_curves, render_video, train_run, transfer_run
 
     config = _resolve(args)
@@ -398,35 +408,50 @@ def cmd_demo(args: argparse.Namespace) -> None:
     out = args.output
     source_env, target_env = "PTL-Baoding-Big-v0", "PTL-Baoding-Small-v0"
     start = time.perf_counter()
-    print(f"[1/5] training a source agent on {source_env} (preset {config['preset']})")
+    iterations = DEMO_ITERATIONS
+    print(f"[1/5] training a source agent on {source_env} (preset {config['preset']}, "
+          f"{iterations} iterations)")  # fmt: skip
     train_run(source_env, config, out / "source", progress_bar=True, overwrite=args.overwrite,
-              log=print)  # fmt: skip
+              log=print, iterations=iterations)  # fmt: skip
     runs = {}
     for step, (name, method, selection) in enumerate(
         (("ptl", "ptl", "priority"), ("scratch", "scratch", "none")), start=2
     ):
         print(f"[{step}/5] {name} on {target_env}, same target budget "
-              f"({config['total_timesteps']} steps)")  # fmt: skip
+              f"({iterations} iterations)")  # fmt: skip
         buffer = out / "source" / "replay_buffer.pkl" if selection != "none" else None
         runs[name] = transfer_run(out / "source" / "agent.zip", target_env, config, out / name,
                                   method=method, selection=selection, source_buffer=buffer,
                                   progress_bar=True, overwrite=args.overwrite,
-                                  log=print)  # fmt: skip
+                                  log=print, iterations=iterations)  # fmt: skip
     print("[4/5] evaluating both beside the hold pose")
     rows = []
     for name, agent in runs.items():
         rows += evaluate_agents([agent], target_env, args.eval_episodes, label=name,
                                 include_hold_pose=name == "scratch")  # fmt: skip
-    write_results(rows, out, "results")
-    plot_curves({name: out / name for name in runs}, out / "curves.png")
+    details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
+               f"{config['seed']}; source trained on {source_env}.")  # fmt: skip
+    write_results(rows, out, "results", caption(rows, target_env, details))
+    hold = next(r for r in rows if r["label"] == HOLD_POSE_LABEL)
+    plot_curves({name: out / name for name in runs}, out / "curves.png",
+                references={"hold pose": hold})  # fmt: skip
     print("[5/5] rendering the transferred agent")
-    render_video(runs["ptl"], target_env, out / "ptl.mp4", steps=100)
+    video = out / "ptl.mp4"
+    frames = render_video(runs["ptl"], target_env, video, steps=100)
+    if frames < 101:  # the episode ended early: the balls dropped
+        early = out / f"ptl-dropped-at-step-{frames - 1}.mp4"
+        video.replace(early)
+        video = early
     _print_table(rows)
+    print()
+    for line in verdict(rows):
+        print(line)
     minutes = (time.perf_counter() - start) / 60
     print(f"\ndone in {minutes:.1f} min. Everything is in {out}/:")
     print(f"  results.md, results.csv   the table (reward, score, success rates, drop-free, "
-          f"rotation)\n  curves.png                reward and score per iteration\n"
-          f"  ptl.mp4                   the transferred agent on {target_env}\n"
+          f"rotation) with its caption\n  curves.png                training-rollout reward, "
+          f"score and drop-free fraction per iteration, hold pose dashed\n"
+          f"  {video.name:<25} the transferred agent on {target_env}\n"
           f"  source/, ptl/, scratch/   runs (agent.zip, config.yaml, progress.csv, "
           f"TensorBoard: tensorboard --logdir {out})")  # fmt: skip
     print(DEMO_NOTE)

@@ -124,8 +124,7 @@ def hold_pose_row(
     action_dim = gym.make(env_id).action_space.shape[0]
     hold = HoldPosePolicy(action_dim)
     return _aggregate(
-        [evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise)],
-        "hold pose (zero action)",
+        [evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise)], HOLD_POSE_LABEL
     )
 
 
@@ -184,11 +183,62 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def write_results(rows: list[dict[str, Any]], folder: str | pathlib.Path, name: str) -> None:
-    """Write ``name.md``, ``name.csv`` and ``name.json`` into ``folder``."""
+HOLD_POSE_LABEL = "hold pose (zero action)"
+#: What each column means and which way is better, for the caption of a table.
+COLUMN_NOTES = (
+    "reward: total reward of a rollout of up to 100 steps (higher is better; a drop "
+    "costs about -500 on Baoding); mean_final_score: the paper's score over the last 5 "
+    "steps (higher is better; Baoding ST = -0.02); success_rate_reward / _score: share "
+    "of rollouts reaching the paper's RT / ST; drop_free_fraction: share of rollouts "
+    "without a drop (higher is better); rotation_progress: how far the balls turned "
+    "relative to the targets (1 = kept pace, 0 = no rotation, negative = the wrong way); "
+    "training_time_min: minutes in learn(); datapoints: env steps trained on."
+)
+
+
+def verdict(rows: list[dict[str, Any]]) -> list[str]:
+    """One plain sentence per learned row: does it beat the hold pose (mean reward)?"""
+    hold = next((r for r in rows if r["label"] == HOLD_POSE_LABEL), None)
+    if hold is None:
+        return []
+    lines = []
+    for row in rows:
+        if row is hold or row["label"].startswith("ground truth"):
+            continue
+        beats = row["reward"] > hold["reward"]
+        lines.append(
+            f"{row['label']}: {'beats' if beats else 'does not beat'} the hold pose "
+            f"(reward {row['reward']:.1f} vs {hold['reward']:.1f}; drop-free "
+            f"{row['drop_free_fraction']:.2f} vs {hold['drop_free_fraction']:.2f}; rotation "
+            f"progress {row['rotation_progress']:.2f} vs {hold['rotation_progress']:.2f})"
+        )
+    return lines
+
+
+def caption(rows: list[dict[str, Any]], env_id: str, details: str = "") -> str:
+    """A table's caption: what was evaluated how, the verdicts and the column notes."""
+    episodes = max((r.get("episodes", 0) / max(r["seeds"], 1) for r in rows), default=0)
+    seeds = max((r["seeds"] for r in rows), default=1)
+    spread = "mean ± std over seeds" if seeds > 1 else "one seed: no spread over seeds"
+    lines = [
+        f"Evaluation on {env_id}: {episodes:.0f} deterministic episodes per agent from "
+        f"noisy resets (reset_noise_scale {EVAL_RESET_NOISE}); {spread}. {details}".strip(),
+        "",
+        *(f"- {line}" for line in verdict(rows)),
+        "",
+        f"Columns: {COLUMN_NOTES}",
+    ]
+    return "\n".join(lines)
+
+
+def write_results(
+    rows: list[dict[str, Any]], folder: str | pathlib.Path, name: str, caption_text: str = ""
+) -> None:
+    """Write ``name.md`` (``caption_text`` above the table), ``name.csv`` and ``name.json``."""
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / f"{name}.md").write_text(format_table(rows) + "\n")
+    heading = f"{caption_text}\n\n" if caption_text else ""
+    (folder / f"{name}.md").write_text(heading + format_table(rows) + "\n")
     (folder / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
     with open(folder / f"{name}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))

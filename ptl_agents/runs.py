@@ -365,21 +365,31 @@ def read_progress(folder: str | pathlib.Path) -> dict[str, np.ndarray]:
 
 
 CURVE_KEYS = (("rollout/total_reward_mean", "rollout reward"),
-              ("rollout/mean_final_score", "mean final score"))  # fmt: skip
+              ("rollout/mean_final_score", "mean final score"),
+              ("rollout/drop_free_fraction", "drop-free fraction"))  # fmt: skip
+#: The evaluation-table column that gives a curve's reference level (e.g. the hold pose).
+CURVE_COLUMNS = {"rollout/total_reward_mean": "reward",
+                 "rollout/mean_final_score": "mean_final_score",
+                 "rollout/drop_free_fraction": "drop_free_fraction"}  # fmt: skip
 
 
 def plot_curves(
     runs: dict[str, str | pathlib.Path],
     path: str | pathlib.Path,
     keys: tuple[tuple[str, str], ...] = CURVE_KEYS,
-    smooth: int = 1,
+    smooth: int = 5,
+    references: dict[str, dict[str, Any]] | None = None,
 ) -> None:
-    """Metrics per iteration of several runs, one panel per key (default: the paper's Fig. 4).
+    """Training-rollout metrics per iteration of several runs, one panel per key.
+
+    Each run is drawn raw (thin) and as a trailing moving average (thick); the
+    ``references`` (label -> evaluation row, e.g. the hold pose's) are dashed levels.
 
     :param runs: label -> run folder (with ``progress.csv``).
     :param path: the image to write.
     :param keys: (progress.csv column, panel title) pairs.
-    :param smooth: width of a trailing moving average (1: raw values).
+    :param smooth: width of the trailing moving average in iterations (1: none).
+    :param references: rows of :mod:`ptl_agents.evaluation` to draw as levels.
     """
     import matplotlib
 
@@ -387,21 +397,33 @@ def plot_curves(
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.6), squeeze=False)
-    for label, folder in runs.items():
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, folder) in enumerate(runs.items()):
         progress = read_progress(folder)
-        for axis, (key, title) in zip(axes[0], keys, strict=True):
-            if key in progress:
-                values = progress[key]
-                if smooth > 1:
-                    kernel = np.ones(smooth) / smooth
-                    valid = np.convolve(np.nan_to_num(values), kernel, mode="full")[: len(values)]
-                    counts = np.convolve(np.isfinite(values), kernel, mode="full")[: len(values)]
-                    values = valid / np.maximum(counts, 1e-9)
-                x = progress.get("train/iteration", np.arange(len(values)))
-                axis.plot(x, values, label=label)
-            axis.set_title(title)
-            axis.set_xlabel("iteration")
-    axes[0][0].legend()
+        colour = colours[i % len(colours)]
+        for axis, (key, _) in zip(axes[0], keys, strict=True):
+            if key not in progress:
+                continue
+            raw = progress[key]
+            x = progress.get("train/iteration", np.arange(len(raw)))
+            axis.plot(x, raw, color=colour, alpha=0.3, linewidth=0.8)
+            kernel = np.ones(max(1, smooth)) / max(1, smooth)
+            valid = np.convolve(np.nan_to_num(raw), kernel, mode="full")[: len(raw)]
+            counts = np.convolve(np.isfinite(raw), kernel, mode="full")[: len(raw)]
+            average = valid / np.maximum(counts, 1e-9)
+            name = f"{label} ({smooth}-iteration mean)" if smooth > 1 else label
+            axis.plot(x, average, color=colour, linewidth=2, label=name)
+    for j, (ref_label, row) in enumerate((references or {}).items()):
+        for axis, (key, _) in zip(axes[0], keys, strict=True):
+            column = CURVE_COLUMNS.get(key)
+            if column in row and np.isfinite(row[column]):
+                axis.axhline(row[column], color="grey", linestyle=("--", ":")[j % 2],
+                             label=f"{ref_label} (evaluation)")  # fmt: skip
+    for axis, (_, title) in zip(axes[0], keys, strict=True):
+        axis.set_title(f"training rollouts: {title}")
+        axis.set_xlabel("iteration (one model training each)")
+        axis.set_ylabel(title)
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -114,10 +114,18 @@ def test_transfer_evaluate_render(trained, tmp_path):
 def test_demo_writes_table_plots_video_and_logs(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
-    for name in ("results.md", "results.csv", "curves.png", "ptl.mp4"):
+    for name in ("results.md", "results.csv", "curves.png"):
         assert (out / name).exists(), name
+    # the video says in its name when the episode ended early
+    (video,) = [p for p in out.glob("ptl*.mp4")]
+    assert video.name == "ptl.mp4" or video.name.startswith("ptl-dropped-at-step-")
     table = (out / "results.md").read_text()
     assert "| ptl |" in table and "| scratch |" in table and "hold pose" in table
+    # the caption says what was evaluated and whether each agent beats the hold pose
+    assert table.startswith("Evaluation on PTL-Baoding-Small-v0: 1 deterministic episodes")
+    for name in ("ptl", "scratch"):
+        assert f"- {name}: beats the hold pose" in table or f"- {name}: does not beat" in table
+    assert "one seed: no spread over seeds" in table and "higher is better" in table
     for run in ("source", "ptl", "scratch"):
         assert list((out / run).glob("events.out.tfevents.*")), run
 

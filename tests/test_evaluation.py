@@ -83,3 +83,20 @@ def test_evaluation_episodes_start_from_distinct_noisy_resets_by_default():
     table = format_table([noisy])
     assert "± " not in table  # no spread over seeds is shown for one seed
     assert "| hold pose (zero action) | 1 | 3 |" in table
+
+
+def test_verdict_says_plainly_whether_each_agent_beats_the_hold_pose():
+    from ptl_agents.evaluation import HOLD_POSE_LABEL, caption, verdict
+
+    def row(label, reward, drop_free, seeds=1):
+        return {"label": label, "seeds": seeds, "episodes": 10.0 * seeds, "reward": reward,
+                "drop_free_fraction": drop_free, "rotation_progress": 0.1}  # fmt: skip
+
+    rows = [row("ptl", -505.0, 0.0, 3), row("good", -20.0, 1.0), row(HOLD_POSE_LABEL, -61.0, 1.0)]
+    lines = verdict(rows)
+    assert lines[0].startswith("ptl: does not beat the hold pose (reward -505.0 vs -61.0")
+    assert lines[1].startswith("good: beats the hold pose")
+    assert len(lines) == 2  # no verdict on the hold pose itself
+    text = caption(rows, "PTL-Baoding-Small-v0", "Preset quick.")
+    assert "10 deterministic episodes per agent" in text and "mean ± std over seeds" in text
+    assert verdict(rows[:2]) == []  # nothing to compare with
