@@ -16,7 +16,7 @@ evaluation point), ``results.md``/``results.json`` (the final point per row, mea
 std over seeds, beside the references), ``curves.png`` (the metrics against minutes
 and env steps), ``reference.json`` (the cached reference rows) and one folder per run,
 ``<row>/seed<N>/``, with ``points.json``, ``config.yaml`` and the checkpoint
-(``agent.zip``, ``replay_buffer.pkl``). Rerun with the same arguments to continue a
+(``agent.zip``, ``replay_buffer.npz``). Rerun with the same arguments to continue a
 killed run: finished points are reused and unfinished runs resume from their last
 checkpoint (a larger ``--minutes`` extends finished runs).
 

@@ -12,7 +12,7 @@ state, and the error is the mean squared error over all observation
 coordinates, each divided by its variance in the held-out data, at the last step.
 PTL should reach a given error with clearly fewer target transitions than scratch.
 
-    python benchmarks/transfer_model.py [--source-buffer outputs/.../replay_buffer.pkl]
+    python benchmarks/transfer_model.py [--source-buffer outputs/.../replay_buffer.npz]
 """
 
 from __future__ import annotations
@@ -133,9 +133,13 @@ def main() -> None:
     src_obs, src_act, src_next = explore(args.source_env, args.source_random, seed=1)
     s_obs, s_act, s_next = flat(src_obs), flat(src_act), flat(src_next)
     if args.source_buffer:
-        from stable_baselines3.common.save_util import load_from_pkl
+        import gymnasium as gym
 
-        data = load_from_pkl(args.source_buffer).transitions()
+        from ptl_agents.ptl import read_replay_buffer
+
+        env = gym.make(args.source_env)
+        buffer = read_replay_buffer(args.source_buffer, env.observation_space, env.action_space)
+        data = buffer.transitions()
 
         def rows(key: str, like: torch.Tensor) -> torch.Tensor:
             return torch.as_tensor(data[key].reshape(-1, like.shape[1]), dtype=torch.float32)

@@ -4,7 +4,7 @@
     tensorboard --logdir outputs/train_baoding
 
 Writes into ``--output``: the agent (``agent.zip``), its replay buffer
-(``replay_buffer.pkl``), the resolved ``config.yaml``, the per-iteration metrics
+(``replay_buffer.npz``), the resolved ``config.yaml``, the per-iteration metrics
 (``progress.csv``) and the TensorBoard events. ``--minutes`` stops training after a
 wall-clock budget. The same as ``ptl train``, written out as a script.
 """

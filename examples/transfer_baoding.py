@@ -6,7 +6,7 @@
     tensorboard --logdir outputs/transfer_ptl
 
 ``--source`` is the folder ``train_baoding.py`` wrote (``agent.zip`` and
-``replay_buffer.pkl``). ``--method scratch --selection none`` without source data
+``replay_buffer.npz``). ``--method scratch --selection none`` without source data
 (``--no-source-data``) is the from-scratch baseline on the same target budget. The
 run ends with an evaluation (deterministic planning) beside the hold-pose policy,
 written as ``results.md``/``.csv``/``.json`` into ``--output``. The same as
@@ -25,7 +25,7 @@ from ptl_agents import config
 from ptl_agents.evaluation import format_table
 from ptl_agents.models import TRANSFER_METHODS
 from ptl_agents.presets import PRESETS
-from ptl_agents.runs import evaluate_run, transfer_run
+from ptl_agents.runs import buffer_file, evaluate_run, transfer_run
 
 
 def main() -> None:
@@ -51,7 +51,7 @@ def main() -> None:
     if args.total_timesteps:
         overrides.append(f"total_timesteps={args.total_timesteps}")
     run_config = config.resolve(args.preset, None, overrides)
-    buffer = None if args.no_source_data else args.source / "replay_buffer.pkl"
+    buffer = None if args.no_source_data else buffer_file(args.source)
     agent = transfer_run(args.source / "agent.zip", args.env, run_config, args.output,
                          method=args.method, selection=args.selection, source_buffer=buffer,
                          verbose=True)  # fmt: skip

@@ -14,16 +14,42 @@ trajectories for transfer (Sec. III-C, eq. 1-4, Algorithm 1).
 
 from __future__ import annotations
 
-from typing import Any
+import json
+import pathlib
+from typing import IO, Any
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
 from ptl_agents.metrics import FINAL_STEPS
+
+#: Format tag of :meth:`TrajectoryReplayBuffer.save_arrays` files.
+BUFFER_FORMAT = "ptl_agents.TrajectoryReplayBuffer/npz-1"
+#: Attributes not stored in an array file: the loading agent supplies them.
+_SUPPLIED_AT_LOAD = ("observation_space", "action_space", "device", "obs_shape")
+_HEADER_ONLY = ("format", "observation_shape")
+#: dtypes of the per-trajectory columns (an empty list would otherwise read as float).
+_TRAJ_DTYPES = {
+    "env": np.int64,
+    "start": np.int64,
+    "length": np.int64,
+    "total_reward": np.float64,
+    "final_score": np.float64,
+    "origin": np.str_,
+}
+
+
+def _subclasses(cls: type) -> list[type]:
+    found = []
+    for sub in cls.__subclasses__():
+        found += [sub, *_subclasses(sub)]
+    return found
 
 
 class TrajectoryReplayBuffer(ReplayBuffer):
@@ -107,6 +133,82 @@ class TrajectoryReplayBuffer(ReplayBuffer):
                     full[: rows.shape[0]] = rows
                     state[name] = full
         self.__dict__.update(state)
+
+    # --- plain-array files: no pickle ----------------------------------------------
+    def save_arrays(self, file: str | pathlib.Path | IO[bytes]) -> None:
+        """Write the buffer as an ``.npz`` of plain arrays (its filled rows) and a JSON header.
+
+        Unlike a pickle, loading it runs no code (:meth:`load_arrays` reads it with
+        ``allow_pickle=False``), so a shared buffer is as safe to open as a table.
+        """
+        arrays: dict[str, np.ndarray] = {}
+        header: dict[str, Any] = {"format": BUFFER_FORMAT, "class": type(self).__name__}
+        for key, value in self.__getstate__().items():
+            if key in _SUPPLIED_AT_LOAD:
+                continue
+            if isinstance(value, np.ndarray):
+                arrays[f"array/{key}"] = value
+            elif key == "_traj":
+                for column, values in value.items():
+                    dtype = _TRAJ_DTYPES[column]
+                    arrays[f"traj/{column}"] = np.asarray(values, dtype=dtype)
+            elif value is None or isinstance(value, bool | int | float | str):
+                header[key] = value
+            else:
+                raise TypeError(
+                    f"cannot store buffer attribute {key!r} of type {type(value).__name__} "
+                    "as a plain array or JSON value"
+                )
+        header["observation_shape"] = list(self.obs_shape)
+        header["action_dim"] = int(self.action_dim)
+        arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+        np.savez(file, **arrays)
+
+    @classmethod
+    def load_arrays(
+        cls,
+        file: str | pathlib.Path | IO[bytes],
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: torch.device | str = "auto",
+    ) -> TrajectoryReplayBuffer:
+        """Read a buffer :meth:`save_arrays` wrote, for an agent with these spaces.
+
+        The file's class (plain or priority buffer) is kept; spaces whose shapes differ
+        from the stored data are refused with a message naming both.
+        """
+        with np.load(file, allow_pickle=False) as data:
+            if "__header__" not in data.files:
+                raise ValueError(f"{file} is not a replay buffer written by save_arrays")
+            header = json.loads(bytes(data["__header__"]).decode())
+            if header.get("format") != BUFFER_FORMAT:
+                raise ValueError(
+                    f"{file} holds replay-buffer format {header.get('format')!r}; this "
+                    f"version reads {BUFFER_FORMAT!r}"
+                )
+            classes = {c.__name__: c for c in (TrajectoryReplayBuffer, *_subclasses(cls))}
+            buffer_class = classes.get(header.pop("class"), cls)
+            state: dict[str, Any] = {k: v for k, v in header.items() if k not in _HEADER_ONLY}
+            for name in data.files:
+                kind, _, key = name.partition("/")
+                if kind == "array":
+                    state[key] = data[name]
+                elif kind == "traj":
+                    state.setdefault("_traj", {})[key] = data[name].tolist()
+        obs_shape = tuple(get_obs_shape(observation_space))
+        action_dim = int(get_action_dim(action_space))
+        stored = (tuple(header["observation_shape"]), header["action_dim"])
+        if stored != (obs_shape, action_dim):
+            raise ValueError(
+                f"{file} holds observations of shape {stored[0]} and actions of size "
+                f"{stored[1]}, but the agent has {obs_shape} and {action_dim}"
+            )
+        state.update(observation_space=observation_space, action_space=action_space,
+                     obs_shape=obs_shape, device=get_device(device))  # fmt: skip
+        state.setdefault("_traj", {k: [] for k in _TRAJ_DTYPES})
+        buffer = buffer_class.__new__(buffer_class)
+        buffer.__setstate__(state)
+        return buffer
 
     # --- adding ----------------------------------------------------------------------
     @property

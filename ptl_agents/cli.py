@@ -212,8 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="which source trajectories are kept (none: no source data)",
     )
     transfer.add_argument("--source-buffer", type=pathlib.Path, default=None,
-                          help="the source's replay buffer (default: replay_buffer.pkl "
-                               "beside SOURCE)")  # fmt: skip
+                          help="the source's replay buffer (default: replay_buffer.npz, or a "
+                               "legacy replay_buffer.pkl, beside SOURCE)")  # fmt: skip
     transfer.add_argument(
         "--output",
         type=pathlib.Path,
@@ -310,7 +310,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     agent = train_run(args.env_id, config, output, progress_bar=True, overwrite=args.overwrite,
                       log=print)  # fmt: skip
     _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], "trained"))
-    print(f"run folder: {output} (agent.zip, replay_buffer.pkl, config.yaml, progress.csv, "
+    print(f"run folder: {output} (agent.zip, replay_buffer.npz, config.yaml, progress.csv, "
           f"results.md; TensorBoard: tensorboard --logdir {output})")  # fmt: skip
 
 
@@ -339,10 +339,12 @@ def cmd_transfer(args: argparse.Namespace) -> None:
     if buffer is not None and not buffer.exists():
         raise FileNotFoundError(f"no source replay buffer at {buffer}")
     if buffer is None and args.selection != "none":
-        beside = args.source.with_name("replay_buffer.pkl")
-        if not beside.exists():
+        from ptl_agents.runs import BUFFER_FILE, buffer_file
+
+        beside = buffer_file(args.source.parent)
+        if beside is None:
             raise _usage_error(
-                f"no source replay buffer: pass --source-buffer, put replay_buffer.pkl beside "
+                f"no source replay buffer: pass --source-buffer, put {BUFFER_FILE} beside "
                 f"{args.source}, or use --selection none"
             )
         buffer = beside
@@ -401,7 +403,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         verdict,
         write_results,
     )
-    from ptl_agents.runs import plot_curves, render_video, train_run, transfer_run
+    from ptl_agents.runs import buffer_file, plot_curves, render_video, train_run, transfer_run
 
     config = _resolve(args)
     _at_least(args, "eval-episodes")
@@ -419,7 +421,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     ):
         print(f"[{step}/5] {name} on {target_env}, same target budget "
               f"({iterations} iterations)")  # fmt: skip
-        buffer = out / "source" / "replay_buffer.pkl" if selection != "none" else None
+        buffer = buffer_file(out / "source") if selection != "none" else None
         runs[name] = transfer_run(out / "source" / "agent.zip", target_env, config, out / name,
                                   method=method, selection=selection, source_buffer=buffer,
                                   progress_bar=True, overwrite=args.overwrite,

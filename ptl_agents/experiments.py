@@ -137,13 +137,13 @@ def run_cell(
         return json.loads((folder / DONE_FILE).read_text())
 
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
-    from ptl_agents.runs import evaluate_run, pin_one_thread, transfer_run
+    from ptl_agents.runs import buffer_file, evaluate_run, pin_one_thread, transfer_run
 
     pin_one_thread()
     source = pathlib.Path(root) / "source"
     iterations = scaled(row.iterations, config["preset"])
     run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
-    buffer = source / "replay_buffer.pkl" if row.selection != "none" else None
+    buffer = buffer_file(source) if row.selection != "none" else None
     agent = transfer_run(source / "agent.zip", experiment.target_env, run_config, folder,
                          method=row.method, selection=row.selection, source_buffer=buffer,
                          iterations=iterations)  # fmt: skip

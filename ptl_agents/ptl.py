@@ -16,6 +16,7 @@ import math
 import os
 import pathlib
 import time
+import warnings
 import zipfile
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -645,7 +646,8 @@ class PTLAgent(OffPolicyAlgorithm):
         :param env: the target env (or its id).
         :param method: how the target model is built.
         :param selection: how source trajectories are selected.
-        :param source_replay_buffer: the source's buffer or the path of its pickle;
+        :param source_replay_buffer: the source's buffer or the path of its file (``.npz``
+            arrays, or a pickle, read with a warning);
             None uses no source data.
         :param sample_ratio: share of source trajectories selected (paper: 0.1).
         :param source_removal_fraction: share of the selected source trajectories
@@ -748,7 +750,8 @@ class PTLAgent(OffPolicyAlgorithm):
     def _take_source_data(self, source_buffer: Any, sample_ratio: float) -> int:
         """Copy the source trajectories in (tagged "source"), keep the selected ones."""
         if not isinstance(source_buffer, TrajectoryReplayBuffer):
-            source_buffer = load_from_pkl(source_buffer)
+            source_buffer = read_replay_buffer(source_buffer, self.observation_space,
+                                               self.action_space, self.device)  # fmt: skip
         if not isinstance(source_buffer, TrajectoryReplayBuffer):
             raise TypeError(
                 f"source_replay_buffer must be a TrajectoryReplayBuffer (or its pickle), got "
@@ -817,11 +820,36 @@ class PTLAgent(OffPolicyAlgorithm):
             super().save(handle, exclude=exclude, include=include)
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """SB3's ``save_replay_buffer``, written atomically."""
+        """Save the replay buffer, written atomically.
+
+        A path ending in ``.npz`` gets plain arrays (:meth:`TrajectoryReplayBuffer.
+        save_arrays`: safe to load, as it holds no pickle); any other path SB3's pickle.
+        """
         if isinstance(path, io.BufferedIOBase):
             return super().save_replay_buffer(path)
+        if pathlib.Path(path).suffix == ".npz":
+            with _atomic_file(path, ".npz") as handle:
+                self.replay_buffer.save_arrays(handle)
+            return None
         with _atomic_file(path, ".pkl") as handle:
             super().save_replay_buffer(handle)
+        return None
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
+    ) -> None:
+        """Load a replay buffer: ``.npz`` plain arrays (no code runs), or SB3's pickle.
+
+        A pickle runs code when loaded, so it is read with a warning: load only pickles
+        you trust, and re-save them with a ``.npz`` path.
+        """
+        if not isinstance(path, io.BufferedIOBase) and pathlib.Path(path).suffix == ".npz":
+            self.replay_buffer = TrajectoryReplayBuffer.load_arrays(
+                path, self.observation_space, self.action_space, self.device
+            )
+            return
+        _warn_pickle(path)
+        super().load_replay_buffer(path, truncate_last_traj)
 
     @classmethod
     def load(  # type: ignore[override]
@@ -867,6 +895,29 @@ def _atomic_file(path: str | pathlib.Path, suffix: str) -> Iterator[io.BufferedW
         os.replace(temporary, final)
     finally:
         temporary.unlink(missing_ok=True)
+
+
+def _warn_pickle(path: Any) -> None:
+    warnings.warn(
+        f"reading the replay buffer {path} from a pickle, which runs code when loaded: "
+        "load only pickles you trust, and re-save buffers with a .npz path "
+        "(PTLAgent.save_replay_buffer('buffer.npz')), which hold plain arrays",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
+def read_replay_buffer(
+    path: str | pathlib.Path | io.BufferedIOBase,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    device: torch.device | str = "auto",
+) -> TrajectoryReplayBuffer:
+    """A replay buffer from a ``.npz`` file (plain arrays) or, with a warning, a pickle."""
+    if not isinstance(path, io.BufferedIOBase) and pathlib.Path(path).suffix == ".npz":
+        return TrajectoryReplayBuffer.load_arrays(path, observation_space, action_space, device)
+    _warn_pickle(path)
+    return load_from_pkl(path)
 
 
 def _check_same_spaces(source: PTLAgent, target: PTLAgent) -> None:

@@ -1,7 +1,7 @@
 """One run in one output folder: train or transfer, evaluate, plot, render.
 
 Every run folder holds ``config.yaml`` (the resolved configuration), the agent
-(``agent.zip``), its replay buffer (``replay_buffer.pkl``), the per-iteration
+(``agent.zip``), its replay buffer (``replay_buffer.npz``, plain arrays), the per-iteration
 metrics (``progress.csv``), the TensorBoard events, and ``results.*`` from the
 final evaluation. The CLI and the experiment runner both use these functions.
 """
@@ -28,11 +28,13 @@ from ptl_agents.evaluation import evaluate_agents, write_results
 from ptl_agents.ptl import PTLAgent
 from ptl_gym.envs.base import usable_cores
 
-AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.pkl", "progress.csv"
+AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.npz", "progress.csv"
+#: Where runs before 2026-12-15 kept their buffer (a pickle; read with a warning).
+LEGACY_BUFFER_FILE = "replay_buffer.pkl"
 CONFIG_FILE = "config.yaml"
 #: The files a run writes into its folder (besides TensorBoard's events.out.tfevents.*),
 #: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
-RUN_FILES = (AGENT_FILE, BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
+RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
              "results.md", "results.csv", "results.json")  # fmt: skip
 #: Keys a continued run may change: how long it runs and how it is evaluated. Any other
 #: difference would describe an agent other than the checkpoint's.
@@ -330,12 +332,22 @@ def train_seeds(
     return sorted(results, key=lambda r: r["seed"])
 
 
+def buffer_file(folder: str | pathlib.Path) -> pathlib.Path | None:
+    """The run folder's replay buffer: ``replay_buffer.npz``, else a legacy pickle, else None."""
+    for name in (BUFFER_FILE, LEGACY_BUFFER_FILE):
+        path = pathlib.Path(folder) / name
+        if path.exists():
+            return path
+    return None
+
+
 def _resume(
     folder: pathlib.Path, env_id: str, log: Callable[[str], None] | None = None
 ) -> PTLAgent:
     agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
-    if (folder / BUFFER_FILE).exists():
-        agent.load_replay_buffer(folder / BUFFER_FILE)
+    buffer = buffer_file(folder)
+    if buffer is not None:
+        agent.load_replay_buffer(buffer)
     if log is not None:
         log(f"resuming run in {folder}/ at {agent.num_timesteps:,} steps")
     return agent

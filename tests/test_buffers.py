@@ -135,3 +135,78 @@ def test_rejects_memory_optimization_and_empty_sampling():
         TrajectoryReplayBuffer(10, OBS, ACT, optimize_memory_usage=True)
     with pytest.raises(ValueError, match="no valid steps"):
         TrajectoryReplayBuffer(10, OBS, ACT, device="cpu").sample(4)
+
+
+def _filled_agent_buffer(buffer_class=TrajectoryReplayBuffer):
+    from ptl_agents import PTLAgent
+
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, horizon=2, n_samples=8,
+                     ensemble_size=2, net_arch=[8], n_epochs=1, n_random_rollouts=2,
+                     random_rollout_length=5, rollouts_per_iteration=1, buffer_size=2000,
+                     replay_buffer_class=buffer_class)  # fmt: skip
+    return agent.learn(total_timesteps=40)
+
+
+@pytest.mark.parametrize("wrapped", [False, True])
+def test_plain_array_files_round_trip_without_pickle(tmp_path, wrapped):
+    from ptl_agents.buffers import PriorityTrajectoryReplayBuffer
+
+    agent = _filled_agent_buffer(PriorityTrajectoryReplayBuffer)
+    buffer = agent.replay_buffer
+    if wrapped:  # the circular storage has wrapped: every row is filled
+        buffer.buffer_size = buffer.pos = 40
+        buffer.full = True
+        for name in buffer._STEP_ARRAYS:
+            setattr(buffer, name, getattr(buffer, name)[:40].copy())
+        buffer.pos = 0
+    buffer.remove_trajectories([1])
+    agent.save_replay_buffer(tmp_path / "buffer.npz")
+    with np.load(tmp_path / "buffer.npz", allow_pickle=False) as data:  # no object arrays
+        assert all(data[name].dtype != object for name in data.files)
+    loaded = TrajectoryReplayBuffer.load_arrays(
+        tmp_path / "buffer.npz", agent.observation_space, agent.action_space
+    )
+    assert type(loaded) is PriorityTrajectoryReplayBuffer
+    assert (loaded.pos, loaded.full, loaded.buffer_size) == (buffer.pos, buffer.full,
+                                                             buffer.buffer_size)  # fmt: skip
+    for name in buffer._STEP_ARRAYS:
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(buffer, name))
+    for column, values in buffer._traj.items():  # NaN final scores compare equal here
+        np.testing.assert_array_equal(np.asarray(loaded._traj[column]), np.asarray(values))
+    assert loaded.origin == buffer.origin
+    np.testing.assert_array_equal(loaded._traj_valid, buffer._traj_valid)
+    assert loaded.lambda1 == buffer.lambda1 and loaded.selection == buffer.selection
+    summaries, expected = loaded.trajectory_summaries(), buffer.trajectory_summaries()
+    for key in expected:
+        np.testing.assert_array_equal(summaries[key], expected[key])
+    # the agent loads it back with no warning; it keeps adding where it stopped
+    agent.load_replay_buffer(tmp_path / "buffer.npz")
+    agent.learn(total_timesteps=10, reset_num_timesteps=False)
+
+
+def test_array_files_are_lean_and_pickles_load_with_a_warning(tmp_path):
+    agent = _filled_agent_buffer()
+    buffer = agent.replay_buffer
+    agent.save_replay_buffer(tmp_path / "buffer.npz")
+    raw = sum(getattr(buffer, n)[: buffer.pos].nbytes for n in buffer._STEP_ARRAYS)
+    size = (tmp_path / "buffer.npz").stat().st_size
+    assert size <= 1.2 * raw + 20_000  # the filled rows, a header, the trajectory table
+    agent.save_replay_buffer(tmp_path / "buffer.pkl")
+    with pytest.warns(UserWarning, match="runs code when loaded"):
+        agent.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert agent.replay_buffer.pos == buffer.pos
+
+
+def test_an_array_file_for_other_spaces_or_no_buffer_is_refused(tmp_path):
+    import gymnasium as gym
+
+    agent = _filled_agent_buffer()
+    agent.save_replay_buffer(tmp_path / "buffer.npz")
+    cube = gym.make("PTL-Cube-Big-v0")
+    with pytest.raises(ValueError, match=r"observations of shape \(40,\).*\(39,\)"):
+        TrajectoryReplayBuffer.load_arrays(tmp_path / "buffer.npz", cube.observation_space,
+                                           cube.action_space)  # fmt: skip
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a replay buffer"):
+        TrajectoryReplayBuffer.load_arrays(tmp_path / "other.npz", cube.observation_space,
+                                           cube.action_space)  # fmt: skip

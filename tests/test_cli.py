@@ -87,7 +87,7 @@ def trained(tmp_path_factory):
 
 
 def test_train_writes_the_run_folder_and_its_config(trained):
-    for name in ("agent.zip", "replay_buffer.pkl", "config.yaml", "progress.csv", "results.md"):
+    for name in ("agent.zip", "replay_buffer.npz", "config.yaml", "progress.csv", "results.md"):
         assert (trained / name).exists(), name
     saved = yaml.safe_load((trained / "config.yaml").read_text())
     assert saved["command"] == "train" and saved["env"] == "PTL-Baoding-Big-v0"
@@ -101,7 +101,7 @@ def test_transfer_evaluate_render(trained, tmp_path):
                  "--method", "pnn", "--output", str(out)])  # fmt: skip
     assert code == 0
     saved = yaml.safe_load((out / "config.yaml").read_text())
-    assert saved["method"] == "pnn" and saved["source_buffer"].endswith("replay_buffer.pkl")
+    assert saved["method"] == "pnn" and saved["source_buffer"].endswith("replay_buffer.npz")
     assert main(["evaluate", str(out / "agent.zip"), "PTL-Baoding-Small-v0", "--episodes", "1",
                  "--output", str(tmp_path / "eval")]) == 0  # fmt: skip
     rows = json.loads((tmp_path / "eval" / "results.json").read_text())

@@ -79,7 +79,7 @@ def test_curve_table_plot_and_rerun(bench: types.ModuleType, tmp_path: pathlib.P
     image = (tmp_path / "curves.png").read_bytes()
     assert image.startswith(b"\x89PNG") and len(image) > 10_000
     run = tmp_path / "preset" / "seed0"
-    assert (run / "agent.zip").exists() and (run / "replay_buffer.pkl").exists()
+    assert (run / "agent.zip").exists() and (run / "replay_buffer.npz").exists()
 
     # The same arguments again: every point is reused, nothing trains or saves.
     before = (tmp_path / "points.csv").read_text()
