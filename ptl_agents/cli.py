@@ -200,7 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     transfer = sub.add_parser(
         "transfer", parents=[common], help="transfer a trained agent to another env"
     )
-    transfer.add_argument("source", type=pathlib.Path, help="the source agent's .zip")
+    transfer.add_argument("source", type=pathlib.Path,
+                          help="the source agent's .zip, or a pretrained agent's name "
+                               "(ptl pretrained lists them)")  # fmt: skip
     transfer.add_argument("env_id", help="the target env id")
     transfer.add_argument("--method", default="ptl",
                           choices=["ptl", "pnn", "pnn_v1", "finetune", "scratch"],
@@ -287,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--eval-episodes", type=int, default=5, help="evaluation rollouts")
     _run_options(demo)
     _config_options(demo)
+
+    sub.add_parser("pretrained", parents=[common],
+                   help="list the shipped pretrained agents, how they were trained and how "
+                        "good they are")  # fmt: skip
     return parser
 
 
@@ -330,10 +336,16 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
 
 
 def cmd_transfer(args: argparse.Namespace) -> None:
+    from ptl_agents.pretrained import is_pretrained_name, pretrained_files
     from ptl_agents.runs import evaluate_run, transfer_run
 
     config = _resolve(args)
     _check_trainable(args.env_id)
+    if not args.source.exists() and is_pretrained_name(str(args.source)):
+        files = pretrained_files(str(args.source))  # refuses a missing or changed file
+        args.source = files["agent"]
+        if args.source_buffer is None and args.selection != "none":
+            args.source_buffer = files["buffer"]
     _check_agent_on(args.source, args.env_id)
     buffer = args.source_buffer
     if buffer is not None and not buffer.exists():
@@ -459,6 +471,13 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(DEMO_NOTE)
 
 
+def cmd_pretrained(args: argparse.Namespace) -> None:
+    from ptl_agents.pretrained import describe
+
+    del args
+    print(describe())
+
+
 COMMANDS = {
     "train": cmd_train,
     "transfer": cmd_transfer,
@@ -466,6 +485,7 @@ COMMANDS = {
     "render": cmd_render,
     "experiment": cmd_experiment,
     "demo": cmd_demo,
+    "pretrained": cmd_pretrained,
 }
 
 

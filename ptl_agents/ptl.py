@@ -50,6 +50,7 @@ from ptl_agents.models import (
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.precision import check_precision, describe_precision
+from ptl_agents.pretrained import is_pretrained_name, pretrained_files
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
@@ -642,7 +643,9 @@ class PTLAgent(OffPolicyAlgorithm):
         lowest-priority ``source_removal_fraction`` of the selected source trajectories
         is deleted (so with 0.05 the source data is gone after 20 iterations).
 
-        :param source: a :class:`PTLAgent` or the path of its checkpoint.
+        :param source: a :class:`PTLAgent`, the path of its checkpoint, or the name of a
+            shipped pretrained agent (``"baoding-big"``; see :mod:`ptl_agents.pretrained`),
+            whose replay buffer is then the default ``source_replay_buffer``.
         :param env: the target env (or its id).
         :param method: how the target model is built.
         :param selection: how source trajectories are selected.
@@ -666,6 +669,11 @@ class PTLAgent(OffPolicyAlgorithm):
                 f"{sample_ratio} and {source_removal_fraction}"
             )
         device = agent_kwargs.get("device", "auto")
+        if is_pretrained_name(source):
+            files = pretrained_files(source)  # checked against the recorded hashes
+            if source_replay_buffer is None and selection != "none":
+                source_replay_buffer = files["buffer"]
+            source = files["agent"]
         src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
         kwargs = {**src._hyperparameters(), "reinitialize_model": False, **agent_kwargs}
         if method in (*PROGRESSIVE_METHODS, "finetune"):

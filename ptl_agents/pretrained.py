@@ -1,0 +1,192 @@
+"""Pretrained source agents shipped with the package, loadable by name.
+
+Each entry of ``pretrained/registry.json`` names an agent (``"baoding-big"``), its
+env, its files (the agent's zip and the part of its replay buffer a transfer
+needs, an ``.npz``) with their SHA-256, how it was trained (command, minutes,
+steps) and its evaluation beside the hold pose. Loading checks every file
+against its recorded hash first and refuses a missing or changed file with a
+message that says which and how to get it back:
+
+    from ptl_agents import PTLAgent
+    target = PTLAgent.transfer("baoding-big", "PTL-Baoding-Small-v0", method="ptl")
+
+``ptl pretrained`` lists them; :func:`register` adds a run folder's agent to a
+registry (for maintainers, with ``python -m ptl_agents.pretrained add ...``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Where the shipped agents and their registry live (package data).
+PRETRAINED_DIR = pathlib.Path(__file__).with_name("pretrained")
+REGISTRY_FILE = "registry.json"
+_CHUNK = 1 << 20
+
+
+@dataclass(frozen=True)
+class PretrainedAgent:
+    """One registry entry: a shipped agent, its files and how good it is."""
+
+    name: str
+    env_id: str
+    files: dict[str, str]  # role ("agent", "buffer") -> path relative to the registry
+    sha256: dict[str, str]  # role -> hex digest
+    training: dict[str, Any] = field(default_factory=dict)  # command, minutes, steps, seed
+    evaluation: list[dict[str, Any]] = field(default_factory=list)  # rows beside hold pose
+    notes: str = ""
+
+
+def _digest(path: pathlib.Path) -> str:
+    sha = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(_CHUNK):
+            sha.update(chunk)
+    return sha.hexdigest()
+
+
+def read_registry(directory: str | pathlib.Path | None = None) -> dict[str, PretrainedAgent]:
+    """Every registered agent, by name (empty if the registry file is absent)."""
+    path = pathlib.Path(directory or PRETRAINED_DIR) / REGISTRY_FILE
+    if not path.exists():
+        return {}
+    entries = json.loads(path.read_text())
+    return {e["name"]: PretrainedAgent(**e) for e in entries}
+
+
+def is_pretrained_name(source: Any, directory: str | pathlib.Path | None = None) -> bool:
+    """Whether ``source`` is a registered name rather than a path or an agent."""
+    return isinstance(source, str) and source in read_registry(directory)
+
+
+def pretrained_files(
+    name: str, directory: str | pathlib.Path | None = None
+) -> dict[str, pathlib.Path]:
+    """The checked files of agent ``name``: role -> path.
+
+    :raises KeyError: ``name`` is not registered (the message lists the names).
+    :raises FileNotFoundError: a file is missing.
+    :raises ValueError: a file's SHA-256 differs from the recorded one.
+    """
+    root = pathlib.Path(directory or PRETRAINED_DIR)
+    registry = read_registry(root)
+    if name not in registry:
+        known = ", ".join(sorted(registry)) or "none"
+        raise KeyError(f"no pretrained agent {name!r}; registered: {known}")
+    entry = registry[name]
+    checked = {}
+    for role, relative in entry.files.items():
+        path = root / relative
+        if not path.exists():
+            raise FileNotFoundError(
+                f"pretrained agent {name!r}: its {role} file {path} is missing (reinstall the "
+                "package, or restore the file from the repository)"
+            )
+        digest = _digest(path)
+        if digest != entry.sha256[role]:
+            raise ValueError(
+                f"pretrained agent {name!r}: its {role} file {path} has changed (SHA-256 "
+                f"{digest[:12]}..., recorded {entry.sha256[role][:12]}...); restore the "
+                "shipped file, or load your own file by its path instead"
+            )
+        checked[role] = path
+    return checked
+
+
+def load_pretrained(name: str, env: Any = None, directory: str | pathlib.Path | None = None):
+    """The checked agent ``name`` (:class:`~ptl_agents.PTLAgent`), loaded on ``env``."""
+    from ptl_agents.ptl import PTLAgent
+
+    return PTLAgent.load(pretrained_files(name, directory)["agent"], env=env)
+
+
+def describe(directory: str | pathlib.Path | None = None) -> str:
+    """A Markdown listing: each agent's env, training and evaluation beside the hold pose."""
+    registry = read_registry(directory)
+    if not registry:
+        return "no pretrained agents are registered"
+    lines = []
+    for entry in registry.values():
+        training = entry.training
+        lines += [
+            f"## {entry.name} ({entry.env_id})",
+            f"trained with: {training.get('command', 'n/a')}",
+            f"training: {training.get('minutes', float('nan')):.0f} min, "
+            f"{training.get('steps', 0):,} env steps, seed {training.get('seed', 'n/a')}",
+        ]
+        for row in entry.evaluation:
+            lines.append(
+                f"- {row['label']}: reward {row['reward']:.1f}, mean final score "
+                f"{row['mean_final_score']:.3f}, drop-free {row['drop_free_fraction']:.2f}, "
+                f"rotation progress {row['rotation_progress']:.2f}"
+            )
+        if entry.notes:
+            lines.append(entry.notes)
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def register(
+    name: str,
+    run_folder: str | pathlib.Path,
+    env_id: str,
+    training: dict[str, Any],
+    evaluation: list[dict[str, Any]],
+    notes: str = "",
+    directory: str | pathlib.Path | None = None,
+) -> PretrainedAgent:
+    """Copy a run folder's ``agent.zip`` and ``replay_buffer.npz`` in and record them.
+
+    The registry file is rewritten atomically; an entry of the same name is replaced.
+    """
+    root = pathlib.Path(directory or PRETRAINED_DIR)
+    target = root / name
+    target.mkdir(parents=True, exist_ok=True)
+    files, digests = {}, {}
+    for role, file_name in (("agent", "agent.zip"), ("buffer", "replay_buffer.npz")):
+        source = pathlib.Path(run_folder) / file_name
+        if not source.exists():
+            raise FileNotFoundError(f"{source} is missing: register needs a run folder's {role}")
+        shutil.copyfile(source, target / file_name)
+        files[role] = f"{name}/{file_name}"
+        digests[role] = _digest(target / file_name)
+    entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes)
+    entries = {**read_registry(root), name: entry}
+    temporary = root / f".{REGISTRY_FILE}.{os.getpid()}.tmp"
+    temporary.write_text(json.dumps([e.__dict__ for e in entries.values()], indent=2) + "\n")
+    os.replace(temporary, root / REGISTRY_FILE)
+    return entry
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m ptl_agents.pretrained add NAME RUN_FOLDER ENV_ID --results results.json``."""
+    parser = argparse.ArgumentParser(description="register a run folder's agent as pretrained")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add = sub.add_parser("add")
+    add.add_argument("name")
+    add.add_argument("run_folder", type=pathlib.Path)
+    add.add_argument("env_id")
+    add.add_argument("--results", type=pathlib.Path, required=True,
+                     help="the evaluation rows (results.json beside the hold pose)")  # fmt: skip
+    add.add_argument("--command-line", default="", help="how the agent was trained")
+    add.add_argument("--notes", default="")
+    args = parser.parse_args(argv)
+    from ptl_agents.ptl import PTLAgent
+
+    agent = PTLAgent.load(args.run_folder / "agent.zip")
+    training = {"command": args.command_line, "minutes": agent.training_seconds / 60.0,
+                "steps": int(agent.num_timesteps), "seed": agent.seed}  # fmt: skip
+    rows = json.loads(args.results.read_text())
+    entry = register(args.name, args.run_folder, args.env_id, training, rows, args.notes)
+    print(f"registered {entry.name}: {entry.files}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Pretrained agents by name: a registry with hashes, refusal of missing or changed files."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ptl_agents import PTLAgent
+from ptl_agents import pretrained as pre
+
+TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=16, n_epochs=1,
+            n_random_rollouts=1, random_rollout_length=5, rollouts_per_iteration=1,
+            device="cpu")  # fmt: skip
+
+
+@pytest.fixture
+def registry(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    agent.save(run / "agent.zip")
+    agent.save_replay_buffer(run / "replay_buffer.npz")
+    root = tmp_path / "shipped"
+    rows = [{"label": "tiny", "reward": -500.0, "mean_final_score": -0.1,
+             "drop_free_fraction": 0.0, "rotation_progress": 0.1}]  # fmt: skip
+    pre.register("tiny-big", run, "PTL-Baoding-Big-v0", {"command": "test", "minutes": 0.1,
+                 "steps": 12, "seed": 0}, rows, directory=root)  # fmt: skip
+    monkeypatch.setattr(pre, "PRETRAINED_DIR", root)
+    return root, agent
+
+
+def test_a_registered_agent_loads_by_name_and_plans(registry):
+    root, agent = registry
+    loaded = pre.load_pretrained("tiny-big", env=gym.make("PTL-Baoding-Big-v0"))
+    obs = loaded.env.reset()
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0],
+                               agent.predict(obs, deterministic=True)[0], atol=1e-6)  # fmt: skip
+    listing = pre.describe()
+    assert "## tiny-big (PTL-Baoding-Big-v0)" in listing and "drop-free 0.00" in listing
+    entry = json.loads((root / "registry.json").read_text())[0]
+    assert set(entry["sha256"]) == {"agent", "buffer"}
+
+
+def test_transfer_by_name_takes_the_shipped_buffer(registry):
+    target = PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", method="ptl", seed=0)
+    assert target.transfer_config["selected_source_trajectories"] >= 1
+    assert target.replay_buffer.trajectory_summaries()["origin"][0] == "source"
+
+
+def test_a_changed_or_missing_file_is_refused_with_a_clear_message(registry):
+    root, _ = registry
+    buffer = root / "tiny-big" / "replay_buffer.npz"
+    data = bytearray(buffer.read_bytes())
+    data[-1] ^= 0xFF
+    buffer.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="buffer file .* has changed"):
+        PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", method="ptl")
+    (root / "tiny-big" / "agent.zip").unlink()
+    with pytest.raises(FileNotFoundError, match="agent file .* is missing"):
+        pre.load_pretrained("tiny-big")
+    with pytest.raises(KeyError, match="no pretrained agent 'nope'; registered: tiny-big"):
+        pre.pretrained_files("nope")
+
+
+def test_the_cli_lists_and_transfers_by_name(registry, tmp_path, capsys):
+    from ptl_agents.cli import main
+
+    assert main(["pretrained"]) == 0
+    assert "tiny-big" in capsys.readouterr().out
+    out = tmp_path / "t"
+    argv = ["transfer", "tiny-big", "PTL-Baoding-Small-v0", "--preset", "tiny", "--set",
+            "eval_episodes=1", "--set", "net_arch=[8]", "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert (out / "agent.zip").exists()
