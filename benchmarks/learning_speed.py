@@ -153,6 +153,7 @@ def evaluate(policy: Any, env_id: str, episodes: int, reset_noise: float,
     out = {m: row[m] for m in METRICS}
     out["reward_std"] = row["reward_episode_std"]
     out["length_mean"] = row["length_mean"]
+    out["episodes"] = int(row["episodes"])
     return out
 
 
@@ -327,6 +328,8 @@ def table_rows(points: list[dict[str, Any]], rows: dict[str, str],
             )
             values = np.array([f[key] for f in finals], dtype=float)
             entry[column], entry[f"{column}_std"] = float(np.mean(values)), float(np.std(values))
+        entry["episodes"] = float(sum(f["episodes"] for f in finals))
+        entry["reward_episode_std"] = float(np.mean([f["reward_std"] for f in finals]))
         table.append(entry)
     for label, metrics in reference.items():
         entry = {"label": label, "seeds": 1}
@@ -334,6 +337,8 @@ def table_rows(points: list[dict[str, Any]], rows: dict[str, str],
             untrained = column in ("training_time_min", "datapoints")
             entry[column] = metrics.get(column, 0.0 if untrained else np.nan)
             entry[f"{column}_std"] = 0.0
+        entry["episodes"] = float(metrics.get("episodes", np.nan))
+        entry["reward_episode_std"] = float(metrics.get("reward_std", np.nan))
         table.append(entry)
     return table
 

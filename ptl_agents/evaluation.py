@@ -175,6 +175,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         for column in COLUMNS:
             mean, std = row[column], row[f"{column}_std"]
             digits = 3 if "score" in column or "rate" in column or "fraction" in column else 1
+            digits = 2 if column == "rotation_progress" else digits
             spread = f" ± {std:.{digits}f}" if row["seeds"] > 1 else ""
             cells.append("n/a" if np.isnan(mean) else f"{mean:.{digits}f}{spread}")
         episode_sd = row.get("reward_episode_std", float("nan"))

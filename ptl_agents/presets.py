@@ -52,6 +52,10 @@ QUICK: dict[str, Any] = {
 
 CPU: dict[str, Any] = {
     **PAPER,
+    # PDDM's sigma 0.9 explores further than an early model can foresee: at 20 minutes
+    # on Baoding-Big, sigma 0.3 held the balls in 30 % of evaluation episodes against
+    # 15 % (2 seeds each; benchmarks/learning_speed.py --ablate, docs/results.md).
+    "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
     "n_random_rollouts": 30,
     "rollouts_per_iteration": 6,
     "n_initial_epochs": 40,

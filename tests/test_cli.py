@@ -111,9 +111,12 @@ def test_transfer_evaluate_render(trained, tmp_path):
     assert (tmp_path / "v.mp4").stat().st_size > 1000
 
 
-def test_demo_writes_table_plots_video_and_logs(tmp_path):
+def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for name in ("ptl", "scratch"):  # the summary gives the hold-pose verdict
+        assert f"{name}: beats the hold pose" in printed or f"{name}: does not beat" in printed
     for name in ("results.md", "results.csv", "curves.png"):
         assert (out / name).exists(), name
     # the video says in its name when the episode ended early
