@@ -107,8 +107,10 @@ def test_a_drop_terminates(env_id):
     _, _, rewards, terms, infos = rollout(env, random_actions(100, seed=0))
     assert terms[-1] and not terms[:-1].any()
     assert infos[-1]["is_drop"]
-    assert infos[-1]["reward_drop"] == -(500 if "Baoding" in env_id else 100)
     assert len(rewards) < 100
+    # Baoding: eq. 8's -500; the cube charges -100 for this and every cut-off step
+    expected = -500 if "Baoding" in env_id else -100 * (100 - len(rewards) + 1)
+    assert infos[-1]["reward_drop"] == expected
 
 
 def test_task_objects_pickle_and_reach_through_vecenv():
