@@ -561,10 +561,8 @@ class PTLAgent(OffPolicyAlgorithm):
         states = torch.as_tensor(data["next_obs"][mask].reshape(int(mask.sum()), -1),
                                  dtype=torch.float32, device=self.device)  # fmt: skip
         targets = torch.as_tensor(labels[mask], device=self.device)
-        if self.symmetry_augmentation and self.observation_symmetries:
-            perms = [torch.as_tensor(p, device=self.device) for p in self.observation_symmetries]
-            states = torch.cat([states, *(states[:, p] for p in perms)])
-            targets = targets.repeat(len(perms) + 1)
+        states, copies = self._with_images(states)
+        targets = targets.repeat(copies)
         loss = policy.drop_risk.fit(states, targets, policy.drop_risk_optimizer,
                                     DROP_RISK_STEPS, self.batch_size, self._train_rng)  # fmt: skip
         if math.isfinite(loss):
@@ -576,12 +574,16 @@ class PTLAgent(OffPolicyAlgorithm):
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The transitions plus their images under the task's symmetries (PDDM's ball swap)."""
+        obs_all, copies = self._with_images(obs)
+        next_all, _ = self._with_images(next_obs)
+        return obs_all, actions.repeat(copies, 1), next_all
+
+    def _with_images(self, states: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """States (N, obs) followed by their images under the symmetries, and the copy count."""
         if not self.symmetry_augmentation or not self.observation_symmetries:
-            return obs, actions, next_obs
-        perms = [torch.as_tensor(p, device=obs.device) for p in self.observation_symmetries]
-        obs_all = torch.cat([obs, *(obs[:, p] for p in perms)])
-        next_all = torch.cat([next_obs, *(next_obs[:, p] for p in perms)])
-        return obs_all, actions.repeat(len(perms) + 1, 1), next_all
+            return states, 1
+        perms = [torch.as_tensor(p, device=states.device) for p in self.observation_symmetries]
+        return torch.cat([states, *(states[:, p] for p in perms)]), len(perms) + 1
 
     @torch.no_grad()
     def _validation_loss(self, obs, actions, next_obs) -> float:
