@@ -52,6 +52,10 @@ def _subclasses(cls: type) -> list[type]:
     return found
 
 
+#: Arrays stored as float16 by ``save_arrays(compact=True)``.
+_COMPACT_ARRAYS = ("observations", "next_observations", "actions")
+
+
 class TrajectoryReplayBuffer(ReplayBuffer):
     """SB3 ``ReplayBuffer`` that knows trajectory boundaries and per-trajectory summaries.
 
@@ -135,11 +139,14 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         self.__dict__.update(state)
 
     # --- plain-array files: no pickle ----------------------------------------------
-    def save_arrays(self, file: str | pathlib.Path | IO[bytes]) -> None:
+    def save_arrays(self, file: str | pathlib.Path | IO[bytes], compact: bool = False) -> None:
         """Write the buffer as an ``.npz`` of plain arrays (its filled rows) and a JSON header.
 
         Unlike a pickle, loading it runs no code (:meth:`load_arrays` reads it with
         ``allow_pickle=False``), so a shared buffer is as safe to open as a table.
+        ``compact`` stores observations and actions as float16 (about 3 significant
+        digits, below the 1 % training noise; :meth:`load_arrays` widens them again) and
+        compresses the file: for buffers that are shipped, not for checkpoints.
         """
         arrays: dict[str, np.ndarray] = {}
         header: dict[str, Any] = {"format": BUFFER_FORMAT, "class": type(self).__name__}
@@ -147,6 +154,8 @@ class TrajectoryReplayBuffer(ReplayBuffer):
             if key in _SUPPLIED_AT_LOAD:
                 continue
             if isinstance(value, np.ndarray):
+                if compact and key in _COMPACT_ARRAYS:
+                    value = value.astype(np.float16)
                 arrays[f"array/{key}"] = value
             elif key == "_traj":
                 for column, values in value.items():
@@ -162,7 +171,7 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         header["observation_shape"] = list(self.obs_shape)
         header["action_dim"] = int(self.action_dim)
         arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        np.savez(file, **arrays)
+        (np.savez_compressed if compact else np.savez)(file, **arrays)
 
     @classmethod
     def load_arrays(
@@ -193,6 +202,8 @@ class TrajectoryReplayBuffer(ReplayBuffer):
                 kind, _, key = name.partition("/")
                 if kind == "array":
                     state[key] = data[name]
+                    if state[key].dtype == np.float16:  # a compact file: widen again
+                        state[key] = state[key].astype(np.float32)
                 elif kind == "traj":
                     state.setdefault("_traj", {})[key] = data[name].tolist()
         obs_shape = tuple(get_obs_shape(observation_space))
@@ -203,6 +214,9 @@ class TrajectoryReplayBuffer(ReplayBuffer):
                 f"{file} holds observations of shape {stored[0]} and actions of size "
                 f"{stored[1]}, but the agent has {obs_shape} and {action_dim}"
             )
+        for key in ("observations", "next_observations"):
+            if key in state:  # the dtype SB3 gives the arrays for this space
+                state[key] = state[key].astype(observation_space.dtype, copy=False)
         state.update(observation_space=observation_space, action_space=action_space,
                      obs_shape=obs_shape, device=get_device(device))  # fmt: skip
         state.setdefault("_traj", {k: [] for k in _TRAJ_DTYPES})
@@ -333,6 +347,30 @@ class TrajectoryReplayBuffer(ReplayBuffer):
             self._traj_complete = np.zeros(0, dtype=bool)
 
     # --- trajectories ----------------------------------------------------------------
+    def latest_trajectories(self, max_steps: int) -> TrajectoryReplayBuffer:
+        """A new plain buffer holding the most recent whole trajectories, at most
+        ``max_steps`` steps in all (for shipping the later, more competent part).
+
+        Trajectories keep their order, rewards, scores and origin tags.
+        """
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        ids = [int(t) for t in self.valid_trajectory_ids() if self._traj_complete[t]]
+        lengths = np.array([self._traj["length"][t] for t in ids], dtype=np.int64)
+        # newest first: keep the longest suffix of trajectories that fits
+        fits = np.cumsum(lengths[::-1]) <= max_steps
+        kept = ids[len(ids) - int(fits.sum()) :] if fits.any() else []
+        if not kept:
+            raise ValueError(f"no whole trajectory fits in {max_steps} steps")
+        size = int(sum(self._traj["length"][t] for t in kept))
+        subset = TrajectoryReplayBuffer(size, self.observation_space, self.action_space,
+                                        self.device, final_steps=self.final_steps)  # fmt: skip
+        for tid in kept:
+            subset.origin = self._traj["origin"][tid]
+            subset.insert_trajectory(self.trajectory_steps(tid))
+        subset.origin = "target"
+        return subset
+
     def valid_trajectory_ids(self) -> np.ndarray:
         """Ids of the trajectories still stored whole, in insertion order."""
         return np.flatnonzero(self._traj_valid)

@@ -279,6 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument(
         "--output", type=pathlib.Path, default=None, help="experiment folder (default outputs/NAME)"
     )
+    experiment.add_argument(
+        "--source",
+        default=None,
+        help="transfer from this shipped agent (see `ptl pretrained`) or run folder instead "
+        "of training the table's source (preset cpu_transfer: the shipped one by default)",
+    )
     _config_options(experiment)
 
     demo = sub.add_parser(
@@ -401,7 +407,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     run_experiment(args.name, config, output, seeds=args.seeds, workers=args.workers,
                    address=args.address, cpus_per_cell=args.cpus_per_cell,
                    gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
-                   rows=args.rows, progress=True)  # fmt: skip
+                   rows=args.rows, progress=True, source=args.source)  # fmt: skip
     print((output / "table.md").read_text())
     print(f"experiment folder: {output} (table.md/.csv/.json, curves.png, cells/)")
 

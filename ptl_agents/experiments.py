@@ -25,6 +25,15 @@ from ptl_agents.evaluation import COLUMNS, format_table
 
 #: Iterations of the paper's rows are multiplied by this per preset (at least 1).
 ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "quick": 0.02, "tiny": 0.01}
+#: Presets under which every row gets the same MPC iterations, so the same target
+#: budget of steps (the paper gives scratch 6x the transfer rows' iterations).
+EQUAL_ITERATIONS = {"cpu_transfer": 5}
+#: The shipped source agent (:mod:`ptl_agents.pretrained`) a table starts from under
+#: an equal-budget preset, instead of training its own source.
+SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big"}
+#: Time to competence: the training rollouts' drop-free fraction and rotation progress,
+#: episode-weighted over a moving window of MPC iterations, must reach these.
+COMPETENCE = {"drop_free_fraction": 0.8, "rotation_progress": 0.5, "window": 2}
 DONE_FILE = "cell.json"
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
 
@@ -92,7 +101,74 @@ EXPERIMENTS: dict[str, Experiment] = {
 
 def scaled(iterations: int, preset: str) -> int:
     """A row's iteration count under a preset."""
+    if preset in EQUAL_ITERATIONS:
+        return EQUAL_ITERATIONS[preset]
     return max(1, round(iterations * ITERATION_SCALE.get(preset, 1.0)))
+
+
+def source_for(experiment: Experiment, config: dict[str, Any],
+               source: str | pathlib.Path | None = None) -> str | None:  # fmt: skip
+    """The source a table transfers from: ``source`` (a shipped agent's name or a run
+    folder), else the shipped agent of an equal-budget preset, else None (train one).
+
+    :raises ValueError: the named shipped agent is of another env than the table's source.
+    """
+    from ptl_agents.pretrained import read_registry
+
+    if source is None and config["preset"] in EQUAL_ITERATIONS:
+        source = SHIPPED_SOURCES.get(experiment.source_env)
+    if source is None:
+        return None
+    registry = read_registry()
+    if str(source) in registry:
+        env_id = registry[str(source)].env_id
+        if env_id != experiment.source_env:
+            raise ValueError(
+                f"shipped agent {source!r} was trained on {env_id}; "
+                f"{experiment.name} transfers from {experiment.source_env}"
+            )
+        return str(source)
+    folder = pathlib.Path(source)
+    if not (folder / "agent.zip").exists():
+        known = ", ".join(sorted(registry)) or "none"
+        raise ValueError(f"source {str(source)!r} is neither a shipped agent (registered: "
+                         f"{known}) nor a run folder with agent.zip")  # fmt: skip
+    return str(folder)
+
+
+def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:
+    """Target steps and training minutes until the training rollouts were competent.
+
+    Competent: over the last ``COMPETENCE["window"]`` MPC iterations (the random phase's
+    row is skipped), the episode-weighted drop-free fraction and rotation progress are
+    at least :data:`COMPETENCE`'s. NaN where never reached; ``end_*`` is the budget used.
+    """
+
+    def column(key: str) -> np.ndarray:
+        return progress.get(key, np.full(len(progress.get("time/total_timesteps", [])), np.nan))
+
+    steps, minutes = column("time/total_timesteps"), column("time/training_minutes")
+    result = {"competence_steps": float("nan"), "competence_minutes": float("nan"),
+              "end_steps": float(steps[-1]) if steps.size else float("nan"),
+              "end_minutes": float(minutes[-1]) if minutes.size else float("nan")}  # fmt: skip
+    episodes = np.nan_to_num(column("rollout/episodes"))[1:]
+    drop_free = column("rollout/drop_free_fraction")[1:]
+    rotation = column("rollout/rotation_progress")[1:]
+    width = COMPETENCE["window"]
+    for end in range(width, len(episodes) + 1):
+        window = slice(end - width, end)
+        weights = episodes[window]
+        if weights.sum() <= 0:
+            continue
+        mean_drop_free = np.average(np.nan_to_num(drop_free[window]), weights=weights)
+        mean_rotation = np.average(np.nan_to_num(rotation[window]), weights=weights)
+        # a tolerance: 9.6 / 12 is 0.7999999999999999 in floating point
+        if (mean_drop_free >= COMPETENCE["drop_free_fraction"] - 1e-9
+                and mean_rotation >= COMPETENCE["rotation_progress"] - 1e-9):  # fmt: skip
+            result["competence_steps"] = float(steps[end])
+            result["competence_minutes"] = float(minutes[end])
+            break
+    return result
 
 
 def slug(label: str) -> str:
@@ -127,30 +203,50 @@ def run_source(experiment: Experiment, config: dict[str, Any], folder: pathlib.P
 
 
 def run_cell(
-    experiment_name: str, row_index: int, seed: int, config: dict[str, Any], root: str
+    experiment_name: str,
+    row_index: int,
+    seed: int,
+    config: dict[str, Any],
+    root: str,
+    source: str | None = None,
 ) -> dict[str, Any]:
-    """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable."""
+    """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable.
+
+    ``source`` is a shipped agent's name or a run folder (see :func:`source_for`);
+    None uses the experiment's own ``source/``. Cells are keyed by method, selection
+    and iterations, so tables that share a row under one folder share its cells.
+    """
+    from ptl_agents.runs import read_progress
+
     experiment = EXPERIMENTS[experiment_name]
     row = experiment.rows[row_index]
-    folder = _cell_folder(pathlib.Path(root), row, seed)
+    folder = _cell_folder(pathlib.Path(root), row, seed, config["preset"])
     if (folder / DONE_FILE).exists():
-        return json.loads((folder / DONE_FILE).read_text())
+        result = json.loads((folder / DONE_FILE).read_text())
+    else:
+        import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
+        from ptl_agents.pretrained import is_pretrained_name
+        from ptl_agents.runs import buffer_file, evaluate_run, pin_one_thread, transfer_run
 
-    import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
-    from ptl_agents.runs import buffer_file, evaluate_run, pin_one_thread, transfer_run
-
-    pin_one_thread()
-    source = pathlib.Path(root) / "source"
-    iterations = scaled(row.iterations, config["preset"])
-    run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
-    buffer = buffer_file(source) if row.selection != "none" else None
-    agent = transfer_run(source / "agent.zip", experiment.target_env, run_config, folder,
-                         method=row.method, selection=row.selection, source_buffer=buffer,
-                         iterations=iterations)  # fmt: skip
-    rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"], row.label)
-    result = {"row": row.label, "seed": seed, **rows[0], "hold_pose": rows[1]}
-    _write_json(folder / DONE_FILE, result)
-    return result
+        pin_one_thread()
+        iterations = scaled(row.iterations, config["preset"])
+        run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
+        if source is not None and is_pretrained_name(source):
+            agent_file, buffer = source, None  # the shipped buffer comes with the name
+        else:
+            source_folder = pathlib.Path(source or pathlib.Path(root) / "source")
+            agent_file = source_folder / "agent.zip"
+            buffer = buffer_file(source_folder) if row.selection != "none" else None
+        agent = transfer_run(agent_file, experiment.target_env, run_config, folder,
+                             method=row.method, selection=row.selection, source_buffer=buffer,
+                             iterations=iterations)  # fmt: skip
+        rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"],
+                            row.label)  # fmt: skip
+        result = {"seed": seed, **rows[0], "hold_pose": rows[1]}
+        _write_json(folder / DONE_FILE, result)
+    # a shared cell is labelled by the table that reads it
+    result["row"] = row.label
+    return {**result, **time_to_competence(read_progress(folder))}
 
 
 def _run_cells_local(tasks: list[tuple], workers: int, on_done: Callable) -> list[dict]:
@@ -200,6 +296,7 @@ def run_experiment(
     rows: list[int] | None = None,
     log: Callable[[str], None] = print,
     progress: bool = False,
+    source: str | pathlib.Path | None = None,
 ) -> list[dict[str, Any]]:
     """Run (or resume) every (row, seed) cell of an experiment and write its table.
 
@@ -215,6 +312,9 @@ def run_experiment(
     :param rows: indices of the rows to run (default: all).
     :param log: where progress lines go.
     :param progress: show a rich progress bar over the cells.
+    :param source: transfer from this shipped agent (its name) or run folder instead of
+        training the table's source (an equal-budget preset such as ``cpu_transfer``
+        takes the shipped agent of the source env by default).
     :return: the table rows.
     """
     if name not in EXPERIMENTS:
@@ -233,10 +333,13 @@ def run_experiment(
     use_ray = ray_available() if use_ray is None else use_ray
     log(f"{name}: {experiment.title}; {len(row_ids)} rows x {seeds} seeds, preset "
         f"{config['preset']}; output {root}")  # fmt: skip
-    if not (root / "source" / DONE_FILE).exists():
+    chosen = source_for(experiment, config, source)
+    if chosen is not None:
+        log(f"transferring from {chosen} (no source training)")
+    elif not (root / "source" / DONE_FILE).exists():
         log(f"training the shared source agent on {experiment.source_env}")
         run_source(experiment, config, root / "source")
-    tasks = [(name, r, s, config, str(root)) for r in row_ids for s in range(seeds)]
+    tasks = [(name, r, s, config, str(root), chosen) for r in row_ids for s in range(seeds)]
     finished = [t for t in tasks if _cell_done(root, experiment, t)]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
@@ -290,19 +393,21 @@ def _run_todo(
     return _run_cells_local(todo, workers, on_done)
 
 
-def _cell_folder(root: pathlib.Path, row: Row, seed: int) -> pathlib.Path:
-    return root / "cells" / slug(row.label) / f"seed{seed}"
+def _cell_folder(root: pathlib.Path, row: Row, seed: int, preset: str) -> pathlib.Path:
+    name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset)}it"
+    return root / "cells" / name / f"seed{seed}"
 
 
 def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
-    _, row_index, seed, _, _ = task
-    return (_cell_folder(root, experiment.rows[row_index], seed) / DONE_FILE).exists()
+    _, row_index, seed, config, _, _ = task
+    folder = _cell_folder(root, experiment.rows[row_index], seed, config["preset"])
+    return (folder / DONE_FILE).exists()
 
 
 def summarize_experiment(
     experiment: Experiment, results: list[dict[str, Any]], row_ids: list[int]
 ) -> list[dict[str, Any]]:
-    """Mean ± std over seeds per row, the hold-pose row, and the paper's numbers."""
+    """Mean ± std over seeds per row, time to competence, the hold-pose row, the paper's."""
     table = []
     for index in row_ids:
         row = experiment.rows[index]
@@ -312,6 +417,13 @@ def summarize_experiment(
             values = np.array([c[column] for c in cells], dtype=float)
             entry[column] = float(np.mean(values)) if values.size else float("nan")
             entry[f"{column}_std"] = float(np.std(values)) if values.size else float("nan")
+        for key in ("competence_steps", "competence_minutes", "end_steps", "end_minutes"):
+            values = np.array([c.get(key, np.nan) for c in cells], dtype=float)
+            reached = values[np.isfinite(values)]
+            entry[key] = float(np.mean(reached)) if reached.size else float("nan")
+        entry["competent_seeds"] = int(
+            sum(np.isfinite(c.get("competence_steps", np.nan)) for c in cells)
+        )
         entry["paper"] = dict(zip(PAPER_COLUMNS, row.paper, strict=True)) if row.paper else None
         table.append(entry)
     if results:
@@ -321,16 +433,74 @@ def summarize_experiment(
     return table
 
 
+def _number(value: float, digits: int = 0) -> str:
+    return "n/a" if not np.isfinite(value) else f"{value:,.{digits}f}"
+
+
+def competence_lines(table: list[dict[str, Any]]) -> list[str]:
+    """The time-to-competence table and the sentence comparing PTL with scratch."""
+    threshold = (
+        f"drop-free >= {COMPETENCE['drop_free_fraction']} and rotation progress >= "
+        f"{COMPETENCE['rotation_progress']} in the training rollouts, episode-weighted over "
+        f"a moving window of {COMPETENCE['window']} MPC iterations"
+    )
+    lines = [
+        f"Time to competence ({threshold}); steps and minutes are means over the seeds "
+        "that reached it; the budget is what each row used in all:",
+        "",
+        "| row | seeds competent | target steps | training minutes | budget steps | "
+        "budget minutes | minutes per 1000 steps |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    learned = [e for e in table if "competent_seeds" in e]
+    for e in learned:
+        per_1000 = 1000 * e["end_minutes"] / e["end_steps"] if e["end_steps"] else np.nan
+        lines.append(f"| {e['label']} | {e['competent_seeds']}/{e['seeds']} | "
+                     f"{_number(e['competence_steps'])} | {_number(e['competence_minutes'], 1)} "
+                     f"| {_number(e['end_steps'])} | {_number(e['end_minutes'], 1)} | "
+                     f"{_number(per_1000, 2)} |")  # fmt: skip
+    by_label = {e["label"]: e for e in learned}
+    ptl, scratch = by_label.get("ptl") or by_label.get("ptl, priority"), by_label.get("scratch")
+    lines += ["", _competence_sentence(ptl, scratch)]
+    return lines
+
+
+def _competence_sentence(ptl: dict | None, scratch: dict | None) -> str:
+    if ptl is None or scratch is None:
+        return "(no PTL and scratch rows to compare)"
+    ptl_done, scratch_done = ptl["competent_seeds"] > 0, scratch["competent_seeds"] > 0
+    if ptl_done and scratch_done:
+        steps = scratch["competence_steps"] / ptl["competence_steps"]
+        minutes = scratch["competence_minutes"] / ptl["competence_minutes"]
+        return (f"PTL reached competence with {steps:.1f}x fewer target steps and "
+                f"{minutes:.1f}x less training time than scratch.")  # fmt: skip
+    if ptl_done:
+        return (f"PTL reached competence ({ptl['competent_seeds']}/{ptl['seeds']} seeds, "
+                f"{_number(ptl['competence_steps'])} target steps); scratch did not within "
+                f"its {_number(scratch['end_steps'])} steps, so the ratio is at least "
+                f"{scratch['end_steps'] / ptl['competence_steps']:.1f}x in steps.")  # fmt: skip
+    if scratch_done:
+        return "Scratch reached competence within the budget and PTL did not."
+    return "Neither PTL nor scratch reached competence within the budget."
+
+
 def write_experiment(
     experiment: Experiment, table: list[dict[str, Any]], root: pathlib.Path, config: dict
 ) -> None:
-    """Write ``table.md`` (ours, then the paper's, labelled), ``table.csv``, ``table.json``."""
+    """Write ``table.md`` (ours, time to competence, then the paper's), ``table.csv``,
+    ``table.json`` and ``curves.png``."""
     import csv
 
+    preset = config["preset"]
+    if preset in EQUAL_ITERATIONS:
+        budget = f"every row {EQUAL_ITERATIONS[preset]} MPC iterations (the same target budget)"
+    else:
+        budget = f"iterations scaled by {ITERATION_SCALE.get(preset, 1.0)}"
     lines = [f"# {experiment.name}: {experiment.title}", "",
-             f"Measured here with preset `{config['preset']}` (iterations scaled by "
-             f"{ITERATION_SCALE.get(config['preset'], 1.0)}); mean ± std over seeds.", "",
-             format_table(table), "", "The paper's numbers (its Table, for comparison):", "",
+             f"Measured here with preset `{preset}` ({budget}); mean ± std over seeds; "
+             f"{config['eval_episodes']} deterministic evaluation episodes per seed.", "",
+             format_table(table), "", *competence_lines(table), "",
+             "The paper's numbers (its Table, for comparison):", "",
              "| row | reward | score | SR reward (%) | SR score (%) | hours | datapoints |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for entry in table:
@@ -345,19 +515,53 @@ def write_experiment(
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(table)
-    _plot_rows(experiment, root)
+    _plot_rows(experiment, root, config["preset"])
 
 
-def _plot_rows(experiment: Experiment, root: pathlib.Path) -> None:
-    from ptl_agents.runs import plot_curves
+CURVE_PANELS = (("rollout/total_reward_mean", "rollout reward"),
+                ("rollout/drop_free_fraction", "drop-free fraction"),
+                ("rollout/rotation_progress", "rotation progress"))  # fmt: skip
 
-    runs = {}
+
+def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str) -> None:
+    """Training-rollout curves per row, the mean over its seeds, against target steps
+    (top) and training minutes (bottom), as the paper's Fig. 4."""
+    from ptl_agents.runs import read_progress
+
+    curves = {}
     for row in experiment.rows:
-        seed0 = _cell_folder(root, row, 0)
-        if (seed0 / "progress.csv").exists():
-            runs[row.label] = seed0
-    if runs:
-        plot_curves(runs, root / "curves.png")
+        seeds = sorted(_cell_folder(root, row, 0, preset).parent.glob("seed*/progress.csv"))
+        progress = [read_progress(path.parent) for path in seeds]
+        progress = [p for p in progress if len(p.get("time/total_timesteps", [])) > 0]
+        if progress:
+            length = min(len(p["time/total_timesteps"]) for p in progress)
+            curves[row.label] = {key: np.nanmean([p.get(key, np.full(length, np.nan))[:length]
+                                                  for p in progress], axis=0)
+                                 for key in ("time/total_timesteps", "time/training_minutes",
+                                             *(k for k, _ in CURVE_PANELS))}  # fmt: skip
+    if not curves:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(CURVE_PANELS), figsize=(4.6 * len(CURVE_PANELS), 7.2))
+    for label, curve in curves.items():
+        for axis_row, (x_key, x_label) in enumerate(
+            (("time/total_timesteps", "target env steps"),
+             ("time/training_minutes", "training minutes (target)"))
+        ):  # fmt: skip
+            for axis, (key, title) in zip(axes[axis_row], CURVE_PANELS, strict=True):
+                axis.plot(curve[x_key], curve[key], marker="o", markersize=3, label=label)
+                axis.set_xlabel(x_label)
+                axis.set_ylabel(title)
+                axis.set_title(f"training rollouts: {title}")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{experiment.name}: {experiment.target_env}, mean over seeds per row")
+    fig.tight_layout()
+    fig.savefig(root / "curves.png", dpi=110)
+    plt.close(fig)
 
 
 __all__ = ["EXPERIMENTS", "Experiment", "Row", "run_cell", "run_experiment"]

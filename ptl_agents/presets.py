@@ -68,6 +68,12 @@ CPU: dict[str, Any] = {
     "known_targets": True,
 }
 
+#: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
+#: --preset cpu_transfer`` gives every row the same target iterations and transfers
+#: from the shipped ``baoding-big`` source instead of training one (see
+#: :data:`ptl_agents.experiments.EQUAL_ITERATIONS`).
+CPU_TRANSFER: dict[str, Any] = dict(CPU)
+
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.
 TINY: dict[str, Any] = {
     **PAPER,
@@ -83,12 +89,19 @@ TINY: dict[str, Any] = {
     "reinitialize_model": False,
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "quick": QUICK, "cpu": CPU, "tiny": TINY}
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": PAPER,
+    "quick": QUICK,
+    "cpu": CPU,
+    "cpu_transfer": CPU_TRANSFER,
+    "tiny": TINY,
+}
 
 #: Suggested ``total_timesteps`` per preset for 100-step tasks (random phase included).
 TOTAL_TIMESTEPS: dict[str, int] = {
     "quick": 10 * 30 + 15 * 3 * 100,
     "cpu": 30 * 30 + 150 * 6 * 100,
+    "cpu_transfer": 30 * 30 + 5 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,
     "tiny": 2 * 5 + 2 * 100,
 }

@@ -141,22 +141,49 @@ def register(
     evaluation: list[dict[str, Any]],
     notes: str = "",
     directory: str | pathlib.Path | None = None,
+    max_buffer_steps: int | None = None,
 ) -> PretrainedAgent:
-    """Copy a run folder's ``agent.zip`` and ``replay_buffer.npz`` in and record them.
+    """Copy a run folder's ``agent.zip`` and its replay buffer in and record them.
 
-    The registry file is rewritten atomically; an entry of the same name is replaced.
+    The buffer is written compact (float16 observations and actions, compressed; see
+    :meth:`~ptl_agents.buffers.TrajectoryReplayBuffer.save_arrays`) and, with
+    ``max_buffer_steps``, holds only the most recent whole trajectories that fit: a
+    transfer selects 10 % of the source trajectories by priority, and the late ones
+    are the competent agent's. What was kept goes into ``training["buffer"]``. The
+    registry file is rewritten atomically; an entry of the same name is replaced.
     """
+    import gymnasium as gym
+
+    import ptl_gym  # noqa: F401  (registers the env ids)
+    from ptl_agents.runs import buffer_file
+
     root = pathlib.Path(directory or PRETRAINED_DIR)
+    run_folder = pathlib.Path(run_folder)
+    for role, path in (("agent", run_folder / "agent.zip"), ("buffer", buffer_file(run_folder))):
+        if not path.exists():
+            raise FileNotFoundError(f"{path} is missing: register needs a run folder's {role}")
     target = root / name
     target.mkdir(parents=True, exist_ok=True)
-    files, digests = {}, {}
-    for role, file_name in (("agent", "agent.zip"), ("buffer", "replay_buffer.npz")):
-        source = pathlib.Path(run_folder) / file_name
-        if not source.exists():
-            raise FileNotFoundError(f"{source} is missing: register needs a run folder's {role}")
-        shutil.copyfile(source, target / file_name)
-        files[role] = f"{name}/{file_name}"
-        digests[role] = _digest(target / file_name)
+    shutil.copyfile(run_folder / "agent.zip", target / "agent.zip")
+    env = gym.make(env_id)
+    from ptl_agents.ptl import read_replay_buffer
+
+    buffer = read_replay_buffer(buffer_file(run_folder), env.observation_space,
+                                env.action_space, "cpu")  # fmt: skip
+    env.close()
+    all_steps, all_trajectories = buffer.size(), len(buffer.valid_trajectory_ids())
+    if max_buffer_steps is not None:
+        buffer = buffer.latest_trajectories(max_buffer_steps)
+    temporary = target / f".replay_buffer.{os.getpid()}.npz"
+    buffer.save_arrays(temporary, compact=True)
+    os.replace(temporary, target / "replay_buffer.npz")
+    training = {**training, "buffer": {
+        "steps": int(buffer.size()), "trajectories": len(buffer.valid_trajectory_ids()),
+        "of_steps": int(all_steps), "of_trajectories": int(all_trajectories),
+        "kept": "the most recent whole trajectories" if max_buffer_steps else "all",
+        "storage": "float16 observations and actions, compressed npz"}}  # fmt: skip
+    files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
+    digests = {role: _digest(root / relative) for role, relative in files.items()}
     entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes)
     entries = {**read_registry(root), name: entry}
     temporary = root / f".{REGISTRY_FILE}.{os.getpid()}.tmp"
@@ -177,6 +204,8 @@ def main(argv: list[str] | None = None) -> None:
                      help="the evaluation rows (results.json beside the hold pose)")  # fmt: skip
     add.add_argument("--command-line", default="", help="how the agent was trained")
     add.add_argument("--notes", default="")
+    add.add_argument("--max-buffer-steps", type=int, default=None,
+                     help="keep only the most recent whole trajectories that fit")  # fmt: skip
     args = parser.parse_args(argv)
     from ptl_agents.ptl import PTLAgent
 
@@ -184,7 +213,15 @@ def main(argv: list[str] | None = None) -> None:
     training = {"command": args.command_line, "minutes": agent.training_seconds / 60.0,
                 "steps": int(agent.num_timesteps), "seed": agent.seed}  # fmt: skip
     rows = json.loads(args.results.read_text())
-    entry = register(args.name, args.run_folder, args.env_id, training, rows, args.notes)
+    entry = register(
+        args.name,
+        args.run_folder,
+        args.env_id,
+        training,
+        rows,
+        args.notes,
+        max_buffer_steps=args.max_buffer_steps,
+    )
     print(f"registered {entry.name}: {entry.files}")
 
 

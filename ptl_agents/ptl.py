@@ -339,7 +339,13 @@ class PTLAgent(OffPolicyAlgorithm):
         self.policy_kwargs["state_correction"] = correction
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_iteration_episodes", "_mpc_state", "_tracker"]
+        return [
+            *super()._excluded_save_params(),
+            "_iteration_episodes",
+            "_mpc_state",
+            "_tracker",
+            "_learn_start",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -372,7 +378,7 @@ class PTLAgent(OffPolicyAlgorithm):
             self._mpc_state = None
             self._tracker.reset()
         callback.on_training_start(locals(), globals())
-        learn_start = time.perf_counter()
+        learn_start = self._learn_start = time.perf_counter()
         while self.num_timesteps < total_timesteps:
             random_phase = not self.random_phase_done
             start = time.perf_counter()
@@ -606,6 +612,10 @@ class PTLAgent(OffPolicyAlgorithm):
         if calls:
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
+        # cumulative over resumed learn() calls (SB3's time_elapsed restarts with each)
+        now = time.perf_counter()
+        seconds = self.training_seconds + now - getattr(self, "_learn_start", now)
+        self.logger.record("time/training_minutes", seconds / 60.0)
         self.logger.record("train/precision", str(self.policy.compute_dtype).removeprefix("torch."),
                            exclude=("tensorboard", "csv"))  # fmt: skip
         if self.transfer_config is not None:

@@ -210,3 +210,42 @@ def test_an_array_file_for_other_spaces_or_no_buffer_is_refused(tmp_path):
     with pytest.raises(ValueError, match="not a replay buffer"):
         TrajectoryReplayBuffer.load_arrays(tmp_path / "other.npz", cube.observation_space,
                                            cube.action_space)  # fmt: skip
+
+
+def test_latest_trajectories_keep_the_newest_whole_ones_that_fit():
+    buffer = TrajectoryReplayBuffer(100, OBS, ACT, device="cpu")
+    for length in (5, 4, 3, 6):
+        add_trajectory(buffer, length)
+    subset = buffer.latest_trajectories(10)  # 6 + 3 fit, 6 + 3 + 4 do not
+    summaries = subset.trajectory_summaries()
+    assert summaries["length"].tolist() == [3, 6]
+    assert subset.size() == 9
+    # the steps are the originals' (obs[0] tags the trajectory: 2, then 3)
+    tags = subset.transitions()["obs"][:, 0]
+    assert tags.tolist() == [2.0] * 3 + [3.0] * 6
+    assert summaries["mean_final_score"].tolist() == pytest.approx(
+        buffer.trajectory_summaries()["mean_final_score"][2:].tolist()
+    )
+    with pytest.raises(ValueError, match="no whole trajectory fits in 2 steps"):
+        buffer.latest_trajectories(2)
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        buffer.latest_trajectories(0)
+
+
+def test_a_compact_file_is_smaller_and_loads_within_float16_precision(tmp_path):
+    rng = np.random.default_rng(0)
+    buffer = TrajectoryReplayBuffer(400, OBS, ACT, device="cpu")
+    for _ in range(4):
+        for t in range(100):
+            obs = rng.normal(size=(1, 3)).astype(np.float32)
+            buffer.add(obs, obs + 0.1, rng.uniform(-1, 1, (1, 2)), np.ones(1) * 0.25,
+                       np.array([t == 99]), [{"score": -0.1}])  # fmt: skip
+    buffer.save_arrays(tmp_path / "full.npz")
+    buffer.save_arrays(tmp_path / "compact.npz", compact=True)
+    assert (tmp_path / "compact.npz").stat().st_size < 0.75 * (tmp_path / "full.npz").stat().st_size
+    loaded = TrajectoryReplayBuffer.load_arrays(tmp_path / "compact.npz", OBS, ACT, "cpu")
+    assert loaded.observations.dtype == np.float32 and loaded.actions.dtype == np.float32
+    np.testing.assert_allclose(loaded.observations, buffer.observations, rtol=1e-3, atol=1e-4)
+    assert not np.array_equal(loaded.observations, buffer.observations)  # it was float16
+    np.testing.assert_array_equal(loaded.rewards, buffer.rewards)  # rewards stay exact
+    assert loaded.trajectory_summaries()["length"].tolist() == [100] * 4

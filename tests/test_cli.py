@@ -317,7 +317,7 @@ def test_experiment_table_and_resume_without_rerunning_finished_cells(tmp_path):
     cells = sorted(out.glob("cells/*/seed*/cell.json"))
     assert len(cells) == 4
     # "kill" one cell after its last checkpoint but before it finished
-    killed = out / "cells" / "ptl" / "seed1"
+    killed = out / "cells" / "ptl-priority-1it" / "seed1"
     (killed / "cell.json").unlink()
     stamps = {c: c.stat().st_mtime_ns for c in cells if c.parent != killed}
     checkpoint = (killed / "agent.zip").stat().st_mtime_ns

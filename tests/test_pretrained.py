@@ -72,3 +72,25 @@ def test_the_cli_lists_and_transfers_by_name(registry, tmp_path, capsys):
             "eval_episodes=1", "--set", "net_arch=[8]", "--output", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert (out / "agent.zip").exists()
+
+
+def test_register_can_keep_only_the_latest_trajectories(tmp_path):
+    run = tmp_path / "run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=30)
+    agent.save(run / "agent.zip")
+    agent.save_replay_buffer(run / "replay_buffer.npz")
+    summaries = agent.replay_buffer.trajectory_summaries()
+    lengths = summaries["length"][summaries["complete"]]  # an unfinished one is never kept
+    assert len(lengths) >= 2
+    shipped_dir = tmp_path / "shipped"
+    entry = pre.register("small", run, "PTL-Baoding-Big-v0", {"command": "test"}, [],
+                         directory=shipped_dir, max_buffer_steps=int(lengths[-1]))  # fmt: skip
+    kept = entry.training["buffer"]
+    assert kept["trajectories"] == 1 and kept["steps"] == int(lengths[-1])
+    assert kept["of_steps"] == int(summaries["length"].sum())
+    assert kept["of_trajectories"] == len(summaries["length"])
+    files = pre.pretrained_files("small", tmp_path / "shipped")
+    shipped = pre.read_registry(tmp_path / "shipped")["small"]
+    assert shipped.training["buffer"] == kept
+    with np.load(files["buffer"]) as data:
+        assert data["array/observations"].dtype == np.float16
