@@ -429,18 +429,27 @@ def cmd_demo(args: argparse.Namespace) -> None:
     source_env, target_env = "PTL-Baoding-Big-v0", "PTL-Baoding-Small-v0"
     start = time.perf_counter()
     iterations = DEMO_ITERATIONS
-    print(f"[1/5] training a source agent on {source_env} (preset {config['preset']}, "
-          f"{iterations} iterations)")  # fmt: skip
-    train_run(source_env, config, out / "source", progress_bar=True, overwrite=args.overwrite,
-              log=print, iterations=iterations)  # fmt: skip
+    shipped, why_not = demo_source(config)
+    if shipped is not None:
+        print(f"[1/5] the shipped source agent {shipped!r} (trained on {source_env}; "
+              f"`ptl pretrained` says how)")  # fmt: skip
+        source_agent: str | pathlib.Path = shipped
+    else:
+        print(f"[1/5] training a source agent on {source_env} (preset {config['preset']}, "
+              f"{iterations} iterations; {why_not})")  # fmt: skip
+        train_run(source_env, config, out / "source", progress_bar=True,
+                  overwrite=args.overwrite, log=print, iterations=iterations)  # fmt: skip
+        source_agent = out / "source" / "agent.zip"
     runs = {}
     for step, (name, method, selection) in enumerate(
         (("ptl", "ptl", "priority"), ("scratch", "scratch", "none")), start=2
     ):
         print(f"[{step}/5] {name} on {target_env}, same target budget "
               f"({iterations} iterations)")  # fmt: skip
-        buffer = buffer_file(out / "source") if selection != "none" else None
-        runs[name] = transfer_run(out / "source" / "agent.zip", target_env, config, out / name,
+        buffer = None  # a shipped agent's buffer comes with its name
+        if shipped is None and selection != "none":
+            buffer = buffer_file(out / "source")
+        runs[name] = transfer_run(source_agent, target_env, config, out / name,
                                   method=method, selection=selection, source_buffer=buffer,
                                   progress_bar=True, overwrite=args.overwrite,
                                   log=print, iterations=iterations)  # fmt: skip
@@ -449,8 +458,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
     for name, agent in runs.items():
         rows += evaluate_agents([agent], target_env, args.eval_episodes, label=name,
                                 include_hold_pose=name == "scratch")  # fmt: skip
+    origin = f"the shipped agent {shipped!r}" if shipped else f"trained here on {source_env}"
     details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
-               f"{config['seed']}; source trained on {source_env}.")  # fmt: skip
+               f"{config['seed']}; source: {origin}.")  # fmt: skip
     write_results(rows, out, "results", caption(rows, target_env, details))
     hold = next(r for r in rows if r["label"] == HOLD_POSE_LABEL)
     plot_curves({name: out / name for name in runs}, out / "curves.png",
@@ -472,9 +482,28 @@ def cmd_demo(args: argparse.Namespace) -> None:
           f"rotation) with its caption\n  curves.png                training-rollout reward, "
           f"score and drop-free fraction per iteration, hold pose dashed\n"
           f"  {video.name:<25} the transferred agent on {target_env}\n"
-          f"  source/, ptl/, scratch/   runs (agent.zip, config.yaml, progress.csv, "
+          f"  {'' if shipped else 'source/, '}ptl/, scratch/   runs (agent.zip, config.yaml, "
+          f"progress.csv, "
           f"TensorBoard: tensorboard --logdir {out})")  # fmt: skip
     print(DEMO_NOTE)
+
+
+#: The shipped source the demo transfers from when the preset's networks match it.
+DEMO_SOURCE = "baoding-big"
+
+
+def demo_source(config: dict) -> tuple[str | None, str]:
+    """The shipped source the demo can use with ``config`` (or None) and, if None, why."""
+    from ptl_agents.pretrained import pretrained_agent_kwargs, read_registry
+
+    if DEMO_SOURCE not in read_registry():
+        return None, f"no shipped {DEMO_SOURCE!r} agent"
+    theirs = pretrained_agent_kwargs(DEMO_SOURCE)
+    for key in ("ensemble_size", "net_arch"):
+        if json.dumps(config[key]) != json.dumps(theirs[key]):
+            return None, (f"preset {config['preset']}'s {key} {config[key]} differs from the "
+                          f"shipped agent's {theirs[key]}")  # fmt: skip
+    return DEMO_SOURCE, ""
 
 
 def cmd_pretrained(args: argparse.Namespace) -> None:

@@ -38,6 +38,8 @@ PAPER: dict[str, Any] = {
 
 QUICK: dict[str, Any] = {
     **PAPER,
+    # as CPU's (below): the shipped source was trained with it, and the demo plans with it
+    "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
     "horizon": 5,
     "n_samples": 200,
     "n_random_rollouts": 10,

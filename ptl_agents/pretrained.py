@@ -42,6 +42,8 @@ class PretrainedAgent:
     training: dict[str, Any] = field(default_factory=dict)  # command, minutes, steps, seed
     evaluation: list[dict[str, Any]] = field(default_factory=list)  # rows beside hold pose
     notes: str = ""
+    #: The agent's constructor keywords (network, planner, ...), readable without loading.
+    hyperparameters: dict[str, Any] = field(default_factory=dict)
 
 
 def _digest(path: pathlib.Path) -> str:
@@ -107,6 +109,19 @@ def load_pretrained(name: str, env: Any = None, directory: str | pathlib.Path | 
     return PTLAgent.load(pretrained_files(name, directory)["agent"], env=env)
 
 
+def pretrained_agent_kwargs(
+    name: str, directory: str | pathlib.Path | None = None
+) -> dict[str, Any]:
+    """The constructor keywords of agent ``name`` (e.g. to check a preset against it)."""
+    registry = read_registry(directory)
+    if name not in registry:
+        known = ", ".join(sorted(registry)) or "none"
+        raise KeyError(f"no pretrained agent {name!r}; registered: {known}")
+    if registry[name].hyperparameters:
+        return dict(registry[name].hyperparameters)
+    return load_pretrained(name, directory=directory)._hyperparameters()
+
+
 def describe(directory: str | pathlib.Path | None = None) -> str:
     """A Markdown listing: each agent's env, training and evaluation beside the hold pose."""
     registry = read_registry(directory)
@@ -165,6 +180,9 @@ def register(
     target = root / name
     target.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(run_folder / "agent.zip", target / "agent.zip")
+    from ptl_agents.ptl import PTLAgent
+
+    hyperparameters = PTLAgent.load(run_folder / "agent.zip", device="cpu")._hyperparameters()
     env = gym.make(env_id)
     from ptl_agents.ptl import read_replay_buffer
 
@@ -184,7 +202,8 @@ def register(
         "storage": "float16 observations and actions, compressed npz"}}  # fmt: skip
     files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
     digests = {role: _digest(root / relative) for role, relative in files.items()}
-    entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes)
+    entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes,
+                            json.loads(json.dumps(hyperparameters)))  # fmt: skip
     entries = {**read_registry(root), name: entry}
     temporary = root / f".{REGISTRY_FILE}.{os.getpid()}.tmp"
     temporary.write_text(json.dumps([e.__dict__ for e in entries.values()], indent=2) + "\n")

@@ -94,3 +94,26 @@ def test_register_can_keep_only_the_latest_trajectories(tmp_path):
     assert shipped.training["buffer"] == kept
     with np.load(files["buffer"]) as data:
         assert data["array/observations"].dtype == np.float16
+
+
+def test_the_demo_transfers_from_the_shipped_agent_when_the_networks_match(
+    registry, tmp_path, monkeypatch, capsys
+):
+    from ptl_agents import cli
+    from ptl_agents import config as cfg
+
+    monkeypatch.setattr(cli, "DEMO_SOURCE", "tiny-big")
+    assert cli.demo_source(cfg.resolve("tiny", None, ["net_arch=[8]"])) == ("tiny-big", "")
+    name, why = cli.demo_source(cfg.resolve("tiny"))
+    assert name is None and why == (
+        "preset tiny's net_arch [16, 16] differs from the shipped agent's [8]"
+    )
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--preset", "tiny", "--set", "net_arch=[8]", "--eval-episodes",
+                     "1", "--output", str(out)]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "[1/5] the shipped source agent 'tiny-big'" in printed
+    assert not (out / "source").exists()
+    assert "source: the shipped agent 'tiny-big'" in (out / "results.md").read_text()
+    monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
+    assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
