@@ -322,6 +322,7 @@ def run_experiment(
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     experiment = EXPERIMENTS[name]
+    chosen = source_for(experiment, config, source)  # before anything is written
     root = pathlib.Path(output)
     root.mkdir(parents=True, exist_ok=True)
     cfg.save(config, root, command="experiment", experiment=name, seeds=seeds)
@@ -333,7 +334,6 @@ def run_experiment(
     use_ray = ray_available() if use_ray is None else use_ray
     log(f"{name}: {experiment.title}; {len(row_ids)} rows x {seeds} seeds, preset "
         f"{config['preset']}; output {root}")  # fmt: skip
-    chosen = source_for(experiment, config, source)
     if chosen is not None:
         log(f"transferring from {chosen} (no source training)")
     elif not (root / "source" / DONE_FILE).exists():

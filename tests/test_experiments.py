@@ -108,3 +108,11 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
     assert "Time to competence" in markdown and "| ptl | 0/1 |" in markdown
     assert (out / "curves.png").stat().st_size > 0
     assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
+
+
+def test_an_unknown_source_stops_before_anything_is_written(tmp_path):
+    out = tmp_path / "never"
+    with pytest.raises(ValueError, match="'nope' is neither a shipped agent"):
+        ex.run_experiment("table1", cfg.resolve("tiny"), out, seeds=1, rows=[5],
+                          use_ray=False, source="nope", log=lambda _: None)  # fmt: skip
+    assert not out.exists()
