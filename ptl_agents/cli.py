@@ -408,8 +408,9 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                    address=args.address, cpus_per_cell=args.cpus_per_cell,
                    gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
                    rows=args.rows, progress=True, source=args.source)  # fmt: skip
-    print((output / "table.md").read_text())
-    print(f"experiment folder: {output} (table.md/.csv/.json, curves.png, cells/)")
+    print((output / f"{args.name}.md").read_text())
+    print(f"experiment folder: {output} ({args.name}.md/.csv/.json, {args.name}_curves.png, "
+          f"cells/)")  # fmt: skip
 
 
 def cmd_demo(args: argparse.Namespace) -> None:

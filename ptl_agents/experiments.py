@@ -115,11 +115,17 @@ def source_for(experiment: Experiment, config: dict[str, Any],
     """
     from ptl_agents.pretrained import read_registry
 
+    registry = read_registry()
     if source is None and config["preset"] in EQUAL_ITERATIONS:
         source = SHIPPED_SOURCES.get(experiment.source_env)
+        if source is not None and source not in registry:
+            raise ValueError(
+                f"preset {config['preset']} transfers from the shipped agent {source!r}, "
+                f"which this installation does not have (registered: "
+                f"{', '.join(sorted(registry)) or 'none'}); pass --source RUN_FOLDER"
+            )
     if source is None:
         return None
-    registry = read_registry()
     if str(source) in registry:
         env_id = registry[str(source)].env_id
         if env_id != experiment.source_env:
@@ -128,11 +134,18 @@ def source_for(experiment: Experiment, config: dict[str, Any],
                 f"{experiment.name} transfers from {experiment.source_env}"
             )
         return str(source)
-    folder = pathlib.Path(source)
+    folder = pathlib.Path(source).resolve()  # cells may run in other working directories
     if not (folder / "agent.zip").exists():
         known = ", ".join(sorted(registry)) or "none"
         raise ValueError(f"source {str(source)!r} is neither a shipped agent (registered: "
                          f"{known}) nor a run folder with agent.zip")  # fmt: skip
+    from ptl_agents.runs import buffer_file
+
+    if not buffer_file(folder).exists():
+        raise ValueError(
+            f"source folder {str(source)!r} has agent.zip but no replay buffer "
+            f"({buffer_file(folder).name}), which the selection rows need"
+        )
     return str(folder)
 
 
@@ -220,9 +233,17 @@ def run_cell(
 
     experiment = EXPERIMENTS[experiment_name]
     row = experiment.rows[row_index]
-    folder = _cell_folder(pathlib.Path(root), row, seed, config["preset"])
+    folder = _cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"])
+    source_label = source or str(pathlib.Path(root) / "source")
     if (folder / DONE_FILE).exists():
         result = json.loads((folder / DONE_FILE).read_text())
+        finished = (result.get("source", source_label), result.get("episodes"))
+        if finished != (source_label, config["eval_episodes"]):
+            raise ValueError(
+                f"cell {folder} was finished from source {finished[0]} with "
+                f"{finished[1]} evaluation episodes; this run asks for {source_label} with "
+                f"{config['eval_episodes']}: use another output folder"
+            )
     else:
         import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
         from ptl_agents.pretrained import is_pretrained_name
@@ -242,7 +263,7 @@ def run_cell(
                              iterations=iterations)  # fmt: skip
         rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"],
                             row.label)  # fmt: skip
-        result = {"seed": seed, **rows[0], "hold_pose": rows[1]}
+        result = {"seed": seed, **rows[0], "hold_pose": rows[1], "source": source_label}
         _write_json(folder / DONE_FILE, result)
     # a shared cell is labelled by the table that reads it
     result["row"] = row.label
@@ -343,8 +364,14 @@ def run_experiment(
     finished = [t for t in tasks if _cell_done(root, experiment, t)]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
-    todo = [t for t in tasks if t not in finished]
-    results = [run_cell(*t) for t in finished]
+    # rows that map to one cell (table3's two scratch rows at equal budgets) run it once
+    todo, folders = [], set()
+    for task in tasks:
+        if task not in finished and _task_folder(root, task) not in folders:
+            todo.append(task)
+            folders.add(_task_folder(root, task))
+    for task in finished:  # a finished cell of another source or episode count stops it here
+        run_cell(*task)
     bar = _progress_bar(len(todo)) if progress and todo else None
 
     def on_done(result: dict) -> None:
@@ -356,13 +383,14 @@ def run_experiment(
     if bar is not None:
         bar[0].start()
     try:
-        results += _run_todo(todo, use_ray, workers, address, cpus_per_cell, gpus_per_cell,
-                             on_done, log)  # fmt: skip
+        _run_todo(todo, use_ray, workers, address, cpus_per_cell, gpus_per_cell, on_done, log)
     finally:
         if bar is not None:
             bar[0].stop()
+    # every row's cells, the shared ones included, now finished: read them per row
+    results = [run_cell(*t) for t in tasks]
     table = summarize_experiment(experiment, results, row_ids)
-    write_experiment(experiment, table, root, config)
+    write_experiment(experiment, table, root, config, seeds)
     return table
 
 
@@ -393,15 +421,22 @@ def _run_todo(
     return _run_cells_local(todo, workers, on_done)
 
 
-def _cell_folder(root: pathlib.Path, row: Row, seed: int, preset: str) -> pathlib.Path:
+def _cell_folder(root: pathlib.Path, experiment: Experiment, row: Row, seed: int,
+                 preset: str) -> pathlib.Path:  # fmt: skip
+    # the same target, method, selection and budget is the same cell in any table
     name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset)}it"
-    return root / "cells" / name / f"seed{seed}"
+    return root / "cells" / experiment.target_env / name / f"seed{seed}"
+
+
+def _task_folder(root: pathlib.Path, task: tuple) -> pathlib.Path:
+    name, row_index, seed, config, _, _ = task
+    experiment = EXPERIMENTS[name]
+    return _cell_folder(root, experiment, experiment.rows[row_index], seed, config["preset"])
 
 
 def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
-    _, row_index, seed, config, _, _ = task
-    folder = _cell_folder(root, experiment.rows[row_index], seed, config["preset"])
-    return (folder / DONE_FILE).exists()
+    del experiment
+    return (_task_folder(root, task) / DONE_FILE).exists()
 
 
 def summarize_experiment(
@@ -485,10 +520,14 @@ def _competence_sentence(ptl: dict | None, scratch: dict | None) -> str:
 
 
 def write_experiment(
-    experiment: Experiment, table: list[dict[str, Any]], root: pathlib.Path, config: dict
+    experiment: Experiment,
+    table: list[dict[str, Any]],
+    root: pathlib.Path,
+    config: dict,
+    seeds: int | None = None,
 ) -> None:
-    """Write ``table.md`` (ours, time to competence, then the paper's), ``table.csv``,
-    ``table.json`` and ``curves.png``."""
+    """Write ``NAME.md`` (ours, time to competence, then the paper's), ``NAME.csv``,
+    ``NAME.json`` and ``NAME_curves.png`` (per table: tables share an output folder)."""
     import csv
 
     preset = config["preset"]
@@ -508,14 +547,14 @@ def write_experiment(
         if paper:
             cells = (entry["label"], *paper.values())
             lines.append("| " + " | ".join(str(v) for v in cells) + " |")
-    (root / "table.md").write_text("\n".join(lines) + "\n")
-    _write_json(root / "table.json", table)
-    with open(root / "table.csv", "w", newline="") as handle:
+    (root / f"{experiment.name}.md").write_text("\n".join(lines) + "\n")
+    _write_json(root / f"{experiment.name}.json", table)
+    with open(root / f"{experiment.name}.csv", "w", newline="") as handle:
         fields = [k for k in table[0] if k != "paper"]
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(table)
-    _plot_rows(experiment, root, config["preset"])
+    _plot_rows(experiment, root, config["preset"], seeds)
 
 
 CURVE_PANELS = (("rollout/total_reward_mean", "rollout reward"),
@@ -523,15 +562,18 @@ CURVE_PANELS = (("rollout/total_reward_mean", "rollout reward"),
                 ("rollout/rotation_progress", "rotation progress"))  # fmt: skip
 
 
-def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str) -> None:
+def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str,
+               seeds: int | None = None) -> None:  # fmt: skip
     """Training-rollout curves per row, the mean over its seeds, against target steps
     (top) and training minutes (bottom), as the paper's Fig. 4."""
     from ptl_agents.runs import read_progress
 
     curves = {}
     for row in experiment.rows:
-        seeds = sorted(_cell_folder(root, row, 0, preset).parent.glob("seed*/progress.csv"))
-        progress = [read_progress(path.parent) for path in seeds]
+        folders = [_cell_folder(root, experiment, row, s, preset) for s in range(seeds or 0)]
+        if seeds is None:  # every seed there is
+            folders = sorted(_cell_folder(root, experiment, row, 0, preset).parent.glob("seed*"))
+        progress = [read_progress(f) for f in folders if (f / "progress.csv").exists()]
         progress = [p for p in progress if len(p.get("time/total_timesteps", [])) > 0]
         if progress:
             length = min(len(p["time/total_timesteps"]) for p in progress)
@@ -560,7 +602,7 @@ def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str) -> None:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{experiment.name}: {experiment.target_env}, mean over seeds per row")
     fig.tight_layout()
-    fig.savefig(root / "curves.png", dpi=110)
+    fig.savefig(root / f"{experiment.name}_curves.png", dpi=110)
     plt.close(fig)
 
 

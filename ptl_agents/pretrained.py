@@ -177,24 +177,25 @@ def register(
     for role, path in (("agent", run_folder / "agent.zip"), ("buffer", buffer_file(run_folder))):
         if not path.exists():
             raise FileNotFoundError(f"{path} is missing: register needs a run folder's {role}")
-    target = root / name
-    target.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run_folder / "agent.zip", target / "agent.zip")
-    from ptl_agents.ptl import PTLAgent
+    from ptl_agents.ptl import PTLAgent, read_replay_buffer
 
+    # everything that can fail comes before a shipped file is replaced
     hyperparameters = PTLAgent.load(run_folder / "agent.zip", device="cpu")._hyperparameters()
     env = gym.make(env_id)
-    from ptl_agents.ptl import read_replay_buffer
-
     buffer = read_replay_buffer(buffer_file(run_folder), env.observation_space,
                                 env.action_space, "cpu")  # fmt: skip
     env.close()
     all_steps, all_trajectories = buffer.size(), len(buffer.valid_trajectory_ids())
     if max_buffer_steps is not None:
         buffer = buffer.latest_trajectories(max_buffer_steps)
-    temporary = target / f".replay_buffer.{os.getpid()}.npz"
-    buffer.save_arrays(temporary, compact=True)
-    os.replace(temporary, target / "replay_buffer.npz")
+    target = root / name
+    target.mkdir(parents=True, exist_ok=True)
+    new_buffer = target / f".replay_buffer.{os.getpid()}.npz"
+    new_agent = target / f".agent.{os.getpid()}.zip"
+    buffer.save_arrays(new_buffer, compact=True)
+    shutil.copyfile(run_folder / "agent.zip", new_agent)
+    os.replace(new_buffer, target / "replay_buffer.npz")
+    os.replace(new_agent, target / "agent.zip")
     training = {**training, "buffer": {
         "steps": int(buffer.size()), "trajectories": len(buffer.valid_trajectory_ids()),
         "of_steps": int(all_steps), "of_trajectories": int(all_trajectories),

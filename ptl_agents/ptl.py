@@ -378,7 +378,7 @@ class PTLAgent(OffPolicyAlgorithm):
             self._mpc_state = None
             self._tracker.reset()
         callback.on_training_start(locals(), globals())
-        learn_start = self._learn_start = time.perf_counter()
+        self._learn_start: float | None = time.perf_counter()
         while self.num_timesteps < total_timesteps:
             random_phase = not self.random_phase_done
             start = time.perf_counter()
@@ -396,7 +396,8 @@ class PTLAgent(OffPolicyAlgorithm):
             self.train()
             if self.n_trainings % max(1, log_interval) == 0:
                 self.dump_logs()
-        self.training_seconds += time.perf_counter() - learn_start
+        self.bank_training_time()
+        self._learn_start = None
         callback.on_training_end()
         return self
 
@@ -601,6 +602,18 @@ class PTLAgent(OffPolicyAlgorithm):
             total += dynamics.loss(obs[chunk], actions[chunk], next_obs[chunk]).item() * n
         return total / obs.shape[0] / dynamics.ensemble_size
 
+    def bank_training_time(self) -> None:
+        """Add the time of the running ``learn()`` so far to ``training_seconds``.
+
+        Called before logs and checkpoints written during ``learn()``, so a run resumed
+        from a per-iteration checkpoint counts its time from where it stopped.
+        """
+        start = getattr(self, "_learn_start", None)
+        if start is not None:
+            now = time.perf_counter()
+            self.training_seconds += now - start
+            self._learn_start = now
+
     def dump_logs(self) -> None:
         """Record this iteration's rollout metrics and timings, then write the logs."""
         summary = summarize(self._iteration_episodes, self.reward_threshold, self.score_threshold)
@@ -613,9 +626,8 @@ class PTLAgent(OffPolicyAlgorithm):
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
         # cumulative over resumed learn() calls (SB3's time_elapsed restarts with each)
-        now = time.perf_counter()
-        seconds = self.training_seconds + now - getattr(self, "_learn_start", now)
-        self.logger.record("time/training_minutes", seconds / 60.0)
+        self.bank_training_time()
+        self.logger.record("time/training_minutes", self.training_seconds / 60.0)
         self.logger.record("train/precision", str(self.policy.compute_dtype).removeprefix("torch."),
                            exclude=("tensorboard", "csv"))  # fmt: skip
         if self.transfer_config is not None:

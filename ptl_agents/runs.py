@@ -71,6 +71,7 @@ class IterationCheckpoint(BaseCallback):
         agent = self.model
         # a rollout starts right after a training: checkpoint the trained model
         if agent.n_trainings > 0 and agent.n_trainings != self._saved_at:
+            agent.bank_training_time()  # the checkpoint carries the time so far
             save_run(agent, self.folder)
             self._saved_at = agent.n_trainings
 

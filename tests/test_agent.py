@@ -299,3 +299,19 @@ def test_saving_is_atomic_and_a_failed_save_keeps_the_old_file(tmp_path, monkeyp
     assert (tmp_path / "agent.zip").read_bytes() == before  # the old checkpoint survives
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "buffer.pkl"]
     PTLAgent.load(tmp_path / "agent.zip", device="cpu")
+
+
+def test_a_checkpoint_written_during_learn_carries_the_training_time(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    from ptl_agents.runs import IterationCheckpoint, read_progress
+
+    agent = tiny_agent()
+    agent.set_logger(configure(str(tmp_path), ["csv"]))
+    agent.learn(total_timesteps=120, callback=IterationCheckpoint(tmp_path))
+    checkpoint = PTLAgent.load(tmp_path / "agent.zip", device="cpu")
+    # saved mid-learn (at the last rollout start), so with part of the time, not none
+    assert 0 < checkpoint.training_seconds <= agent.training_seconds
+    minutes = read_progress(tmp_path)["time/training_minutes"]
+    assert len(minutes) >= 2 and (np.diff(minutes) > 0).all()
+    assert minutes[-1] * 60 <= agent.training_seconds

@@ -310,14 +310,14 @@ def test_experiment_table_and_resume_without_rerunning_finished_cells(tmp_path):
     args = ["experiment", "table1", *FAST, "--seeds", "2", "--rows", "0", "5", "--workers", "2",
             "--no-ray", "--output", str(out)]  # fmt: skip
     assert main(args) == 0
-    table = json.loads((out / "table.json").read_text())
+    table = json.loads((out / "table1.json").read_text())
     assert [r["label"] for r in table] == ["scratch", "ptl", "hold pose (zero action)"]
     assert table[0]["seeds"] == 2 and table[0]["paper"]["reward"] == "-124.883 ± 65.948"
-    assert "The paper's numbers" in (out / "table.md").read_text()
-    cells = sorted(out.glob("cells/*/seed*/cell.json"))
+    assert "The paper's numbers" in (out / "table1.md").read_text()
+    cells = sorted(out.glob("cells/PTL-Baoding-Small-v0/*/seed*/cell.json"))
     assert len(cells) == 4
     # "kill" one cell after its last checkpoint but before it finished
-    killed = out / "cells" / "ptl-priority-1it" / "seed1"
+    killed = out / "cells" / "PTL-Baoding-Small-v0" / "ptl-priority-1it" / "seed1"
     (killed / "cell.json").unlink()
     stamps = {c: c.stat().st_mtime_ns for c in cells if c.parent != killed}
     checkpoint = (killed / "agent.zip").stat().st_mtime_ns
@@ -340,7 +340,7 @@ def test_experiment_cells_run_as_ray_tasks(tmp_path):
         ray.shutdown()
     assert any("Ray tasks" in line for line in lines)
     assert table[0]["label"] == "ptl, priority" and table[0]["seeds"] == 2
-    assert len(list(tmp_path.glob("cells/*/seed*/cell.json"))) == 2
+    assert len(list(tmp_path.glob("cells/*/*/seed*/cell.json"))) == 2
 
 
 def _threads_in_worker(tag: str) -> tuple[str, int, str]:

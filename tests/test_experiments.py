@@ -1,5 +1,7 @@
 """Experiments at equal budgets from a given source; time to competence; shared cells."""
 
+import shutil
+
 import numpy as np
 import pytest
 import yaml
@@ -76,13 +78,20 @@ def source_run(tmp_path):
 def test_a_source_is_a_shipped_name_or_a_run_folder(source_run, tmp_path, monkeypatch):
     table1, config = ex.EXPERIMENTS["table1"], cfg.resolve("tiny")
     assert ex.source_for(table1, config) is None  # train one, as before
-    assert ex.source_for(table1, config, source_run) == str(source_run)
+    assert ex.source_for(table1, config, source_run) == str(source_run.resolve())
     with pytest.raises(ValueError, match="neither a shipped agent .* nor a run folder"):
         ex.source_for(table1, config, tmp_path / "nothing")
     root = tmp_path / "shipped"
     pre.register("big", source_run, "PTL-Baoding-Big-v0", {}, [], directory=root)
     monkeypatch.setattr(pre, "PRETRAINED_DIR", root)
     assert ex.source_for(table1, config, "big") == "big"
+    monkeypatch.setitem(ex.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "missing")
+    with pytest.raises(
+        ValueError,
+        match="shipped agent 'missing', which this installation "
+        "does not have .* pass --source RUN_FOLDER",
+    ):
+        ex.source_for(table1, cfg.resolve("cpu_transfer"))
     monkeypatch.setitem(ex.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "big")
     assert ex.source_for(table1, cfg.resolve("cpu_transfer")) == "big"
     with pytest.raises(ValueError, match="trained on PTL-Baoding-Big-v0; table3 transfers"):
@@ -95,7 +104,7 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
     table4 = ex.run_experiment("table4", config, out, seeds=1, workers=2, rows=[5],
                                use_ray=False, source=source_run, log=lambda _: None)  # fmt: skip
     assert not (out / "source").exists()  # transferred from the given run
-    cell = out / "cells" / "ptl-priority-1it" / "seed0"
+    cell = out / "cells" / "PTL-Baoding-Small-v0" / "ptl-priority-1it" / "seed0"
     stamp = (cell / "cell.json").stat().st_mtime_ns
     table1 = ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[5],
                                use_ray=False, source=source_run, log=lambda _: None)  # fmt: skip
@@ -103,10 +112,18 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
     assert table4[0]["label"] == "ptl, priority" and table1[0]["label"] == "ptl"
     assert table1[0]["reward"] == table4[0]["reward"]
     record = yaml.safe_load((cell / "config.yaml").read_text())
-    assert record["source"] == str(source_run / "agent.zip")
-    markdown = (out / "table.md").read_text()
+    assert record["source"] == str(source_run.resolve() / "agent.zip")
+    markdown = (out / "table1.md").read_text()
     assert "Time to competence" in markdown and "| ptl | 0/1 |" in markdown
-    assert (out / "curves.png").stat().st_size > 0
+    assert "| ptl, priority | 0/1 |" in (out / "table4.md").read_text()  # both kept
+    assert (out / "table1_curves.png").stat().st_size > 0
+    assert (out / "table4_curves.png").stat().st_size > 0
+    # a finished cell of another source is not taken for this one
+    other = tmp_path / "other_source"
+    shutil.copytree(source_run, other)
+    with pytest.raises(ValueError, match="was finished from source .* use another output"):
+        ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[5], use_ray=False,
+                          source=other, log=lambda _: None)  # fmt: skip
     assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
 
 
