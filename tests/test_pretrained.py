@@ -117,3 +117,25 @@ def test_the_demo_transfers_from_the_shipped_agent_when_the_networks_match(
     assert "source: the shipped agent 'tiny-big'" in (out / "results.md").read_text()
     monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
     assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
+
+
+def test_the_shipped_baoding_agent_loads_plans_and_is_hash_checked(tmp_path):
+    import shutil
+
+    assert "baoding-big" in pre.read_registry()  # shipped with the package
+    env = gym.make("PTL-Baoding-Big-v0")
+    agent = pre.load_pretrained("baoding-big", env=env)
+    assert agent.policy_kwargs["net_arch"] == [250, 250]
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert action.shape == env.action_space.shape and np.isfinite(action).all()
+    # a copy with one byte changed in its buffer is refused, naming the file
+    copy = tmp_path / "copy"
+    shutil.copytree(pre.PRETRAINED_DIR, copy)
+    buffer = copy / "baoding-big" / "replay_buffer.npz"
+    data = bytearray(buffer.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    buffer.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"baoding-big'.* buffer file .* has changed"):
+        pre.pretrained_files("baoding-big", copy)
+    assert set(pre.pretrained_files("baoding-big")) == {"agent", "buffer"}  # the original
