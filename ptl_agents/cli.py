@@ -280,6 +280,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--output", type=pathlib.Path, default=None, help="experiment folder (default outputs/NAME)"
     )
     experiment.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help="give every row this many MPC iterations (the same target budget), overriding "
+        "the preset's",
+    )
+    experiment.add_argument(
         "--source",
         default=None,
         help="transfer from this shipped agent (see `ptl pretrained`) or run folder instead "
@@ -403,11 +410,13 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     config = _resolve(args)
     _at_least(args, "seeds")
     _at_least(args, "workers")
+    _at_least(args, "iterations")
     output = args.output or pathlib.Path(f"outputs/{args.name}")
     run_experiment(args.name, config, output, seeds=args.seeds, workers=args.workers,
                    address=args.address, cpus_per_cell=args.cpus_per_cell,
                    gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
-                   rows=args.rows, progress=True, source=args.source)  # fmt: skip
+                   rows=args.rows, progress=True, source=args.source,
+                   iterations=args.iterations)  # fmt: skip
     print((output / f"{args.name}.md").read_text())
     print(f"experiment folder: {output} ({args.name}.md/.csv/.json, {args.name}_curves.png, "
           f"cells/)")  # fmt: skip

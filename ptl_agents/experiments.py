@@ -99,8 +99,10 @@ EXPERIMENTS: dict[str, Experiment] = {
 }  # fmt: skip
 
 
-def scaled(iterations: int, preset: str) -> int:
-    """A row's iteration count under a preset."""
+def scaled(iterations: int, preset: str, every_row: int | None = None) -> int:
+    """A row's iteration count under a preset (``every_row``: the same for all rows)."""
+    if every_row is not None:
+        return every_row
     if preset in EQUAL_ITERATIONS:
         return EQUAL_ITERATIONS[preset]
     return max(1, round(iterations * ITERATION_SCALE.get(preset, 1.0)))
@@ -222,6 +224,7 @@ def run_cell(
     config: dict[str, Any],
     root: str,
     source: str | None = None,
+    every_row: int | None = None,
 ) -> dict[str, Any]:
     """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable.
 
@@ -233,7 +236,7 @@ def run_cell(
 
     experiment = EXPERIMENTS[experiment_name]
     row = experiment.rows[row_index]
-    folder = _cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"])
+    folder = _cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
     source_label = source or str(pathlib.Path(root) / "source")
     if (folder / DONE_FILE).exists():
         result = json.loads((folder / DONE_FILE).read_text())
@@ -250,7 +253,7 @@ def run_cell(
         from ptl_agents.runs import buffer_file, evaluate_run, pin_one_thread, transfer_run
 
         pin_one_thread()
-        iterations = scaled(row.iterations, config["preset"])
+        iterations = scaled(row.iterations, config["preset"], every_row)
         run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
         if source is not None and is_pretrained_name(source):
             agent_file, buffer = source, None  # the shipped buffer comes with the name
@@ -318,6 +321,7 @@ def run_experiment(
     log: Callable[[str], None] = print,
     progress: bool = False,
     source: str | pathlib.Path | None = None,
+    iterations: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run (or resume) every (row, seed) cell of an experiment and write its table.
 
@@ -336,12 +340,16 @@ def run_experiment(
     :param source: transfer from this shipped agent (its name) or run folder instead of
         training the table's source (an equal-budget preset such as ``cpu_transfer``
         takes the shipped agent of the source env by default).
+    :param iterations: give every row this many MPC iterations (the same target budget),
+        overriding the preset's.
     :return: the table rows.
     """
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose one of {sorted(EXPERIMENTS)}")
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
+    if iterations is not None and iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
     experiment = EXPERIMENTS[name]
     chosen = source_for(experiment, config, source)  # before anything is written
     root = pathlib.Path(output)
@@ -360,7 +368,8 @@ def run_experiment(
     elif not (root / "source" / DONE_FILE).exists():
         log(f"training the shared source agent on {experiment.source_env}")
         run_source(experiment, config, root / "source")
-    tasks = [(name, r, s, config, str(root), chosen) for r in row_ids for s in range(seeds)]
+    tasks = [(name, r, s, config, str(root), chosen, iterations)
+             for r in row_ids for s in range(seeds)]  # fmt: skip
     finished = [t for t in tasks if _cell_done(root, experiment, t)]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
@@ -390,7 +399,7 @@ def run_experiment(
     # every row's cells, the shared ones included, now finished: read them per row
     results = [run_cell(*t) for t in tasks]
     table = summarize_experiment(experiment, results, row_ids)
-    write_experiment(experiment, table, root, config, seeds)
+    write_experiment(experiment, table, root, config, seeds, iterations)
     return table
 
 
@@ -422,16 +431,17 @@ def _run_todo(
 
 
 def _cell_folder(root: pathlib.Path, experiment: Experiment, row: Row, seed: int,
-                 preset: str) -> pathlib.Path:  # fmt: skip
+                 preset: str, every_row: int | None = None) -> pathlib.Path:  # fmt: skip
     # the same target, method, selection and budget is the same cell in any table
-    name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset)}it"
+    name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset, every_row)}it"
     return root / "cells" / experiment.target_env / name / f"seed{seed}"
 
 
 def _task_folder(root: pathlib.Path, task: tuple) -> pathlib.Path:
-    name, row_index, seed, config, _, _ = task
+    name, row_index, seed, config, _, _, every_row = task
     experiment = EXPERIMENTS[name]
-    return _cell_folder(root, experiment, experiment.rows[row_index], seed, config["preset"])
+    row = experiment.rows[row_index]
+    return _cell_folder(root, experiment, row, seed, config["preset"], every_row)
 
 
 def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
@@ -525,14 +535,16 @@ def write_experiment(
     root: pathlib.Path,
     config: dict,
     seeds: int | None = None,
+    every_row: int | None = None,
 ) -> None:
     """Write ``NAME.md`` (ours, time to competence, then the paper's), ``NAME.csv``,
     ``NAME.json`` and ``NAME_curves.png`` (per table: tables share an output folder)."""
     import csv
 
     preset = config["preset"]
-    if preset in EQUAL_ITERATIONS:
-        budget = f"every row {EQUAL_ITERATIONS[preset]} MPC iterations (the same target budget)"
+    if every_row is not None or preset in EQUAL_ITERATIONS:
+        budget = (f"every row {scaled(1, preset, every_row)} MPC iterations (the same target "
+                  "budget)")  # fmt: skip
     else:
         budget = f"iterations scaled by {ITERATION_SCALE.get(preset, 1.0)}"
     lines = [f"# {experiment.name}: {experiment.title}", "",
@@ -554,7 +566,7 @@ def write_experiment(
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(table)
-    _plot_rows(experiment, root, config["preset"], seeds)
+    _plot_rows(experiment, root, config["preset"], seeds, every_row)
 
 
 CURVE_PANELS = (("rollout/total_reward_mean", "rollout reward"),
@@ -563,16 +575,17 @@ CURVE_PANELS = (("rollout/total_reward_mean", "rollout reward"),
 
 
 def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str,
-               seeds: int | None = None) -> None:  # fmt: skip
+               seeds: int | None = None, every_row: int | None = None) -> None:  # fmt: skip
     """Training-rollout curves per row, the mean over its seeds, against target steps
     (top) and training minutes (bottom), as the paper's Fig. 4."""
     from ptl_agents.runs import read_progress
 
     curves = {}
     for row in experiment.rows:
-        folders = [_cell_folder(root, experiment, row, s, preset) for s in range(seeds or 0)]
+        first = _cell_folder(root, experiment, row, 0, preset, every_row)
+        folders = [first.parent / f"seed{s}" for s in range(seeds or 0)]
         if seeds is None:  # every seed there is
-            folders = sorted(_cell_folder(root, experiment, row, 0, preset).parent.glob("seed*"))
+            folders = sorted(first.parent.glob("seed*"))
         progress = [read_progress(f) for f in folders if (f / "progress.csv").exists()]
         progress = [p for p in progress if len(p.get("time/total_timesteps", [])) > 0]
         if progress:

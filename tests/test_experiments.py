@@ -133,3 +133,18 @@ def test_an_unknown_source_stops_before_anything_is_written(tmp_path):
         ex.run_experiment("table1", cfg.resolve("tiny"), out, seeds=1, rows=[5],
                           use_ray=False, source="nope", log=lambda _: None)  # fmt: skip
     assert not out.exists()
+
+
+def test_every_row_can_be_given_the_same_iterations(source_run, tmp_path):
+    from ptl_agents.cli import main
+
+    config = cfg.resolve("tiny", None, ["eval_episodes=1"])
+    out = tmp_path / "long"
+    ex.run_experiment("table1", config, out, seeds=1, workers=1, rows=[0], use_ray=False,
+                      source=source_run, iterations=2, log=lambda _: None)  # fmt: skip
+    cell = out / "cells" / "PTL-Baoding-Small-v0" / "scratch-none-2it" / "seed0"
+    assert (cell / "cell.json").exists()
+    assert "every row 2 MPC iterations" in (out / "table1.md").read_text()
+    progress = (cell / "progress.csv").read_text().splitlines()
+    assert len(progress) == 1 + 3  # header, the random phase, 2 MPC iterations
+    assert main(["experiment", "table1", "--iterations", "0", "--output", str(out)]) == 2
