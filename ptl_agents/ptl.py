@@ -795,17 +795,32 @@ class PTLAgent(OffPolicyAlgorithm):
                 f"the target env's are {self.replay_buffer.obs_shape}"
             )
         buffer = self.replay_buffer
+        source_ids = [int(t) for t in source_buffer.valid_trajectory_ids()]
+        if not isinstance(buffer, PriorityTrajectoryReplayBuffer) or not source_ids:
+            buffer.origin = "source"
+            for tid in source_ids:
+                buffer.insert_trajectory(source_buffer.trajectory_steps(tid))
+            buffer.origin = "target"
+            return len(source_ids)
+        # Select in a staging buffer with the same selection settings, then copy in only
+        # the selected: the target buffer (and each checkpoint of it) then holds the 10 %
+        # that is trained on, not every source step with 90 % of them marked removed.
+        staging = PriorityTrajectoryReplayBuffer(
+            max(1, int(sum(source_buffer._traj["length"][t] for t in source_ids))),
+            self.observation_space, self.action_space, "cpu",
+            final_steps=buffer.final_steps, lambda1=buffer.lambda1, rho=buffer.rho,
+            priority_formula=buffer.priority_formula, selection=buffer.selection,
+            hand_obs_indices=buffer.hand_obs_indices,
+        )  # fmt: skip
+        staging.origin = "source"
+        for tid in source_ids:
+            staging.insert_trajectory(source_buffer.trajectory_steps(tid))
+        selected = staging.select(sample_ratio, rng=np.random.default_rng(self.seed))
         buffer.origin = "source"
-        first_new = buffer.n_trajectories
-        for tid in source_buffer.valid_trajectory_ids():
-            buffer.insert_trajectory(source_buffer.trajectory_steps(int(tid)))
+        for tid in np.sort(selected):  # in the source's order
+            buffer.insert_trajectory(staging.trajectory_steps(int(tid)))
         buffer.origin = "target"
-        inserted = np.arange(first_new, buffer.n_trajectories)
-        if not isinstance(buffer, PriorityTrajectoryReplayBuffer) or inserted.size == 0:
-            return int(inserted.size)
-        selected = buffer.select(sample_ratio, rng=np.random.default_rng(self.seed))
-        buffer.remove_trajectories(np.setdiff1d(inserted, selected))
-        return int(np.intersect1d(inserted, selected).size)
+        return int(selected.size)
 
     def _remove_outdated_source(self) -> None:
         """Algorithm 2's deletion of source data: a fixed share per iteration, lowest PV first."""

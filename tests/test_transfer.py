@@ -199,3 +199,22 @@ def test_mismatched_spaces_and_bad_settings_are_clear_errors(source_files):
     agent = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", method="scratch",
                               net_arch=[32, 32], device="cpu")  # fmt: skip
     assert agent.policy.dynamics.net_arch == [32, 32]
+
+
+def test_the_target_buffer_holds_only_the_selected_source_steps(source_files):
+    source_zip, buffer_pkl, source = source_files
+    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", source_replay_buffer=buffer_pkl,
+                               sample_ratio=0.5, seed=3, device="cpu")  # fmt: skip
+    buffer = target.replay_buffer
+    summaries = buffer.trajectory_summaries()
+    assert (summaries["origin"] == "source").all() and summaries["id"].size >= 1
+    # no dead rows of unselected trajectories: the filled rows are the selected steps
+    assert buffer.size() == int(summaries["length"].sum())
+    # the same draw as selecting among all source trajectories in one buffer
+    every = PriorityTrajectoryReplayBuffer(10_000, target.observation_space,
+                                           target.action_space, "cpu")  # fmt: skip
+    for tid in source.replay_buffer.valid_trajectory_ids():
+        every.insert_trajectory(source.replay_buffer.trajectory_steps(int(tid)))
+    drawn = np.sort(every.select(0.5, rng=np.random.default_rng(3)))
+    lengths = every.trajectory_summaries()["length"]
+    assert summaries["length"].tolist() == lengths[drawn].tolist()
