@@ -466,6 +466,10 @@ def summarize_experiment(
             values = np.array([c.get(key, np.nan) for c in cells], dtype=float)
             reached = values[np.isfinite(values)]
             entry[key] = float(np.mean(reached)) if reached.size else float("nan")
+        entry["episodes"] = float(np.sum([c.get("episodes", np.nan) for c in cells]))
+        entry["reward_episode_std"] = float(
+            np.mean([c.get("reward_episode_std", np.nan) for c in cells])
+        )
         entry["competent_seeds"] = int(
             sum(np.isfinite(c.get("competence_steps", np.nan)) for c in cells)
         )

@@ -125,6 +125,7 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
         ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[5], use_ray=False,
                           source=other, log=lambda _: None)  # fmt: skip
     assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
+    assert table1[0]["episodes"] == 1 and np.isfinite(table1[0]["reward_episode_std"])
 
 
 def test_an_unknown_source_stops_before_anything_is_written(tmp_path):
