@@ -417,9 +417,11 @@ def cmd_experiment(args: argparse.Namespace) -> None:
                    gpus_per_cell=args.gpus_per_cell, use_ray=False if args.no_ray else None,
                    rows=args.rows, progress=True, source=args.source,
                    iterations=args.iterations)  # fmt: skip
-    print((output / f"{args.name}.md").read_text())
-    print(f"experiment folder: {output} ({args.name}.md/.csv/.json, {args.name}_curves.png, "
-          f"cells/)")  # fmt: skip
+    from ptl_agents.experiments import table_stem
+
+    stem = table_stem(args.name, args.iterations)
+    print((output / f"{stem}.md").read_text())
+    print(f"experiment folder: {output} ({stem}.md/.csv/.json, {stem}_curves.png, cells/)")
 
 
 def cmd_demo(args: argparse.Namespace) -> None:

@@ -533,6 +533,12 @@ def _competence_sentence(ptl: dict | None, scratch: dict | None) -> str:
     return "Neither PTL nor scratch reached competence within the budget."
 
 
+def table_stem(name: str, every_row: int | None = None) -> str:
+    """The file stem of a table's outputs: ``table1``, or ``table1-15it`` with
+    ``--iterations 15`` (so a longer budget in the same folder keeps the other)."""
+    return name if every_row is None else f"{name}-{every_row}it"
+
+
 def write_experiment(
     experiment: Experiment,
     table: list[dict[str, Any]],
@@ -563,9 +569,10 @@ def write_experiment(
         if paper:
             cells = (entry["label"], *paper.values())
             lines.append("| " + " | ".join(str(v) for v in cells) + " |")
-    (root / f"{experiment.name}.md").write_text("\n".join(lines) + "\n")
-    _write_json(root / f"{experiment.name}.json", table)
-    with open(root / f"{experiment.name}.csv", "w", newline="") as handle:
+    stem = table_stem(experiment.name, every_row)
+    (root / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    _write_json(root / f"{stem}.json", table)
+    with open(root / f"{stem}.csv", "w", newline="") as handle:
         fields = [k for k in table[0] if k != "paper"]
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
@@ -619,7 +626,7 @@ def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str,
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{experiment.name}: {experiment.target_env}, mean over seeds per row")
     fig.tight_layout()
-    fig.savefig(root / f"{experiment.name}_curves.png", dpi=110)
+    fig.savefig(root / f"{table_stem(experiment.name, every_row)}_curves.png", dpi=110)
     plt.close(fig)
 
 

@@ -145,7 +145,8 @@ def test_every_row_can_be_given_the_same_iterations(source_run, tmp_path):
                       source=source_run, iterations=2, log=lambda _: None)  # fmt: skip
     cell = out / "cells" / "PTL-Baoding-Small-v0" / "scratch-none-2it" / "seed0"
     assert (cell / "cell.json").exists()
-    assert "every row 2 MPC iterations" in (out / "table1.md").read_text()
+    assert "every row 2 MPC iterations" in (out / "table1-2it.md").read_text()
+    assert not (out / "table1.md").exists()  # kept apart from the preset's own budget
     progress = (cell / "progress.csv").read_text().splitlines()
     assert len(progress) == 1 + 3  # header, the random phase, 2 MPC iterations
     assert main(["experiment", "table1", "--iterations", "0", "--output", str(out)]) == 2
