@@ -358,11 +358,10 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         ids = [int(t) for t in self.valid_trajectory_ids() if self._traj_complete[t]]
         lengths = np.array([self._traj["length"][t] for t in ids], dtype=np.int64)
         # newest first: keep the longest suffix of trajectories that fits
-        fits = np.cumsum(lengths[::-1]) <= max_steps
-        kept = ids[len(ids) - int(fits.sum()) :] if fits.any() else []
-        if not kept:
+        n_kept = int((np.cumsum(lengths[::-1]) <= max_steps).sum())
+        if n_kept == 0:
             raise ValueError(f"no whole trajectory fits in {max_steps} steps")
-        size = int(sum(self._traj["length"][t] for t in kept))
+        kept, size = ids[len(ids) - n_kept :], int(lengths[len(ids) - n_kept :].sum())
         subset = TrajectoryReplayBuffer(size, self.observation_space, self.action_space,
                                         self.device, final_steps=self.final_steps)  # fmt: skip
         for tid in kept:

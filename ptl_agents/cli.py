@@ -507,11 +507,12 @@ DEMO_SOURCE = "baoding-big"
 def demo_source(config: dict) -> tuple[str | None, str]:
     """The shipped source the demo can use with ``config`` (or None) and, if None, why."""
     from ptl_agents.pretrained import pretrained_agent_kwargs, read_registry
+    from ptl_agents.ptl import SOURCE_NETWORK_KEYS
 
     if DEMO_SOURCE not in read_registry():
         return None, f"no shipped {DEMO_SOURCE!r} agent"
     theirs = pretrained_agent_kwargs(DEMO_SOURCE)
-    for key in ("ensemble_size", "net_arch"):
+    for key in SOURCE_NETWORK_KEYS:
         if json.dumps(config[key]) != json.dumps(theirs[key]):
             return None, (f"preset {config['preset']}'s {key} {config[key]} differs from the "
                           f"shipped agent's {theirs[key]}")  # fmt: skip

@@ -186,11 +186,6 @@ def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:
     return result
 
 
-def slug(label: str) -> str:
-    """A folder name for a row label."""
-    return "".join(c if c.isalnum() else "_" for c in label).strip("_")
-
-
 def _budget(config: dict[str, Any], iterations: int) -> int:
     # An upper bound: random rollouts plus full-length 100-step MPC rollouts.
     random_steps = config["n_random_rollouts"] * config["random_rollout_length"]
@@ -370,7 +365,7 @@ def run_experiment(
         run_source(experiment, config, root / "source")
     tasks = [(name, r, s, config, str(root), chosen, iterations)
              for r in row_ids for s in range(seeds)]  # fmt: skip
-    finished = [t for t in tasks if _cell_done(root, experiment, t)]
+    finished = [t for t in tasks if (_task_folder(root, t) / DONE_FILE).exists()]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
     # rows that map to one cell (table3's two scratch rows at equal budgets) run it once
@@ -442,11 +437,6 @@ def _task_folder(root: pathlib.Path, task: tuple) -> pathlib.Path:
     experiment = EXPERIMENTS[name]
     row = experiment.rows[row_index]
     return _cell_folder(root, experiment, row, seed, config["preset"], every_row)
-
-
-def _cell_done(root: pathlib.Path, experiment: Experiment, task: tuple) -> bool:
-    del experiment
-    return (_task_folder(root, task) / DONE_FILE).exists()
 
 
 def summarize_experiment(

@@ -60,6 +60,11 @@ _EVAL_CHUNK = 8192
 DROP_RISK_STEPS = 300
 
 
+#: The keywords a transfer that reuses the source's networks (ptl, pnn, pnn_v1,
+#: finetune) must share with the source.
+SOURCE_NETWORK_KEYS = ("ensemble_size", "net_arch")
+
+
 class PTLAgent(OffPolicyAlgorithm):
     """Model-based RL with an ensemble dynamics model and MPPI (PDDM; PTL paper Alg. 2).
 
@@ -701,7 +706,7 @@ class PTLAgent(OffPolicyAlgorithm):
         src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
         kwargs = {**src._hyperparameters(), "reinitialize_model": False, **agent_kwargs}
         if method in (*PROGRESSIVE_METHODS, "finetune"):
-            for key in ("ensemble_size", "net_arch"):
+            for key in SOURCE_NETWORK_KEYS:
                 theirs = src.policy_kwargs[key]
                 if list(np.atleast_1d(kwargs[key])) != list(np.atleast_1d(theirs)):
                     raise ValueError(
