@@ -7,37 +7,115 @@ prints it in the results-table format beside the hold-pose row. It is slow: abou
 1-3 s per step at N=200, H=7 on 2 cores.
 
     python examples/ground_truth.py --env PTL-Baoding-Big-v0 --episodes 3 --n-samples 200
+
+``--preset cpu`` plans with that preset's planner settings (N, H, kappa, sigma,
+beta), so the oracle is measured as the agents plan. With ``--output FILE.jsonl``
+each finished episode is appended to the file, and a rerun with the same settings
+goes on from the first missing episode (the same episodes as one uninterrupted
+run), so a long calibration survives being stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import pathlib
 import time
+from typing import Any
 
 import ptl_gym  # noqa: F401  (registers the env ids)
-from ptl_agents.evaluation import format_table, ground_truth_row, hold_pose_row
+from ptl_agents.config import PRESETS
+from ptl_agents.evaluation import (
+    aggregate_rows,
+    format_table,
+    hold_pose_row,
+    policy_episodes,
+    row_from_episodes,
+)
+from ptl_agents.ground_truth import GroundTruthPolicy
+from ptl_agents.metrics import EpisodeMetrics
+
+
+def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """N, H and the MPPI keywords: the preset's (if given), then the explicit options."""
+    preset = PRESETS[args.preset] if args.preset else {}
+    mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **preset.get("planner_kwargs", {})}
+    for name in ("kappa", "sigma", "beta"):
+        if getattr(args, name) is not None:
+            mppi[name] = getattr(args, name)
+    n_samples = args.n_samples or preset.get("n_samples", 200)
+    horizon = args.horizon or preset.get("horizon", 7)
+    return {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
+
+
+def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMetrics]:
+    """The episodes already in ``path`` (refused if it was written with other settings)."""
+    if not path.exists():
+        return []
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if not lines or lines[0] != {"settings": header}:
+        raise SystemExit(f"{path} holds episodes of other settings ({lines[:1]}); this run: "
+                         f"{header}. Give another --output.")  # fmt: skip
+    return [EpisodeMetrics(**line) for line in lines[1:]]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="PTL-Baoding-Big-v0")
     parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--n-samples", type=int, default=200)
-    parser.add_argument("--horizon", type=int, default=7)
-    parser.add_argument("--kappa", type=float, default=20.0)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="plan with this preset's N, H and MPPI settings")  # fmt: skip
+    parser.add_argument("--n-samples", type=int, default=None, help="default 200 or the preset's")
+    parser.add_argument("--horizon", type=int, default=None, help="default 7 or the preset's")
+    parser.add_argument("--kappa", type=float, default=None, help="default 20 or the preset's")
+    parser.add_argument("--sigma", type=float, default=None, help="default 0.9 or the preset's")
+    parser.add_argument("--beta", type=float, default=None, help="default 0.6 or the preset's")
     parser.add_argument("--seed", type=int, default=1000, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
+    parser.add_argument("--output", type=pathlib.Path, default=None,
+                        help="a .jsonl of finished episodes, resumed if it exists")  # fmt: skip
     args = parser.parse_args()
+    settings = planner_settings(args)
+    header = {"env": args.env, "seed": args.seed, **settings}
+    episodes = read_episodes(args.output, header) if args.output else []
+    if args.output and not episodes:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps({"settings": header}) + "\n")
     start = time.perf_counter()
-    mppi = {"kappa": args.kappa, "sigma": 0.9, "beta": 0.6}
-    oracle = ground_truth_row(args.env, args.episodes, args.seed, horizon=args.horizon,
-                              n_samples=args.n_samples, n_threads=args.threads,
-                              planner_kwargs=mppi)  # fmt: skip
+
+    def build(env: Any) -> GroundTruthPolicy:
+        return GroundTruthPolicy(env, n_threads=args.threads, **settings)
+
+    for k in range(len(episodes), args.episodes):
+        new, _, _ = policy_episodes(build, args.env, 1, args.seed, first_episode=k)
+        episodes.extend(new)
+        if args.output:
+            with open(args.output, "a") as handle:
+                handle.write(json.dumps(dataclasses.asdict(new[0])) + "\n")
+        print(f"episode {k}: {new[0]}", flush=True)
     minutes = (time.perf_counter() - start) / 60
+    label = "ground truth (simulator as model)"
+    row = row_from_episodes(episodes[: args.episodes], label, *_thresholds(args.env))
+    oracle = aggregate_rows([row], label)
     hold = hold_pose_row(args.env, args.episodes, args.seed)
-    print(f"{args.env}, {args.episodes} episodes, MPPI N={args.n_samples} H={args.horizon} "
-          f"kappa={args.kappa}: {minutes:.1f} min")  # fmt: skip
+    mppi = settings["planner_kwargs"]
+    print(f"{args.env}, {args.episodes} episodes, MPPI N={settings['n_samples']} "
+          f"H={settings['horizon']} kappa={mppi['kappa']} sigma={mppi['sigma']} "
+          f"beta={mppi['beta']}: {minutes:.1f} min this run")  # fmt: skip
     print(format_table([oracle, hold]))
+
+
+def _thresholds(env_id: str) -> tuple[float | None, float | None]:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from ptl_agents.metrics import success_thresholds
+
+    env = make_vec_env(env_id, n_envs=1)
+    try:
+        return success_thresholds(env)
+    finally:
+        env.close()
 
 
 if __name__ == "__main__":

@@ -233,6 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("env_id", help="the evaluation env id")
     evaluate.add_argument("--episodes", type=int, default=10, help="rollouts per agent (>= 1)")
     evaluate.add_argument("--label", default="agent", help="name of the agents' row")
+    evaluate.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE",
+                          help="plan with this setting instead of the agent's own: n_samples, "
+                               "risk_aversion or planner_kwargs.<name> (e.g. "
+                               "planner_kwargs.sigma=0.5); repeatable")  # fmt: skip
     evaluate.add_argument(
         "--output",
         type=pathlib.Path,
@@ -388,11 +392,31 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     _at_least(args, "episodes")
     for path in args.agents:
         _check_agent_on(path, args.env_id)
-    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=args.label)
+    planning = planning_overrides(args.plan)
+    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=args.label,
+                           planning=planning)  # fmt: skip
     output = args.output or args.agents[0].parent
     write_results(rows, output, "results")
     _print_table(rows)
     print(f"written: {output}/results.md, results.csv, results.json")
+
+
+def planning_overrides(texts: list[str]) -> dict[str, Any]:
+    """``--plan KEY=VALUE`` options as :meth:`PTLAgent.set_planning` keywords."""
+    from ptl_agents import config as cfg
+
+    planning: dict[str, Any] = {}
+    for text in texts:
+        path, value = cfg.parse_override(text)
+        if path in (["n_samples"], ["risk_aversion"]):
+            planning[path[0]] = value
+        elif len(path) == 2 and path[0] == "planner_kwargs":
+            planning.setdefault("planner_kwargs", {})[path[1]] = value
+        else:
+            raise _usage_error(
+                f"--plan sets n_samples, risk_aversion or planner_kwargs.<name>; got {text!r}"
+            )
+    return planning
 
 
 def cmd_render(args: argparse.Namespace) -> None:

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 
-from ptl_agents.metrics import evaluate_episodes, success_thresholds, summarize
+from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, success_thresholds, summarize
 
 COLUMNS = (
     "reward",
@@ -58,6 +58,7 @@ def evaluate_policy_row(
     seed: int,
     label: str,
     reset_noise: float = EVAL_RESET_NOISE,
+    first_episode: int = 0,
 ) -> dict[str, Any]:
     """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``.
 
@@ -66,14 +67,50 @@ def evaluate_policy_row(
     resets with ``reset_noise_scale=reset_noise`` (0: the noise-free rest state).
     ``reward_episode_std`` is the spread of the rollout rewards over episodes.
     """
+    episodes, thresholds, policy = policy_episodes(
+        policy, env_id, n_episodes, seed, reset_noise, first_episode
+    )
+    return row_from_episodes(episodes, label, *thresholds, policy=policy)
+
+
+def policy_episodes(
+    policy: Any,
+    env_id: str,
+    n_episodes: int,
+    seed: int,
+    reset_noise: float = EVAL_RESET_NOISE,
+    first_episode: int = 0,
+) -> tuple[list[EpisodeMetrics], tuple[float | None, float | None], Any]:
+    """The episodes of :func:`evaluate_policy_row`, the env's (RT, ST) and the policy.
+
+    ``first_episode`` starts later in the same sequence of episodes (see
+    :func:`~ptl_agents.metrics.evaluate_episodes`), so that a long evaluation can be
+    run in parts and joined with :func:`row_from_episodes`.
+    """
     env_kwargs = {"reset_noise_scale": reset_noise} if reset_noise else None
     env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
-    if not hasattr(policy, "predict") and callable(policy):
-        policy = policy(env)
-    episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True)
-    summary = summarize(episodes, *success_thresholds(env))
-    env.close()
-    row = {"label": label}
+    try:
+        if not hasattr(policy, "predict") and callable(policy):
+            policy = policy(env)
+        episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True,
+                                     first_episode=first_episode)  # fmt: skip
+        return episodes, success_thresholds(env), policy
+    finally:
+        env.close()
+
+
+def row_from_episodes(
+    episodes: Sequence[EpisodeMetrics],
+    label: str,
+    reward_threshold: float | None,
+    score_threshold: float | None,
+    policy: Any = None,
+) -> dict[str, Any]:
+    """One seed's table row from its episodes (``policy`` gives the training time and steps)."""
+    summary = summarize(list(episodes), reward_threshold, score_threshold)
+    if not summary:
+        raise ValueError("a row needs at least one episode")
+    row: dict[str, Any] = {"label": label}
     for column in COLUMNS:
         row[column] = summary.get(_SUMMARY_KEY.get(column, column), float("nan"))
     row["training_time_min"] = getattr(policy, "training_seconds", 0.0) / 60.0
@@ -92,6 +129,7 @@ def evaluate_agents(
     label: str = "agent",
     include_hold_pose: bool = True,
     reset_noise: float = EVAL_RESET_NOISE,
+    planning: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Table rows: the agents (one per training seed) aggregated, and the hold pose.
 
@@ -102,6 +140,9 @@ def evaluate_agents(
     :param label: name of the agents' row.
     :param include_hold_pose: add the zero-action reference row.
     :param reset_noise: the evaluation envs' ``reset_noise_scale``.
+    :param planning: plan with these settings instead of the agents' own
+        (:meth:`~ptl_agents.PTLAgent.set_planning` keywords; agent objects passed in
+        keep them afterwards).
     :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
     """
     from ptl_agents.ptl import PTLAgent
@@ -110,8 +151,10 @@ def evaluate_agents(
     for agent in agents:
         if not hasattr(agent, "predict"):
             agent = PTLAgent.load(agent, env=gym.make(env_id))
+        if planning:
+            agent.set_planning(**planning)
         per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label, reset_noise))
-    rows = [_aggregate(per_agent, label)]
+    rows = [aggregate_rows(per_agent, label)]
     if include_hold_pose:
         rows.append(hold_pose_row(env_id, n_episodes, seed, reset_noise))
     return rows
@@ -123,7 +166,7 @@ def hold_pose_row(
     """The reference row of the zero action (the hand holds its rest pose)."""
     action_dim = gym.make(env_id).action_space.shape[0]
     hold = HoldPosePolicy(action_dim)
-    return _aggregate(
+    return aggregate_rows(
         [evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise)], HOLD_POSE_LABEL
     )
 
@@ -134,10 +177,12 @@ def ground_truth_row(
     seed: int = 1000,
     label: str = "ground truth (simulator as model)",
     reset_noise: float = EVAL_RESET_NOISE,
+    first_episode: int = 0,
     **planner_settings: Any,
 ) -> dict[str, Any]:
     """The oracle row: :class:`~ptl_agents.GroundTruthPolicy` evaluated as the agents are.
 
+    :param first_episode: start at this episode of the sequence (to split or resume).
     :param planner_settings: :class:`~ptl_agents.GroundTruthPolicy` keywords
         (``horizon``, ``n_samples``, ``planner_kwargs``, ``n_threads``, ...).
     """
@@ -146,11 +191,12 @@ def ground_truth_row(
     def build(env: Any) -> GroundTruthPolicy:
         return GroundTruthPolicy(env, **planner_settings)
 
-    row = evaluate_policy_row(build, env_id, n_episodes, seed, label, reset_noise)
-    return _aggregate([row], label)
+    row = evaluate_policy_row(build, env_id, n_episodes, seed, label, reset_noise, first_episode)
+    return aggregate_rows([row], label)
 
 
-def _aggregate(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
+def aggregate_rows(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
+    """One table row from per-seed rows: each column's mean and its std over seeds."""
     out: dict[str, Any] = {"label": label, "seeds": len(rows)}
     for column in COLUMNS:
         values = np.array([r[column] for r in rows], dtype=float)

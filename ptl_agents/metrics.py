@@ -137,6 +137,7 @@ def evaluate_episodes(
     env: Any,
     n_episodes: int = 10,
     deterministic: bool = True,
+    first_episode: int = 0,
 ) -> list[EpisodeMetrics]:
     """Run ``model.predict`` (an SB3 model or policy) on a VecEnv for ``n_episodes`` rollouts.
 
@@ -146,19 +147,31 @@ def evaluate_episodes(
     finished so far): the same start state would otherwise repeat one episode
     ``n_episodes`` times. The run is reproducible, and its first episode is the one
     plain ``predict(..., deterministic=True)`` calls give.
+
+    :param first_episode: start at this episode of the sequence (its start state and
+        planner noise), so that a long evaluation can be split into parts or resumed:
+        episodes ``k..k+n-1`` equal those of one run of ``k + n`` episodes. Needs an
+        env whose start states depend only on the reset count (the ptl_gym envs: the
+        steps draw no randomness) and a single env.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if first_episode < 0 or int(first_episode) != first_episode:
+        raise ValueError(f"first_episode must be a whole number >= 0, got {first_episode}")
+    if first_episode and env.num_envs != 1:
+        raise ValueError(f"first_episode needs a single-env VecEnv, got {env.num_envs} envs")
     planner = getattr(getattr(model, "policy", model), "planner", None)
     previous = getattr(planner, "deterministic_episode", 0)
     tracker = EpisodeTracker(env.num_envs)
     obs = env.reset()
+    for _ in range(int(first_episode)):
+        obs = env.reset()
     state, starts = None, np.ones(env.num_envs, dtype=bool)
     episodes: list[EpisodeMetrics] = []
     try:
         while len(episodes) < n_episodes:
             if planner is not None:
-                planner.deterministic_episode = len(episodes)
+                planner.deterministic_episode = int(first_episode) + len(episodes)
             actions, state = model.predict(
                 obs, state=state, episode_start=starts, deterministic=deterministic
             )

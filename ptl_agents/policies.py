@@ -205,6 +205,34 @@ class MPCPolicy(BasePolicy):
         """Plan and train in another precision from now on (the weights are unchanged)."""
         self.precision = check_precision(precision)
 
+    def set_planning(
+        self,
+        n_samples: int | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
+        risk_aversion: float | None = None,
+    ) -> None:
+        """Plan with other settings from now on; the model is unchanged.
+
+        :param n_samples: candidate sequences N per step.
+        :param planner_kwargs: planner keywords merged into the current ones
+            (MPPI: ``sigma``, ``kappa``, ``beta``, ``noise_exponent``, ``include_mean``).
+        :param risk_aversion: k of ``mean - k * std`` over the members' returns.
+        """
+        if risk_aversion is not None and (not math.isfinite(risk_aversion) or risk_aversion < 0):
+            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion}")
+        if n_samples is not None and (int(n_samples) != n_samples or n_samples < 1):
+            raise ValueError(f"n_samples must be a whole number >= 1, got {n_samples}")
+        new_kwargs = {**self.planner_kwargs, **(planner_kwargs or {})}
+        new_samples = self.n_samples if n_samples is None else int(n_samples)
+        # built before anything is changed, so that bad keywords leave the policy as it was
+        planner = make_planner(self.planner_name, self.action_dim, self.horizon, new_samples,
+                               self.planner_seed, **new_kwargs)  # fmt: skip
+        planner.to(self.device)
+        planner.load_state_dict(self.planner.state_dict())  # the noise stream goes on
+        self.planner, self.planner_kwargs, self.n_samples = planner, new_kwargs, new_samples
+        if risk_aversion is not None:
+            self.risk_aversion = float(risk_aversion)
+
     def reset_optimizer(self, learning_rate: float) -> None:
         """A fresh optimizer over the model's trainable parameters.
 

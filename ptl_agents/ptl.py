@@ -325,6 +325,22 @@ class PTLAgent(OffPolicyAlgorithm):
         self.policy.set_precision(precision)  # checks the value
         self.policy_kwargs["precision"] = precision
 
+    def set_planning(
+        self,
+        n_samples: int | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
+        risk_aversion: float | None = None,
+    ) -> None:
+        """Plan with other settings from now on (e.g. to evaluate a trained model with
+        another sigma); the model is unchanged, and a saved agent keeps the new settings.
+
+        See :meth:`MPCPolicy.set_planning`.
+        """
+        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion)
+        self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
+        self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
+        self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
+
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
         task = first_env_attr(env, "task")

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import torch
 
 from ptl_agents import PTLAgent
 from ptl_agents.evaluation import COLUMNS, HoldPosePolicy, evaluate_agents, write_results
@@ -71,6 +72,25 @@ def test_deterministic_agent_episodes_differ_yet_repeat_exactly():
     assert total == first[0]
 
 
+def test_an_evaluation_in_parts_gives_the_episodes_of_one_run():
+    """first_episode=k resumes the sequence: its start states and its planner noise."""
+    import pytest
+
+    from ptl_agents.evaluation import policy_episodes, row_from_episodes
+
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    whole, thresholds, _ = policy_episodes(agent, "PTL-Baoding-Big-v0", 3, seed=5)
+    parts = [policy_episodes(agent, "PTL-Baoding-Big-v0", 1, seed=5, first_episode=k)[0][0]
+             for k in range(3)]  # fmt: skip
+    assert parts == whole and len({e.total_reward for e in whole}) == 3
+    joined = row_from_episodes(parts, "agent", *thresholds, policy=agent)
+    assert joined["episodes"] == 3 and joined["datapoints"] == 12
+    with pytest.raises(ValueError, match="first_episode must be a whole number"):
+        policy_episodes(agent, "PTL-Baoding-Big-v0", 1, seed=5, first_episode=-1)
+    with pytest.raises(ValueError, match="at least one episode"):
+        row_from_episodes([], "agent", None, None)
+
+
 def test_evaluation_episodes_start_from_distinct_noisy_resets_by_default():
     from ptl_agents.evaluation import EVAL_RESET_NOISE, format_table, hold_pose_row
 
@@ -100,3 +120,36 @@ def test_verdict_says_plainly_whether_each_agent_beats_the_hold_pose():
     text = caption(rows, "PTL-Baoding-Small-v0", "Preset quick.")
     assert "10 deterministic episodes per agent" in text and "mean ± std over seeds" in text
     assert verdict(rows[:2]) == []  # nothing to compare with
+
+
+def test_set_planning_changes_the_plan_not_the_model(tmp_path):
+    import pytest
+
+    from ptl_agents.cli import planning_overrides
+    from ptl_agents.config import ConfigError
+
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    obs = agent.env.reset()
+    weights = {k: v.clone() for k, v in agent.policy.dynamics.state_dict().items()}
+    before, _ = agent.predict(obs, deterministic=True)
+    with pytest.raises(TypeError, match="bad planner_kwargs"):
+        agent.set_planning(planner_kwargs={"sigmaa": 0.5})
+    with pytest.raises(ValueError, match="n_samples must be a whole number"):
+        agent.set_planning(n_samples=0)
+    assert agent.policy.planner.sigma == agent.policy_kwargs["planner_kwargs"].get("sigma", 0.9)
+    again, _ = agent.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(again, before)  # a refused change left the planner as it was
+    agent.set_planning(n_samples=16, planner_kwargs={"sigma": 0.05}, risk_aversion=1.0)
+    after, _ = agent.predict(obs, deterministic=True)
+    assert agent.policy.planner.sigma == 0.05 and agent.policy.risk_aversion == 1.0
+    assert not np.allclose(after, before)
+    for key, value in agent.policy.dynamics.state_dict().items():
+        assert torch.equal(value, weights[key])
+    agent.save(tmp_path / "agent.zip")
+    loaded = PTLAgent.load(tmp_path / "agent.zip")
+    assert loaded.n_samples == 16 and loaded.policy.planner.sigma == 0.05
+    assert loaded.policy.risk_aversion == 1.0
+    assert planning_overrides(["n_samples=64", "planner_kwargs.sigma=0.5"]) == {
+        "n_samples": 64, "planner_kwargs": {"sigma": 0.5}}  # fmt: skip
+    with pytest.raises(ConfigError, match="--plan sets n_samples"):
+        planning_overrides(["horizon=3"])
