@@ -71,6 +71,13 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
     "include_mean": {"planner_kwargs.include_mean": True},
     "drop_risk": {"drop_risk_weight": 0.2},
+    # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
+    # planner combination on the 120-minute sigma-0.3 models (docs/results.md)
+    "robust_planning": {
+        "risk_aversion": 1.0,
+        "planner_kwargs.noise_exponent": 2.5,
+        "planner_kwargs.include_mean": True,
+    },
 }
 
 #: The evaluation metrics (the paper's table columns without time and data).

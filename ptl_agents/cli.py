@@ -237,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="plan with this setting instead of the agent's own: n_samples, "
                                "risk_aversion or planner_kwargs.<name> (e.g. "
                                "planner_kwargs.sigma=0.5); repeatable")  # fmt: skip
+    evaluate.add_argument("--threads", type=int, default=None,
+                          help="torch threads, >= 1 (default: torch's choice)")  # fmt: skip
     evaluate.add_argument(
         "--output",
         type=pathlib.Path,
@@ -390,6 +392,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from ptl_agents.evaluation import evaluate_agents, write_results
 
     _at_least(args, "episodes")
+    _threads(args)
     for path in args.agents:
         _check_agent_on(path, args.env_id)
     planning = planning_overrides(args.plan)
