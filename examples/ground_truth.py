@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import time
 from typing import Any
@@ -51,9 +52,14 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMetrics]:
     """The episodes already in ``path`` (refused if it was written with other settings)."""
-    if not path.exists():
+    if not path.exists() or not path.read_text().strip():
         return []
-    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = []
+    for text in path.read_text().splitlines():
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:  # the last line of a run killed mid-write
+            break
     if not lines or lines[0] != {"settings": header}:
         raise SystemExit(f"{path} holds episodes of other settings ({lines[:1]}); this run: "
                          f"{header}. Give another --output.")  # fmt: skip
@@ -79,9 +85,12 @@ def main() -> None:
     settings = planner_settings(args)
     header = {"env": args.env, "seed": args.seed, **settings}
     episodes = read_episodes(args.output, header) if args.output else []
-    if args.output and not episodes:
+    if args.output:  # rewritten whole (atomically), so a torn last line is dropped
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps({"settings": header}) + "\n")
+        lines = [{"settings": header}, *map(dataclasses.asdict, episodes)]
+        partial = args.output.with_suffix(".partial")
+        partial.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        os.replace(partial, args.output)
     start = time.perf_counter()
 
     def build(env: Any) -> GroundTruthPolicy:

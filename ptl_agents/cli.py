@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 import time
@@ -396,23 +397,35 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     for path in args.agents:
         _check_agent_on(path, args.env_id)
     planning = planning_overrides(args.plan)
-    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=args.label,
+    label = args.label
+    if planning:  # the row says how it planned, and the run's own results stay as they are
+        label = f"{label} ({', '.join(args.plan)})"
+    name = "results-plan" if planning else "results"
+    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=label,
                            planning=planning)  # fmt: skip
     output = args.output or args.agents[0].parent
-    write_results(rows, output, "results")
+    write_results(rows, output, name)
     _print_table(rows)
-    print(f"written: {output}/results.md, results.csv, results.json")
+    print(f"written: {output}/{name}.md, {name}.csv, {name}.json")
 
 
 def planning_overrides(texts: list[str]) -> dict[str, Any]:
-    """``--plan KEY=VALUE`` options as :meth:`PTLAgent.set_planning` keywords."""
+    """``--plan KEY=VALUE`` options as :meth:`PTLAgent.set_planning` keywords (the planner
+    checks its own keywords when they are applied)."""
     from ptl_agents import config as cfg
 
     planning: dict[str, Any] = {}
     for text in texts:
         path, value = cfg.parse_override(text)
-        if path in (["n_samples"], ["risk_aversion"]):
-            planning[path[0]] = value
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if path == ["n_samples"]:
+            if not number or int(value) != value or value < 1:
+                raise _usage_error(f"--plan n_samples must be a whole number >= 1, got {text!r}")
+            planning["n_samples"] = int(value)
+        elif path == ["risk_aversion"]:
+            if not number or not math.isfinite(value) or value < 0:
+                raise _usage_error(f"--plan risk_aversion must be a number >= 0, got {text!r}")
+            planning["risk_aversion"] = float(value)
         elif len(path) == 2 and path[0] == "planner_kwargs":
             planning.setdefault("planner_kwargs", {})[path[1]] = value
         else:

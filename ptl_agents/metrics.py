@@ -150,7 +150,8 @@ def evaluate_episodes(
 
     :param first_episode: start at this episode of the sequence (its start state and
         planner noise), so that a long evaluation can be split into parts or resumed:
-        episodes ``k..k+n-1`` equal those of one run of ``k + n`` episodes. Needs an
+        episodes ``k..k+n-1`` equal those of one run of ``k + n`` episodes (with
+        ``deterministic=True``: stochastic planning draws from a running generator). Needs an
         env whose start states depend only on the reset count (the ptl_gym envs: the
         steps draw no randomness) and a single env.
     """

@@ -225,8 +225,10 @@ class MPCPolicy(BasePolicy):
         new_kwargs = {**self.planner_kwargs, **(planner_kwargs or {})}
         new_samples = self.n_samples if n_samples is None else int(n_samples)
         # built before anything is changed, so that bad keywords leave the policy as it was
+        # the old planner's seed, drawn at random when planner_seed is None, keeps the
+        # deterministic episodes' noise
         planner = make_planner(self.planner_name, self.action_dim, self.horizon, new_samples,
-                               self.planner_seed, **new_kwargs)  # fmt: skip
+                               self.planner.seed, **new_kwargs)  # fmt: skip
         planner.to(self.device)
         planner.load_state_dict(self.planner.state_dict())  # the noise stream goes on
         self.planner, self.planner_kwargs, self.n_samples = planner, new_kwargs, new_samples

@@ -132,14 +132,20 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
     obs = agent.env.reset()
     weights = {k: v.clone() for k, v in agent.policy.dynamics.state_dict().items()}
     before, _ = agent.predict(obs, deterministic=True)
+    agent.predict(obs)  # moves the running noise stream on
+    old_planner, stream = agent.policy.planner, agent.policy.planner.generator.get_state()
     with pytest.raises(TypeError, match="bad planner_kwargs"):
         agent.set_planning(planner_kwargs={"sigmaa": 0.5})
     with pytest.raises(ValueError, match="n_samples must be a whole number"):
         agent.set_planning(n_samples=0)
-    assert agent.policy.planner.sigma == agent.policy_kwargs["planner_kwargs"].get("sigma", 0.9)
-    again, _ = agent.predict(obs, deterministic=True)
-    np.testing.assert_array_equal(again, before)  # a refused change left the planner as it was
+    with pytest.raises(ValueError, match="risk_aversion must be"):
+        agent.set_planning(risk_aversion=float("nan"))
+    assert agent.policy.planner is old_planner and agent.policy.risk_aversion == 0.0
+    assert torch.equal(old_planner.generator.get_state(), stream)
     agent.set_planning(n_samples=16, planner_kwargs={"sigma": 0.05}, risk_aversion=1.0)
+    assert agent.policy.planner is not old_planner
+    assert agent.policy.planner.seed == old_planner.seed  # the deterministic noise is kept
+    assert torch.equal(agent.policy.planner.generator.get_state(), stream)  # and the stream
     after, _ = agent.predict(obs, deterministic=True)
     assert agent.policy.planner.sigma == 0.05 and agent.policy.risk_aversion == 1.0
     assert not np.allclose(after, before)
@@ -153,3 +159,6 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
         "n_samples": 64, "planner_kwargs": {"sigma": 0.5}}  # fmt: skip
     with pytest.raises(ConfigError, match="--plan sets n_samples"):
         planning_overrides(["horizon=3"])
+    for bad in ("n_samples=abc", "n_samples=true", "n_samples=", "risk_aversion=-1"):
+        with pytest.raises(ConfigError, match="--plan (n_samples|risk_aversion) must be"):
+            planning_overrides([bad])
