@@ -96,8 +96,9 @@ def main() -> None:
     def build(env: Any) -> GroundTruthPolicy:
         return GroundTruthPolicy(env, n_threads=args.threads, **settings)
 
+    thresholds = None
     for k in range(len(episodes), args.episodes):
-        new, _, _ = policy_episodes(build, args.env, 1, args.seed, first_episode=k)
+        new, thresholds, _ = policy_episodes(build, args.env, 1, args.seed, first_episode=k)
         episodes.extend(new)
         if args.output:
             with open(args.output, "a") as handle:
@@ -105,7 +106,9 @@ def main() -> None:
         print(f"episode {k}: {new[0]}", flush=True)
     minutes = (time.perf_counter() - start) / 60
     label = "ground truth (simulator as model)"
-    row = row_from_episodes(episodes[: args.episodes], label, *_thresholds(args.env))
+    # (RT, ST) from the runs above, or from a fresh env when every episode was in the file
+    thresholds = thresholds or _thresholds(args.env)
+    row = row_from_episodes(episodes[: args.episodes], label, *thresholds)
     oracle = aggregate_rows([row], label)
     hold = hold_pose_row(args.env, args.episodes, args.seed)
     mppi = settings["planner_kwargs"]

@@ -29,6 +29,11 @@ from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout
 from ptl_agents.precision import check_precision, resolve_precision
 
 
+def _check_risk_aversion(value: float) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"risk_aversion must be a finite number >= 0, got {value}")
+
+
 def _is_unit_box(space: spaces.Box) -> bool:
     return bool(np.all(space.low == -1.0) and np.all(space.high == 1.0))
 
@@ -115,8 +120,7 @@ class MPCPolicy(BasePolicy):
         drop_risk_lookahead: int = 5,
     ) -> None:
         check_precision(precision)
-        if not math.isfinite(risk_aversion) or risk_aversion < 0:
-            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion}")
+        _check_risk_aversion(risk_aversion)
         if not math.isfinite(drop_risk_weight) or drop_risk_weight < 0:
             raise ValueError(
                 f"drop_risk_weight must be a finite number >= 0, got {drop_risk_weight}"
@@ -218,15 +222,14 @@ class MPCPolicy(BasePolicy):
             (MPPI: ``sigma``, ``kappa``, ``beta``, ``noise_exponent``, ``include_mean``).
         :param risk_aversion: k of ``mean - k * std`` over the members' returns.
         """
-        if risk_aversion is not None and (not math.isfinite(risk_aversion) or risk_aversion < 0):
-            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion}")
+        if risk_aversion is not None:
+            _check_risk_aversion(risk_aversion)
         if n_samples is not None and (int(n_samples) != n_samples or n_samples < 1):
             raise ValueError(f"n_samples must be a whole number >= 1, got {n_samples}")
         new_kwargs = {**self.planner_kwargs, **(planner_kwargs or {})}
         new_samples = self.n_samples if n_samples is None else int(n_samples)
-        # built before anything is changed, so that bad keywords leave the policy as it was
-        # the old planner's seed, drawn at random when planner_seed is None, keeps the
-        # deterministic episodes' noise
+        # Built before anything changes, so bad keywords leave the policy as it was; the
+        # old planner's seed (random when planner_seed is None) keeps the deterministic noise.
         planner = make_planner(self.planner_name, self.action_dim, self.horizon, new_samples,
                                self.planner.seed, **new_kwargs)  # fmt: skip
         planner.to(self.device)
