@@ -17,6 +17,7 @@ import yaml
 
 from ptl_agents.models import NORMALIZER_UPDATES, WEIGHT_INITS
 from ptl_agents.planners import PLANNERS
+from ptl_agents.policies import PLANNING_KEYS, check_planning
 from ptl_agents.precision import PRECISIONS
 from ptl_agents.presets import PRESETS, TOTAL_TIMESTEPS, get_preset
 
@@ -70,6 +71,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "risk_aversion": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "drop_risk_weight": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "drop_risk_lookahead": (_whole(1), "a whole number >= 1"),
+    "deterministic_planning": (
+        _optional(lambda v: isinstance(v, dict) and set(v) <= set(PLANNING_KEYS)),
+        f"null or a mapping with keys among {list(PLANNING_KEYS)}",
+    ),
     "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),
@@ -116,10 +121,22 @@ def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
     elif len(path) == 2 and path[0] in ("planner_kwargs", "exploration_kwargs"):
         config.setdefault(path[0], {})
         config[path[0]] = {**config[path[0]], path[1]: value}
+    elif path[0] == "deterministic_planning" and len(path) in (2, 3):
+        overlay = dict(config.get("deterministic_planning") or {})
+        if len(path) == 3 and path[1] != "planner_kwargs":
+            raise ConfigError(
+                f"unknown key {'.'.join(path)!r}: only "
+                f"deterministic_planning.planner_kwargs.<name> nests further"
+            )
+        if len(path) == 3:
+            overlay["planner_kwargs"] = {**overlay.get("planner_kwargs", {}), path[2]: value}
+        else:
+            _set(overlay, path[1:], value)
+        config["deterministic_planning"] = overlay
     else:
         raise ConfigError(
-            f"unknown key {'.'.join(path)!r}: only planner_kwargs.<name> and "
-            f"exploration_kwargs.<name> may be nested"
+            f"unknown key {'.'.join(path)!r}: only planner_kwargs.<name>, "
+            f"exploration_kwargs.<name> and deterministic_planning.<key> may be nested"
         )
 
 
@@ -139,6 +156,17 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
             f"unknown planner_kwargs {bad} for planner {config['planner']!r}; "
             f"allowed: {allowed_planner}"
         )
+    overlay = config.get("deterministic_planning") or {}
+    bad = sorted(set(overlay.get("planner_kwargs") or {}) - set(allowed_planner))
+    if bad:
+        raise ConfigError(
+            f"unknown deterministic_planning.planner_kwargs {bad} for planner "
+            f"{config['planner']!r}; allowed: {allowed_planner}"
+        )
+    try:
+        check_planning(overlay)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"bad deterministic_planning: {err}") from err
     bad = sorted(set(config.get("exploration_kwargs", {})) - {"vel_min", "vel_max", "hold"})
     if bad:
         raise ConfigError(f"unknown exploration_kwargs {bad}; allowed: hold, vel_max, vel_min")

@@ -13,6 +13,7 @@ policy sets ``squash_output`` and maps actions with SB3's ``unscale_action``;
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -32,6 +33,38 @@ from ptl_agents.precision import check_precision, resolve_precision
 def _check_risk_aversion(value: float) -> None:
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"risk_aversion must be a finite number >= 0, got {value}")
+
+
+def _check_n_samples(value: Any) -> None:
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"n_samples must be a whole number >= 1, got {value}")
+
+
+#: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
+PLANNING_KEYS = ("n_samples", "planner_kwargs", "risk_aversion")
+
+
+def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
+    """A checked copy of planning settings (keys of :data:`PLANNING_KEYS`); ``{}`` for None."""
+    if planning is None:
+        return {}
+    if not isinstance(planning, dict):
+        raise TypeError(f"planning settings must be a dict, got {planning!r}")
+    unknown = sorted(set(planning) - set(PLANNING_KEYS))
+    if unknown:
+        raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
+    checked: dict[str, Any] = {}
+    if planning.get("n_samples") is not None:
+        _check_n_samples(planning["n_samples"])
+        checked["n_samples"] = int(planning["n_samples"])
+    if planning.get("risk_aversion") is not None:
+        _check_risk_aversion(planning["risk_aversion"])
+        checked["risk_aversion"] = float(planning["risk_aversion"])
+    if planning.get("planner_kwargs"):
+        if not isinstance(planning["planner_kwargs"], dict):
+            raise TypeError(f"planner_kwargs must be a dict, got {planning['planner_kwargs']!r}")
+        checked["planner_kwargs"] = dict(planning["planner_kwargs"])
+    return checked
 
 
 def _is_unit_box(space: spaces.Box) -> bool:
@@ -93,6 +126,11 @@ class MPCPolicy(BasePolicy):
         every predicted state, p from a classifier learned on the buffer's real drops
         (:mod:`ptl_agents.drop_risk`); 0 (default) has no classifier.
     :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
+    :param deterministic_planning: settings that replace the ones above when planning
+        with ``deterministic=True`` (evaluation and deployment): ``n_samples``,
+        ``planner_kwargs`` (merged into ``planner_kwargs``) and ``risk_aversion``. Training
+        rollouts plan with ``deterministic=False`` and keep the others, so an agent can
+        explore in training and play safe when evaluated. ``None``: the same settings.
     """
 
     def __init__(
@@ -118,6 +156,7 @@ class MPCPolicy(BasePolicy):
         risk_aversion: float = 0.0,
         drop_risk_weight: float = 0.0,
         drop_risk_lookahead: int = 5,
+        deterministic_planning: dict[str, Any] | None = None,
     ) -> None:
         check_precision(precision)
         _check_risk_aversion(risk_aversion)
@@ -170,6 +209,10 @@ class MPCPolicy(BasePolicy):
             planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
             **self.planner_kwargs,
         )  # fmt: skip
+        self.deterministic_planning = check_planning(deterministic_planning)
+        self._deterministic_planner = self._make_deterministic_planner(
+            self.planner, self.planner_kwargs, self.n_samples, self.deterministic_planning
+        )
         low = torch.as_tensor(action_space.low, dtype=torch.float32)
         high = torch.as_tensor(action_space.high, dtype=torch.float32)
         self.register_buffer("action_low", low, persistent=False)
@@ -197,6 +240,7 @@ class MPCPolicy(BasePolicy):
             risk_aversion=self.risk_aversion,
             drop_risk_weight=self.drop_risk_weight,
             drop_risk_lookahead=self.drop_risk_lookahead,
+            deterministic_planning=self.deterministic_planning,
         )
         return data
 
@@ -214,6 +258,7 @@ class MPCPolicy(BasePolicy):
         n_samples: int | None = None,
         planner_kwargs: dict[str, Any] | None = None,
         risk_aversion: float | None = None,
+        deterministic_only: bool = False,
     ) -> None:
         """Plan with other settings from now on; the model is unchanged.
 
@@ -221,22 +266,65 @@ class MPCPolicy(BasePolicy):
         :param planner_kwargs: planner keywords merged into the current ones
             (MPPI: ``sigma``, ``kappa``, ``beta``, ``noise_exponent``, ``include_mean``).
         :param risk_aversion: k of ``mean - k * std`` over the members' returns.
+        :param deterministic_only: change only what ``deterministic=True`` plans with
+            (``deterministic_planning``). Otherwise the settings given apply in both
+            modes: they leave ``deterministic_planning``, which keeps its other keys.
         """
-        if risk_aversion is not None:
-            _check_risk_aversion(risk_aversion)
-        if n_samples is not None and (int(n_samples) != n_samples or n_samples < 1):
-            raise ValueError(f"n_samples must be a whole number >= 1, got {n_samples}")
-        new_kwargs = {**self.planner_kwargs, **(planner_kwargs or {})}
-        new_samples = self.n_samples if n_samples is None else int(n_samples)
-        # Built before anything changes, so bad keywords leave the policy as it was; the
-        # old planner's seed (random when planner_seed is None) keeps the deterministic noise.
-        planner = make_planner(self.planner_name, self.action_dim, self.horizon, new_samples,
-                               self.planner.seed, **new_kwargs)  # fmt: skip
+        given = check_planning(
+            {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
+             "risk_aversion": risk_aversion}
+        )  # fmt: skip
+        overlay = {**self.deterministic_planning}
+        base_kwargs, base_samples = dict(self.planner_kwargs), self.n_samples
+        base_risk = self.risk_aversion
+        if deterministic_only:
+            overlay.update({k: v for k, v in given.items() if k != "planner_kwargs"})
+            if "planner_kwargs" in given:
+                overlay["planner_kwargs"] = {
+                    **overlay.get("planner_kwargs", {}),
+                    **given["planner_kwargs"],
+                }
+        else:
+            base_kwargs.update(given.get("planner_kwargs", {}))
+            base_samples = given.get("n_samples", base_samples)
+            base_risk = given.get("risk_aversion", base_risk)
+            for key in ("n_samples", "risk_aversion"):
+                if key in given:
+                    overlay.pop(key, None)
+            left = {
+                k: v for k, v in overlay.pop("planner_kwargs", {}).items()
+                if k not in given.get("planner_kwargs", {})
+            }  # fmt: skip
+            if left:
+                overlay["planner_kwargs"] = left
+        # Both planners are built before anything changes, so bad keywords leave the
+        # policy as it was; the old planner's seed (random when planner_seed is None)
+        # keeps the deterministic noise.
+        planner = make_planner(self.planner_name, self.action_dim, self.horizon, base_samples,
+                               self.planner.seed, **base_kwargs)  # fmt: skip
         planner.to(self.device)
         planner.load_state_dict(self.planner.state_dict())  # the noise stream goes on
-        self.planner, self.planner_kwargs, self.n_samples = planner, new_kwargs, new_samples
-        if risk_aversion is not None:
-            self.risk_aversion = float(risk_aversion)
+        deterministic = self._make_deterministic_planner(
+            planner, base_kwargs, base_samples, overlay
+        )
+        planner.deterministic_episode = self.planner.deterministic_episode
+        self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
+        self.risk_aversion, self.deterministic_planning = base_risk, overlay
+        self._deterministic_planner = deterministic
+
+    def _make_deterministic_planner(
+        self, planner: Any, kwargs: dict[str, Any], n_samples: int, overlay: dict[str, Any]
+    ) -> list[Any]:
+        # In a list, not an attribute: a planner attribute would be a submodule, and its
+        # buffers would change the saved state_dict. Empty: plan with ``planner``.
+        if "n_samples" not in overlay and not overlay.get("planner_kwargs"):
+            return []
+        deterministic = make_planner(
+            self.planner_name, self.action_dim, self.horizon,
+            overlay.get("n_samples", n_samples), planner.seed,
+            **{**kwargs, **overlay.get("planner_kwargs", {})},
+        )  # fmt: skip
+        return [deterministic]
 
     def reset_optimizer(self, learning_rate: float) -> None:
         """A fresh optimizer over the model's trainable parameters.
@@ -260,12 +348,18 @@ class MPCPolicy(BasePolicy):
             action = self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
         return self.reward_fn(obs, action, next_obs)
 
-    def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1]."""
+    def predicted_returns(
+        self, obs: torch.Tensor, actions: torch.Tensor, risk_aversion: float | None = None
+    ) -> torch.Tensor:
+        """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1].
+
+        :param risk_aversion: k of ``mean - k * std``; None: the policy's ``risk_aversion``.
+        """
         self.dynamics.compute_dtype = self.compute_dtype
+        risk = self.risk_aversion if risk_aversion is None else risk_aversion
         return rollout_returns(
             self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
-            self.termination_penalty, self.state_correction, self.risk_aversion,
+            self.termination_penalty, self.state_correction, risk,
             self._drop_risk_penalty if bool(self.drop_risk_fitted) else None,
         )  # fmt: skip
 
@@ -292,9 +386,14 @@ class MPCPolicy(BasePolicy):
         obs = obs.to(device=self.device, dtype=torch.float32)
         mean = self._warm_start(state, episode_start, obs.shape[0])
         mean_t = torch.as_tensor(mean, device=self.device)
-        actions, new_mean = self.planner.plan(
-            obs, mean_t, self.predicted_returns, deterministic=deterministic
-        )
+        planner, evaluate = self.planner, self.predicted_returns
+        if deterministic and self.deterministic_planning:
+            if self._deterministic_planner:
+                planner = self._deterministic_planner[0].to(self.device)
+                planner.deterministic_episode = self.planner.deterministic_episode
+            risk = self.deterministic_planning.get("risk_aversion", self.risk_aversion)
+            evaluate = functools.partial(self.predicted_returns, risk_aversion=risk)
+        actions, new_mean = planner.plan(obs, mean_t, evaluate, deterministic=deterministic)
         return actions, new_mean.cpu().numpy()
 
     def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:

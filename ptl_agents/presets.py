@@ -68,6 +68,14 @@ CPU: dict[str, Any] = {
     "reinitialize_model": False,
     "precision": "auto",
     "known_targets": True,
+    # Evaluation plans safer than training explores: on the two 120-minute Baoding-Big
+    # models a lower kappa (an average over more candidates: smaller, surer moves),
+    # risk aversion 1 and the noise-free mean kept all 40 episodes (0.55 as trained)
+    # and beat the hold pose's reward, at less rotation (docs/results.md).
+    "deterministic_planning": {
+        "risk_aversion": 1.0,
+        "planner_kwargs": {"kappa": 10.0, "include_mean": True},
+    },
 }
 
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
@@ -116,4 +124,9 @@ def get_preset(name: str) -> dict[str, Any]:
     preset = dict(PRESETS[name])
     preset["planner_kwargs"] = dict(preset["planner_kwargs"])
     preset["net_arch"] = list(preset["net_arch"])
+    if preset.get("deterministic_planning"):
+        overlay = dict(preset["deterministic_planning"])
+        if "planner_kwargs" in overlay:
+            overlay["planner_kwargs"] = dict(overlay["planner_kwargs"])
+        preset["deterministic_planning"] = overlay
     return preset

@@ -48,7 +48,7 @@ from ptl_agents.models import (
     fit_dynamics,
 )
 from ptl_agents.planners import RewardFn
-from ptl_agents.policies import MPCPolicy
+from ptl_agents.policies import MPCPolicy, check_planning
 from ptl_agents.precision import check_precision, describe_precision
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
 
@@ -113,6 +113,11 @@ class PTLAgent(OffPolicyAlgorithm):
         drops at every training and adds ``-w * termination_penalty * p(drop within
         drop_risk_lookahead steps)`` per predicted state (see :mod:`ptl_agents.drop_risk`).
     :param drop_risk_lookahead: steps ahead within which a drop counts (5).
+    :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
+        plans with instead: ``n_samples``, ``planner_kwargs`` (merged) and
+        ``risk_aversion``; training rollouts keep the settings above. E.g. the ``cpu``
+        preset explores with kappa 20 and evaluates risk-averse (see
+        :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
         ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
@@ -171,6 +176,7 @@ class PTLAgent(OffPolicyAlgorithm):
         risk_aversion: float = 0.0,
         drop_risk_weight: float = 0.0,
         drop_risk_lookahead: int = 5,
+        deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
@@ -233,6 +239,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "risk_aversion": float(risk_aversion),
             "drop_risk_weight": float(drop_risk_weight),
             "drop_risk_lookahead": int(drop_risk_lookahead),
+            "deterministic_planning": check_planning(deterministic_planning),
         }
         super().__init__(
             policy,
@@ -330,16 +337,18 @@ class PTLAgent(OffPolicyAlgorithm):
         n_samples: int | None = None,
         planner_kwargs: dict[str, Any] | None = None,
         risk_aversion: float | None = None,
+        deterministic_only: bool = False,
     ) -> None:
         """Plan with other settings from now on (e.g. to evaluate a trained model with
         another sigma); the model is unchanged, and a saved agent keeps the new settings.
 
         See :meth:`MPCPolicy.set_planning`.
         """
-        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion)
+        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only)
         self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
         self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
         self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
+        self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
 
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
@@ -795,6 +804,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "risk_aversion": pk.get("risk_aversion", 0.0),
             "drop_risk_weight": pk.get("drop_risk_weight", 0.0),
             "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
+            "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
             "exploration_kwargs": dict(self.exploration_kwargs),
             "buffer_size": self.buffer_size,
             "precision": self.precision,

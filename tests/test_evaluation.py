@@ -162,3 +162,52 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
     for bad in ("n_samples=abc", "n_samples=true", "n_samples=", "risk_aversion=-1"):
         with pytest.raises(ConfigError, match="--plan (n_samples|risk_aversion) must be"):
             planning_overrides([bad])
+
+
+def test_deterministic_planning_changes_evaluation_not_training(tmp_path):
+    import pytest
+
+    from ptl_agents.config import ConfigError, resolve
+
+    overlay = {"n_samples": 16, "planner_kwargs": {"sigma": 0.05}, "risk_aversion": 1.0}
+    safe = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, deterministic_planning=overlay,
+                    **TINY).learn(total_timesteps=12)  # fmt: skip
+    plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    # training planned with the base settings: the same data and the same model
+    np.testing.assert_array_equal(safe.replay_buffer.actions, plain.replay_buffer.actions)
+    for key, value in safe.policy.dynamics.state_dict().items():
+        assert torch.equal(value, plain.policy.dynamics.state_dict()[key])
+    obs = plain.env.reset()
+    as_trained, _ = plain.predict(obs, deterministic=True)
+    evaluated, _ = safe.predict(obs, deterministic=True)
+    assert not np.allclose(evaluated, as_trained)
+    plain.set_planning(**overlay)  # the overlay's settings in both modes
+    np.testing.assert_allclose(plain.predict(obs, deterministic=True)[0], evaluated)
+    assert safe.policy.planner.sigma == 0.9 and safe.policy.n_samples == 8  # base kept
+    safe.save(tmp_path / "safe.zip")
+    loaded = PTLAgent.load(tmp_path / "safe.zip")
+    assert loaded.policy.deterministic_planning == overlay
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], evaluated)
+    # a setting given for both modes leaves the overlay; deterministic_only edits only it
+    loaded.set_planning(risk_aversion=0.5, planner_kwargs={"kappa": 5.0})
+    assert loaded.policy.deterministic_planning == {"n_samples": 16,
+                                                    "planner_kwargs": {"sigma": 0.05}}  # fmt: skip
+    assert loaded.policy.risk_aversion == 0.5 and loaded.policy.planner.kappa == 5.0
+    loaded.set_planning(planner_kwargs={"sigma": 0.2}, deterministic_only=True)
+    assert loaded.policy._deterministic_planner[0].sigma == 0.2
+    assert loaded.policy.planner.sigma == 0.9
+    assert loaded.policy_kwargs["deterministic_planning"]["planner_kwargs"] == {"sigma": 0.2}
+    before = dict(loaded.policy.deterministic_planning)
+    with pytest.raises(TypeError, match="bad planner_kwargs"):
+        loaded.set_planning(planner_kwargs={"sigmaa": 1.0}, deterministic_only=True)
+    assert loaded.policy.deterministic_planning == before
+    for bad, match in (({"horizon": 3}, "unknown keys"), ({"n_samples": 0}, "n_samples must"),
+                       ({"risk_aversion": -1.0}, "risk_aversion must")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", deterministic_planning=bad, **TINY)
+    config = resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kappa=7"])
+    assert config["deterministic_planning"]["planner_kwargs"]["kappa"] == 7
+    with pytest.raises(ConfigError, match="deterministic_planning.planner_kwargs"):
+        resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kapa=7"])
+    with pytest.raises(ConfigError, match="deterministic_planning"):
+        resolve("cpu", overrides=["deterministic_planning.horizon=3"])
