@@ -43,7 +43,13 @@ import numpy as np
 
 from ptl_agents import config as cfg
 from ptl_agents import runs
-from ptl_agents.evaluation import COLUMNS, HoldPosePolicy, evaluate_policy_row, format_table
+from ptl_agents.evaluation import (
+    COLUMNS,
+    EVAL_SEED,
+    HoldPosePolicy,
+    evaluate_policy_row,
+    format_table,
+)
 from ptl_gym.envs.base import usable_cores
 
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
@@ -94,8 +100,6 @@ POINT_COLUMNS = ("row", "seed", "target_minutes", "training_minutes", "env_steps
                  "n_trainings", "eval_seconds", "episodes", *METRICS, "reward_std",
                  "length_mean")  # fmt: skip
 POINTS_FILE, REFERENCE_FILE = "points.json", "reference.json"
-#: Start-state seed of every evaluation env: all points, seeds and rows see the same episodes.
-EVAL_SEED = 1000
 _EPS = 1e-9
 
 

@@ -238,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="plan with this setting instead of the agent's own: n_samples, "
                                "risk_aversion or planner_kwargs.<name> (e.g. "
                                "planner_kwargs.sigma=0.5); repeatable")  # fmt: skip
+    evaluate.add_argument("--eval-seed", type=int, default=None,
+                          help="seed of the evaluation episodes (default: the benchmarks' and "
+                               "tables' episodes; another seed gives held-out ones)")  # fmt: skip
     evaluate.add_argument("--threads", type=int, default=None,
                           help="torch threads, >= 1 (default: torch's choice)")  # fmt: skip
     evaluate.add_argument(
@@ -390,19 +393,29 @@ def cmd_transfer(args: argparse.Namespace) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    from ptl_agents.evaluation import evaluate_agents, write_results
+    from ptl_agents.evaluation import EVAL_SEED, evaluate_agents, write_results
 
     _at_least(args, "episodes")
     _threads(args)
     for path in args.agents:
         _check_agent_on(path, args.env_id)
+    if args.eval_seed is None:
+        args.eval_seed = EVAL_SEED
+    if args.eval_seed < 0:
+        raise _usage_error(f"--eval-seed must be >= 0, got {args.eval_seed}")
     planning = planning_overrides(args.plan)
-    label = args.label
-    if planning:  # the row says how it planned, and the run's own results stay as they are
-        label = f"{label} ({', '.join(args.plan)})"
-    name = "results-plan" if planning else "results"
-    rows = evaluate_agents(args.agents, args.env_id, args.episodes, label=label,
-                           planning=planning)  # fmt: skip
+    label, name = args.label, "results"
+    # The row says how it planned and on which episodes; the run's own results stay.
+    held_out = [f"eval seed {args.eval_seed}"] if args.eval_seed != EVAL_SEED else []
+    notes = list(args.plan) + held_out
+    if notes:
+        label = f"{label} ({', '.join(notes)})"
+    if planning:
+        name += "-plan"
+    if args.eval_seed != EVAL_SEED:
+        name += f"-seed{args.eval_seed}"
+    rows = evaluate_agents(args.agents, args.env_id, args.episodes, seed=args.eval_seed,
+                           label=label, planning=planning)  # fmt: skip
     output = args.output or args.agents[0].parent
     write_results(rows, output, name)
     _print_table(rows)

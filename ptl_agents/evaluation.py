@@ -37,6 +37,8 @@ _SUMMARY_KEY = {"reward": "total_reward_mean"}
 #: episode starts elsewhere; a noise-free reset with deterministic planning repeats
 #: one episode for the hold pose and the ground-truth planner.
 EVAL_RESET_NOISE = 0.02
+#: Seed of the evaluation envs: every table and benchmark evaluates on its episodes.
+EVAL_SEED = 1000
 
 
 class HoldPosePolicy:
@@ -125,7 +127,7 @@ def evaluate_agents(
     agents: Sequence[Any],
     env_id: str,
     n_episodes: int = 10,
-    seed: int = 1000,
+    seed: int = EVAL_SEED,
     label: str = "agent",
     include_hold_pose: bool = True,
     reset_noise: float = EVAL_RESET_NOISE,
@@ -161,7 +163,7 @@ def evaluate_agents(
 
 
 def hold_pose_row(
-    env_id: str, n_episodes: int = 10, seed: int = 1000, reset_noise: float = EVAL_RESET_NOISE
+    env_id: str, n_episodes: int = 10, seed: int = EVAL_SEED, reset_noise: float = EVAL_RESET_NOISE
 ) -> dict[str, Any]:
     """The reference row of the zero action (the hand holds its rest pose)."""
     action_dim = gym.make(env_id).action_space.shape[0]
@@ -174,7 +176,7 @@ def hold_pose_row(
 def ground_truth_row(
     env_id: str,
     n_episodes: int = 10,
-    seed: int = 1000,
+    seed: int = EVAL_SEED,
     label: str = "ground truth (simulator as model)",
     reset_noise: float = EVAL_RESET_NOISE,
     first_episode: int = 0,

@@ -179,6 +179,22 @@ def test_zero_episodes_and_steps(trained, tmp_path, capsys):
     assert not out.exists() and not (tmp_path / "v.mp4").exists()
 
 
+def test_evaluate_on_held_out_episodes(trained, tmp_path, capsys):
+    agent = str(trained / "agent.zip")
+    out = tmp_path / "eval"
+    _fails(capsys, ["evaluate", agent, "PTL-Baoding-Big-v0", "--eval-seed", "-1", "--output",
+                    str(out)], "--eval-seed must be >= 0, got -1")  # fmt: skip
+    assert not out.exists()
+    for seed in ("1000", "7"):
+        assert main(["evaluate", agent, "PTL-Baoding-Big-v0", "--episodes", "1", "--eval-seed",
+                     seed, "--output", str(out)]) == 0  # fmt: skip
+    default = json.loads((out / "results.json").read_text())
+    held_out = json.loads((out / "results-seed7.json").read_text())
+    assert default[0]["label"] == "agent" and held_out[0]["label"] == "agent (eval seed 7)"
+    # other start states: the hold pose, which has no planner noise, scores otherwise
+    assert default[1]["reward"] != held_out[1]["reward"]
+
+
 def test_a_baoding_agent_on_a_cube_env_names_both_shapes(trained, tmp_path, capsys):
     import gymnasium as gym
 
