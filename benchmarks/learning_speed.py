@@ -77,6 +77,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
     "include_mean": {"planner_kwargs.include_mean": True},
     "drop_risk": {"drop_risk_weight": 0.2},
+    # every row is evaluated with the preset's deterministic_planning; this one as trained
+    "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
     # planner combination on the 120-minute sigma-0.3 models (docs/results.md)
     "robust_planning": {
@@ -225,7 +227,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     if not todo:
         return state["points"]
     if (path / runs.AGENT_FILE).exists():
-        agent = runs._resume(path, env_id)
+        agent = runs._resume(path, env_id, config)
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
     for target in todo:
@@ -283,7 +285,12 @@ def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
     action_dim = gym.make(env_id).action_space.shape[0]
     wanted["hold pose (zero action)"] = (common, HoldPosePolicy(action_dim))
     if args.ground_truth_episodes > 0:
+        # the agents' evaluation planner (a one-member model has no risk term)
         planner = {k: config[k] for k in ("planner", "horizon", "n_samples", "planner_kwargs")}
+        overlay = config.get("deterministic_planning") or {}
+        planner["planner_kwargs"] = {**planner["planner_kwargs"],
+                                     **overlay.get("planner_kwargs", {})}  # fmt: skip
+        planner["n_samples"] = overlay.get("n_samples", planner["n_samples"])
         key = {**common, "episodes": args.ground_truth_episodes, **planner}
 
         def build(env: Any) -> GroundTruthPolicy:

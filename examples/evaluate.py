@@ -15,7 +15,7 @@ import argparse
 from pathlib import Path
 
 import ptl_gym  # noqa: F401  (registers the env ids)
-from ptl_agents.evaluation import evaluate_agents, format_table, write_results
+from ptl_agents.evaluation import EVAL_SEED, evaluate_agents, format_table, write_results
 
 
 def main() -> None:
@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("agents", nargs="+", type=Path, help="PTLAgent checkpoints")
     parser.add_argument("--env", required=True, help="evaluation env id")
     parser.add_argument("--episodes", type=int, default=10, help="rollouts per agent (K)")
-    parser.add_argument("--seed", type=int, default=1000, help="seed of the evaluation envs")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation envs")
     parser.add_argument("--label", default="agent")
     parser.add_argument("--name", default="results", help="base name of the written files")
     parser.add_argument("--output", type=Path, default=Path("outputs/evaluation"))

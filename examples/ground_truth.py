@@ -8,8 +8,10 @@ prints it in the results-table format beside the hold-pose row. It is slow: abou
 
     python examples/ground_truth.py --env PTL-Baoding-Big-v0 --episodes 3 --n-samples 200
 
-``--preset cpu`` plans with that preset's planner settings (N, H, kappa, sigma,
-beta), so the oracle is measured as the agents plan. With ``--output FILE.jsonl``
+``--preset cpu`` plans with that preset's training planner settings (N, H, kappa,
+sigma, beta), so the oracle is measured as the agents plan; add
+``--evaluation-planner`` for the settings they are evaluated with
+(``deterministic_planning``). With ``--output FILE.jsonl``
 each finished episode is appended to the file, and a rerun with the same settings
 goes on from the first missing episode (the same episodes as one uninterrupted
 run), so a long calibration survives being stopped.
@@ -28,6 +30,7 @@ from typing import Any
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents.config import PRESETS
 from ptl_agents.evaluation import (
+    EVAL_SEED,
     aggregate_rows,
     format_table,
     hold_pose_row,
@@ -40,7 +43,11 @@ from ptl_agents.metrics import EpisodeMetrics
 
 def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     """N, H and the MPPI keywords: the preset's (if given), then the explicit options."""
-    preset = PRESETS[args.preset] if args.preset else {}
+    preset = dict(PRESETS[args.preset]) if args.preset else {}
+    if args.evaluation_planner and preset.get("deterministic_planning"):
+        overlay = preset["deterministic_planning"]  # a one-member model has no risk term
+        preset["planner_kwargs"] = {**preset["planner_kwargs"], **overlay.get("planner_kwargs", {})}
+        preset["n_samples"] = overlay.get("n_samples", preset["n_samples"])
     mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **preset.get("planner_kwargs", {})}
     for name in ("kappa", "sigma", "beta"):
         if getattr(args, name) is not None:
@@ -72,12 +79,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="plan with this preset's N, H and MPPI settings")  # fmt: skip
+    parser.add_argument("--evaluation-planner", action="store_true",
+                        help="with --preset: its evaluation (deterministic_planning) settings, "
+                             "not its training ones")  # fmt: skip
     parser.add_argument("--n-samples", type=int, default=None, help="default 200 or the preset's")
     parser.add_argument("--horizon", type=int, default=None, help="default 7 or the preset's")
     parser.add_argument("--kappa", type=float, default=None, help="default 20 or the preset's")
     parser.add_argument("--sigma", type=float, default=None, help="default 0.9 or the preset's")
     parser.add_argument("--beta", type=float, default=None, help="default 0.6 or the preset's")
-    parser.add_argument("--seed", type=int, default=1000, help="seed of the evaluation env")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
     parser.add_argument("--output", type=pathlib.Path, default=None,
                         help="a .jsonl of finished episodes, resumed if it exists")  # fmt: skip

@@ -237,7 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE",
                           help="plan with this setting instead of the agent's own: n_samples, "
                                "risk_aversion or planner_kwargs.<name> (e.g. "
-                               "planner_kwargs.sigma=0.5); repeatable")  # fmt: skip
+                               "planner_kwargs.sigma=0.5), on top of the agent's evaluation "
+                               "settings; deterministic_planning=null drops those first (plan "
+                               "as trained); repeatable")  # fmt: skip
     evaluate.add_argument("--eval-seed", type=int, default=None,
                           help="seed of the evaluation episodes (default: the benchmarks' and "
                                "tables' episodes; another seed gives held-out ones)")  # fmt: skip
@@ -441,9 +443,12 @@ def planning_overrides(texts: list[str]) -> dict[str, Any]:
             planning["risk_aversion"] = float(value)
         elif len(path) == 2 and path[0] == "planner_kwargs":
             planning.setdefault("planner_kwargs", {})[path[1]] = value
+        elif path == ["deterministic_planning"] and value is None:
+            planning["deterministic_planning"] = None  # evaluate as the agent trained
         else:
             raise _usage_error(
-                f"--plan sets n_samples, risk_aversion or planner_kwargs.<name>; got {text!r}"
+                f"--plan sets n_samples, risk_aversion, planner_kwargs.<name> or "
+                f"deterministic_planning=null; got {text!r}"
             )
     return planning
 

@@ -114,7 +114,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
-    if len(path) == 1 and isinstance(value, dict) and isinstance(config.get(path[0]), dict):
+    if path == ["deterministic_planning"] and isinstance(value, dict) and config.get(path[0]):
+        for key, item in value.items():  # its planner_kwargs merge too, as the top level's
+            _set(config, [path[0], key], item)
+    elif len(path) == 1 and isinstance(value, dict) and isinstance(config.get(path[0]), dict):
         config[path[0]] = {**config[path[0]], **value}  # a mapping updates, not replaces
     elif len(path) == 1:
         config[path[0]] = value
@@ -130,8 +133,10 @@ def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
             )
         if len(path) == 3:
             overlay["planner_kwargs"] = {**overlay.get("planner_kwargs", {}), path[2]: value}
+        elif path[1] == "planner_kwargs" and isinstance(value, dict):
+            overlay["planner_kwargs"] = {**overlay.get("planner_kwargs", {}), **value}
         else:
-            _set(overlay, path[1:], value)
+            overlay[path[1]] = value
         config["deterministic_planning"] = overlay
     else:
         raise ConfigError(
@@ -157,16 +162,16 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
             f"allowed: {allowed_planner}"
         )
     overlay = config.get("deterministic_planning") or {}
+    try:
+        check_planning(overlay)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"bad deterministic_planning: {err}") from err
     bad = sorted(set(overlay.get("planner_kwargs") or {}) - set(allowed_planner))
     if bad:
         raise ConfigError(
             f"unknown deterministic_planning.planner_kwargs {bad} for planner "
             f"{config['planner']!r}; allowed: {allowed_planner}"
         )
-    try:
-        check_planning(overlay)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"bad deterministic_planning: {err}") from err
     bad = sorted(set(config.get("exploration_kwargs", {})) - {"vel_min", "vel_max", "hold"})
     if bad:
         raise ConfigError(f"unknown exploration_kwargs {bad}; allowed: hold, vel_max, vel_min")

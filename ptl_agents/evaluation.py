@@ -143,8 +143,9 @@ def evaluate_agents(
     :param include_hold_pose: add the zero-action reference row.
     :param reset_noise: the evaluation envs' ``reset_noise_scale``.
     :param planning: plan with these settings instead of the agents' own
-        (:meth:`~ptl_agents.PTLAgent.set_planning` keywords; agent objects passed in
-        keep them afterwards).
+        (:meth:`~ptl_agents.PTLAgent.set_planning` keywords, and
+        ``deterministic_planning``, which replaces the agents' evaluation settings
+        first, None: plan as trained; agent objects passed in keep them afterwards).
     :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
     """
     from ptl_agents.ptl import PTLAgent
@@ -154,6 +155,9 @@ def evaluate_agents(
         if not hasattr(agent, "predict"):
             agent = PTLAgent.load(agent, env=gym.make(env_id))
         if planning:
+            planning = dict(planning)
+            if "deterministic_planning" in planning:
+                agent.set_deterministic_planning(planning.pop("deterministic_planning"))
             agent.set_planning(**planning)
         per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label, reset_noise))
     rows = [aggregate_rows(per_agent, label)]

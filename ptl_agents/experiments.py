@@ -242,6 +242,14 @@ def run_cell(
                 f"{finished[1]} evaluation episodes; this run asks for {source_label} with "
                 f"{config['eval_episodes']}: use another output folder"
             )
+        # cells finished before evaluation planning existed were evaluated without it
+        evaluated_with = result.get("deterministic_planning") or None
+        if evaluated_with != (config.get("deterministic_planning") or None):
+            raise ValueError(
+                f"cell {folder} was evaluated with deterministic_planning={evaluated_with}; "
+                f"this run evaluates with {config.get('deterministic_planning') or None}: use "
+                f"another output folder"
+            )
     else:
         import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
         from ptl_agents.pretrained import is_pretrained_name
@@ -261,7 +269,13 @@ def run_cell(
                              iterations=iterations)  # fmt: skip
         rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"],
                             row.label)  # fmt: skip
-        result = {"seed": seed, **rows[0], "hold_pose": rows[1], "source": source_label}
+        result = {
+            "seed": seed,
+            **rows[0],
+            "hold_pose": rows[1],
+            "source": source_label,
+            "deterministic_planning": config.get("deterministic_planning") or None,
+        }
         _write_json(folder / DONE_FILE, result)
     # a shared cell is labelled by the table that reads it
     result["row"] = row.label

@@ -54,16 +54,22 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
     checked: dict[str, Any] = {}
-    if planning.get("n_samples") is not None:
-        _check_n_samples(planning["n_samples"])
-        checked["n_samples"] = int(planning["n_samples"])
-    if planning.get("risk_aversion") is not None:
-        _check_risk_aversion(planning["risk_aversion"])
-        checked["risk_aversion"] = float(planning["risk_aversion"])
-    if planning.get("planner_kwargs"):
-        if not isinstance(planning["planner_kwargs"], dict):
-            raise TypeError(f"planner_kwargs must be a dict, got {planning['planner_kwargs']!r}")
-        checked["planner_kwargs"] = dict(planning["planner_kwargs"])
+    samples, kwargs, risk = (planning.get(k) for k in PLANNING_KEYS)
+    if samples is not None:
+        if not isinstance(samples, (int, float)) or isinstance(samples, bool):
+            raise ValueError(f"n_samples must be a whole number >= 1, got {samples!r}")
+        _check_n_samples(samples)
+        checked["n_samples"] = int(samples)
+    if risk is not None:
+        if not isinstance(risk, (int, float)) or isinstance(risk, bool):
+            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk!r}")
+        _check_risk_aversion(risk)
+        checked["risk_aversion"] = float(risk)
+    if kwargs is not None:
+        if not isinstance(kwargs, dict):
+            raise TypeError(f"planner_kwargs must be a dict, got {kwargs!r}")
+        if kwargs:
+            checked["planner_kwargs"] = dict(kwargs)
     return checked
 
 
@@ -311,6 +317,14 @@ class MPCPolicy(BasePolicy):
         self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
         self.risk_aversion, self.deterministic_planning = base_risk, overlay
         self._deterministic_planner = deterministic
+
+    def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
+        """Replace what ``deterministic=True`` plans with (None: the training settings)."""
+        checked = check_planning(planning)
+        deterministic = self._make_deterministic_planner(
+            self.planner, self.planner_kwargs, self.n_samples, checked
+        )  # built first: bad keywords leave the policy as it was
+        self.deterministic_planning, self._deterministic_planner = checked, deterministic
 
     def _make_deterministic_planner(
         self, planner: Any, kwargs: dict[str, Any], n_samples: int, overlay: dict[str, Any]

@@ -34,6 +34,8 @@ PAPER: dict[str, Any] = {
     "precision": "float32",
     # the paper's PDDM scores the model's predicted targets
     "known_targets": False,
+    # evaluation plans as training does
+    "deterministic_planning": None,
 }
 
 QUICK: dict[str, Any] = {

@@ -350,6 +350,13 @@ class PTLAgent(OffPolicyAlgorithm):
         self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
 
+    def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
+        """Replace what ``predict(..., deterministic=True)`` plans with: ``n_samples``,
+        ``planner_kwargs`` (merged into the training ones), ``risk_aversion``; None plans
+        as training does. The model is unchanged; a saved agent keeps it."""
+        self.policy.set_deterministic_planning(planning)
+        self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
+
     def _read_task(self, env: VecEnv) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
         task = first_env_attr(env, "task")

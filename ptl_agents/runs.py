@@ -36,9 +36,10 @@ CONFIG_FILE = "config.yaml"
 #: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
 RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
              "results.md", "results.csv", "results.json")  # fmt: skip
-#: Keys a continued run may change: how long it runs and how it is evaluated. Any other
-#: difference would describe an agent other than the checkpoint's.
-CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes")
+#: Keys a continued run may change: how long it runs and how it is evaluated (a resumed
+#: agent takes the new ``deterministic_planning``). Any other difference would describe
+#: an agent other than the checkpoint's.
+CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "deterministic_planning")
 
 
 class RunConflict(cfg.ConfigError):
@@ -214,7 +215,7 @@ def train_run(
         folder, {"command": "train", "env": env_id, **config}, resume, overwrite
     )
     if resumed:
-        agent = _resume(folder, env_id, log)
+        agent = _resume(folder, env_id, config, log)
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
     _logger(agent, folder, verbose, resumed)
@@ -247,7 +248,7 @@ def transfer_run(
               "selection": selection, "source_buffer": buffer, **config}  # fmt: skip
     resumed = prepare_folder(folder, record, resume, overwrite)
     if resumed:
-        agent = _resume(folder, env_id, log)
+        agent = _resume(folder, env_id, config, log)
     else:
         kwargs = cfg.agent_kwargs(config)
         agent = PTLAgent.transfer(source, env_id, method=method, selection=selection,
@@ -343,9 +344,14 @@ def buffer_file(folder: str | pathlib.Path) -> pathlib.Path | None:
 
 
 def _resume(
-    folder: pathlib.Path, env_id: str, log: Callable[[str], None] | None = None
+    folder: pathlib.Path,
+    env_id: str,
+    config: dict[str, Any],
+    log: Callable[[str], None] | None = None,
 ) -> PTLAgent:
     agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
+    if "deterministic_planning" in config:
+        agent.set_deterministic_planning(config["deterministic_planning"])
     buffer = buffer_file(folder)
     if buffer is not None:
         agent.load_replay_buffer(buffer)

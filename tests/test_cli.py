@@ -191,7 +191,8 @@ def test_evaluate_on_held_out_episodes(trained, tmp_path, capsys):
     default = json.loads((out / "results.json").read_text())
     held_out = json.loads((out / "results-seed7.json").read_text())
     assert default[0]["label"] == "agent" and held_out[0]["label"] == "agent (eval seed 7)"
-    # other start states: the hold pose, which has no planner noise, scores otherwise
+    # other start states: the agent and the hold pose score otherwise
+    assert default[0]["mean_final_score"] != held_out[0]["mean_final_score"]
     assert default[1]["reward"] != held_out[1]["reward"]
 
 
@@ -276,6 +277,22 @@ def test_resume_says_so_refuses_another_config_and_overwrite_starts_afresh(
     assert yaml.safe_load((run / "config.yaml").read_text())["n_samples"] == 64
     assert (run / "notes.txt").read_text() == "mine"
     assert not old_events & set(run.glob("events.out.tfevents.*"))
+
+
+def test_a_resumed_run_takes_new_evaluation_planning(trained, tmp_path):
+    from ptl_agents import PTLAgent
+
+    run = tmp_path / "rs"
+    shutil.copytree(trained, run)
+    overlay = "deterministic_planning={risk_aversion: 2.0, planner_kwargs: {kappa: 5.0}}"
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", overlay, "--output",
+                 str(run)]) == 0  # fmt: skip
+    agent = PTLAgent.load(run / "agent.zip")
+    assert agent.policy.deterministic_planning == {"risk_aversion": 2.0,
+                                                   "planner_kwargs": {"kappa": 5.0}}  # fmt: skip
+    assert agent.policy.planner.kappa != 5.0  # training's planner is untouched
+    assert yaml.safe_load((run / "config.yaml").read_text())["deterministic_planning"] == {
+        "risk_aversion": 2.0, "planner_kwargs": {"kappa": 5.0}}  # fmt: skip
 
 
 def test_a_checkpoint_without_its_config_is_not_guessed(trained, tmp_path, capsys):

@@ -167,6 +167,7 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
 def test_deterministic_planning_changes_evaluation_not_training(tmp_path):
     import pytest
 
+    from ptl_agents.cli import planning_overrides
     from ptl_agents.config import ConfigError, resolve
 
     overlay = {"n_samples": 16, "planner_kwargs": {"sigma": 0.05}, "risk_aversion": 1.0}
@@ -205,8 +206,25 @@ def test_deterministic_planning_changes_evaluation_not_training(tmp_path):
                        ({"risk_aversion": -1.0}, "risk_aversion must")):  # fmt: skip
         with pytest.raises(ValueError, match=match):
             PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", deterministic_planning=bad, **TINY)
+    # replaced whole: None plans as trained again
+    safe.set_deterministic_planning(None)
+    np.testing.assert_allclose(safe.predict(obs, deterministic=True)[0], as_trained)
+    assert safe.policy_kwargs["deterministic_planning"] == {}
+    assert planning_overrides(["deterministic_planning=null"]) == {"deterministic_planning": None}
     config = resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kappa=7"])
-    assert config["deterministic_planning"]["planner_kwargs"]["kappa"] == 7
+    assert config["deterministic_planning"]["planner_kwargs"] == {"kappa": 7, "include_mean": True}
+    # a mapping merges into the preset's, one level down too; null clears it
+    config = resolve("cpu", overrides=["deterministic_planning={planner_kwargs: {beta: 0.5}}"])
+    assert config["deterministic_planning"] == {
+        "risk_aversion": 1.0,
+        "planner_kwargs": {"kappa": 10.0, "include_mean": True, "beta": 0.5},
+    }
+    cleared = resolve("cpu", overrides=["deterministic_planning=null"])
+    assert cleared["deterministic_planning"] is None
+    for bad in ("deterministic_planning.planner_kwargs=5",
+                "deterministic_planning.risk_aversion=true"):  # fmt: skip
+        with pytest.raises(ConfigError, match="bad deterministic_planning"):
+            resolve("cpu", overrides=[bad])
     with pytest.raises(ConfigError, match="deterministic_planning.planner_kwargs"):
         resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kapa=7"])
     with pytest.raises(ConfigError, match="deterministic_planning"):

@@ -124,6 +124,11 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
     with pytest.raises(ValueError, match="was finished from source .* use another output"):
         ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[5], use_ray=False,
                           source=other, log=lambda _: None)  # fmt: skip
+    # nor a cell evaluated with other evaluation planning
+    safer = cfg.resolve("tiny", None, ["eval_episodes=1", "deterministic_planning.risk_aversion=1"])
+    with pytest.raises(ValueError, match="was evaluated with deterministic_planning=None"):
+        ex.run_experiment("table1", safer, out, seeds=1, workers=2, rows=[5], use_ray=False,
+                          source=source_run, log=lambda _: None)  # fmt: skip
     assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
     assert table1[0]["episodes"] == 1 and np.isfinite(table1[0]["reward_episode_std"])
 
