@@ -50,6 +50,7 @@ from ptl_agents.evaluation import (
     evaluate_policy_row,
     format_table,
 )
+from ptl_agents.presets import evaluation_planner
 from ptl_gym.envs.base import usable_cores
 
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
@@ -286,11 +287,8 @@ def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
     wanted["hold pose (zero action)"] = (common, HoldPosePolicy(action_dim))
     if args.ground_truth_episodes > 0:
         # the agents' evaluation planner (a one-member model has no risk term)
-        planner = {k: config[k] for k in ("planner", "horizon", "n_samples", "planner_kwargs")}
-        overlay = config.get("deterministic_planning") or {}
-        planner["planner_kwargs"] = {**planner["planner_kwargs"],
-                                     **overlay.get("planner_kwargs", {})}  # fmt: skip
-        planner["n_samples"] = overlay.get("n_samples", planner["n_samples"])
+        planner = {"planner": config["planner"], "horizon": config["horizon"],
+                   **evaluation_planner(config)}  # fmt: skip
         key = {**common, "episodes": args.ground_truth_episodes, **planner}
 
         def build(env: Any) -> GroundTruthPolicy:

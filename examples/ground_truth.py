@@ -39,15 +39,14 @@ from ptl_agents.evaluation import (
 )
 from ptl_agents.ground_truth import GroundTruthPolicy
 from ptl_agents.metrics import EpisodeMetrics
+from ptl_agents.presets import evaluation_planner
 
 
 def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     """N, H and the MPPI keywords: the preset's (if given), then the explicit options."""
     preset = dict(PRESETS[args.preset]) if args.preset else {}
-    if args.evaluation_planner and preset.get("deterministic_planning"):
-        overlay = preset["deterministic_planning"]  # a one-member model has no risk term
-        preset["planner_kwargs"] = {**preset["planner_kwargs"], **overlay.get("planner_kwargs", {})}
-        preset["n_samples"] = overlay.get("n_samples", preset["n_samples"])
+    if args.evaluation_planner and preset:  # a one-member model has no risk term
+        preset.update(evaluation_planner(preset))
     mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **preset.get("planner_kwargs", {})}
     for name in ("kappa", "sigma", "beta"):
         if getattr(args, name) is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
@@ -30,14 +31,18 @@ from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout
 from ptl_agents.precision import check_precision, resolve_precision
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def _check_risk_aversion(value: float) -> None:
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"risk_aversion must be a finite number >= 0, got {value}")
+    if not _is_number(value) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"risk_aversion must be a finite number >= 0, got {value!r}")
 
 
 def _check_n_samples(value: Any) -> None:
-    if isinstance(value, bool) or int(value) != value or value < 1:
-        raise ValueError(f"n_samples must be a whole number >= 1, got {value}")
+    if not _is_number(value) or int(value) != value or value < 1:
+        raise ValueError(f"n_samples must be a whole number >= 1, got {value!r}")
 
 
 #: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
@@ -56,13 +61,9 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     checked: dict[str, Any] = {}
     samples, kwargs, risk = (planning.get(k) for k in PLANNING_KEYS)
     if samples is not None:
-        if not isinstance(samples, (int, float)) or isinstance(samples, bool):
-            raise ValueError(f"n_samples must be a whole number >= 1, got {samples!r}")
         _check_n_samples(samples)
         checked["n_samples"] = int(samples)
     if risk is not None:
-        if not isinstance(risk, (int, float)) or isinstance(risk, bool):
-            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk!r}")
         _check_risk_aversion(risk)
         checked["risk_aversion"] = float(risk)
     if kwargs is not None:

@@ -119,6 +119,16 @@ TOTAL_TIMESTEPS: dict[str, int] = {
 }
 
 
+def evaluation_planner(settings: dict[str, Any]) -> dict[str, Any]:
+    """``n_samples`` and ``planner_kwargs`` that ``deterministic=True`` plans with, given
+    a preset's or config's keys (its ``deterministic_planning`` merged over them)."""
+    overlay = settings.get("deterministic_planning") or {}
+    return {
+        "n_samples": overlay.get("n_samples", settings["n_samples"]),
+        "planner_kwargs": {**settings["planner_kwargs"], **overlay.get("planner_kwargs", {})},
+    }
+
+
 def get_preset(name: str) -> dict[str, Any]:
     """A copy of a preset's keywords (so callers may edit it)."""
     if name not in PRESETS:
