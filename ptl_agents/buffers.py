@@ -424,15 +424,19 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         return int(self.valid_mask().sum())
 
     def transitions(self) -> dict[str, np.ndarray]:
-        """Every valid step as flat arrays: obs, action, next_obs, reward, done, trajectory."""
+        """Every valid step as flat arrays: obs, action, next_obs, reward, done, trajectory
+        and step (the step's index within its trajectory)."""
         pos, env_index = np.nonzero(self.valid_mask())
+        tids = self.step_trajectory[pos, env_index]
+        starts = np.asarray(self._traj["start"], dtype=np.int64)[tids]
         return {
             "obs": self.observations[pos, env_index],
             "action": self.actions[pos, env_index],
             "next_obs": self.next_observations[pos, env_index],
             "reward": self.rewards[pos, env_index],
             "done": self.dones[pos, env_index] * (1 - self.timeouts[pos, env_index]),
-            "trajectory": self.step_trajectory[pos, env_index],
+            "trajectory": tids,
+            "step": (pos - starts) % self.buffer_size,
         }
 
     # --- sampling --------------------------------------------------------------------

@@ -62,6 +62,7 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "random_steps_per_iteration": (_whole(0), "a whole number >= 0"),
     "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
     "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    "loss_horizon": (_whole(1), "a whole number >= 1"),
     "weight_init": (lambda v: v in WEIGHT_INITS, f"one of {list(WEIGHT_INITS)}"),
     "normalizer_update": (
         _optional(lambda v: v in NORMALIZER_UPDATES),

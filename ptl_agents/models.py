@@ -443,6 +443,38 @@ class EnsembleDynamics(nn.Module):
         per_member = ((pred.float() - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
         return per_member.sum()
 
+    def multistep_loss(
+        self,
+        start_obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> torch.Tensor:
+        """Eq. 7 along open-loop predictions of windows of consecutive transitions.
+
+        ``start_obs`` (B, obs) are the windows' true first states, ``actions`` (H, B, A)
+        and ``next_obs`` (H, B, obs) their recorded actions and true next states, and
+        ``valid`` (H, B) marks the steps inside each window (one cut short by its
+        trajectory's end counts only its own steps; see :func:`transition_windows`).
+        Each member rolls its own prediction forward; step t's error is the normalized
+        state change it would need from its predicted state to reach the true one, so
+        every step weighs the same and with H = 1 this is :meth:`loss`.
+        """
+        self._check(start_obs, actions[0])
+        norm = self.normalizer
+        state = start_obs
+        total = start_obs.new_zeros(self.ensemble_size)
+        for t in range(actions.shape[0]):
+            action = actions[t]
+            if state.ndim == 3:
+                action = action.unsqueeze(0).expand(self.ensemble_size, -1, -1)
+            pred = self.normalized_delta(state, action).float()
+            target = norm.normalize_delta(next_obs[t] - state)
+            per_row = ((pred - target) ** 2).mean(dim=-1)  # (E, B)
+            total = total + (per_row * valid[t]).sum(dim=1)
+            state = state + norm.denormalize_delta(pred)
+        return (total / valid.sum()).sum()
+
     def _check(self, obs: torch.Tensor, actions: torch.Tensor) -> None:
         if obs.shape[-1] != self.obs_dim or actions.shape[-1] != self.action_dim:
             raise ValueError(
@@ -454,6 +486,39 @@ class EnsembleDynamics(nn.Module):
                 f"observations and actions need the same leading shape; got "
                 f"{tuple(obs.shape[:-1])} and {tuple(actions.shape[:-1])}"
             )
+
+
+def successor_index(trajectory: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """For each transition the index of the next one in its trajectory, or -1.
+
+    ``trajectory`` and ``step`` (N,) are each transition's trajectory id and its index
+    within that trajectory (as in :meth:`TrajectoryReplayBuffer.transitions`), in any
+    order; a missing step (a gap) also ends the chain.
+    """
+    trajectory, step = np.asarray(trajectory), np.asarray(step)
+    order = np.lexsort((step, trajectory))
+    follows = (trajectory[order][1:] == trajectory[order][:-1]) & (
+        step[order][1:] == step[order][:-1] + 1
+    )
+    successor = np.full(trajectory.shape[0], -1, dtype=np.int64)
+    successor[order[:-1][follows]] = order[1:][follows]
+    return successor
+
+
+def transition_windows(
+    successor: torch.Tensor, start: torch.Tensor, horizon: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows (horizon, B) of the windows that begin at rows ``start``, and their validity.
+
+    Row t of window b is the t-th successor of ``start[b]``; past its trajectory's end
+    the row is 0 and marked invalid.
+    """
+    rows, valid = [start], [torch.ones_like(start, dtype=torch.bool)]
+    for _ in range(horizon - 1):
+        nxt = torch.where(valid[-1], successor[rows[-1]], -1)
+        valid.append(nxt >= 0)
+        rows.append(nxt.clamp(min=0))
+    return torch.stack(rows), torch.stack(valid)
 
 
 def fit_dynamics(
@@ -468,6 +533,8 @@ def fit_dynamics(
     max_steps: int | None = None,
     compute_dtype: torch.dtype = torch.float32,
     noise_to_signal: float = 0.0,
+    horizon: int = 1,
+    successor: torch.Tensor | None = None,
 ) -> tuple[int, int, list[float]]:
     """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
 
@@ -480,10 +547,23 @@ def fit_dynamics(
     of that fraction of each dimension's std (the normalizer's) on the observations,
     the actions and the state changes it is trained to predict.
 
+    With ``horizon > 1`` every minibatch row starts a window of up to ``horizon``
+    consecutive transitions (``successor``: :func:`successor_index`) and the loss is
+    :meth:`EnsembleDynamics.multistep_loss`, which trains the model on its own
+    predictions as planning uses them. The noise then goes on the window's start
+    state, its actions and its true next states.
+
     :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
     """
     if not math.isfinite(noise_to_signal) or noise_to_signal < 0:
         raise ValueError(f"noise_to_signal must be a finite number >= 0, got {noise_to_signal}")
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be a whole number >= 1, got {horizon}")
+    if horizon > 1 and (successor is None or successor.shape != obs.shape[:1]):
+        raise ValueError(
+            f"horizon {horizon} needs successor, one index per transition ({obs.shape[0]}), "
+            f"got {None if successor is None else tuple(successor.shape)}"
+        )
     size = obs.shape[0]
     norm = model.normalizer
     noise_gen = torch.Generator(device=obs.device)
@@ -507,14 +587,19 @@ def fit_dynamics(
         epochs_done += 1
         for b in range(n_batches):
             idx = order[b * batch : (b + 1) * batch]
-            batch_obs, batch_act, batch_next = obs[idx], actions[idx], next_obs[idx]
-            if noise_to_signal > 0:
-                delta = noisy(batch_next - batch_obs, norm.delta_std)
-                batch_obs = noisy(batch_obs, norm.obs_std)
-                batch_act = noisy(batch_act, norm.action_std)
-                batch_next = batch_obs + delta
-            with autocast:
-                loss = model.loss(batch_obs, batch_act, batch_next)
+            if horizon > 1:
+                with autocast:
+                    loss = _window_loss(model, obs, actions, next_obs, successor, idx,
+                                        horizon, noise_to_signal, noisy)  # fmt: skip
+            else:
+                batch_obs, batch_act, batch_next = obs[idx], actions[idx], next_obs[idx]
+                if noise_to_signal > 0:
+                    delta = noisy(batch_next - batch_obs, norm.delta_std)
+                    batch_obs = noisy(batch_obs, norm.obs_std)
+                    batch_act = noisy(batch_act, norm.action_std)
+                    batch_next = batch_obs + delta
+                with autocast:
+                    loss = model.loss(batch_obs, batch_act, batch_next)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -525,6 +610,35 @@ def fit_dynamics(
                 return steps, epochs_done, epoch_losses
     model.train(False)
     return steps, epochs_done, epoch_losses
+
+
+def _window_loss(
+    model: EnsembleDynamics,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    next_obs: torch.Tensor,
+    successor: torch.Tensor,
+    start: torch.Tensor,
+    horizon: int,
+    noise_to_signal: float,
+    noisy,
+) -> torch.Tensor:
+    """The multi-step loss of the windows beginning at rows ``start``.
+
+    The training noise shifts each window as a whole (the start state's noise carries
+    into every true state after it) and perturbs each step's state change, so its
+    first step gets exactly the one-step loss's noise.
+    """
+    rows, valid = transition_windows(successor, start, horizon)
+    start_obs, window_actions, window_next = obs[start], actions[rows], next_obs[rows]
+    if noise_to_signal > 0:
+        norm = model.normalizer
+        true_states = torch.cat([start_obs.unsqueeze(0), window_next])
+        deltas = noisy(true_states[1:] - true_states[:-1], norm.delta_std)
+        start_obs = noisy(start_obs, norm.obs_std)
+        window_next = start_obs + deltas.cumsum(dim=0)
+        window_actions = noisy(window_actions, norm.action_std)
+    return model.multistep_loss(start_obs, window_actions, window_next, valid)
 
 
 #: Transfer variants of Table I: how a target model is built from a source ensemble.

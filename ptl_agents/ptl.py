@@ -46,6 +46,7 @@ from ptl_agents.models import (
     TRANSFER_METHODS,
     WEIGHT_INITS,
     fit_dynamics,
+    successor_index,
 )
 from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy, check_planning
@@ -98,6 +99,11 @@ class PTLAgent(OffPolicyAlgorithm):
         which doubles the data; none for the cube or unequal balls).
     :param train_noise: Gaussian noise added to each minibatch's observations, actions
         and state changes, as a fraction of each dimension's std (PDDM: 0.01).
+    :param loss_horizon: steps of the training loss: 1 is eq. 7 (each transition
+        predicted from its true state); H > 1 also rolls the model open-loop from each
+        transition through the next H - 1 of its trajectory and charges every
+        predicted step, so the model is trained on the compounding errors that
+        planning over a horizon meets. A gradient step costs about H times as much.
     :param weight_init: ``"xavier"`` (PDDM: Glorot-uniform weights, zero biases) or
         ``"torch"`` (``nn.Linear``'s default).
     :param normalizer_update: how each training updates the normalizer: ``"refit"``,
@@ -170,6 +176,7 @@ class PTLAgent(OffPolicyAlgorithm):
         random_steps_per_iteration: int = 0,
         symmetry_augmentation: bool = True,
         train_noise: float = 0.01,
+        loss_horizon: int = 1,
         weight_init: str = "xavier",
         normalizer_update: str | None = None,
         known_targets: bool = True,
@@ -200,6 +207,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "random_rollout_length": random_rollout_length,
             "rollouts_per_iteration": rollouts_per_iteration,
             "buffer_size": buffer_size,
+            "loss_horizon": loss_horizon,
         }
         bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
         for name, value in (
@@ -275,6 +283,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self.random_steps_per_iteration = int(random_steps_per_iteration)
         self.symmetry_augmentation = bool(symmetry_augmentation)
         self.train_noise = float(train_noise)
+        self.loss_horizon = int(loss_horizon)
         self.normalizer_update = normalizer_update
         self.known_targets = bool(known_targets)
         #: Index permutations of the observation that map a transition to another valid
@@ -567,6 +576,16 @@ class PTLAgent(OffPolicyAlgorithm):
             )  # fmt: skip
 
         train_obs, train_act, train_next = self._augmented(*tensors(~held_out))
+        successor = None
+        if self.loss_horizon > 1:
+            # Held-out trajectories leave whole, so every chain stays inside the training
+            # rows; each symmetry image of a trajectory is its own trajectory.
+            train_rows = ~held_out
+            chain = successor_index(data["trajectory"][train_rows], data["step"][train_rows])
+            copies = train_obs.shape[0] // chain.shape[0]
+            size = chain.shape[0]
+            images = [np.where(chain >= 0, chain + k * size, -1) for k in range(copies)]
+            successor = torch.as_tensor(np.concatenate(images), device=self.device)
         dynamics = self.policy.dynamics
         update = self.normalizer_update or ("refit" if self.reinitialize_model else "preserve")
         dynamics.refit_normalizer(train_obs, train_act, train_next, update)
@@ -581,7 +600,8 @@ class PTLAgent(OffPolicyAlgorithm):
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
-                           noise_to_signal=self.train_noise)  # fmt: skip
+                           noise_to_signal=self.train_noise, horizon=self.loss_horizon,
+                           successor=successor)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
@@ -805,6 +825,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "random_steps_per_iteration": self.random_steps_per_iteration,
             "symmetry_augmentation": self.symmetry_augmentation,
             "train_noise": self.train_noise,
+            "loss_horizon": self.loss_horizon,
             "weight_init": pk.get("weight_init", "torch"),
             "normalizer_update": self.normalizer_update,
             "known_targets": self.known_targets,

@@ -1,0 +1,140 @@
+"""The multi-step training loss: windows of consecutive transitions rolled open-loop."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from point_mass import PointMassEnv
+
+from ptl_agents import PTLAgent
+from ptl_agents.models import (
+    EnsembleDynamics,
+    ProgressiveDynamics,
+    fit_dynamics,
+    successor_index,
+    transition_windows,
+)
+
+OBS, ACT = 5, 2
+
+
+def _trajectories(lengths, seed=0):
+    """Transitions of random trajectories, shuffled; returns tensors and ids/steps."""
+    g = torch.Generator().manual_seed(seed)
+    obs, act, nxt, tid, step = [], [], [], [], []
+    for k, length in enumerate(lengths):
+        states = torch.randn(length + 1, OBS, generator=g).cumsum(0)
+        obs.append(states[:-1])
+        nxt.append(states[1:])
+        act.append(torch.rand(length, ACT, generator=g) * 2 - 1)
+        tid += [k] * length
+        step += list(range(length))
+    order = torch.randperm(sum(lengths), generator=g)
+    cat = [torch.cat(x)[order] for x in (obs, act, nxt)]
+    return (*cat, np.asarray(tid)[order.numpy()], np.asarray(step)[order.numpy()])
+
+
+def test_successor_index_follows_each_trajectory_and_stops_at_its_end_or_a_gap():
+    tid = np.array([2, 0, 0, 2, 0, 1, 2])
+    step = np.array([1, 1, 0, 0, 2, 0, 3])  # trajectory 2 lacks step 2: a gap
+    succ = successor_index(tid, step)
+    assert succ.tolist() == [-1, 4, 1, 0, -1, -1, -1]
+
+
+def test_windows_are_cut_at_the_trajectory_end():
+    obs, act, nxt, tid, step = _trajectories([4, 2])
+    succ = torch.as_tensor(successor_index(tid, step))
+    rows, valid = transition_windows(succ, torch.arange(obs.shape[0]), 3)
+    for b in range(obs.shape[0]):
+        left = int((tid == tid[b]).sum()) - int(step[b])  # steps left in the trajectory
+        assert valid[:, b].tolist() == [t < left for t in range(3)]
+        for t in range(1, min(left, 3)):  # consecutive transitions: s'_t = s_{t+1}
+            torch.testing.assert_close(obs[rows[t, b]], nxt[rows[t - 1, b]])
+
+
+def test_multistep_loss_rolls_each_member_on_its_own_predictions():
+    torch.manual_seed(0)
+    model = EnsembleDynamics(OBS, ACT, 3, [16])
+    obs, act, nxt, tid, step = _trajectories([6, 5, 3])
+    model.normalizer.fit(obs, act, nxt)
+    succ = torch.as_tensor(successor_index(tid, step))
+    start = torch.arange(obs.shape[0])
+    rows, valid = transition_windows(succ, start, 4)
+    loss = model.multistep_loss(obs[start], act[rows], nxt[rows], valid)
+    # by hand: member by member, window by window
+    norm, total = model.normalizer, torch.zeros(3)
+    with torch.no_grad():
+        for e in range(3):
+            for b in range(obs.shape[0]):
+                state = obs[b]
+                for t in range(4):
+                    if not valid[t, b]:
+                        break
+                    pred = model.normalized_delta(state[None], act[rows[t, b]][None])[e, 0]
+                    target = norm.normalize_delta(nxt[rows[t, b]] - state)
+                    total[e] += ((pred - target) ** 2).mean()
+                    state = state + norm.denormalize_delta(pred)
+    torch.testing.assert_close(loss, (total / valid.sum()).sum(), rtol=1e-5, atol=1e-6)
+    # one step is eq. 7's loss
+    one = model.multistep_loss(obs, act[None], nxt[None], torch.ones(1, obs.shape[0], dtype=bool))
+    torch.testing.assert_close(one, model.loss(obs, act, nxt))
+
+
+def test_multistep_loss_works_for_progressive_models():
+    torch.manual_seed(1)
+    source = EnsembleDynamics(OBS, ACT, 2, [8])
+    obs, act, nxt, tid, step = _trajectories([5, 4])
+    source.normalizer.fit(obs, act, nxt)
+    model = ProgressiveDynamics(source, "ptl")
+    succ = torch.as_tensor(successor_index(tid, step))
+    rows, valid = transition_windows(succ, torch.arange(obs.shape[0]), 3)
+    loss = model.multistep_loss(obs, act[rows], nxt[rows], valid)
+    loss.backward()
+    assert torch.isfinite(loss) and loss > 0
+
+
+def _fit(horizon, noise=0.01, seed=0):
+    torch.manual_seed(0)
+    model = EnsembleDynamics(OBS, ACT, 2, [16])
+    obs, act, nxt, tid, step = _trajectories([20, 15, 9])
+    model.normalizer.fit(obs, act, nxt)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    succ = torch.as_tensor(successor_index(tid, step))
+    fit_dynamics(model, opt, obs, act, nxt, 3, 16, np.random.default_rng(seed),
+                 noise_to_signal=noise, horizon=horizon, successor=succ)  # fmt: skip
+    return torch.cat([p.detach().ravel() for p in model.parameters()])
+
+
+def test_fit_with_a_horizon_is_seeded_and_differs_from_one_step():
+    torch.testing.assert_close(_fit(3), _fit(3))
+    assert not torch.allclose(_fit(3), _fit(1))
+    assert not torch.allclose(_fit(3, noise=0.0), _fit(3))  # the noise is applied
+    with pytest.raises(ValueError, match="horizon must be a whole number"):
+        _fit(0)
+    model = EnsembleDynamics(OBS, ACT, 2, [4])
+    obs, act, nxt, *_ = _trajectories([4])
+    opt = torch.optim.Adam(model.parameters())
+    with pytest.raises(ValueError, match="needs successor"):
+        fit_dynamics(model, opt, obs, act, nxt, 1, 2, np.random.default_rng(0), horizon=2)
+
+
+def test_agent_trains_with_a_loss_horizon_and_keeps_it(tmp_path):
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    kwargs = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=8,
+                  n_epochs=2, n_random_rollouts=2, random_rollout_length=5,
+                  rollouts_per_iteration=1, device="cpu", seed=0)  # fmt: skip
+
+    def trained(loss_horizon):
+        agent = PTLAgent("MPCPolicy", env, loss_horizon=loss_horizon, **kwargs)
+        agent.learn(total_timesteps=30)
+        params = torch.cat([p.detach().ravel() for p in agent.policy.dynamics.parameters()])
+        return agent, params
+
+    agent, params = trained(4)
+    torch.testing.assert_close(trained(4)[1], params)  # seeded
+    assert not torch.allclose(trained(1)[1], params)
+    agent.save(tmp_path / "agent.zip")
+    assert PTLAgent.load(tmp_path / "agent.zip", env=env).loss_horizon == 4
+    assert agent._hyperparameters()["loss_horizon"] == 4
+    with pytest.raises(ValueError, match="loss_horizon"):
+        PTLAgent("MPCPolicy", env, loss_horizon=0, **kwargs)
