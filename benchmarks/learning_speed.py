@@ -79,6 +79,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "include_mean": {"planner_kwargs.include_mean": True},
     "drop_risk": {"drop_risk_weight": 0.2},
     "loss_horizon_4": {"loss_horizon": 4},
+    "independent_batches": {"member_batches": "independent"},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

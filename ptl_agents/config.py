@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from ptl_agents.models import NORMALIZER_UPDATES, WEIGHT_INITS
+from ptl_agents.models import MEMBER_BATCHES, NORMALIZER_UPDATES, WEIGHT_INITS
 from ptl_agents.planners import PLANNERS
 from ptl_agents.policies import PLANNING_KEYS, check_planning
 from ptl_agents.precision import PRECISIONS
@@ -63,6 +63,7 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
     "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
     "loss_horizon": (_whole(1), "a whole number >= 1"),
+    "member_batches": (lambda v: v in MEMBER_BATCHES, f"one of {list(MEMBER_BATCHES)}"),
     "weight_init": (lambda v: v in WEIGHT_INITS, f"one of {list(WEIGHT_INITS)}"),
     "normalizer_update": (
         _optional(lambda v: v in NORMALIZER_UPDATES),

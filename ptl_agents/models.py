@@ -26,6 +26,9 @@ _MIN_STD = 1e-6
 WEIGHT_INITS = ("torch", "xavier")
 #: What :meth:`EnsembleDynamics.refit_normalizer` does with the statistics.
 NORMALIZER_UPDATES = ("refit", "preserve", "freeze")
+#: How :func:`fit_dynamics` deals minibatches to the members: one for all (PDDM) or
+#: one shuffle per member (PETS-like: the members see the data in different orders).
+MEMBER_BATCHES = ("shared", "independent")
 
 
 class Normalizer(nn.Module):
@@ -454,7 +457,8 @@ class EnsembleDynamics(nn.Module):
 
         ``start_obs`` (B, obs) are the windows' true first states, ``actions`` (H, B, A)
         and ``next_obs`` (H, B, obs) their recorded actions and true next states, and
-        ``valid`` (H, B) marks the steps inside each window (one cut short by its
+        ``valid`` (H, B) marks the steps inside each window (with a member axis after
+        H, shapes (E, B, ...), each member has windows of its own) (one cut short by its
         trajectory's end counts only its own steps; see :func:`transition_windows`).
         Each member rolls its own prediction forward; step t's error is the normalized
         state change it would need from its predicted state to reach the true one, so
@@ -466,14 +470,16 @@ class EnsembleDynamics(nn.Module):
         total = start_obs.new_zeros(self.ensemble_size)
         for t in range(actions.shape[0]):
             action = actions[t]
-            if state.ndim == 3:
+            if state.ndim == 3 and action.ndim == 2:
                 action = action.unsqueeze(0).expand(self.ensemble_size, -1, -1)
             pred = self.normalized_delta(state, action).float()
             target = norm.normalize_delta(next_obs[t] - state)
             per_row = ((pred - target) ** 2).mean(dim=-1)  # (E, B)
             total = total + (per_row * valid[t]).sum(dim=1)
             state = state + norm.denormalize_delta(pred)
-        return (total / valid.sum()).sum()
+        # windows of their own per member (E, B rows) count per member
+        count = valid.sum(dim=(0, 2)) if valid.ndim == 3 else valid.sum()
+        return (total / count).sum()
 
     def _check(self, obs: torch.Tensor, actions: torch.Tensor) -> None:
         if obs.shape[-1] != self.obs_dim or actions.shape[-1] != self.action_dim:
@@ -535,6 +541,7 @@ def fit_dynamics(
     noise_to_signal: float = 0.0,
     horizon: int = 1,
     successor: torch.Tensor | None = None,
+    member_batches: str = "shared",
 ) -> tuple[int, int, list[float]]:
     """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
 
@@ -553,8 +560,14 @@ def fit_dynamics(
     predictions as planning uses them. The noise then goes on the window's start
     state, its actions and its true next states.
 
+    With ``member_batches="independent"`` each member shuffles the data on its own
+    each epoch and trains on its own minibatches (same count and size), so the
+    members differ by more than their initial weights.
+
     :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
     """
+    if member_batches not in MEMBER_BATCHES:
+        raise ValueError(f"member_batches must be one of {MEMBER_BATCHES}, got {member_batches!r}")
     if not math.isfinite(noise_to_signal) or noise_to_signal < 0:
         raise ValueError(f"noise_to_signal must be a finite number >= 0, got {noise_to_signal}")
     if int(horizon) != horizon or horizon < 1:
@@ -582,11 +595,15 @@ def fit_dynamics(
     )
     steps, epochs_done, epoch_losses = 0, 0, []
     for _ in range(epochs):
-        order = torch.as_tensor(rng.permutation(size), device=obs.device)
+        if member_batches == "shared":
+            order = torch.as_tensor(rng.permutation(size), device=obs.device)
+        else:
+            rows = np.tile(np.arange(size), (model.ensemble_size, 1))
+            order = torch.as_tensor(rng.permuted(rows, axis=1), device=obs.device)
         epoch_losses = []
         epochs_done += 1
         for b in range(n_batches):
-            idx = order[b * batch : (b + 1) * batch]
+            idx = order[..., b * batch : (b + 1) * batch]  # (B,) or (E, B)
             if horizon > 1:
                 with autocast:
                     loss = _window_loss(model, obs, actions, next_obs, successor, idx,

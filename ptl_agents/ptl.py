@@ -41,6 +41,7 @@ from ptl_agents.metrics import (
     summarize,
 )
 from ptl_agents.models import (
+    MEMBER_BATCHES,
     NORMALIZER_UPDATES,
     PROGRESSIVE_METHODS,
     TRANSFER_METHODS,
@@ -104,6 +105,9 @@ class PTLAgent(OffPolicyAlgorithm):
         transition through the next H - 1 of its trajectory and charges every
         predicted step, so the model is trained on the compounding errors that
         planning over a horizon meets. A gradient step costs about H times as much.
+    :param member_batches: ``"shared"`` (PDDM: every member trains on the same
+        minibatches, so the members differ only by their initial weights) or
+        ``"independent"`` (each member shuffles the data on its own, PETS-like).
     :param weight_init: ``"xavier"`` (PDDM: Glorot-uniform weights, zero biases) or
         ``"torch"`` (``nn.Linear``'s default).
     :param normalizer_update: how each training updates the normalizer: ``"refit"``,
@@ -177,6 +181,7 @@ class PTLAgent(OffPolicyAlgorithm):
         symmetry_augmentation: bool = True,
         train_noise: float = 0.01,
         loss_horizon: int = 1,
+        member_batches: str = "shared",
         weight_init: str = "xavier",
         normalizer_update: str | None = None,
         known_targets: bool = True,
@@ -223,6 +228,9 @@ class PTLAgent(OffPolicyAlgorithm):
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
         if weight_init not in WEIGHT_INITS:
             raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
+        if member_batches not in MEMBER_BATCHES:
+            raise ValueError(f"member_batches must be one of {MEMBER_BATCHES}, "
+                             f"got {member_batches!r}")  # fmt: skip
         if normalizer_update is not None and normalizer_update not in NORMALIZER_UPDATES:
             raise ValueError(f"normalizer_update must be None or one of {NORMALIZER_UPDATES}, "
                              f"got {normalizer_update!r}")  # fmt: skip
@@ -284,6 +292,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self.symmetry_augmentation = bool(symmetry_augmentation)
         self.train_noise = float(train_noise)
         self.loss_horizon = int(loss_horizon)
+        self.member_batches = member_batches
         self.normalizer_update = normalizer_update
         self.known_targets = bool(known_targets)
         #: Index permutations of the observation that map a transition to another valid
@@ -601,7 +610,7 @@ class PTLAgent(OffPolicyAlgorithm):
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
                            noise_to_signal=self.train_noise, horizon=self.loss_horizon,
-                           successor=successor)  # fmt: skip
+                           successor=successor, member_batches=self.member_batches)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
@@ -826,6 +835,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "symmetry_augmentation": self.symmetry_augmentation,
             "train_noise": self.train_noise,
             "loss_horizon": self.loss_horizon,
+            "member_batches": self.member_batches,
             "weight_init": pk.get("weight_init", "torch"),
             "normalizer_update": self.normalizer_update,
             "known_targets": self.known_targets,

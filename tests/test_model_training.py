@@ -1,4 +1,5 @@
-"""The multi-step training loss: windows of consecutive transitions rolled open-loop."""
+"""Training levers for the model: the multi-step loss (windows of consecutive transitions
+rolled open-loop) and minibatches of each member's own."""
 
 import gymnasium as gym
 import numpy as np
@@ -124,8 +125,9 @@ def test_agent_trains_with_a_loss_horizon_and_keeps_it(tmp_path):
                   n_epochs=2, n_random_rollouts=2, random_rollout_length=5,
                   rollouts_per_iteration=1, device="cpu", seed=0)  # fmt: skip
 
-    def trained(loss_horizon):
-        agent = PTLAgent("MPCPolicy", env, loss_horizon=loss_horizon, **kwargs)
+    def trained(loss_horizon, member_batches="independent"):
+        agent = PTLAgent("MPCPolicy", env, loss_horizon=loss_horizon,
+                         member_batches=member_batches, **kwargs)  # fmt: skip
         agent.learn(total_timesteps=30)
         params = torch.cat([p.detach().ravel() for p in agent.policy.dynamics.parameters()])
         return agent, params
@@ -133,8 +135,39 @@ def test_agent_trains_with_a_loss_horizon_and_keeps_it(tmp_path):
     agent, params = trained(4)
     torch.testing.assert_close(trained(4)[1], params)  # seeded
     assert not torch.allclose(trained(1)[1], params)
+    assert not torch.allclose(trained(4, "shared")[1], params)
     agent.save(tmp_path / "agent.zip")
-    assert PTLAgent.load(tmp_path / "agent.zip", env=env).loss_horizon == 4
+    loaded = PTLAgent.load(tmp_path / "agent.zip", env=env)
+    assert (loaded.loss_horizon, loaded.member_batches) == (4, "independent")
     assert agent._hyperparameters()["loss_horizon"] == 4
+    assert agent._hyperparameters()["member_batches"] == "independent"
     with pytest.raises(ValueError, match="loss_horizon"):
         PTLAgent("MPCPolicy", env, loss_horizon=0, **kwargs)
+    with pytest.raises(ValueError, match="member_batches must be one of"):
+        PTLAgent("MPCPolicy", env, member_batches="bagged", **kwargs)
+
+
+def _twin_members(member_batches, horizon=1):
+    """Fit a 2-member model whose members start equal; return their weight gap."""
+    torch.manual_seed(0)
+    model = EnsembleDynamics(OBS, ACT, 2, [16])
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.weight[1] = layer.weight[0]
+            layer.bias[1] = layer.bias[0]
+    obs, act, nxt, tid, step = _trajectories([20, 15, 9])
+    model.normalizer.fit(obs, act, nxt)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    succ = torch.as_tensor(successor_index(tid, step))
+    fit_dynamics(model, opt, obs, act, nxt, 2, 8, np.random.default_rng(0), horizon=horizon,
+                 successor=succ, member_batches=member_batches, noise_to_signal=0.01)  # fmt: skip
+    gaps = [(layer.weight[0] - layer.weight[1]).detach().abs().max() for layer in model.layers]
+    return float(max(gaps))
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_independent_member_batches_make_equal_members_differ(horizon):
+    assert _twin_members("shared", horizon) == 0.0  # same minibatches, same noise
+    assert _twin_members("independent", horizon) > 1e-3
+    with pytest.raises(ValueError, match="member_batches must be one of"):
+        _twin_members("bootstrap")
