@@ -14,7 +14,10 @@ sigma, beta), so the oracle is measured as the agents plan; add
 (``deterministic_planning``). With ``--output FILE.jsonl``
 each finished episode is appended to the file, and a rerun with the same settings
 goes on from the first missing episode (the same episodes as one uninterrupted
-run), so a long calibration survives being stopped.
+run), so a long calibration survives being stopped. Two cores can share one:
+``--first-episode K`` runs episodes K to ``--episodes`` - 1 into a file of its own
+(e.g. one process ``--episodes 10``, another ``--first-episode 10 --episodes 20``),
+and ``--join A.jsonl B.jsonl`` prints the table of the parts together.
 """
 
 from __future__ import annotations
@@ -27,13 +30,16 @@ import pathlib
 import time
 from typing import Any
 
+import gymnasium as gym
+
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents.config import PRESETS
 from ptl_agents.evaluation import (
     EVAL_SEED,
+    HOLD_POSE_LABEL,
+    HoldPosePolicy,
     aggregate_rows,
     format_table,
-    hold_pose_row,
     policy_episodes,
     row_from_episodes,
 )
@@ -90,9 +96,29 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
     parser.add_argument("--output", type=pathlib.Path, default=None,
                         help="a .jsonl of finished episodes, resumed if it exists")  # fmt: skip
+    parser.add_argument(
+        "--first-episode",
+        type=int,
+        default=0,
+        help="start at this episode of the sequence (a part of a calibration)",
+    )
+    parser.add_argument(
+        "--join",
+        type=pathlib.Path,
+        nargs="+",
+        default=None,
+        help="print the table of these --output parts together, run nothing",
+    )
     args = parser.parse_args()
+    if args.join:
+        join_parts(args.join)
+        return
+    if not 0 <= args.first_episode < args.episodes:
+        parser.error(f"--first-episode must be in [0, --episodes), got {args.first_episode}")
     settings = planner_settings(args)
     header = {"env": args.env, "seed": args.seed, **settings}
+    if args.first_episode:  # absent at 0, so the files of whole runs keep their header
+        header["first_episode"] = args.first_episode
     episodes = read_episodes(args.output, header) if args.output else []
     if args.output:  # rewritten whole (atomically), so a torn last line is dropped
         args.output.parent.mkdir(parents=True, exist_ok=True)
@@ -106,7 +132,7 @@ def main() -> None:
         return GroundTruthPolicy(env, n_threads=args.threads, **settings)
 
     thresholds = None
-    for k in range(len(episodes), args.episodes):
+    for k in range(args.first_episode + len(episodes), args.episodes):
         new, thresholds, _ = policy_episodes(build, args.env, 1, args.seed, first_episode=k)
         episodes.extend(new)
         if args.output:
@@ -114,17 +140,50 @@ def main() -> None:
                 handle.write(json.dumps(dataclasses.asdict(new[0])) + "\n")
         print(f"episode {k}: {new[0]}", flush=True)
     minutes = (time.perf_counter() - start) / 60
+    episodes = episodes[: args.episodes - args.first_episode]
+    print(f"{minutes:.1f} min this run")
+    print_table(header, episodes, thresholds)
+
+
+def print_table(
+    header: dict[str, Any], episodes: list[EpisodeMetrics], thresholds: tuple | None = None
+) -> None:
+    """The oracle's row over ``episodes`` beside the hold pose's over the same episodes."""
     label = "ground truth (simulator as model)"
     # (RT, ST) from the runs above, or from a fresh env when every episode was in the file
-    thresholds = thresholds or _thresholds(args.env)
-    row = row_from_episodes(episodes[: args.episodes], label, *thresholds)
-    oracle = aggregate_rows([row], label)
-    hold = hold_pose_row(args.env, args.episodes, args.seed)
-    mppi = settings["planner_kwargs"]
-    print(f"{args.env}, {args.episodes} episodes, MPPI N={settings['n_samples']} "
-          f"H={settings['horizon']} kappa={mppi['kappa']} sigma={mppi['sigma']} "
-          f"beta={mppi['beta']}: {minutes:.1f} min this run")  # fmt: skip
-    print(format_table([oracle, hold]))
+    thresholds = thresholds or _thresholds(header["env"])
+    oracle = aggregate_rows([row_from_episodes(episodes, label, *thresholds)], label)
+    first = header.get("first_episode", 0)
+    hold_policy = HoldPosePolicy(gym.make(header["env"]).action_space.shape[0])
+    hold_episodes, _, _ = policy_episodes(hold_policy, header["env"], len(episodes),
+                                          header["seed"], first_episode=first)  # fmt: skip
+    hold = row_from_episodes(hold_episodes, HOLD_POSE_LABEL, *thresholds)
+    mppi = header["planner_kwargs"]
+    print(f"{header['env']}, episodes {first}-{first + len(episodes) - 1}, MPPI "
+          f"N={header['n_samples']} H={header['horizon']} kappa={mppi['kappa']} "
+          f"sigma={mppi['sigma']} beta={mppi['beta']}")  # fmt: skip
+    print(format_table([oracle, aggregate_rows([hold], hold["label"])]))
+
+
+def join_parts(paths: list[pathlib.Path]) -> None:
+    """Print the table of part files that together hold consecutive episodes from 0."""
+    parts = []
+    for path in paths:
+        lines = [json.loads(text) for text in path.read_text().splitlines() if text.strip()]
+        if not lines or "settings" not in lines[0]:
+            raise SystemExit(f"{path} is not a ground_truth.py --output file")
+        header = dict(lines[0]["settings"])
+        parts.append((header.pop("first_episode", 0), header, lines[1:], path))
+    parts.sort(key=lambda part: part[0])
+    episodes: list[EpisodeMetrics] = []
+    for first, header, lines, path in parts:
+        if header != parts[0][1]:
+            raise SystemExit(f"{path} was run with other settings: {header} vs {parts[0][1]}")
+        if first != len(episodes):
+            raise SystemExit(f"{path} starts at episode {first}, but the parts before it end "
+                             f"at {len(episodes)}: the episodes must follow on")  # fmt: skip
+        episodes.extend(EpisodeMetrics(**line) for line in lines)
+    print_table(parts[0][1], episodes)
 
 
 def _thresholds(env_id: str) -> tuple[float | None, float | None]:

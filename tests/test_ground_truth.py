@@ -107,3 +107,49 @@ def test_commanded_targets_stay_within_the_rate_limit_of_the_joints():
     for bad in (0.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="command_rate_limit"):
             gym.make("PTL-Baoding-Big-v0", command_rate_limit=bad)
+
+
+def _ground_truth_example():
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "examples" / "ground_truth.py"
+    spec = importlib.util.spec_from_file_location("ground_truth_example", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_ground_truth_example_joins_parts_of_a_calibration(tmp_path, capsys):
+    import json
+
+    example = _ground_truth_example()
+    settings = {"env": "PTL-Baoding-Big-v0", "seed": 1000, "n_samples": 8, "horizon": 2,
+                "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6}}  # fmt: skip
+
+    def episode(reward, dropped):
+        return {"total_reward": reward, "mean_final_score": -0.02, "length": 100,
+                "dropped": dropped, "rotation_progress": 0.5}  # fmt: skip
+
+    def part(name, first, episodes, **changes):
+        header = {**settings, **changes, **({"first_episode": first} if first else {})}
+        lines = [{"settings": header}, *episodes]
+        path = tmp_path / name
+        path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        return path
+
+    head = part("a.jsonl", 0, [episode(-10.0, False), episode(-510.0, True)])
+    tail = part("b.jsonl", 2, [episode(-30.0, False)])
+    example.join_parts([tail, head])  # any order
+    table = capsys.readouterr().out
+    oracle = next(line for line in table.splitlines() if line.startswith("| ground truth"))
+    cells = [c.strip() for c in oracle.split("|")]
+    assert cells[3] == "3" and float(cells[4]) == pytest.approx(-550.0 / 3, abs=0.05)
+    assert float(cells[8]) == pytest.approx(2 / 3, abs=1e-3)  # drop-free fraction
+    assert "episodes 0-2" in table
+    gap = part("c.jsonl", 4, [episode(-30.0, False)])
+    with pytest.raises(SystemExit, match="must follow on"):
+        example.join_parts([head, gap])
+    other = part("d.jsonl", 2, [episode(-30.0, False)], n_samples=700)
+    with pytest.raises(SystemExit, match="other settings"):
+        example.join_parts([head, other])
