@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
@@ -569,6 +570,35 @@ class PTLAgent(OffPolicyAlgorithm):
         :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
+        self._fit_model(gradient_steps, batch_size, afresh=False)
+
+    def refit_model(self, gradient_steps: int, batch_size: int | None = None) -> None:
+        """Re-initialize the model and fit it afresh on the whole buffer.
+
+        Exactly ``gradient_steps`` steps (as many epochs as that takes), the normalizer
+        refitted, the optimizer new; otherwise as :meth:`train`. A model warm-started
+        through a long run with capped trainings fits its own buffer worse than a fresh
+        one trained on it once: on the ``cpu`` preset's 120-minute Baoding-Big runs a
+        fresh fit planned with more rotation (docs/results.md). Call it after
+        :meth:`learn`, before evaluating or saving; its time is added to
+        :attr:`training_seconds`.
+
+        :param gradient_steps: gradient steps of the fresh fit (>= 1).
+        :param batch_size: minibatch size (default: ``batch_size``).
+        """
+        if (
+            isinstance(gradient_steps, bool)
+            or int(gradient_steps) != gradient_steps
+            or (gradient_steps < 1)
+        ):
+            raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
+        if not hasattr(self, "_logger"):  # a loaded agent that has not learned here
+            self.set_logger(Logger(folder=None, output_formats=[]))
+        start = time.perf_counter()
+        self._fit_model(int(gradient_steps), batch_size, afresh=True)
+        self.training_seconds += time.perf_counter() - start
+
+    def _fit_model(self, gradient_steps: int | None, batch_size: int | None, afresh: bool) -> None:
         start = time.perf_counter()
         data = self.replay_buffer.transitions()
         if data["obs"].shape[0] < 2:
@@ -597,15 +627,20 @@ class PTLAgent(OffPolicyAlgorithm):
             successor = torch.as_tensor(np.concatenate(images), device=self.device)
         dynamics = self.policy.dynamics
         update = self.normalizer_update or ("refit" if self.reinitialize_model else "preserve")
-        dynamics.refit_normalizer(train_obs, train_act, train_next, update)
+        # fresh weights owe nothing to the old statistics
+        dynamics.refit_normalizer(train_obs, train_act, train_next, "refit" if afresh else update)
         first = self.n_trainings == 0
-        if self.reinitialize_model and not first:
+        if afresh or (self.reinitialize_model and not first):
             dynamics.reset_parameters()
             self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
         optimizer = self.policy.optimizer
         self._update_learning_rate(optimizer)
         cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
         epochs = self.n_initial_epochs if first else self.n_epochs
+        if afresh:  # as many epochs as the steps take
+            batches = max(1, train_obs.shape[0] // min(batch_size or self.batch_size,
+                                                       train_obs.shape[0]))  # fmt: skip
+            epochs = -(-int(cap) // batches)
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,

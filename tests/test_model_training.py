@@ -171,3 +171,47 @@ def test_independent_member_batches_make_equal_members_differ(horizon):
     assert _twin_members("independent", horizon) > 1e-3
     with pytest.raises(ValueError, match="member_batches must be one of"):
         _twin_members("bootstrap")
+
+
+def _learned_agent(seed=0):
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
+                     batch_size=8, n_epochs=1, n_random_rollouts=2, random_rollout_length=5,
+                     rollouts_per_iteration=1, reinitialize_model=False, device="cpu",
+                     seed=seed)  # fmt: skip
+    return agent.learn(total_timesteps=30)
+
+
+def _weights(agent):
+    return torch.cat([p.detach().ravel() for p in agent.policy.dynamics.parameters()])
+
+
+def test_refit_model_trains_a_fresh_model_for_exactly_the_steps_given(tmp_path):
+    agent = _learned_agent()
+    before, updates, seconds = _weights(agent), agent._n_updates, agent.training_seconds
+    agent.refit_model(37)
+    assert agent._n_updates - updates == 37  # several epochs of 2-3 minibatches
+    assert agent.training_seconds > seconds
+    twin = _learned_agent()
+    torch.testing.assert_close(_weights(twin), before)
+    twin.train(gradient_steps=37)  # a warm continuation ends elsewhere
+    assert not torch.allclose(_weights(twin), _weights(agent))
+    again = _learned_agent()
+    again.refit_model(37)
+    torch.testing.assert_close(_weights(again), _weights(agent))  # seeded
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="gradient_steps must be a whole number"):
+            agent.refit_model(bad)
+    torch.testing.assert_close(_weights(again), _weights(agent))  # nothing changed
+    # a loaded agent (no logger yet) refits too
+    again.save(tmp_path / "agent.zip")
+    again.save_replay_buffer(tmp_path / "buffer.npz")
+    loaded = PTLAgent.load(tmp_path / "agent.zip", env=gym.wrappers.TimeLimit(PointMassEnv(), 10))
+    loaded.load_replay_buffer(tmp_path / "buffer.npz")
+    loaded.refit_model(5)
+    assert loaded._n_updates == again._n_updates + 5
+    # fresh Xavier weights have zero biases, and one Adam step moves each by about lr
+    layers = agent.policy.dynamics.layers
+    assert max(float(layer.bias.detach().abs().max()) for layer in layers) > 3e-3
+    agent.refit_model(1)
+    assert max(float(layer.bias.detach().abs().max()) for layer in layers) <= 1.01e-3
