@@ -169,7 +169,12 @@ def join_parts(paths: list[pathlib.Path]) -> None:
     """Print the table of part files that together hold consecutive episodes from 0."""
     parts = []
     for path in paths:
-        lines = [json.loads(text) for text in path.read_text().splitlines() if text.strip()]
+        lines = []
+        for text in path.read_text().splitlines():
+            try:
+                lines.append(json.loads(text))
+            except json.JSONDecodeError:  # the last line of a run killed mid-write
+                break
         if not lines or "settings" not in lines[0]:
             raise SystemExit(f"{path} is not a ground_truth.py --output file")
         header = dict(lines[0]["settings"])

@@ -475,7 +475,8 @@ class EnsembleDynamics(nn.Module):
             pred = self.normalized_delta(state, action).float()
             target = norm.normalize_delta(next_obs[t] - state)
             per_row = ((pred - target) ** 2).mean(dim=-1)  # (E, B)
-            total = total + (per_row * valid[t]).sum(dim=1)
+            # where, not a product: a step past a window's end may hold any value
+            total = total + torch.where(valid[t], per_row, 0.0).sum(dim=1)
             state = state + norm.denormalize_delta(pred)
         # windows of their own per member (E, B rows) count per member
         count = valid.sum(dim=(0, 2)) if valid.ndim == 3 else valid.sum()
@@ -543,7 +544,8 @@ def fit_dynamics(
     successor: torch.Tensor | None = None,
     member_batches: str = "shared",
 ) -> tuple[int, int, list[float]]:
-    """PDDM's training loop: per epoch one shuffle, minibatches shared by all members.
+    """PDDM's training loop: per epoch one shuffle, minibatches shared by all members
+    (or each member's own, ``member_batches``).
 
     ``floor(N / batch_size)`` minibatches per epoch (at least one), eq. 7 summed over
     members, one optimizer step each; stops early after ``max_steps`` steps. With

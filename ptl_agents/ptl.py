@@ -565,7 +565,9 @@ class PTLAgent(OffPolicyAlgorithm):
         """Fit the dynamics model on every valid transition of the buffer (eq. 7).
 
         Each epoch shuffles the data once and walks it in minibatches shared by all
-        members (PDDM's scheme). Every tenth trajectory is held out for validation.
+        members (PDDM's scheme; see ``member_batches``), with the one-step or the
+        multi-step loss (``loss_horizon``). Every tenth trajectory is held out for
+        validation (always the one-step loss).
 
         :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
@@ -579,9 +581,11 @@ class PTLAgent(OffPolicyAlgorithm):
         refitted, the optimizer new; otherwise as :meth:`train`. A model warm-started
         through a long run with capped trainings fits its own buffer worse than a fresh
         one trained on it once: on the ``cpu`` preset's 120-minute Baoding-Big runs a
-        fresh fit planned with more rotation (docs/results.md). Call it after
-        :meth:`learn`, before evaluating or saving; its time is added to
-        :attr:`training_seconds`.
+        fresh fit planned with more rotation (docs/results.md, "A fresh fit of the
+        same data"). Call it after :meth:`learn`, before evaluating or saving; its
+        time is added to :attr:`training_seconds`. The learning rate is the
+        schedule's start value; the drop-risk classifier, if any, trains on as in
+        :meth:`train`.
 
         :param gradient_steps: gradient steps of the fresh fit (>= 1).
         :param batch_size: minibatch size (default: ``batch_size``).
@@ -592,11 +596,17 @@ class PTLAgent(OffPolicyAlgorithm):
             or (gradient_steps < 1)
         ):
             raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
-        if not hasattr(self, "_logger"):  # a loaded agent that has not learned here
-            self.set_logger(Logger(folder=None, output_formats=[]))
+        if getattr(self, "_learn_start", None) is not None:
+            raise RuntimeError("refit_model() is for after learn(), not inside it (a callback): "
+                               "learn() would count its time twice")  # fmt: skip
+        if not hasattr(self, "_logger"):
+            # A loaded agent that has not learned here: a silent logger, not marked as the
+            # user's own, so a later learn() still sets up its stdout/TensorBoard logging.
+            self._logger = Logger(folder=None, output_formats=[])
         start = time.perf_counter()
         self._fit_model(int(gradient_steps), batch_size, afresh=True)
         self.training_seconds += time.perf_counter() - start
+        self.logger.dump(self.num_timesteps)
 
     def _fit_model(self, gradient_steps: int | None, batch_size: int | None, afresh: bool) -> None:
         start = time.perf_counter()
@@ -630,11 +640,15 @@ class PTLAgent(OffPolicyAlgorithm):
         # fresh weights owe nothing to the old statistics
         dynamics.refit_normalizer(train_obs, train_act, train_next, "refit" if afresh else update)
         first = self.n_trainings == 0
-        if afresh or (self.reinitialize_model and not first):
+        if afresh:  # a fresh fit starts at the schedule's start, not at the run's end
+            dynamics.reset_parameters()
+            self.policy.reset_optimizer(self.lr_schedule(1.0))
+        elif self.reinitialize_model and not first:
             dynamics.reset_parameters()
             self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
         optimizer = self.policy.optimizer
-        self._update_learning_rate(optimizer)
+        if not afresh:
+            self._update_learning_rate(optimizer)
         cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
         epochs = self.n_initial_epochs if first else self.n_epochs
         if afresh:  # as many epochs as the steps take

@@ -93,6 +93,19 @@ def test_half_overwritten_trajectories_are_dropped():
     assert set(np.unique(sampled).tolist()) == {1.0, 2.0}
 
 
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_transitions_give_each_step_its_index_in_the_trajectory_across_the_wrap(n_envs):
+    buffer = TrajectoryReplayBuffer(25, OBS, ACT, device="cpu", n_envs=n_envs)
+    for length in (10, 10, 9):  # the third trajectory wraps round the ring
+        add_trajectory(buffer, length)
+    add_trajectory(buffer, 3, truncate=False)  # and one left open
+    data = buffer.transitions()
+    assert buffer.full  # the ring wrapped: rows 20-28 of the third are 20-24, 0-3
+    wrapped = data["step"][data["obs"][:, 0] == 2 * n_envs]  # the third's tag
+    assert sorted(wrapped.tolist()) == sorted(list(range(9)) * n_envs)
+    np.testing.assert_array_equal(data["step"], data["obs"][:, 1])  # obs[1] = t
+
+
 def test_round_trips_through_pickle(tmp_path):
     from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 

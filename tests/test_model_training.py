@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from point_mass import PointMassEnv
+from stable_baselines3.common.callbacks import BaseCallback
 
 from ptl_agents import PTLAgent
 from ptl_agents.models import (
@@ -210,8 +211,46 @@ def test_refit_model_trains_a_fresh_model_for_exactly_the_steps_given(tmp_path):
     loaded.load_replay_buffer(tmp_path / "buffer.npz")
     loaded.refit_model(5)
     assert loaded._n_updates == again._n_updates + 5
+    assert not loaded._custom_logger  # a later learn() sets up its own logging
+
+    class RefitInside(BaseCallback):
+        def _on_step(self) -> bool:
+            self.model.refit_model(3)
+            return True
+
+    with pytest.raises(RuntimeError, match="after learn"):
+        loaded.learn(total_timesteps=5, callback=RefitInside(), reset_num_timesteps=False)
     # fresh Xavier weights have zero biases, and one Adam step moves each by about lr
     layers = agent.policy.dynamics.layers
     assert max(float(layer.bias.detach().abs().max()) for layer in layers) > 3e-3
     agent.refit_model(1)
     assert max(float(layer.bias.detach().abs().max()) for layer in layers) <= 1.01e-3
+
+
+def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkeypatch):
+    """The successors the agent hands to the fit: held-out trajectories and images."""
+    from ptl_agents import ptl as ptl_module
+
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 6)
+    agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
+                     batch_size=8, n_epochs=1, n_random_rollouts=12, random_rollout_length=6,
+                     rollouts_per_iteration=1, loss_horizon=3, device="cpu", seed=0)  # fmt: skip
+    agent.observation_symmetries = [np.array([1, 0, 3, 2])]  # x <-> y mirror
+    seen = {}
+
+    def spy(model, optimizer, obs, actions, next_obs, *args, successor=None, **kwargs):
+        seen.update(obs=obs, next_obs=next_obs, successor=successor)
+        return 1, 1, [0.0]
+
+    monkeypatch.setattr(ptl_module, "fit_dynamics", spy)
+    agent.learn(total_timesteps=12 * 6)
+    obs, nxt, succ = seen["obs"], seen["next_obs"], seen["successor"]
+    data = agent.replay_buffer.transitions()
+    held = data["trajectory"] % 10 == 9
+    n_train = int((~held).sum())
+    assert held.any() and obs.shape[0] == 2 * n_train  # one image per transition
+    has = succ >= 0
+    torch.testing.assert_close(obs[succ[has]], nxt[has])  # each chain step follows on
+    n_trajectories = len(np.unique(data["trajectory"][~held]))
+    assert int((~has).sum()) == 2 * n_trajectories  # one end per trajectory and image
+    assert bool(((succ[has] >= n_train) == (torch.nonzero(has)[:, 0] >= n_train)).all())
