@@ -62,16 +62,22 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     return {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
 
 
-def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMetrics]:
-    """The episodes already in ``path`` (refused if it was written with other settings)."""
-    if not path.exists() or not path.read_text().strip():
-        return []
+def read_lines(path: pathlib.Path) -> list[dict[str, Any]]:
+    """The JSON lines of an ``--output`` file, up to a torn last line."""
     lines = []
     for text in path.read_text().splitlines():
         try:
             lines.append(json.loads(text))
         except json.JSONDecodeError:  # the last line of a run killed mid-write
             break
+    return lines
+
+
+def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMetrics]:
+    """The episodes already in ``path`` (refused if it was written with other settings)."""
+    if not path.exists() or not path.read_text().strip():
+        return []
+    lines = read_lines(path)
     if not lines or lines[0] != {"settings": header}:
         raise SystemExit(f"{path} holds episodes of other settings ({lines[:1]}); this run: "
                          f"{header}. Give another --output.")  # fmt: skip
@@ -169,12 +175,7 @@ def join_parts(paths: list[pathlib.Path]) -> None:
     """Print the table of part files that together hold consecutive episodes from 0."""
     parts = []
     for path in paths:
-        lines = []
-        for text in path.read_text().splitlines():
-            try:
-                lines.append(json.loads(text))
-            except json.JSONDecodeError:  # the last line of a run killed mid-write
-                break
+        lines = read_lines(path)
         if not lines or "settings" not in lines[0]:
             raise SystemExit(f"{path} is not a ground_truth.py --output file")
         header = dict(lines[0]["settings"])

@@ -581,7 +581,7 @@ class PTLAgent(OffPolicyAlgorithm):
         refitted, the optimizer new; otherwise as :meth:`train`. A model warm-started
         through a long run with capped trainings fits its own buffer worse than a fresh
         one trained on it once: on the ``cpu`` preset's 120-minute Baoding-Big runs a
-        fresh fit planned with more rotation (docs/results.md, "A fresh fit of the
+        fresh fit planned with more rotation (docs/results.md, "The model on the
         same data"). Call it after :meth:`learn`, before evaluating or saving; its
         time is added to :attr:`training_seconds`. The learning rate is the
         schedule's start value; the drop-risk classifier, if any, trains on as in
@@ -651,10 +651,8 @@ class PTLAgent(OffPolicyAlgorithm):
             self._update_learning_rate(optimizer)
         cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
         epochs = self.n_initial_epochs if first else self.n_epochs
-        if afresh:  # as many epochs as the steps take
-            batches = max(1, train_obs.shape[0] // min(batch_size or self.batch_size,
-                                                       train_obs.shape[0]))  # fmt: skip
-            epochs = -(-int(cap) // batches)
+        if afresh:  # every epoch takes at least one step, so the cap is what stops it
+            epochs = int(cap)
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
