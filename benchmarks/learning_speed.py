@@ -80,6 +80,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "drop_risk": {"drop_risk_weight": 0.2},
     "loss_horizon_4": {"loss_horizon": 4},
     "independent_batches": {"member_batches": "independent"},
+    # a fresh fit of the whole buffer every 50th training (about every 15 minutes)
+    "periodic_refit": {"refit_every": 50, "refit_epochs": 60},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

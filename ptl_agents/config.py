@@ -55,6 +55,8 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "n_initial_epochs": (_optional(_whole(1)), "a whole number >= 1 or null"),
     "max_gradient_steps": (_optional(_whole(1)), "a whole number >= 1 or null"),
     "reinitialize_model": (lambda v: isinstance(v, bool), "true or false"),
+    "refit_every": (_whole(0), "a whole number >= 0 (0: never)"),
+    "refit_epochs": (_whole(1), "a whole number >= 1"),
     "n_random_rollouts": (_whole(0), "a whole number >= 0"),
     "random_rollout_length": (_whole(1), "a whole number >= 1"),
     "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),

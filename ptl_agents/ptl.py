@@ -88,6 +88,12 @@ class PTLAgent(OffPolicyAlgorithm):
     :param max_gradient_steps: cap on the gradient steps of one training; ``None``: no cap.
     :param reinitialize_model: re-initialize the model (and optimizer) before each
         training, as PDDM does by default; False warm-starts from the last model.
+    :param refit_every: with a warm-started model, every ``refit_every``-th training is
+        a fresh fit instead (re-initialized weights, refitted normalizer, new
+        optimizer, ``refit_epochs`` epochs of the whole buffer, no step cap), as
+        :meth:`refit_model` does after a run; 0 never refits. A periodic reset: a
+        warm model fits its buffer worse than a fresh one (docs/results.md).
+    :param refit_epochs: epochs of each periodic fresh fit (``refit_every``).
     :param n_random_rollouts: random-exploration rollouts before the first training (100).
     :param random_rollout_length: steps of each random rollout (30).
     :param rollouts_per_iteration: MPC rollouts between two trainings (paper: 30).
@@ -174,6 +180,8 @@ class PTLAgent(OffPolicyAlgorithm):
         n_initial_epochs: int | None = None,
         max_gradient_steps: int | None = None,
         reinitialize_model: bool = True,
+        refit_every: int = 0,
+        refit_epochs: int = 40,
         n_random_rollouts: int = 100,
         random_rollout_length: int = 30,
         rollouts_per_iteration: int = 30,
@@ -214,17 +222,23 @@ class PTLAgent(OffPolicyAlgorithm):
             "rollouts_per_iteration": rollouts_per_iteration,
             "buffer_size": buffer_size,
             "loss_horizon": loss_horizon,
+            "refit_epochs": refit_epochs,
         }
         bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
         for name, value in (
             ("n_random_rollouts", n_random_rollouts),
             ("random_steps_per_iteration", random_steps_per_iteration),
+            ("refit_every", refit_every),
         ):
             if int(value) != value or value < 0:
                 bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
-                             f"n_random_rollouts, random_steps_per_iteration): {bad}")  # fmt: skip
+                             f"n_random_rollouts, random_steps_per_iteration, "
+                             f"refit_every): {bad}")  # fmt: skip
+        if refit_every and reinitialize_model:
+            raise ValueError("refit_every > 0 needs reinitialize_model=False: a model "
+                             "re-initialized at every training is always fresh")  # fmt: skip
         if not math.isfinite(train_noise) or train_noise < 0:
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
         if weight_init not in WEIGHT_INITS:
@@ -285,6 +299,8 @@ class PTLAgent(OffPolicyAlgorithm):
         self.n_initial_epochs = int(n_epochs if n_initial_epochs is None else n_initial_epochs)
         self.max_gradient_steps = max_gradient_steps
         self.reinitialize_model = bool(reinitialize_model)
+        self.refit_every = int(refit_every)
+        self.refit_epochs = int(refit_epochs)
         self.n_random_rollouts = int(n_random_rollouts)
         self.random_rollout_length = int(random_rollout_length)
         self.rollouts_per_iteration = int(rollouts_per_iteration)
@@ -569,9 +585,15 @@ class PTLAgent(OffPolicyAlgorithm):
         multi-step loss (``loss_horizon``). Every tenth trajectory is held out for
         validation (always the one-step loss).
 
+        Every ``refit_every``-th training (if set) is a fresh fit of ``refit_epochs``
+        epochs instead, without the step cap.
+
         :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
+        if self.refit_every and self.n_trainings and self.n_trainings % self.refit_every == 0:
+            self._fit_model(None, batch_size, afresh=True, epochs=self.refit_epochs)
+            return
         self._fit_model(gradient_steps, batch_size, afresh=False)
 
     def refit_model(self, gradient_steps: int, batch_size: int | None = None) -> None:
@@ -604,11 +626,18 @@ class PTLAgent(OffPolicyAlgorithm):
             # user's own, so a later learn() still sets up its stdout/TensorBoard logging.
             self._logger = Logger(folder=None, output_formats=[])
         start = time.perf_counter()
-        self._fit_model(int(gradient_steps), batch_size, afresh=True)
+        # every epoch takes at least one step, so the cap is what stops it
+        self._fit_model(int(gradient_steps), batch_size, afresh=True, epochs=int(gradient_steps))
         self.training_seconds += time.perf_counter() - start
         self.logger.dump(self.num_timesteps)
 
-    def _fit_model(self, gradient_steps: int | None, batch_size: int | None, afresh: bool) -> None:
+    def _fit_model(
+        self,
+        gradient_steps: int | None,
+        batch_size: int | None,
+        afresh: bool,
+        epochs: int | None = None,
+    ) -> None:
         start = time.perf_counter()
         data = self.replay_buffer.transitions()
         if data["obs"].shape[0] < 2:
@@ -640,19 +669,22 @@ class PTLAgent(OffPolicyAlgorithm):
         # fresh weights owe nothing to the old statistics
         dynamics.refit_normalizer(train_obs, train_act, train_next, "refit" if afresh else update)
         first = self.n_trainings == 0
-        if afresh:  # a fresh fit starts at the schedule's start, not at the run's end
+        if afresh:
             dynamics.reset_parameters()
-            self.policy.reset_optimizer(self.lr_schedule(1.0))
-        elif self.reinitialize_model and not first:
-            dynamics.reset_parameters()
-            self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
+            # After a run (refit_model) a fresh fit starts at the schedule's start, not
+            # at its end; inside learn() (refit_every) at the run's current rate.
+            inside_learn = getattr(self, "_learn_start", None) is not None
+            progress = self._current_progress_remaining if inside_learn else 1.0
+            self.policy.reset_optimizer(self.lr_schedule(progress))
+            cap = gradient_steps  # the caller sets the epochs and the cap (None: no cap)
+        else:
+            if self.reinitialize_model and not first:
+                dynamics.reset_parameters()
+                self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
+            self._update_learning_rate(self.policy.optimizer)
+            cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
+            epochs = self.n_initial_epochs if first else self.n_epochs
         optimizer = self.policy.optimizer
-        if not afresh:
-            self._update_learning_rate(optimizer)
-        cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
-        epochs = self.n_initial_epochs if first else self.n_epochs
-        if afresh:  # every epoch takes at least one step, so the cap is what stops it
-            epochs = int(cap)
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
@@ -667,6 +699,7 @@ class PTLAgent(OffPolicyAlgorithm):
             log("train/model_val_loss", self._validation_loss(*tensors(held_out)))
         log("train/iteration", self.n_trainings - 1)
         log("train/epochs", epochs_done)
+        log("train/fresh_fit", int(afresh))
         log("train/gradient_steps", steps)
         log("train/datapoints", size + int(held_out.sum()))
         log("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -812,7 +845,9 @@ class PTLAgent(OffPolicyAlgorithm):
                 source_replay_buffer = files["buffer"]
             source = files["agent"]
         src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
-        kwargs = {**src._hyperparameters(), "reinitialize_model": False, **agent_kwargs}
+        # a re-initialized target model would throw the transferred weights away
+        kwargs = {**src._hyperparameters(), "reinitialize_model": False, "refit_every": 0,
+                  **agent_kwargs}  # fmt: skip
         if method in (*PROGRESSIVE_METHODS, "finetune"):
             for key in SOURCE_NETWORK_KEYS:
                 theirs = src.policy_kwargs[key]
@@ -821,8 +856,9 @@ class PTLAgent(OffPolicyAlgorithm):
                         f"method {method!r} reuses the source's networks, so {key} must be the "
                         f"source's {theirs}, got {kwargs[key]}"
                     )
-        if method == "finetune" and kwargs["reinitialize_model"]:
-            raise ValueError("method 'finetune' cannot use reinitialize_model=True")
+        if method == "finetune" and (kwargs["reinitialize_model"] or kwargs["refit_every"]):
+            raise ValueError("method 'finetune' cannot use reinitialize_model=True or "
+                             "refit_every > 0: both discard the source's weights")  # fmt: skip
         policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "model_method": method}
         buffer_kwargs = {
             **kwargs.pop("replay_buffer_kwargs", {}),
@@ -874,6 +910,8 @@ class PTLAgent(OffPolicyAlgorithm):
             "n_epochs": self.n_epochs,
             "n_initial_epochs": self.n_initial_epochs,
             "max_gradient_steps": self.max_gradient_steps,
+            "refit_every": self.refit_every,
+            "refit_epochs": self.refit_epochs,
             "n_random_rollouts": self.n_random_rollouts,
             "random_rollout_length": self.random_rollout_length,
             "rollouts_per_iteration": self.rollouts_per_iteration,

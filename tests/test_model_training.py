@@ -227,6 +227,60 @@ def test_refit_model_trains_a_fresh_model_for_exactly_the_steps_given(tmp_path):
     assert max(float(layer.bias.detach().abs().max()) for layer in layers) <= 1.01e-3
 
 
+def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
+    import ptl_agents.ptl as ptl_module
+
+    calls = []
+
+    def recording_fit(model, optimizer, obs, *args, **kwargs):
+        epochs, cap = args[2], args[5]
+        calls.append({"epochs": epochs, "cap": cap, "lr": optimizer.param_groups[0]["lr"]})
+        return fit_dynamics(model, optimizer, obs, *args, **kwargs)
+
+    monkeypatch.setattr(ptl_module, "fit_dynamics", recording_fit)
+
+    def run(seed=0, **kwargs):
+        env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+        agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2,
+                         net_arch=[8], batch_size=8, n_epochs=1, n_random_rollouts=2,
+                         random_rollout_length=5, rollouts_per_iteration=1,
+                         reinitialize_model=False, max_gradient_steps=1, learning_rate=5e-3,
+                         device="cpu", seed=seed, **kwargs)  # fmt: skip
+        resets = []
+        reset = agent.policy.dynamics.reset_parameters
+        monkeypatch.setattr(agent.policy.dynamics, "reset_parameters",
+                            lambda: (resets.append(agent.n_trainings), reset()))  # fmt: skip
+        calls.clear()
+        agent.learn(total_timesteps=50)
+        return agent, resets, list(calls)
+
+    agent, resets, fits = run(refit_every=2, refit_epochs=3)
+    assert agent.n_trainings == 5
+    assert resets == [2, 4]  # trainings 2 and 4 start from fresh weights
+    for index, fit in enumerate(fits):
+        fresh = index in (2, 4)
+        assert fit["epochs"] == (3 if fresh else 1)
+        assert fit["cap"] == (None if fresh else 1)  # a fresh fit is not capped
+        assert fit["lr"] == pytest.approx(5e-3)
+    twin, _, _ = run(refit_every=2, refit_epochs=3)
+    torch.testing.assert_close(_weights(twin), _weights(agent))  # seeded
+    plain, plain_resets, _ = run()
+    assert plain_resets == []
+    assert not torch.allclose(_weights(plain), _weights(agent))
+    for bad in ({"refit_every": -1}, {"refit_every": 1.5}, {"refit_epochs": 0}):
+        with pytest.raises(ValueError, match="whole numbers"):
+            run(**bad)
+    with pytest.raises(ValueError, match="refit_every > 0 needs reinitialize_model=False"):
+        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), refit_every=2)
+    with pytest.raises(ValueError, match="discard the source's weights"):
+        PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
+                          selection="none", refit_every=2)  # fmt: skip
+    # a transfer does not inherit the source's periodic refits
+    target = PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10),
+                               method="finetune", selection="none")  # fmt: skip
+    assert target.refit_every == 0
+
+
 def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkeypatch):
     """The successors the agent hands to the fit: held-out trajectories and images."""
     from ptl_agents import ptl as ptl_module
