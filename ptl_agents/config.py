@@ -158,6 +158,9 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
         check, allowed = SCHEMA[key]
         if not check(value):
             raise ConfigError(f"bad value for {key}: {value!r} (allowed: {allowed})")
+    if config.get("refit_every") and config.get("reinitialize_model"):
+        raise ConfigError("refit_every > 0 needs reinitialize_model: false (a model "
+                          "re-initialized at every training is always fresh)")  # fmt: skip
     allowed_planner = planner_keys(config["planner"])
     bad = sorted(set(config.get("planner_kwargs", {})) - set(allowed_planner))
     if bad:

@@ -258,6 +258,12 @@ def run_cell(
         pin_one_thread()
         iterations = scaled(row.iterations, config["preset"], every_row)
         run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
+        if row.method == "finetune":
+            # fine-tuning keeps the source's weights: the paper preset's re-initialization
+            # (and periodic fresh fits) are for the other rows' own models
+            for key, off in (("reinitialize_model", False), ("refit_every", 0)):
+                if run_config.get(key):
+                    run_config[key] = off
         if source is not None and is_pretrained_name(source):
             agent_file, buffer = source, None  # the shipped buffer comes with the name
         else:

@@ -88,9 +88,10 @@ class PTLAgent(OffPolicyAlgorithm):
     :param max_gradient_steps: cap on the gradient steps of one training; ``None``: no cap.
     :param reinitialize_model: re-initialize the model (and optimizer) before each
         training, as PDDM does by default; False warm-starts from the last model.
-    :param refit_every: with a warm-started model, every ``refit_every``-th training is
-        a fresh fit instead (re-initialized weights, refitted normalizer, new
-        optimizer, ``refit_epochs`` epochs of the whole buffer, no step cap), as
+    :param refit_every: k > 0: with a warm-started model the trainings numbered k, 2k,
+        ... (the first is 0) are fresh fits instead (re-initialized weights, refitted
+        normalizer, new optimizer at the learning-rate schedule's start,
+        ``refit_epochs`` epochs of the whole buffer, no step cap), as
         :meth:`refit_model` does after a run; 0 never refits. A periodic reset: a
         warm model fits its buffer worse than a fresh one (docs/results.md).
     :param refit_epochs: epochs of each periodic fresh fit (``refit_every``).
@@ -119,7 +120,8 @@ class PTLAgent(OffPolicyAlgorithm):
         ``"torch"`` (``nn.Linear``'s default).
     :param normalizer_update: how each training updates the normalizer: ``"refit"``,
         ``"preserve"`` (refit, and re-express the warm-started weights so the model
-        computes the same function) or ``"freeze"`` (keep the first fit); ``None``:
+        computes the same function) or ``"freeze"`` (keep the first fit, or the last
+        fresh fit's); ``None``:
         ``"refit"`` with ``reinitialize_model``, else ``"preserve"``.
     :param known_targets: score planned states against the targets the task knows
         exactly (Baoding: from the step and the predicted wrist), not the model's
@@ -225,12 +227,14 @@ class PTLAgent(OffPolicyAlgorithm):
             "refit_epochs": refit_epochs,
         }
         bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
+        if isinstance(refit_epochs, bool):
+            bad["refit_epochs"] = refit_epochs
         for name, value in (
             ("n_random_rollouts", n_random_rollouts),
             ("random_steps_per_iteration", random_steps_per_iteration),
             ("refit_every", refit_every),
         ):
-            if int(value) != value or value < 0:
+            if int(value) != value or value < 0 or (name == "refit_every" and value is True):
                 bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
@@ -585,14 +589,15 @@ class PTLAgent(OffPolicyAlgorithm):
         multi-step loss (``loss_horizon``). Every tenth trajectory is held out for
         validation (always the one-step loss).
 
-        Every ``refit_every``-th training (if set) is a fresh fit of ``refit_epochs``
-        epochs instead, without the step cap.
+        With ``refit_every = k`` the trainings numbered k, 2k, ... (the first is 0) are
+        fresh fits of ``refit_epochs`` epochs instead, capped only by an explicit
+        ``gradient_steps``. :meth:`refit_model` counts as a training too.
 
         :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
         if self.refit_every and self.n_trainings and self.n_trainings % self.refit_every == 0:
-            self._fit_model(None, batch_size, afresh=True, epochs=self.refit_epochs)
+            self._fit_model(gradient_steps, batch_size, afresh=True, epochs=self.refit_epochs)
             return
         self._fit_model(gradient_steps, batch_size, afresh=False)
 
@@ -670,14 +675,17 @@ class PTLAgent(OffPolicyAlgorithm):
         dynamics.refit_normalizer(train_obs, train_act, train_next, "refit" if afresh else update)
         first = self.n_trainings == 0
         if afresh:
+            if epochs is None:
+                raise ValueError("a fresh fit needs its number of epochs")
             dynamics.reset_parameters()
-            # After a run (refit_model) a fresh fit starts at the schedule's start, not
-            # at its end; inside learn() (refit_every) at the run's current rate.
-            inside_learn = getattr(self, "_learn_start", None) is not None
-            progress = self._current_progress_remaining if inside_learn else 1.0
-            self.policy.reset_optimizer(self.lr_schedule(progress))
+            # Fresh weights start at the schedule's start, also inside learn(): a
+            # schedule decayed to about 0 would leave them untrained.
+            self.policy.reset_optimizer(self.lr_schedule(1.0))
+            self.logger.record("train/learning_rate", self.lr_schedule(1.0))
             cap = gradient_steps  # the caller sets the epochs and the cap (None: no cap)
         else:
+            if epochs is not None:
+                raise ValueError("only a fresh fit takes its number of epochs")
             if self.reinitialize_model and not first:
                 dynamics.reset_parameters()
                 self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
@@ -829,7 +837,9 @@ class PTLAgent(OffPolicyAlgorithm):
         :param lambda1: reward weight of eq. 1 (paper: 0.4).
         :param rho: probability spread of eq. 3 (paper: 0.1).
         :param agent_kwargs: other :class:`PTLAgent` keywords; by default the source's
-            hyperparameters are kept (``reinitialize_model`` defaults to False).
+            hyperparameters are kept (``reinitialize_model`` defaults to False and
+            ``refit_every`` to 0; given, they re-initialize the target's own weights,
+            the target column of a progressive model, so ``"finetune"`` refuses them).
         """
         if method not in TRANSFER_METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {TRANSFER_METHODS}")

@@ -41,13 +41,16 @@ def test_preset_then_file_then_overrides(tmp_path):
         ("planner_kwargs.temp=1", "unknown planner_kwargs \\['temp'\\].*allowed: \\['kappa'"),
         ("net_arch=[0]", "list of layer widths"),
         ("reinitialize_model=maybe", "true or false"),
+        ("refit_every=-1", "refit_every: -1 \\(allowed: a whole number >= 0"),
+        ("refit_epochs=true", "bad value for refit_epochs"),
+        ("refit_every=5 reinitialize_model=true", "refit_every > 0 needs reinitialize_model"),
         ("a.b.c=1", "may be nested"),
         ("horizon", "key=value"),
     ],
 )
 def test_bad_keys_and_values_say_what_is_allowed(override, message):
     with pytest.raises(cfg.ConfigError, match=message):
-        cfg.resolve("tiny", None, [override])
+        cfg.resolve("tiny", None, override.split(" "))
 
 
 def test_unknown_preset_and_bad_file(tmp_path):

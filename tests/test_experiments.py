@@ -155,3 +155,15 @@ def test_every_row_can_be_given_the_same_iterations(source_run, tmp_path):
     progress = (cell / "progress.csv").read_text().splitlines()
     assert len(progress) == 1 + 3  # header, the random phase, 2 MPC iterations
     assert main(["experiment", "table1", "--iterations", "0", "--output", str(out)]) == 2
+
+
+def test_finetune_rows_keep_the_source_weights_under_a_reinitializing_preset(source_run, tmp_path):
+    config = cfg.resolve("tiny", None, ["eval_episodes=1", "reinitialize_model=true"])
+    out = tmp_path / "reinit"
+    ex.run_experiment("table1", config, out, seeds=1, workers=1, rows=[1], use_ray=False,
+                      source=source_run, iterations=1, log=lambda _: None)  # fmt: skip
+    cells = list((out / "cells").glob("*/finetune-*/seed0"))
+    assert len(cells) == 1 and (cells[0] / "cell.json").exists()
+    saved = yaml.safe_load((cells[0] / "config.yaml").read_text())
+    assert saved["reinitialize_model"] is False
+    assert yaml.safe_load((out / "config.yaml").read_text())["reinitialize_model"] is True

@@ -234,7 +234,8 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
 
     def recording_fit(model, optimizer, obs, *args, **kwargs):
         epochs, cap = args[2], args[5]
-        calls.append({"epochs": epochs, "cap": cap, "lr": optimizer.param_groups[0]["lr"]})
+        calls.append({"epochs": epochs, "cap": cap, "lr": optimizer.param_groups[0]["lr"],
+                      "adam_state": len(optimizer.state)})  # fmt: skip
         return fit_dynamics(model, optimizer, obs, *args, **kwargs)
 
     monkeypatch.setattr(ptl_module, "fit_dynamics", recording_fit)
@@ -244,8 +245,9 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
         agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2,
                          net_arch=[8], batch_size=8, n_epochs=1, n_random_rollouts=2,
                          random_rollout_length=5, rollouts_per_iteration=1,
-                         reinitialize_model=False, max_gradient_steps=1, learning_rate=5e-3,
-                         device="cpu", seed=seed, **kwargs)  # fmt: skip
+                         reinitialize_model=False, max_gradient_steps=1,
+                         learning_rate=lambda progress: 5e-3 * progress, device="cpu",
+                         seed=seed, **kwargs)  # fmt: skip
         resets = []
         reset = agent.policy.dynamics.reset_parameters
         monkeypatch.setattr(agent.policy.dynamics, "reset_parameters",
@@ -261,13 +263,23 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
         fresh = index in (2, 4)
         assert fit["epochs"] == (3 if fresh else 1)
         assert fit["cap"] == (None if fresh else 1)  # a fresh fit is not capped
-        assert fit["lr"] == pytest.approx(5e-3)
+        if fresh:  # a new optimizer at the schedule's start, not at the decayed rate
+            assert fit["lr"] == pytest.approx(5e-3)
+            assert fit["adam_state"] == 0
+        elif index > 0:
+            assert fit["lr"] < 4e-3 and fit["adam_state"] > 0  # warm: decayed, kept
     twin, _, _ = run(refit_every=2, refit_epochs=3)
     torch.testing.assert_close(_weights(twin), _weights(agent))  # seeded
     plain, plain_resets, _ = run()
     assert plain_resets == []
     assert not torch.allclose(_weights(plain), _weights(agent))
-    for bad in ({"refit_every": -1}, {"refit_every": 1.5}, {"refit_epochs": 0}):
+    # an explicit cap caps a fresh fit too
+    calls.clear()
+    agent.n_trainings = 6
+    agent.train(gradient_steps=2)
+    assert calls[-1]["cap"] == 2 and calls[-1]["epochs"] == 3
+    for bad in ({"refit_every": -1}, {"refit_every": 1.5}, {"refit_every": True},
+                {"refit_epochs": 0}, {"refit_epochs": True}):  # fmt: skip
         with pytest.raises(ValueError, match="whole numbers"):
             run(**bad)
     with pytest.raises(ValueError, match="refit_every > 0 needs reinitialize_model=False"):
