@@ -8,6 +8,11 @@ not count against the budget (``learn()`` stops at each point and continues afte
 and only time inside ``learn()`` counts). The hold pose, and optionally the simulator
 as the model (ground truth), are evaluated on the same episodes as references.
 
+Where the preset evaluates with other planner settings than it trains with (the
+``cpu`` preset's ``deterministic_planning``), ``--as-trained`` also evaluates every
+point with the training settings, as the row ``<row> as trained``: both ends of the
+drop/rotation trade-off from the same models.
+
 ``--ablate`` repeats this for rows of :data:`ABLATIONS` (each the preset plus a few
 keywords; ``--rows a,b`` selects some), one row at a time, same budget and seeds.
 
@@ -22,8 +27,8 @@ checkpoint (a larger ``--minutes`` extends finished runs).
 
     python benchmarks/learning_speed.py [--env PTL-Baoding-Big-v0] [--preset cpu]
         [--minutes 30] [--eval-every 10] [--episodes 10] [--seeds 2] [--reset-noise 0.02]
-        [--ground-truth-episodes 0] [--set KEY=VALUE ...] [--ablate [--rows a,b]]
-        [--output DIR]
+        [--ground-truth-episodes 0] [--set KEY=VALUE ...] [--as-trained]
+        [--ablate [--rows a,b]] [--output DIR]
 """
 
 from __future__ import annotations
@@ -246,21 +251,40 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
             runs.save_run(agent, path)
         last_steps = state["points"][-1]["env_steps"] if state["points"] else 0
         if agent.num_timesteps > last_steps:  # else nothing new to evaluate
-            start = time.perf_counter()
-            metrics = evaluate(agent, env_id, settings["episodes"], settings["reset_noise"])
-            point = {"row": row, "seed": config["seed"], "target_minutes": target,
-                     "training_minutes": agent.training_seconds / 60.0,
-                     "env_steps": int(agent.num_timesteps), "n_trainings": agent.n_trainings,
-                     "eval_seconds": time.perf_counter() - start,
-                     "episodes": settings["episodes"], **metrics}  # fmt: skip
-            state["points"].append(point)
-            print(f"{row} seed {config['seed']}: {point['training_minutes']:.2f} min, "
-                  f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
-                  f"{point['mean_final_score']:.3f}, drop-free "
-                  f"{point['drop_free_fraction']:.2f}", flush=True)  # fmt: skip
+            plannings = [(row, None)]
+            evaluation = dict(agent.policy.deterministic_planning or {})
+            if settings.get("as_trained") and evaluation:
+                plannings.append((as_trained_row(row), evaluation))
+            for label, restore in plannings:
+                start = time.perf_counter()
+                if restore is not None:  # plan as the training rollouts do, then put back
+                    agent.set_deterministic_planning(None)
+                try:
+                    metrics = evaluate(agent, env_id, settings["episodes"],
+                                       settings["reset_noise"])  # fmt: skip
+                finally:
+                    if restore is not None:
+                        agent.set_deterministic_planning(restore)
+                point = {"row": label, "seed": config["seed"], "target_minutes": target,
+                         "training_minutes": agent.training_seconds / 60.0,
+                         "env_steps": int(agent.num_timesteps),
+                         "n_trainings": agent.n_trainings,
+                         "eval_seconds": time.perf_counter() - start,
+                         "episodes": settings["episodes"], **metrics}  # fmt: skip
+                state["points"].append(point)
+                print(f"{label} seed {config['seed']}: {point['training_minutes']:.2f} min, "
+                      f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
+                      f"{point['mean_final_score']:.3f}, drop-free "
+                      f"{point['drop_free_fraction']:.2f}, rotation "
+                      f"{point['rotation_progress']:.2f}", flush=True)  # fmt: skip
         state["done_minutes"] = target
         _write_json(store, state)
     return state["points"]
+
+
+def as_trained_row(row: str) -> str:
+    """The name of a row's points evaluated with its training planner (``--as-trained``)."""
+    return f"{row} as trained"
 
 
 def train_row(env_id: str, row: str, config: dict[str, Any], folder: pathlib.Path,
@@ -463,6 +487,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         metavar="KEY=VALUE",
         help="override a preset key (repeatable)",
     )
+    parser.add_argument(
+        "--as-trained",
+        action="store_true",
+        help="also evaluate every point with the training planner (rows '<row> as "
+        "trained'), where the preset evaluates with other settings",
+    )
     parser.add_argument("--ablate", action="store_true", help="run the rows of ABLATIONS")
     parser.add_argument("--rows", default=None, help="comma-separated ABLATIONS rows")
     parser.add_argument("--output", type=pathlib.Path, default=None)  # fmt: skip
@@ -498,8 +528,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     settings = {"env": args.env, "minutes": args.minutes, "eval_every": args.eval_every,
                 "episodes": args.episodes, "reset_noise": args.reset_noise,
                 "eval_seed": EVAL_SEED}  # fmt: skip
+    if args.as_trained:  # only then, so runs from before the option still continue
+        settings["as_trained"] = True
     extra = "".join(f", {o}" for o in args.overrides)
-    labels = {n: (f"{n} ({args.preset}{extra})" if n == "preset" else n) for n in rows}
+    labels = {}
+    for n in rows:
+        labels[n] = f"{n} ({args.preset}{extra})" if n == "preset" else n
+        if args.as_trained:
+            labels[as_trained_row(n)] = f"{labels[n]}, as trained"
     try:  # every folder before any training: a mismatch found late would waste the others
         for name, config in configs.items():
             for seed in seeds:
@@ -512,7 +548,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
               f"{args.minutes:g} min each", flush=True)  # fmt: skip
         train_row(args.env, name, config, folder, seeds, settings, workers)
     reference = references(args.env, folder, args, next(iter(configs.values())), workers)
-    points = read_points(folder, list(rows), seeds)
+    points = read_points(folder, list(rows), seeds)  # a seed's folder holds both plannings
     write_points_csv(points, folder / "points.csv")
     table = table_rows(points, labels, reference)
     caption = (f"{args.env}, preset {args.preset}{extra}: final point after {args.minutes:g} "

@@ -118,3 +118,39 @@ def test_ablation_rows(bench: types.ModuleType, tmp_path: pathlib.Path,
     preset = yaml.safe_load((tmp_path / "preset" / "seed0" / "config.yaml").read_text())
     assert preset["n_samples"] == get_preset("tiny")["n_samples"] != 8
     assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_as_trained_evaluates_each_point_with_the_training_planner_too(
+    bench: types.ModuleType, tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = []
+    evaluate = bench.evaluate
+
+    def recording(policy, *args, **kwargs):
+        if hasattr(policy, "policy"):  # the agent, not the hold pose reference
+            seen.append(dict(policy.policy.deterministic_planning or {}))
+        return evaluate(policy, *args, **kwargs)
+
+    monkeypatch.setattr(bench, "evaluate", recording)
+    args = [*TINY, "--minutes", "0.06", "--eval-every", "0.03", "--output", str(tmp_path),
+            "--set", "deterministic_planning.n_samples=4", "--as-trained"]  # fmt: skip
+    table = bench.main(args)
+    overlay = {"n_samples": 4}
+    assert seen == [overlay, {}, overlay, {}]  # the evaluation planner, then as trained
+    _, points = read_csv(tmp_path / "points.csv")
+    check_points(points, "preset", 0.06, 0.03)
+    check_points(points, "preset as trained", 0.06, 0.03)
+    by_row = {row: [p["env_steps"] for p in points if p["row"] == row]
+              for row in ("preset", "preset as trained")}  # fmt: skip
+    assert by_row["preset"] == by_row["preset as trained"]
+    assert [r["label"] for r in table][:2] == [
+        "preset (tiny, deterministic_planning.n_samples=4)",
+        "preset (tiny, deterministic_planning.n_samples=4), as trained",
+    ]
+    from ptl_agents.ptl import PTLAgent
+
+    saved = PTLAgent.load(tmp_path / "preset" / "seed0" / "agent.zip")
+    assert saved.policy.deterministic_planning == overlay  # put back after each point
+    # a run without --as-trained in the same folder is another run
+    with pytest.raises(SystemExit, match="as_trained"):
+        bench.main(args[:-1])
