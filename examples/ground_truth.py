@@ -17,13 +17,15 @@ goes on from the first missing episode (the same episodes as one uninterrupted
 run), so a long calibration survives being stopped. Two cores can share one:
 ``--first-episode K`` runs episodes K to ``--episodes`` - 1 into a file of its own
 (e.g. one process ``--episodes 10``, another ``--first-episode 10 --episodes 20``),
-and ``--join A.jsonl B.jsonl`` prints the table of the parts together.
+and ``--join A.jsonl B.jsonl`` prints the table of the parts together. ``--plan
+NAME=VALUE`` sets any other MPPI keyword (e.g. ``low_noise_fraction=0.5``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import os
 import pathlib
@@ -31,6 +33,7 @@ import time
 from typing import Any
 
 import gymnasium as gym
+import yaml
 
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents.config import PRESETS
@@ -45,7 +48,14 @@ from ptl_agents.evaluation import (
 )
 from ptl_agents.ground_truth import GroundTruthPolicy
 from ptl_agents.metrics import EpisodeMetrics
+from ptl_agents.planners import MPPIPlanner
 from ptl_agents.presets import evaluation_planner
+
+#: The MPPI keywords ``--plan`` may set (see :class:`ptl_agents.planners.MPPIPlanner`).
+MPPI_KEYWORDS = tuple(
+    name for name in inspect.signature(MPPIPlanner.__init__).parameters
+    if name not in ("self", "action_dim", "horizon", "n_samples", "seed")
+)  # fmt: skip
 
 
 def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -57,6 +67,12 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     for name in ("kappa", "sigma", "beta"):
         if getattr(args, name) is not None:
             mppi[name] = getattr(args, name)
+    for item in args.plan:  # any other MPPI keyword, e.g. low_noise_fraction=0.5
+        name, _, text = item.partition("=")
+        if name not in MPPI_KEYWORDS or not text:
+            raise SystemExit(f"--plan takes NAME=VALUE with NAME one of {MPPI_KEYWORDS}, "
+                             f"got {item!r}")  # fmt: skip
+        mppi[name] = yaml.safe_load(text)
     n_samples = args.n_samples or preset.get("n_samples", 200)
     horizon = args.horizon or preset.get("horizon", 7)
     return {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
@@ -98,6 +114,9 @@ def main() -> None:
     parser.add_argument("--kappa", type=float, default=None, help="default 20 or the preset's")
     parser.add_argument("--sigma", type=float, default=None, help="default 0.9 or the preset's")
     parser.add_argument("--beta", type=float, default=None, help="default 0.6 or the preset's")
+    parser.add_argument("--plan", action="append", default=[], metavar="NAME=VALUE",
+                        help="another MPPI keyword (repeatable), e.g. "
+                             "low_noise_fraction=0.5")  # fmt: skip
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
     parser.add_argument("--output", type=pathlib.Path, default=None,

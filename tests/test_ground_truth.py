@@ -153,3 +153,18 @@ def test_ground_truth_example_joins_parts_of_a_calibration(tmp_path, capsys):
     other = part("d.jsonl", 2, [episode(-30.0, False)], n_samples=700)
     with pytest.raises(SystemExit, match="other settings"):
         example.join_parts([head, other])
+
+
+def test_ground_truth_example_sets_other_mppi_keywords():
+    import argparse
+
+    example = _ground_truth_example()
+    base = {"preset": "cpu", "evaluation_planner": True, "kappa": None, "sigma": 0.9,
+            "beta": None, "n_samples": None, "horizon": None}  # fmt: skip
+    args = argparse.Namespace(**base, plan=["low_noise_fraction=0.5", "include_mean=false"])
+    mppi = example.planner_settings(args)["planner_kwargs"]
+    assert mppi["kappa"] == 10.0 and mppi["sigma"] == 0.9  # the evaluation planner, then ours
+    assert mppi["low_noise_fraction"] == 0.5 and mppi["include_mean"] is False
+    for bad in (["temperature=3"], ["low_noise_fraction"]):
+        with pytest.raises(SystemExit, match="--plan takes NAME=VALUE"):
+            example.planner_settings(argparse.Namespace(**base, plan=bad))
