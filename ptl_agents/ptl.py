@@ -226,15 +226,15 @@ class PTLAgent(OffPolicyAlgorithm):
             "loss_horizon": loss_horizon,
             "refit_epochs": refit_epochs,
         }
-        bad = {k: v for k, v in checks.items() if int(v) != v or v < 1}
-        if isinstance(refit_epochs, bool):
-            bad["refit_epochs"] = refit_epochs
+        # a bool is an int to Python, but True is no count of anything
+        bad = {k: v for k, v in checks.items()
+               if isinstance(v, bool) or int(v) != v or v < 1}  # fmt: skip
         for name, value in (
             ("n_random_rollouts", n_random_rollouts),
             ("random_steps_per_iteration", random_steps_per_iteration),
             ("refit_every", refit_every),
         ):
-            if int(value) != value or value < 0 or (name == "refit_every" and value is True):
+            if isinstance(value, bool) or int(value) != value or value < 0:
                 bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
