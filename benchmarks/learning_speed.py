@@ -23,10 +23,13 @@ and env steps), ``reference.json`` (the cached reference rows) and one folder pe
 ``<row>/seed<N>/``, with ``points.json``, ``config.yaml`` and the checkpoint
 (``agent.zip``, ``replay_buffer.npz``). Rerun with the same arguments to continue a
 killed run: finished points are reused and unfinished runs resume from their last
-checkpoint (a larger ``--minutes`` extends finished runs).
+checkpoint (a larger ``--minutes`` extends finished runs). ``--first-seed F`` runs seeds
+F..F+N-1, so a later seed of one row can train beside another row's in a second process
+(rows within one process run one after the other).
 
     python benchmarks/learning_speed.py [--env PTL-Baoding-Big-v0] [--preset cpu]
-        [--minutes 30] [--eval-every 10] [--episodes 10] [--seeds 2] [--reset-noise 0.02]
+        [--minutes 30] [--eval-every 10] [--episodes 10] [--seeds 2] [--first-seed 0]
+        [--reset-noise 0.02]
         [--ground-truth-episodes 0] [--set KEY=VALUE ...] [--as-trained]
         [--ablate [--rows a,b]] [--output DIR]
 """
@@ -462,7 +465,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="minutes of training between evaluation points",
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per evaluation")
-    parser.add_argument("--seeds", type=int, default=2, help="runs per row (seeds 0..N-1)")
+    parser.add_argument(
+        "--seeds", type=int, default=2, help="runs per row (seeds F..F+N-1, F = --first-seed)"
+    )
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="the first seed: a later seed can run beside another row's, in its own process",
+    )
     parser.add_argument(
         "--workers", type=int, default=None, help="runs side by side (default: one per usable core)"
     )
@@ -499,6 +510,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.seeds < 1:
         parser.error("--episodes and --seeds must be >= 1")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.rows is not None and not args.ablate:
         parser.error("--rows selects ablation rows: add --ablate")
     return args
@@ -523,7 +536,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         raise SystemExit(f"error: {err}") from err
     folder = args.output or pathlib.Path("runs/learning_speed") / args.env
     folder.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(args.seeds))
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     workers = max(1, min(args.workers or usable_cores(), usable_cores()))
     settings = {"env": args.env, "minutes": args.minutes, "eval_every": args.eval_every,
                 "episodes": args.episodes, "reset_noise": args.reset_noise,
