@@ -154,3 +154,18 @@ def test_as_trained_evaluates_each_point_with_the_training_planner_too(
     # a run without --as-trained in the same folder is another run
     with pytest.raises(SystemExit, match="as_trained"):
         bench.main(args[:-1])
+
+
+def test_first_seed_runs_the_later_seeds_only(
+    bench: types.ModuleType, tmp_path: pathlib.Path
+) -> None:
+    args = [*TINY, "--minutes", "0.03", "--eval-every", "0.03", "--output", str(tmp_path),
+            "--first-seed", "2"]  # fmt: skip
+    bench.main(args)
+    _, points = read_csv(tmp_path / "points.csv")
+    assert points and {p["seed"] for p in points} == {"2"}
+    assert sorted(p.name for p in (tmp_path / "preset").iterdir()) == ["seed2"]
+    config = yaml.safe_load((tmp_path / "preset" / "seed2" / "config.yaml").read_text())
+    assert config["seed"] == 2
+    with pytest.raises(SystemExit):
+        bench.main([*args[:-1], "-1"])
