@@ -390,6 +390,13 @@ def table_rows(points: list[dict[str, Any]], rows: dict[str, str],
     return table
 
 
+def plotted_metrics(points: list[dict[str, Any]]) -> list[str]:
+    """The metrics with a panel: a metric the env does not define (rotation progress on
+    the cube) is NaN in every point and gets none."""
+    defined = [m for m in METRICS if any(np.isfinite(float(p[m])) for p in points)]
+    return defined or list(METRICS)
+
+
 def plot(points: list[dict[str, Any]], rows: dict[str, str],
          reference: dict[str, dict[str, Any]], path: pathlib.Path, title: str) -> None:  # fmt: skip
     """The metrics against training minutes (top) and env steps (bottom): per seed thin,
@@ -399,7 +406,8 @@ def plot(points: list[dict[str, Any]], rows: dict[str, str],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(METRICS), figsize=(3.9 * len(METRICS), 6.8), squeeze=False)
+    metrics = plotted_metrics(points)
+    fig, axes = plt.subplots(2, len(metrics), figsize=(3.9 * len(metrics), 6.8), squeeze=False)
     for index, (row, label) in enumerate(rows.items()):
         color = f"C{index}"
         mine = [p for p in points if p["row"] == row]
@@ -410,25 +418,25 @@ def plot(points: list[dict[str, Any]], rows: dict[str, str],
                 by_target.setdefault(round(p["target_minutes"], 9), []).append(p)
             for axis_row, x_key in enumerate(("training_minutes", "env_steps")):
                 x = [p[x_key] for p in seed_points]
-                for axis, metric in zip(axes[axis_row], METRICS, strict=True):
+                for axis, metric in zip(axes[axis_row], metrics, strict=True):
                     axis.plot(x, [p[metric] for p in seed_points], color=color, lw=0.7, alpha=0.4)
         # Mean over the seeds that reached each point (the same targets for all seeds).
         groups = [by_target[t] for t in sorted(by_target)]
         for axis_row, x_key in enumerate(("training_minutes", "env_steps")):
             x = [np.mean([p[x_key] for p in g]) for g in groups]
-            for axis, metric in zip(axes[axis_row], METRICS, strict=True):
+            for axis, metric in zip(axes[axis_row], metrics, strict=True):
                 y = [np.mean([p[metric] for p in g]) for g in groups]
                 axis.plot(x, y, color=color, lw=2, marker="o", ms=3, label=label)
     styles = {"hold pose (zero action)": ("gray", "--"),
               "ground truth (simulator as model)": ("black", ":")}  # fmt: skip
-    for label, metrics in reference.items():
+    for label, values in reference.items():
         color, style = styles.get(label, ("gray", "-."))
         for axis_row in axes:
-            for axis, metric in zip(axis_row, METRICS, strict=True):
-                if np.isfinite(metrics.get(metric, np.nan)):
-                    axis.axhline(metrics[metric], color=color, ls=style, lw=1.2, label=label)
+            for axis, metric in zip(axis_row, metrics, strict=True):
+                if np.isfinite(values.get(metric, np.nan)):
+                    axis.axhline(values[metric], color=color, ls=style, lw=1.2, label=label)
     for axis_row, x_label in zip(axes, ("training wall-clock minutes", "env steps"), strict=True):
-        for axis, metric in zip(axis_row, METRICS, strict=True):
+        for axis, metric in zip(axis_row, metrics, strict=True):
             axis.set_xlabel(x_label)
             axis.set_ylabel(TITLES[metric])
             axis.set_title(TITLES[metric])

@@ -169,3 +169,11 @@ def test_first_seed_runs_the_later_seeds_only(
     assert config["seed"] == 2
     with pytest.raises(SystemExit):
         bench.main([*args[:-1], "-1"])
+
+
+def test_a_metric_nan_in_every_point_gets_no_panel(bench: types.ModuleType) -> None:
+    point = {m: 1.0 for m in bench.METRICS}
+    cube = [{**point, "rotation_progress": float("nan")}, {**point, "rotation_progress": np.nan}]
+    assert bench.plotted_metrics(cube) == [m for m in bench.METRICS if m != "rotation_progress"]
+    mixed = [cube[0], point]  # defined in one point: the panel stays
+    assert bench.plotted_metrics(mixed) == list(bench.METRICS)
