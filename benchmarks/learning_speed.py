@@ -273,7 +273,8 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                          "env_steps": int(agent.num_timesteps),
                          "n_trainings": agent.n_trainings,
                          "eval_seconds": time.perf_counter() - start,
-                         "episodes": settings["episodes"], **metrics}  # fmt: skip
+                         "episodes": settings["episodes"], **metrics,
+                         "machine": machine_description(config["precision"])}  # fmt: skip
                 state["points"].append(point)
                 print(f"{label} seed {config['seed']}: {point['training_minutes']:.2f} min, "
                       f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
@@ -283,6 +284,25 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
         state["done_minutes"] = target
         _write_json(store, state)
     return state["points"]
+
+
+def machine_description(precision: str) -> str:
+    """The CPU, its usable cores and the compute dtype: wall-clock budgets buy different
+    numbers of env steps on different machines (AMX bfloat16 against float32 alone is
+    several times), so every point says where it was measured."""
+    import platform
+
+    from ptl_agents.precision import describe_precision
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {usable_cores()} usable cores, {describe_precision(precision)}"
 
 
 def as_trained_row(row: str) -> str:
@@ -578,6 +598,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                f"{args.reset_noise:g}); references: one evaluation on the same start "
                f"states, std 0. training_time_min = minutes in learn(), datapoints = env "
                f"steps.")  # fmt: skip
+    machines = sorted({p["machine"] for p in points if p.get("machine")})
+    caption += f" Measured on: {'; '.join(machines) or 'not recorded'}."
     markdown = caption + "\n\n" + format_table(table) + "\n"
     (folder / "results.md").write_text(markdown)
     (folder / "results.json").write_text(json.dumps(table, indent=1) + "\n")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import pathlib
 import types
 
@@ -167,6 +168,11 @@ def test_first_seed_runs_the_later_seeds_only(
     assert sorted(p.name for p in (tmp_path / "preset").iterdir()) == ["seed2"]
     config = yaml.safe_load((tmp_path / "preset" / "seed2" / "config.yaml").read_text())
     assert config["seed"] == 2
+    stored = json.loads((tmp_path / "preset" / "seed2" / "points.json").read_text())["points"]
+    machine = bench.machine_description(config["precision"])
+    assert "usable cores" in machine and "precision" in machine
+    assert {p["machine"] for p in stored} == {machine}
+    assert f"Measured on: {machine}." in (tmp_path / "results.md").read_text()
     with pytest.raises(SystemExit):
         bench.main([*args[:-1], "-1"])
 
