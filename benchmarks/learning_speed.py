@@ -27,9 +27,14 @@ checkpoint (a larger ``--minutes`` extends finished runs). ``--first-seed F`` ru
 F..F+N-1, so a later seed of one row can train beside another row's in a second process
 (rows within one process run one after the other).
 
+``--steps N [--eval-every-steps M]`` budgets each run in env steps instead of minutes:
+a wall-clock budget buys several times fewer steps on a CPU without AMX (float32) than
+with it, so runs measured on different machines compare at equal steps, not at equal
+minutes. Every point records the machine it was measured on (``results.md`` names it).
+
     python benchmarks/learning_speed.py [--env PTL-Baoding-Big-v0] [--preset cpu]
-        [--minutes 30] [--eval-every 10] [--episodes 10] [--seeds 2] [--first-seed 0]
-        [--reset-noise 0.02]
+        [--minutes 30 [--eval-every 10] | --steps N [--eval-every-steps M]]
+        [--episodes 10] [--seeds 2] [--first-seed 0] [--reset-noise 0.02]
         [--ground-truth-episodes 0] [--set KEY=VALUE ...] [--as-trained]
         [--ablate [--rows a,b]] [--output DIR]
 """
@@ -111,7 +116,7 @@ TITLES = {
     "drop_free_fraction": "drop-free fraction",
     "rotation_progress": "rotation progress",
 }
-POINT_COLUMNS = ("row", "seed", "target_minutes", "training_minutes", "env_steps",
+POINT_COLUMNS = ("row", "seed", "target_minutes", "target_steps", "training_minutes", "env_steps",
                  "n_trainings", "eval_seconds", "episodes", *METRICS, "reward_std",
                  "length_mean")  # fmt: skip
 POINTS_FILE, REFERENCE_FILE = "points.json", "reference.json"
@@ -193,7 +198,8 @@ def _write_json(path: pathlib.Path, data: Any) -> None:
 def run_identity(config: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
     """What a run folder must match to be continued: a longer budget may extend a run,
     anything else must be what trained there."""
-    return {**{k: v for k, v in settings.items() if k != "minutes"}, "config": config}
+    return {**{k: v for k, v in settings.items() if k not in ("minutes", "steps")},
+            "config": config}  # fmt: skip
 
 
 def check_folder(path: pathlib.Path, same: dict[str, Any]) -> dict[str, Any] | None:
@@ -221,7 +227,8 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     """Train one (row, seed) run to its budget with evaluation points; returns the points.
 
     Resumes from ``folder``: points already in ``points.json`` are kept, the agent comes
-    from its last checkpoint. ``settings`` must match the folder's (``minutes`` may grow).
+    from its last checkpoint. ``settings`` must match the folder's (``minutes`` or
+    ``steps`` may grow).
     """
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
     from ptl_agents.ptl import PTLAgent
@@ -235,8 +242,11 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
         cfg.save(config, path, command="learning_speed", env=env_id)
         state = {"settings": same, "done_minutes": 0.0, "points": []}
         _write_json(store, state)
-    todo = [t for t in targets(settings["minutes"], settings["eval_every"])
-            if t > state["done_minutes"] + _EPS]  # fmt: skip
+    in_steps = "steps" in settings  # the budget in env steps, not wall-clock minutes
+    done_key = "done_steps" if in_steps else "done_minutes"
+    budget = (settings["steps"], settings["eval_every_steps"]) if in_steps else (
+        settings["minutes"], settings["eval_every"])  # fmt: skip
+    todo = [t for t in targets(*budget) if t > state.get(done_key, 0) + _EPS]
     if not todo:
         return state["points"]
     if (path / runs.AGENT_FILE).exists():
@@ -244,12 +254,21 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
     for target in todo:
-        # The limit is what is left to the target, so an overshoot (a training runs to
-        # its end past the deadline) is taken from the next segment, not added up.
-        left = target - agent.training_seconds / 60.0
-        # A checkpoint written after its segment but before its point is not trained again.
-        if left > min(1.0 / 60.0, 0.05 * settings["eval_every"]):
-            callbacks = [runs.IterationCheckpoint(path), runs.WallClockLimit(left)]
+        if in_steps:
+            target = int(round(target))
+            # learn(10**12) with a stop, not learn(left): SB3 would decay a learning
+            # rate schedule over each segment instead of over the run.
+            limit = runs.StepLimit(target) if agent.num_timesteps < target else None
+        else:
+            # The limit is what is left to the target, so an overshoot (a training runs
+            # to its end past the deadline) is taken from the next segment, not added up.
+            left = target - agent.training_seconds / 60.0
+            # A checkpoint written after its segment but before its point is not
+            # trained again.
+            small = min(1.0 / 60.0, 0.05 * settings["eval_every"])
+            limit = runs.WallClockLimit(left) if left > small else None
+        if limit is not None:
+            callbacks = [runs.IterationCheckpoint(path), limit]
             agent.learn(10**12, callback=callbacks, reset_num_timesteps=False)
             runs.save_run(agent, path)
         last_steps = state["points"][-1]["env_steps"] if state["points"] else 0
@@ -268,7 +287,9 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                 finally:
                     if restore is not None:
                         agent.set_deterministic_planning(restore)
-                point = {"row": label, "seed": config["seed"], "target_minutes": target,
+                point = {"row": label, "seed": config["seed"],
+                         "target_minutes": math.nan if in_steps else target,
+                         "target_steps": target if in_steps else math.nan,
                          "training_minutes": agent.training_seconds / 60.0,
                          "env_steps": int(agent.num_timesteps),
                          "n_trainings": agent.n_trainings,
@@ -281,7 +302,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                       f"{point['mean_final_score']:.3f}, drop-free "
                       f"{point['drop_free_fraction']:.2f}, rotation "
                       f"{point['rotation_progress']:.2f}", flush=True)  # fmt: skip
-        state["done_minutes"] = target
+        state[done_key] = target
         _write_json(store, state)
     return state["points"]
 
@@ -303,6 +324,13 @@ def machine_description(precision: str) -> str:
     except OSError:
         pass
     return f"{cpu}, {usable_cores()} usable cores, {describe_precision(precision)}"
+
+
+def point_target(point: dict[str, Any]) -> float:
+    """The budget mark a point was evaluated at: its training minutes, or its env steps
+    under ``--steps`` (points from before ``--steps`` have no ``target_steps``)."""
+    minutes = float(point.get("target_minutes", math.nan))
+    return minutes if math.isfinite(minutes) else float(point["target_steps"])
 
 
 def as_trained_row(row: str) -> str:
@@ -435,7 +463,7 @@ def plot(points: list[dict[str, Any]], rows: dict[str, str],
         for seed in sorted({p["seed"] for p in mine}):
             seed_points = [p for p in mine if p["seed"] == seed]
             for p in seed_points:
-                by_target.setdefault(round(p["target_minutes"], 9), []).append(p)
+                by_target.setdefault(round(point_target(p), 9), []).append(p)
             for axis_row, x_key in enumerate(("training_minutes", "env_steps")):
                 x = [p[x_key] for p in seed_points]
                 for axis, metric in zip(axes[axis_row], metrics, strict=True):
@@ -476,6 +504,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number > 0, got {text}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number > 0, got {text}")
+    return value
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="PTL-Baoding-Big-v0")
@@ -483,14 +521,26 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--minutes",
         type=_positive,
-        default=30.0,
-        help="training budget per run, wall-clock minutes (fractions allowed)",
+        default=None,
+        help="training budget per run, wall-clock minutes (fractions allowed; default 30)",
     )
     parser.add_argument(
         "--eval-every",
         type=_positive,
-        default=10.0,
-        help="minutes of training between evaluation points",
+        default=None,
+        help="minutes of training between evaluation points (default 10)",
+    )
+    parser.add_argument(
+        "--steps",
+        type=_positive_int,
+        default=None,
+        help="budget per run in env steps instead of minutes: the same on any machine",
+    )
+    parser.add_argument(
+        "--eval-every-steps",
+        type=_positive_int,
+        default=None,
+        help="with --steps: env steps between evaluation points (default a third of --steps)",
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per evaluation")
     parser.add_argument(
@@ -540,6 +590,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--episodes and --seeds must be >= 1")
     if args.first_seed < 0:
         parser.error(f"--first-seed must be >= 0, got {args.first_seed}")
+    if args.steps is not None:
+        if args.minutes is not None or args.eval_every is not None:
+            parser.error("--steps is the budget in env steps: leave out --minutes and "
+                         "--eval-every (use --eval-every-steps)")  # fmt: skip
+        if args.eval_every_steps is None:
+            args.eval_every_steps = max(1, args.steps // 3)
+    else:
+        if args.eval_every_steps is not None:
+            parser.error("--eval-every-steps needs --steps")
+        args.minutes = 30.0 if args.minutes is None else args.minutes
+        args.eval_every = 10.0 if args.eval_every is None else args.eval_every
     if args.rows is not None and not args.ablate:
         parser.error("--rows selects ablation rows: add --ablate")
     return args
@@ -566,9 +627,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     folder.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     workers = max(1, min(args.workers or usable_cores(), usable_cores()))
-    settings = {"env": args.env, "minutes": args.minutes, "eval_every": args.eval_every,
-                "episodes": args.episodes, "reset_noise": args.reset_noise,
-                "eval_seed": EVAL_SEED}  # fmt: skip
+    if args.steps is None:
+        budget = {"minutes": args.minutes, "eval_every": args.eval_every}
+        budget_text = f"{args.minutes:g} min of training"
+    else:
+        budget = {"steps": args.steps, "eval_every_steps": args.eval_every_steps}
+        budget_text = f"{args.steps} env steps"
+    settings = {"env": args.env, **budget, "episodes": args.episodes,
+                "reset_noise": args.reset_noise, "eval_seed": EVAL_SEED}  # fmt: skip
     if args.as_trained:  # only then, so runs from before the option still continue
         settings["as_trained"] = True
     extra = "".join(f", {o}" for o in args.overrides)
@@ -586,14 +652,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         raise SystemExit(f"error: {err}") from err
     for name, config in configs.items():
         print(f"row {name}: {rows[name] or 'the preset'}, {args.seeds} seeds, "
-              f"{args.minutes:g} min each", flush=True)  # fmt: skip
+              f"{budget_text} each", flush=True)  # fmt: skip
         train_row(args.env, name, config, folder, seeds, settings, workers)
     reference = references(args.env, folder, args, next(iter(configs.values())), workers)
     points = read_points(folder, list(rows), seeds)  # a seed's folder holds both plannings
     write_points_csv(points, folder / "points.csv")
     table = table_rows(points, labels, reference)
-    caption = (f"{args.env}, preset {args.preset}{extra}: final point after {args.minutes:g} "
-               f"min of training, mean ± std over {args.seeds} seeds (spread over seeds; "
+    caption = (f"{args.env}, preset {args.preset}{extra}: final point after {budget_text}, "
+               f"mean ± std over {args.seeds} seeds (spread over seeds; "
                f"each seed {args.episodes} deterministic episodes, reset noise "
                f"{args.reset_noise:g}); references: one evaluation on the same start "
                f"states, std 0. training_time_min = minutes in learn(), datapoints = env "

@@ -57,6 +57,18 @@ class WallClockLimit(BaseCallback):
         return time.monotonic() < self.deadline
 
 
+class StepLimit(BaseCallback):
+    """Stops ``learn()`` at the step where the agent has taken ``steps`` env steps in all
+    (counted over the whole run, so a resumed ``learn()`` stops at the same total)."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.steps = int(steps)
+
+    def _on_step(self) -> bool:
+        return self.model.num_timesteps < self.steps
+
+
 class IterationCheckpoint(BaseCallback):
     """Saves agent and buffer (atomically) into a folder after every training."""
 

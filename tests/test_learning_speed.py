@@ -183,3 +183,24 @@ def test_a_metric_nan_in_every_point_gets_no_panel(bench: types.ModuleType) -> N
     assert bench.plotted_metrics(cube) == [m for m in bench.METRICS if m != "rotation_progress"]
     mixed = [cube[0], point]  # defined in one point: the panel stays
     assert bench.plotted_metrics(mixed) == list(bench.METRICS)
+
+
+def test_a_budget_in_env_steps(bench: types.ModuleType, tmp_path: pathlib.Path) -> None:
+    args = [*TINY, "--steps", "700", "--eval-every-steps", "350", "--output", str(tmp_path)]
+    table = bench.main(args)
+    _, points = read_csv(tmp_path / "points.csv")
+    assert [int(p["target_steps"]) for p in points] == [350, 700]
+    # each segment stops at its step count, whatever the machine's speed
+    assert [int(p["env_steps"]) for p in points] == [350, 700]
+    assert "final point after 700 env steps" in (tmp_path / "results.md").read_text()
+    assert table[0]["datapoints"] == 700
+    # a larger budget extends the run; the finished points stay
+    bench.main([*args[:-4], "--steps", "1050", "--eval-every-steps", "350",
+                "--output", str(tmp_path)])  # fmt: skip
+    _, longer = read_csv(tmp_path / "points.csv")
+    assert [int(p["env_steps"]) for p in longer] == [350, 700, 1050]
+    assert longer[:2] == points
+    for bad in (["--steps", "0"], ["--steps", "2.5"], ["--steps", "10", "--minutes", "1"],
+                ["--eval-every-steps", "5"]):  # fmt: skip
+        with pytest.raises(SystemExit):
+            bench.parse_args(bad)
