@@ -25,7 +25,8 @@ and env steps), ``reference.json`` (the cached reference rows) and one folder pe
 killed run: finished points are reused and unfinished runs resume from their last
 checkpoint (a larger ``--minutes`` extends finished runs). ``--first-seed F`` runs seeds
 F..F+N-1, so a later seed of one row can train beside another row's in a second process
-(rows within one process run one after the other).
+(rows within one process run one after the other); the report covers every seed in
+the folder.
 
 ``--steps N [--eval-every-steps M]`` budgets each run in env steps instead of minutes:
 a wall-clock budget buys several times fewer steps on a CPU without AMX (float32) than
@@ -45,6 +46,7 @@ import argparse
 import copy
 import csv
 import inspect
+import io
 import json
 import math
 import os
@@ -64,7 +66,7 @@ from ptl_agents.evaluation import (
     format_table,
 )
 from ptl_agents.presets import evaluation_planner
-from ptl_gym.envs.base import usable_cores
+from ptl_gym.envs.base import EPISODE_STEPS, usable_cores
 
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
 #: row turns one lever off or on relative to the preset.
@@ -116,9 +118,9 @@ TITLES = {
     "drop_free_fraction": "drop-free fraction",
     "rotation_progress": "rotation progress",
 }
-POINT_COLUMNS = ("row", "seed", "target_minutes", "target_steps", "training_minutes", "env_steps",
+POINT_COLUMNS = ("row", "seed", "target_minutes", "training_minutes", "env_steps",
                  "n_trainings", "eval_seconds", "episodes", *METRICS, "reward_std",
-                 "length_mean")  # fmt: skip
+                 "length_mean", "target_steps", "machine")  # fmt: skip
 POINTS_FILE, REFERENCE_FILE = "points.json", "reference.json"
 _EPS = 1e-9
 
@@ -238,12 +240,12 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     store = path / POINTS_FILE
     same = run_identity(config, settings)
     state = check_folder(path, same)
-    if state is None:
-        cfg.save(config, path, command="learning_speed", env=env_id)
-        state = {"settings": same, "done_minutes": 0.0, "points": []}
-        _write_json(store, state)
     in_steps = "steps" in settings  # the budget in env steps, not wall-clock minutes
     done_key = "done_steps" if in_steps else "done_minutes"
+    if state is None:
+        cfg.save(config, path, command="learning_speed", env=env_id)
+        state = {"settings": same, done_key: 0, "points": []}
+        _write_json(store, state)
     budget = (settings["steps"], settings["eval_every_steps"]) if in_steps else (
         settings["minutes"], settings["eval_every"])  # fmt: skip
     todo = [t for t in targets(*budget) if t > state.get(done_key, 0) + _EPS]
@@ -295,7 +297,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                          "n_trainings": agent.n_trainings,
                          "eval_seconds": time.perf_counter() - start,
                          "episodes": settings["episodes"], **metrics,
-                         "machine": machine_description(config["precision"])}  # fmt: skip
+                         "machine": machine_description(agent)}  # fmt: skip
                 state["points"].append(point)
                 print(f"{label} seed {config['seed']}: {point['training_minutes']:.2f} min, "
                       f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
@@ -307,13 +309,14 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     return state["points"]
 
 
-def machine_description(precision: str) -> str:
-    """The CPU, its usable cores and the compute dtype: wall-clock budgets buy different
-    numbers of env steps on different machines (AMX bfloat16 against float32 alone is
-    several times), so every point says where it was measured."""
+def machine_description(agent: Any) -> str:
+    """The CPU (and GPU, where the agent runs on one), the usable cores and the compute
+    dtype: wall-clock budgets buy different numbers of env steps on different machines
+    (AMX bfloat16 against float32 alone is several times), so every point says where it
+    was measured."""
     import platform
 
-    from ptl_agents.precision import describe_precision
+    import torch
 
     cpu = platform.processor() or platform.machine()
     try:
@@ -323,7 +326,9 @@ def machine_description(precision: str) -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {usable_cores()} usable cores, {describe_precision(precision)}"
+    device = torch.device(agent.device)
+    gpu = f"{torch.cuda.get_device_name(device)}, " if device.type == "cuda" else ""
+    return f"{gpu}{cpu}, {usable_cores()} usable cores, {agent.precision_description()}"
 
 
 def point_target(point: dict[str, Any]) -> float:
@@ -385,22 +390,31 @@ def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
 
 
 # --- tables and plots ------------------------------------------------------------------
-def read_points(folder: pathlib.Path, rows: list[str], seeds: list[int]) -> list[dict[str, Any]]:
-    """Every evaluation point of the given rows and seeds, in row and seed order."""
+def read_points(folder: pathlib.Path, rows: list[str]) -> list[dict[str, Any]]:
+    """Every evaluation point of the given rows, in row and seed order: all the seeds in
+    the folder, also those another process (``--first-seed``) trained there."""
     points = []
     for row in rows:
-        for seed in seeds:
-            store = folder / row / f"seed{seed}" / POINTS_FILE
-            if store.exists():
-                points.extend(json.loads(store.read_text())["points"])
+        stores = (folder / row).glob(f"seed*/{POINTS_FILE}")
+        for store in sorted(stores, key=lambda s: int(s.parent.name.removeprefix("seed"))):
+            points.extend(json.loads(store.read_text())["points"])
     return points
 
 
+def _write_text(path: pathlib.Path, text: str) -> None:
+    """Atomically, as :func:`_write_json`: two processes reporting into one folder leave
+    one whole file, not a mix."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
 def write_points_csv(points: list[dict[str, Any]], path: pathlib.Path) -> None:
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(POINT_COLUMNS), extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(points)
+    out = io.StringIO(newline="")
+    writer = csv.DictWriter(out, fieldnames=list(POINT_COLUMNS), extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(points)
+    _write_text(path, out.getvalue())
 
 
 def table_rows(points: list[dict[str, Any]], rows: dict[str, str],
@@ -540,7 +554,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--eval-every-steps",
         type=_positive_int,
         default=None,
-        help="with --steps: env steps between evaluation points (default a third of --steps)",
+        help="with --steps: env steps between evaluation points (default 10000)",
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per evaluation")
     parser.add_argument(
@@ -594,8 +608,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if args.minutes is not None or args.eval_every is not None:
             parser.error("--steps is the budget in env steps: leave out --minutes and "
                          "--eval-every (use --eval-every-steps)")  # fmt: skip
-        if args.eval_every_steps is None:
-            args.eval_every_steps = max(1, args.steps // 3)
+        if args.eval_every_steps is None:  # fixed, so a larger --steps extends a run
+            args.eval_every_steps = 10_000
     else:
         if args.eval_every_steps is not None:
             parser.error("--eval-every-steps needs --steps")
@@ -651,26 +665,35 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
     for name, config in configs.items():
+        iteration = config["rollouts_per_iteration"] * EPISODE_STEPS
+        if args.steps is not None and args.eval_every_steps < iteration:
+            print(f"warning: --eval-every-steps {args.eval_every_steps} is shorter than one "
+                  f"MPC iteration of row {name} ({iteration} steps); every point stops "
+                  f"the iteration it falls in, so the model trains less often than in one "
+                  f"uninterrupted run", flush=True)  # fmt: skip
         print(f"row {name}: {rows[name] or 'the preset'}, {args.seeds} seeds, "
               f"{budget_text} each", flush=True)  # fmt: skip
         train_row(args.env, name, config, folder, seeds, settings, workers)
     reference = references(args.env, folder, args, next(iter(configs.values())), workers)
-    points = read_points(folder, list(rows), seeds)  # a seed's folder holds both plannings
+    points = read_points(folder, list(rows))  # a seed's folder holds both plannings
+    n_seeds = len({p["seed"] for p in points})
     write_points_csv(points, folder / "points.csv")
     table = table_rows(points, labels, reference)
     caption = (f"{args.env}, preset {args.preset}{extra}: final point after {budget_text}, "
-               f"mean ± std over {args.seeds} seeds (spread over seeds; "
+               f"mean ± std over {n_seeds} seeds (spread over seeds; "
                f"each seed {args.episodes} deterministic episodes, reset noise "
                f"{args.reset_noise:g}); references: one evaluation on the same start "
                f"states, std 0. training_time_min = minutes in learn(), datapoints = env "
                f"steps.")  # fmt: skip
     machines = sorted({p["machine"] for p in points if p.get("machine")})
-    caption += f" Measured on: {'; '.join(machines) or 'not recorded'}."
+    if any(not p.get("machine") for p in points):  # points from before it was recorded
+        machines.append("not recorded")
+    caption += f" Measured on: {'; '.join(machines)}."
     markdown = caption + "\n\n" + format_table(table) + "\n"
-    (folder / "results.md").write_text(markdown)
-    (folder / "results.json").write_text(json.dumps(table, indent=1) + "\n")
+    _write_text(folder / "results.md", markdown)
+    _write_json(folder / "results.json", table)
     plot(points, labels, reference, folder / "curves.png",
-         f"{args.env}, preset {args.preset}{extra}: {args.seeds} seeds x {args.episodes} "
+         f"{args.env}, preset {args.preset}{extra}: {n_seeds} seeds x {args.episodes} "
          f"episodes per point")  # fmt: skip
     print("\n" + markdown)
     print(f"points: {folder / 'points.csv'}, curves: {folder / 'curves.png'}")

@@ -169,12 +169,20 @@ def test_first_seed_runs_the_later_seeds_only(
     config = yaml.safe_load((tmp_path / "preset" / "seed2" / "config.yaml").read_text())
     assert config["seed"] == 2
     stored = json.loads((tmp_path / "preset" / "seed2" / "points.json").read_text())["points"]
-    machine = bench.machine_description(config["precision"])
+    from ptl_agents.ptl import PTLAgent
+
+    machine = bench.machine_description(PTLAgent.load(tmp_path / "preset" / "seed2" / "agent.zip"))
     assert "usable cores" in machine and "precision" in machine
     assert {p["machine"] for p in stored} == {machine}
     assert f"Measured on: {machine}." in (tmp_path / "results.md").read_text()
+    # another process's seed in the same folder: the report covers both
+    bench.main([*args[:-1], "3"])
+    _, both = read_csv(tmp_path / "points.csv")
+    assert [p["seed"] for p in both] == ["2", "3"]
+    assert all(p["machine"] == machine for p in both)
+    assert "mean ± std over 2 seeds" in (tmp_path / "results.md").read_text()
     with pytest.raises(SystemExit):
-        bench.main([*args[:-1], "-1"])
+        bench.parse_args([*args[:-1], "-1"])
 
 
 def test_a_metric_nan_in_every_point_gets_no_panel(bench: types.ModuleType) -> None:
@@ -200,6 +208,7 @@ def test_a_budget_in_env_steps(bench: types.ModuleType, tmp_path: pathlib.Path) 
     _, longer = read_csv(tmp_path / "points.csv")
     assert [int(p["env_steps"]) for p in longer] == [350, 700, 1050]
     assert longer[:2] == points
+    assert bench.parse_args(["--steps", "50000"]).eval_every_steps == 10_000
     for bad in (["--steps", "0"], ["--steps", "2.5"], ["--steps", "10", "--minutes", "1"],
                 ["--eval-every-steps", "5"]):  # fmt: skip
         with pytest.raises(SystemExit):
