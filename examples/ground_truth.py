@@ -184,9 +184,10 @@ def print_table(
                                           header["seed"], first_episode=first)  # fmt: skip
     hold = row_from_episodes(hold_episodes, HOLD_POSE_LABEL, *thresholds)
     mppi = header["planner_kwargs"]
+    # every MPPI keyword, so a --plan option (a mix of noise scales) shows in the header
+    planning = " ".join(f"{k}={v}" for k, v in mppi.items())
     print(f"{header['env']}, episodes {first}-{first + len(episodes) - 1}, MPPI "
-          f"N={header['n_samples']} H={header['horizon']} kappa={mppi['kappa']} "
-          f"sigma={mppi['sigma']} beta={mppi['beta']}")  # fmt: skip
+          f"N={header['n_samples']} H={header['horizon']} {planning}")  # fmt: skip
     print(format_table([oracle, aggregate_rows([hold], hold["label"])]))
 
 

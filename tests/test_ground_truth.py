@@ -147,6 +147,7 @@ def test_ground_truth_example_joins_parts_of_a_calibration(tmp_path, capsys):
     assert cells[3] == "3" and float(cells[4]) == pytest.approx(-550.0 / 3, abs=0.05)
     assert float(cells[8]) == pytest.approx(2 / 3, abs=1e-3)  # drop-free fraction
     assert "episodes 0-2" in table
+    assert "MPPI N=8 H=2 kappa=20.0 sigma=0.3 beta=0.6\n" in table  # every keyword
     gap = part("c.jsonl", 4, [episode(-30.0, False)])
     with pytest.raises(SystemExit, match="must follow on"):
         example.join_parts([head, gap])
