@@ -190,11 +190,17 @@ def evaluate(policy: Any, env_id: str, episodes: int, reset_noise: float,
     return out
 
 
-def _write_json(path: pathlib.Path, data: Any) -> None:
-    """Atomically: a kill mid-write keeps the previous file."""
+def _write_text(path: pathlib.Path, text: str) -> None:
+    """Atomically: a kill mid-write keeps the previous file, and two processes reporting
+    into one folder (``--first-seed``) leave one whole file, not a mix."""
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(json.dumps(data, indent=1) + "\n")
+    temporary.write_text(text)
     os.replace(temporary, path)
+
+
+def _write_json(path: pathlib.Path, data: Any) -> None:
+    """Atomically, as :func:`_write_text`."""
+    _write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def run_identity(config: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
@@ -255,6 +261,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
         agent = runs._resume(path, env_id, config)
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
+    machine = machine_description(agent)
     for target in todo:
         if in_steps:
             target = int(round(target))
@@ -297,7 +304,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                          "n_trainings": agent.n_trainings,
                          "eval_seconds": time.perf_counter() - start,
                          "episodes": settings["episodes"], **metrics,
-                         "machine": machine_description(agent)}  # fmt: skip
+                         "machine": machine}  # fmt: skip
                 state["points"].append(point)
                 print(f"{label} seed {config['seed']}: {point['training_minutes']:.2f} min, "
                       f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
@@ -399,14 +406,6 @@ def read_points(folder: pathlib.Path, rows: list[str]) -> list[dict[str, Any]]:
         for store in sorted(stores, key=lambda s: int(s.parent.name.removeprefix("seed"))):
             points.extend(json.loads(store.read_text())["points"])
     return points
-
-
-def _write_text(path: pathlib.Path, text: str) -> None:
-    """Atomically, as :func:`_write_json`: two processes reporting into one folder leave
-    one whole file, not a mix."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
 
 
 def write_points_csv(points: list[dict[str, Any]], path: pathlib.Path) -> None:
