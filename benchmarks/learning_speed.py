@@ -26,7 +26,8 @@ killed run: finished points are reused and unfinished runs resume from their las
 checkpoint (a larger ``--minutes`` extends finished runs). ``--first-seed F`` runs seeds
 F..F+N-1, so a later seed of one row can train beside another row's in a second process
 (rows within one process run one after the other); the report covers every seed in
-the folder.
+the folder, including one kept as its ``points.json`` alone (``benchmarks/results/``
+keeps them between sessions): that one reports but cannot train on.
 
 ``--steps N [--eval-every-steps M]`` budgets each run in env steps instead of minutes:
 a wall-clock budget buys several times fewer steps on a CPU without AMX (float32) than
@@ -230,6 +231,27 @@ def check_folder(path: pathlib.Path, same: dict[str, Any]) -> dict[str, Any] | N
     return state
 
 
+def remaining_targets(path: pathlib.Path, state: dict[str, Any] | None,
+                      settings: dict[str, Any]) -> list[float]:  # fmt: skip
+    """The evaluation targets (minutes or env steps) of a run not reached yet.
+
+    Raises ValueError where the folder has points but no checkpoint to train on from
+    (e.g. its ``points.json`` was copied from ``benchmarks/results/``): a fresh agent
+    would add its points after them as if it had trained on.
+    """
+    in_steps = "steps" in settings
+    budget = (settings["steps"], settings["eval_every_steps"]) if in_steps else (
+        settings["minutes"], settings["eval_every"])  # fmt: skip
+    done = (state or {}).get("done_steps" if in_steps else "done_minutes", 0)
+    todo = [t for t in targets(*budget) if t > done + _EPS]
+    if todo and state and state["points"] and not (path / runs.AGENT_FILE).exists():
+        unit = "env steps" if in_steps else "minutes"
+        raise ValueError(f"{path} has points up to {done:g} {unit} but no checkpoint "
+                         f"({runs.AGENT_FILE}) to train on from; keep its budget to report "
+                         f"it, or remove the folder to start again")  # fmt: skip
+    return todo
+
+
 def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[str, Any],
              row: str) -> list[dict[str, Any]]:  # fmt: skip
     """Train one (row, seed) run to its budget with evaluation points; returns the points.
@@ -252,9 +274,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
         cfg.save(config, path, command="learning_speed", env=env_id)
         state = {"settings": same, done_key: 0, "points": []}
         _write_json(store, state)
-    budget = (settings["steps"], settings["eval_every_steps"]) if in_steps else (
-        settings["minutes"], settings["eval_every"])  # fmt: skip
-    todo = [t for t in targets(*budget) if t > state.get(done_key, 0) + _EPS]
+    todo = remaining_targets(path, state, settings)
     if not todo:
         return state["points"]
     if (path / runs.AGENT_FILE).exists():
@@ -660,7 +680,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for name, config in configs.items():
             for seed in seeds:
                 same = run_identity({**config, "seed": seed}, settings)
-                check_folder(folder / name / f"seed{seed}", same)
+                run_folder = folder / name / f"seed{seed}"
+                remaining_targets(run_folder, check_folder(run_folder, same), settings)
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
     for name, config in configs.items():

@@ -213,3 +213,23 @@ def test_a_budget_in_env_steps(bench: types.ModuleType, tmp_path: pathlib.Path) 
                 ["--eval-every-steps", "5"]):  # fmt: skip
         with pytest.raises(SystemExit):
             bench.parse_args(bad)
+
+
+def test_points_kept_without_their_checkpoint_report_but_do_not_train_on(
+        bench: types.ModuleType, tmp_path: pathlib.Path) -> None:  # fmt: skip
+    args = [*TINY, "--steps", "350", "--eval-every-steps", "350", "--output", str(tmp_path)]
+    bench.main(args)
+    run = tmp_path / "preset" / "seed0"
+    # as kept in benchmarks/results/: the points without the checkpoint and buffer
+    for name in ("agent.zip", "replay_buffer.npz"):
+        (run / name).unlink()
+    kept = (run / "points.json").read_text()
+    bench.main(args)  # the same budget: the report is rebuilt from the points
+    _, points = read_csv(tmp_path / "points.csv")
+    assert [int(p["env_steps"]) for p in points] == [350]
+    # a larger budget would train a fresh agent after them: refused, nothing changed
+    with pytest.raises(SystemExit, match="no checkpoint"):
+        bench.main([*args[:-4], "--steps", "700", "--eval-every-steps", "350",
+                    "--output", str(tmp_path)])  # fmt: skip
+    assert (run / "points.json").read_text() == kept
+    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "points.json"]
