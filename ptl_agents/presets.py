@@ -7,6 +7,7 @@ train in bfloat16 where the CPU multiplies it natively (``precision="auto"``):
 - ``QUICK``: a smoke test of the whole pipeline in a couple of minutes; it shows
   that everything runs, not that anything is learned.
 - ``CPU``: about an hour of learning on Baoding on 2 cores.
+- ``CPU_CUBE``: ``CPU`` with narrower planner noise, for the cube tasks.
 - ``TINY``: seconds, for tests and CI.
 
 Use them as ``PTLAgent("MPCPolicy", env, **QUICK, seed=0)`` and pair each with
@@ -80,6 +81,13 @@ CPU: dict[str, Any] = {
     },
 }
 
+#: The ``cpu`` agent for the cube: MPPI sigma 0.15 in training and evaluation. On
+#: Cube-Big (40 minutes, 2 seeds, float32 on 2 AVX2 cores) it dropped the cube in 25 %
+#: of the evaluation episodes against the ``cpu`` preset's 65 %, at the same mean final
+#: score; planning a ``cpu`` model with sigma 0.3 instead of 0.15 drops far more
+#: (docs/results.md, session 21). Untested on Baoding, which keeps ``cpu``.
+CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "sigma": 0.15}}
+
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
 #: --preset cpu_transfer`` gives every row the same target iterations and transfers
 #: from the shipped ``baoding-big`` source instead of training one (see
@@ -106,6 +114,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": QUICK,
     "cpu": CPU,
     "cpu_transfer": CPU_TRANSFER,
+    "cpu_cube": CPU_CUBE,
     "tiny": TINY,
 }
 
@@ -114,6 +123,7 @@ TOTAL_TIMESTEPS: dict[str, int] = {
     "quick": 10 * 30 + 15 * 3 * 100,
     "cpu": 30 * 30 + 150 * 6 * 100,
     "cpu_transfer": 30 * 30 + 5 * 6 * 100,
+    "cpu_cube": 30 * 30 + 150 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,
     "tiny": 2 * 5 + 2 * 100,
 }

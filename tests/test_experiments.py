@@ -10,7 +10,7 @@ from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
 from ptl_agents import experiments as ex
 from ptl_agents import pretrained as pre
-from ptl_agents.presets import TINY
+from ptl_agents.presets import TINY, evaluation_planner, get_preset
 
 
 def progress(drop_free, rotation, episodes=6, steps_per_iteration=600, minutes=0.5):
@@ -167,3 +167,15 @@ def test_finetune_rows_keep_the_source_weights_under_a_reinitializing_preset(sou
     saved = yaml.safe_load((cells[0] / "config.yaml").read_text())
     assert saved["reinitialize_model"] is False
     assert yaml.safe_load((out / "config.yaml").read_text())["reinitialize_model"] is True
+
+
+def test_cpu_cube_is_the_cpu_agent_with_narrower_planner_noise() -> None:
+    cube, cpu = cfg.resolve("cpu_cube"), cfg.resolve("cpu")
+    assert cube["planner_kwargs"] == {**cpu["planner_kwargs"], "sigma": 0.15}
+    same = set(cube) - {"planner_kwargs", "preset"}  # a resolved config names its preset
+    assert same == set(cpu) - {"planner_kwargs", "preset"}
+    assert {k: cube[k] for k in same} == {k: cpu[k] for k in same}
+    # evaluation plans with the same narrow noise (only kappa, the mean and risk change)
+    assert evaluation_planner(cube)["planner_kwargs"]["sigma"] == 0.15
+    # the shared CPU dict is not changed by it
+    assert get_preset("cpu")["planner_kwargs"]["sigma"] == 0.3
