@@ -82,6 +82,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "normalizer_update": "refit",
         "random_phase_in_steps": False,
     },
+    # the preset's own sigma since its 20-minute ablation: kept so that runs under this
+    # name (docs/results.md) resume and report as they were
     "sigma_0.3": {"planner_kwargs.sigma": 0.3},
     "no_known_targets": {"known_targets": False},
     "no_symmetry": {"symmetry_augmentation": False},
