@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ptl_agents.presets import get_preset
+from ptl_agents.presets import evaluation_planner, get_preset
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--episodes", "2", "--seeds", "1", "--workers", "1"]
@@ -235,23 +235,20 @@ def test_points_kept_without_their_checkpoint_report_but_do_not_train_on(
     assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "points.json"]
 
 
-def test_every_ablation_row_is_a_valid_config(bench: types.ModuleType) -> None:
-    for name, overrides in bench.ABLATIONS.items():
-        config = get_preset("cpu")
-        bench._apply(config, overrides)
-        bench.check_config(config)  # raises on a key PTLAgent does not take
-        # each row turns a lever; the preset row, and sigma_0.3 since the preset took
-        # its sigma, leave the preset as it is
-        assert (config != get_preset("cpu")) == (name not in ("preset", "sigma_0.3")), name
+def test_every_ablation_row_is_a_valid_config_that_turns_a_lever(
+    bench: types.ModuleType,
+) -> None:
+    configs = bench.row_configs("cpu", [], bench.ABLATIONS)  # raises on an invalid row
+    # the preset row, and sigma_0.3 since the preset took its sigma, leave it as it is
+    unchanged = {name for name, config in configs.items() if config == configs["preset"]}
+    assert unchanged == {"preset", "sigma_0.3"}
 
 
 def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleType) -> None:
-    from ptl_agents.presets import evaluation_planner
-
-    config = get_preset("cpu")
-    bench._apply(config, bench.ABLATIONS["training_n_200"])
-    assert config["n_samples"] == 200
-    planner = evaluation_planner(config)
+    configs = bench.row_configs("cpu", [], bench.ABLATIONS)
+    row, preset = configs["training_n_200"], configs["preset"]
+    assert row["n_samples"] == 200
+    planner = evaluation_planner(row)
     assert planner["n_samples"] == 700
     # the rest of the preset's evaluation planner is kept
-    assert planner["planner_kwargs"] == evaluation_planner(get_preset("cpu"))["planner_kwargs"]
+    assert planner["planner_kwargs"] == evaluation_planner(preset)["planner_kwargs"]
