@@ -327,10 +327,37 @@ def _print_table(rows: list[dict]) -> None:
     print(format_table(rows))
 
 
+def preset_hint(config: dict[str, Any]) -> str | None:
+    """A line pointing to ``cpu_float32`` when the ``cpu`` preset would plan in float32 on a CPU.
+
+    Without native bfloat16 a ``cpu`` step is mostly planning, and planning the training
+    rollouts with fewer candidates bought more steps and a better model in equal time.
+    """
+    if config.get("preset") != "cpu" or config.get("precision") != "auto":
+        return None
+    if str(config.get("device", "auto")) not in ("auto", "cpu"):
+        return None
+    import torch
+
+    from ptl_agents.precision import resolve_precision
+
+    if str(config.get("device", "auto")) == "auto" and torch.cuda.is_available():
+        return None
+    if resolve_precision("auto", "cpu") != torch.float32:
+        return None
+    return ("note: this CPU has no native bfloat16, so the cpu preset plans in float32, where "
+            "planning is most of a step; --preset cpu_float32 plans its training rollouts with "
+            "200 candidates instead of 700 and evaluates as cpu does (on 2 such cores: about "
+            "1.4x the steps in 120 minutes and a better model; docs/results.md)")  # fmt: skip
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     from ptl_agents.runs import evaluate_run, train_run
 
     config = _resolve(args)
+    hint = preset_hint(config)
+    if hint:
+        print(hint)
     output = args.output or pathlib.Path(f"outputs/train-{args.env_id}")
     _at_least(args, "seeds")
     _at_least(args, "workers")

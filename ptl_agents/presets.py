@@ -8,6 +8,7 @@ train in bfloat16 where the CPU multiplies it natively (``precision="auto"``):
   that everything runs, not that anything is learned.
 - ``CPU``: about an hour of learning on Baoding on 2 cores.
 - ``CPU_CUBE``: ``CPU`` with narrower planner noise, for the cube tasks.
+- ``CPU_FLOAT32``: ``CPU`` for CPUs without native bfloat16: fewer candidates in training.
 - ``TINY``: seconds, for tests and CI.
 
 Use them as ``PTLAgent("MPCPolicy", env, **QUICK, seed=0)`` and pair each with
@@ -88,6 +89,18 @@ CPU: dict[str, Any] = {
 #: (docs/results.md, session 21). Untested on Baoding, which keeps ``cpu``.
 CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "sigma": 0.15}}
 
+#: The ``cpu`` agent for CPUs that compute in float32 (no AMX or AVX512-BF16): training
+#: plans with N=200 candidates instead of 700, evaluation keeps the ``cpu`` planner at
+#: N=700. There planning is about 80 % of a ``cpu`` step; on Baoding-Big (120 minutes,
+#: 2 seeds, 2 AVX2 cores) this bought 1.4 times the env steps, and its models kept the
+#: balls in 39 of 40 evaluation episodes against ``cpu``'s 34 (docs/results.md).
+CPU_FLOAT32: dict[str, Any] = {
+    **CPU,
+    "n_samples": 200,
+    "precision": "float32",
+    "deterministic_planning": {**CPU["deterministic_planning"], "n_samples": 700},
+}
+
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
 #: --preset cpu_transfer`` gives every row the same target iterations and transfers
 #: from the shipped ``baoding-big`` source instead of training one (see
@@ -115,6 +128,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": CPU,
     "cpu_transfer": CPU_TRANSFER,
     "cpu_cube": CPU_CUBE,
+    "cpu_float32": CPU_FLOAT32,
     "tiny": TINY,
 }
 
@@ -124,6 +138,7 @@ TOTAL_TIMESTEPS: dict[str, int] = {
     "cpu": 30 * 30 + 150 * 6 * 100,
     "cpu_transfer": 30 * 30 + 5 * 6 * 100,
     "cpu_cube": 30 * 30 + 150 * 6 * 100,
+    "cpu_float32": 30 * 30 + 150 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,
     "tiny": 2 * 5 + 2 * 100,
 }

@@ -410,3 +410,19 @@ def test_train_seeds_side_by_side(tmp_path):
     rows = json.loads((out / "results.json").read_text())
     assert rows[0]["seeds"] == 2  # one row over both seeds
     assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--seeds", "0"]) == 2
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_train_points_float32_cpus_to_the_cpu_float32_preset(monkeypatch, native):
+    from ptl_agents import cli, precision
+
+    monkeypatch.setattr(precision, "native_bfloat16", lambda _t, n=native: (n, "test"))
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    hint = cli.preset_hint(cfg.resolve("cpu"))
+    assert (hint is not None) == (not native)
+    if hint:
+        assert "--preset cpu_float32" in hint
+    # a run that chose its precision or preset itself gets no advice
+    assert cli.preset_hint(cfg.resolve("cpu", None, ["precision=float32"])) is None
+    assert cli.preset_hint(cfg.resolve("cpu_float32")) is None
+    assert cli.preset_hint(cfg.resolve("quick")) is None

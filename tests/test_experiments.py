@@ -179,3 +179,19 @@ def test_cpu_cube_is_the_cpu_agent_with_narrower_planner_noise() -> None:
     assert evaluation_planner(cube)["planner_kwargs"]["sigma"] == 0.15
     # the shared CPU dict is not changed by it
     assert get_preset("cpu")["planner_kwargs"]["sigma"] == 0.3
+
+
+def test_cpu_float32_trains_with_fewer_candidates_and_evaluates_as_cpu() -> None:
+    lean, cpu = cfg.resolve("cpu_float32"), cfg.resolve("cpu")
+    assert (lean["n_samples"], cpu["n_samples"]) == (200, 700)
+    assert lean["precision"] == "float32"
+    changed = {"n_samples", "precision", "deterministic_planning", "preset"}
+    assert set(lean) == set(cpu)
+    assert {k: lean[k] for k in set(lean) - changed} == {k: cpu[k] for k in set(cpu) - changed}
+    # deterministic=True plans exactly as the cpu agent does, N=700 included
+    assert evaluation_planner(lean) == evaluation_planner(cpu)
+    lean_overlay = {k: v for k, v in lean["deterministic_planning"].items() if k != "n_samples"}
+    assert lean_overlay == cpu["deterministic_planning"]
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", **{**get_preset("cpu_float32"), "seed": 0})
+    assert agent.policy.n_samples == 200
+    assert get_preset("cpu")["deterministic_planning"].get("n_samples") is None
