@@ -355,13 +355,13 @@ def cmd_train(args: argparse.Namespace) -> None:
     from ptl_agents.runs import evaluate_run, train_run
 
     config = _resolve(args)
-    hint = preset_hint(config)
-    if hint:
-        print(hint)
     output = args.output or pathlib.Path(f"outputs/train-{args.env_id}")
     _at_least(args, "seeds")
     _at_least(args, "workers")
     _check_trainable(args.env_id)
+    hint = preset_hint(config)
+    if hint:
+        print(hint)
     if args.seeds > 1:
         _train_seeds(args, config, output)
         return

@@ -24,7 +24,9 @@ from ptl_agents import config as cfg
 from ptl_agents.evaluation import COLUMNS, format_table
 
 #: Iterations of the paper's rows are multiplied by this per preset (at least 1).
-ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "quick": 0.02, "tiny": 0.01}
+#: The cpu variants scale as cpu does.
+ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "cpu_cube": 0.1, "cpu_float32": 0.1, "quick": 0.02,
+                   "tiny": 0.01}  # fmt: skip
 #: Presets under which every row gets the same MPC iterations, so the same target
 #: budget of steps (the paper gives scratch 6x the transfer rows' iterations).
 EQUAL_ITERATIONS = {"cpu_transfer": 5}

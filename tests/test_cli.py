@@ -426,3 +426,20 @@ def test_train_points_float32_cpus_to_the_cpu_float32_preset(monkeypatch, native
     assert cli.preset_hint(cfg.resolve("cpu", None, ["precision=float32"])) is None
     assert cli.preset_hint(cfg.resolve("cpu_float32")) is None
     assert cli.preset_hint(cfg.resolve("quick")) is None
+
+
+def test_ptl_train_prints_the_hint_before_training(monkeypatch, capsys, tmp_path):
+    from ptl_agents import precision, runs
+
+    class TrainingStarted(Exception):
+        pass
+
+    def train_run(*_args, **_kwargs):
+        raise TrainingStarted
+
+    monkeypatch.setattr(precision, "native_bfloat16", lambda _t: (False, "test"))
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    monkeypatch.setattr(runs, "train_run", train_run)
+    with pytest.raises(TrainingStarted):
+        main(["train", "PTL-Baoding-Big-v0", "--preset", "cpu", "--output", str(tmp_path / "r")])
+    assert "--preset cpu_float32" in capsys.readouterr().out
