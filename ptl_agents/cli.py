@@ -335,15 +335,13 @@ def preset_hint(config: dict[str, Any]) -> str | None:
     """
     if config.get("preset") != "cpu" or config.get("precision") != "auto":
         return None
-    if str(config.get("device", "auto")) not in ("auto", "cpu"):
-        return None
     import torch
+    from stable_baselines3.common.utils import get_device
 
     from ptl_agents.precision import resolve_precision
 
-    if str(config.get("device", "auto")) == "auto" and torch.cuda.is_available():
-        return None
-    if resolve_precision("auto", "cpu") != torch.float32:
+    device = get_device(config.get("device", "auto"))  # "auto" as the agent resolves it
+    if device.type != "cpu" or resolve_precision("auto", device) != torch.float32:
         return None
     return ("note: this CPU has no native bfloat16, so the cpu preset plans in float32, where "
             "planning is most of a step; --preset cpu_float32 plans its training rollouts with "
