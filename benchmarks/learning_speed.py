@@ -103,6 +103,13 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
     # on float32-only cores planning is 80 % of a step, so this buys steps per minute.
     "training_n_200": {"n_samples": 200, "deterministic_planning.n_samples": 700},
+    # both levers that were ahead at 120 minutes: N=200 frees time the fresh fits use
+    "training_n_200_refit": {
+        "n_samples": 200,
+        "deterministic_planning.n_samples": 700,
+        "refit_every": 50,
+        "refit_epochs": 60,
+    },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

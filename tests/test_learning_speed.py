@@ -252,3 +252,16 @@ def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleTy
     assert planner["n_samples"] == 700
     # the rest of the preset's evaluation planner is kept
     assert planner["planner_kwargs"] == evaluation_planner(preset)["planner_kwargs"]
+
+
+def test_combined_row_is_exactly_its_two_levers(bench: types.ModuleType) -> None:
+    configs = bench.row_configs("cpu", [], bench.ABLATIONS)
+    combined = configs["training_n_200_refit"]
+    # every key either lever changes takes that lever's value; the rest is the preset's
+    expected = {
+        **configs["preset"],
+        **{k: v for k, v in configs["training_n_200"].items() if v != configs["preset"].get(k)},
+        **{k: v for k, v in configs["periodic_refit"].items() if v != configs["preset"].get(k)},
+    }
+    assert combined == expected
+    assert combined["refit_every"] == 50 and combined["n_samples"] == 200
