@@ -69,6 +69,12 @@ from ptl_agents.evaluation import (
 from ptl_agents.presets import evaluation_planner
 from ptl_gym.envs.base import EPISODE_STEPS, usable_cores
 
+#: A fresh fit of the whole buffer every 50th training (about every 15 minutes).
+PERIODIC_REFIT: dict[str, Any] = {"refit_every": 50, "refit_epochs": 60}
+#: Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
+#: on float32-only cores planning is 80 % of a step, so this buys steps per minute.
+TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_samples": 700}
+
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
 #: row turns one lever off or on relative to the preset.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -98,18 +104,10 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "drop_risk": {"drop_risk_weight": 0.2},
     "loss_horizon_4": {"loss_horizon": 4},
     "independent_batches": {"member_batches": "independent"},
-    # a fresh fit of the whole buffer every 50th training (about every 15 minutes)
-    "periodic_refit": {"refit_every": 50, "refit_epochs": 60},
-    # Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
-    # on float32-only cores planning is 80 % of a step, so this buys steps per minute.
-    "training_n_200": {"n_samples": 200, "deterministic_planning.n_samples": 700},
+    "periodic_refit": PERIODIC_REFIT,
+    "training_n_200": TRAINING_N_200,
     # both levers that were ahead at 120 minutes: N=200 frees time the fresh fits use
-    "training_n_200_refit": {
-        "n_samples": 200,
-        "deterministic_planning.n_samples": 700,
-        "refit_every": 50,
-        "refit_epochs": 60,
-    },
+    "training_n_200_refit": {**TRAINING_N_200, **PERIODIC_REFIT},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
