@@ -108,6 +108,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "training_n_200": TRAINING_N_200,
     # both levers that were ahead at 120 minutes: N=200 frees time the fresh fits use
     "training_n_200_refit": {**TRAINING_N_200, **PERIODIC_REFIT},
+    # the learned drop risk on top of cpu_float32: can foresight of drops move the safe
+    # planner's frontier (more rotation at the same drop-free) where more steps did not
+    "training_n_200_drop_risk": {**TRAINING_N_200, "drop_risk_weight": 0.2},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

@@ -254,14 +254,23 @@ def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleTy
     assert planner["planner_kwargs"] == evaluation_planner(preset)["planner_kwargs"]
 
 
-def test_combined_row_is_exactly_its_two_levers(bench: types.ModuleType) -> None:
+@pytest.mark.parametrize(
+    ("combined_row", "levers"),
+    [
+        ("training_n_200_refit", ("training_n_200", "periodic_refit")),
+        ("training_n_200_drop_risk", ("training_n_200", "drop_risk")),
+    ],
+)
+def test_combined_row_is_exactly_its_two_levers(
+    bench: types.ModuleType, combined_row: str, levers: tuple[str, str]
+) -> None:
     configs = bench.row_configs("cpu", [], bench.ABLATIONS)
-    combined = configs["training_n_200_refit"]
+    combined, preset = configs[combined_row], configs["preset"]
     # every key either lever changes takes that lever's value; the rest is the preset's
-    expected = {
-        **configs["preset"],
-        **{k: v for k, v in configs["training_n_200"].items() if v != configs["preset"].get(k)},
-        **{k: v for k, v in configs["periodic_refit"].items() if v != configs["preset"].get(k)},
-    }
+    expected = dict(preset)
+    for lever in levers:
+        changed = {k: v for k, v in configs[lever].items() if v != preset.get(k)}
+        assert changed, f"{lever} changes nothing over the preset"
+        expected.update(changed)
     assert combined == expected
-    assert combined["refit_every"] == 50 and combined["n_samples"] == 200
+    assert combined["n_samples"] == 200
