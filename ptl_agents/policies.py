@@ -40,13 +40,18 @@ def _check_risk_aversion(value: float) -> None:
         raise ValueError(f"risk_aversion must be a finite number >= 0, got {value!r}")
 
 
+def _check_drop_risk_weight(value: Any) -> None:
+    if not _is_number(value) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"drop_risk_weight must be a finite number >= 0, got {value!r}")
+
+
 def _check_n_samples(value: Any) -> None:
     if not _is_number(value) or int(value) != value or value < 1:
         raise ValueError(f"n_samples must be a whole number >= 1, got {value!r}")
 
 
 #: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
-PLANNING_KEYS = ("n_samples", "planner_kwargs", "risk_aversion")
+PLANNING_KEYS = ("n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight")
 
 
 def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
@@ -59,13 +64,16 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
     checked: dict[str, Any] = {}
-    samples, kwargs, risk = (planning.get(k) for k in PLANNING_KEYS)
+    samples, kwargs, risk, drop_risk = (planning.get(k) for k in PLANNING_KEYS)
     if samples is not None:
         _check_n_samples(samples)
         checked["n_samples"] = int(samples)
     if risk is not None:
         _check_risk_aversion(risk)
         checked["risk_aversion"] = float(risk)
+    if drop_risk is not None:
+        _check_drop_risk_weight(drop_risk)
+        checked["drop_risk_weight"] = float(drop_risk)
     if kwargs is not None:
         if not isinstance(kwargs, dict):
             raise TypeError(f"planner_kwargs must be a dict, got {kwargs!r}")
@@ -133,11 +141,15 @@ class MPCPolicy(BasePolicy):
         every predicted state, p from a classifier learned on the buffer's real drops
         (:mod:`ptl_agents.drop_risk`); 0 (default) has no classifier.
     :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
+    :param drop_risk_classifier: keep a classifier even at ``drop_risk_weight=0`` (an
+        agent trained with one and set to plan without it keeps it, so a later weight
+        > 0 uses it again); None: a classifier iff ``drop_risk_weight > 0``.
     :param deterministic_planning: settings that replace the ones above when planning
         with ``deterministic=True`` (evaluation and deployment): ``n_samples``,
-        ``planner_kwargs`` (merged into ``planner_kwargs``) and ``risk_aversion``. Training
-        rollouts plan with ``deterministic=False`` and keep the others, so an agent can
-        explore in training and play safe when evaluated. ``None``: the same settings.
+        ``planner_kwargs`` (merged into ``planner_kwargs``), ``risk_aversion`` and
+        ``drop_risk_weight``. Training rollouts plan with ``deterministic=False`` and keep
+        the others, so an agent can explore in training and play safe when evaluated.
+        ``None``: the same settings.
     """
 
     def __init__(
@@ -163,13 +175,19 @@ class MPCPolicy(BasePolicy):
         risk_aversion: float = 0.0,
         drop_risk_weight: float = 0.0,
         drop_risk_lookahead: int = 5,
+        drop_risk_classifier: bool | None = None,
         deterministic_planning: dict[str, Any] | None = None,
     ) -> None:
         check_precision(precision)
         _check_risk_aversion(risk_aversion)
-        if not math.isfinite(drop_risk_weight) or drop_risk_weight < 0:
+        _check_drop_risk_weight(drop_risk_weight)
+        has_classifier = (
+            drop_risk_weight > 0 if drop_risk_classifier is None else bool(drop_risk_classifier)
+        )
+        if drop_risk_weight > 0 and not has_classifier:
             raise ValueError(
-                f"drop_risk_weight must be a finite number >= 0, got {drop_risk_weight}"
+                f"drop_risk_weight={drop_risk_weight} needs a drop-risk classifier; "
+                "drop_risk_classifier=False has none"
             )
         if state_correction is not None and not callable(state_correction):
             raise TypeError(f"state_correction must be callable, got {state_correction!r}")
@@ -200,10 +218,10 @@ class MPCPolicy(BasePolicy):
         self.risk_aversion = float(risk_aversion)
         self.drop_risk_weight = float(drop_risk_weight)
         self.drop_risk_lookahead = int(drop_risk_lookahead)
-        #: The learned drop-risk classifier (with ``drop_risk_weight > 0``), else None.
+        #: The learned drop-risk classifier (see ``drop_risk_classifier``), else None.
         self.drop_risk = (
             DropRiskClassifier(observation_space.shape[0], lookahead=drop_risk_lookahead)
-            if drop_risk_weight > 0
+            if has_classifier
             else None
         )
         #: Set once the classifier has been fitted on data with drops (saved).
@@ -216,7 +234,9 @@ class MPCPolicy(BasePolicy):
             planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
             **self.planner_kwargs,
         )  # fmt: skip
-        self.deterministic_planning = check_planning(deterministic_planning)
+        self.deterministic_planning = self._check_drop_risk_planning(
+            check_planning(deterministic_planning)
+        )
         self._deterministic_planner = self._make_deterministic_planner(
             self.planner, self.planner_kwargs, self.n_samples, self.deterministic_planning
         )
@@ -247,6 +267,7 @@ class MPCPolicy(BasePolicy):
             risk_aversion=self.risk_aversion,
             drop_risk_weight=self.drop_risk_weight,
             drop_risk_lookahead=self.drop_risk_lookahead,
+            drop_risk_classifier=self.drop_risk is not None,
             deterministic_planning=self.deterministic_planning,
         )
         return data
@@ -266,6 +287,7 @@ class MPCPolicy(BasePolicy):
         planner_kwargs: dict[str, Any] | None = None,
         risk_aversion: float | None = None,
         deterministic_only: bool = False,
+        drop_risk_weight: float | None = None,
     ) -> None:
         """Plan with other settings from now on; the model is unchanged.
 
@@ -276,14 +298,16 @@ class MPCPolicy(BasePolicy):
         :param deterministic_only: change only what ``deterministic=True`` plans with
             (``deterministic_planning``). Otherwise the settings given apply in both
             modes: they leave ``deterministic_planning``, which keeps its other keys.
+        :param drop_risk_weight: the learned drop risk's weight (0: plan without it);
+            > 0 needs the agent's classifier (trained with ``drop_risk_weight > 0``).
         """
-        given = check_planning(
+        given = self._check_drop_risk_planning(check_planning(
             {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
-             "risk_aversion": risk_aversion}
-        )  # fmt: skip
+             "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight}
+        ))  # fmt: skip
         overlay = {**self.deterministic_planning}
         base_kwargs, base_samples = dict(self.planner_kwargs), self.n_samples
-        base_risk = self.risk_aversion
+        base_risk, base_drop_risk = self.risk_aversion, self.drop_risk_weight
         if deterministic_only:
             overlay.update({k: v for k, v in given.items() if k != "planner_kwargs"})
             if "planner_kwargs" in given:
@@ -295,7 +319,8 @@ class MPCPolicy(BasePolicy):
             base_kwargs.update(given.get("planner_kwargs", {}))
             base_samples = given.get("n_samples", base_samples)
             base_risk = given.get("risk_aversion", base_risk)
-            for key in ("n_samples", "risk_aversion"):
+            base_drop_risk = given.get("drop_risk_weight", base_drop_risk)
+            for key in ("n_samples", "risk_aversion", "drop_risk_weight"):
                 if key in given:
                     overlay.pop(key, None)
             left = {
@@ -317,11 +342,21 @@ class MPCPolicy(BasePolicy):
         planner.deterministic_episode = self.planner.deterministic_episode
         self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
         self.risk_aversion, self.deterministic_planning = base_risk, overlay
+        self.drop_risk_weight = base_drop_risk
         self._deterministic_planner = deterministic
+
+    def _check_drop_risk_planning(self, planning: dict[str, Any]) -> dict[str, Any]:
+        if planning.get("drop_risk_weight", 0.0) > 0 and self.drop_risk is None:
+            raise ValueError(
+                f"drop_risk_weight={planning['drop_risk_weight']} needs a drop-risk "
+                "classifier, and this policy has none (it was built with "
+                "drop_risk_weight=0); only 0 is allowed"
+            )
+        return planning
 
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
         """Replace what ``deterministic=True`` plans with (None: the training settings)."""
-        checked = check_planning(planning)
+        checked = self._check_drop_risk_planning(check_planning(planning))
         deterministic = self._make_deterministic_planner(
             self.planner, self.planner_kwargs, self.n_samples, checked
         )  # built first: bad keywords leave the policy as it was
@@ -364,23 +399,30 @@ class MPCPolicy(BasePolicy):
         return self.reward_fn(obs, action, next_obs)
 
     def predicted_returns(
-        self, obs: torch.Tensor, actions: torch.Tensor, risk_aversion: float | None = None
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        risk_aversion: float | None = None,
+        drop_risk_weight: float | None = None,
     ) -> torch.Tensor:
         """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1].
 
         :param risk_aversion: k of ``mean - k * std``; None: the policy's ``risk_aversion``.
+        :param drop_risk_weight: the drop risk's weight; None: the policy's.
         """
         self.dynamics.compute_dtype = self.compute_dtype
         risk = self.risk_aversion if risk_aversion is None else risk_aversion
+        weight = self.drop_risk_weight if drop_risk_weight is None else drop_risk_weight
+        penalty = None
+        if weight > 0 and self.drop_risk is not None and bool(self.drop_risk_fitted):
+            penalty = functools.partial(self._drop_risk_penalty, weight=weight)
         return rollout_returns(
             self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
-            self.termination_penalty, self.state_correction, risk,
-            self._drop_risk_penalty if bool(self.drop_risk_fitted) else None,
+            self.termination_penalty, self.state_correction, risk, penalty,
         )  # fmt: skip
 
-    def _drop_risk_penalty(self, states: torch.Tensor) -> torch.Tensor:
-        scale = self.drop_risk_weight * float(self.termination_penalty or 1.0)
-        return -scale * self.drop_risk(states)
+    def _drop_risk_penalty(self, states: torch.Tensor, weight: float) -> torch.Tensor:
+        return -weight * float(self.termination_penalty or 1.0) * self.drop_risk(states)
 
     def initial_state(self, n_envs: int) -> np.ndarray:
         """The warm-start state of ``n_envs`` envs at an episode start (zero means)."""
@@ -407,7 +449,10 @@ class MPCPolicy(BasePolicy):
                 planner = self._deterministic_planner[0].to(self.device)
                 planner.deterministic_episode = self.planner.deterministic_episode
             risk = self.deterministic_planning.get("risk_aversion", self.risk_aversion)
-            evaluate = functools.partial(self.predicted_returns, risk_aversion=risk)
+            weight = self.deterministic_planning.get("drop_risk_weight", self.drop_risk_weight)
+            evaluate = functools.partial(
+                self.predicted_returns, risk_aversion=risk, drop_risk_weight=weight
+            )
         actions, new_mean = planner.plan(obs, mean_t, evaluate, deterministic=deterministic)
         return actions, new_mean.cpu().numpy()
 

@@ -377,16 +377,22 @@ class PTLAgent(OffPolicyAlgorithm):
         planner_kwargs: dict[str, Any] | None = None,
         risk_aversion: float | None = None,
         deterministic_only: bool = False,
+        drop_risk_weight: float | None = None,
     ) -> None:
         """Plan with other settings from now on (e.g. to evaluate a trained model with
-        another sigma); the model is unchanged, and a saved agent keeps the new settings.
+        another sigma, or without its learned drop risk); the model is unchanged, and a
+        saved agent keeps the new settings.
 
         See :meth:`MPCPolicy.set_planning`.
         """
-        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only)
+        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only,
+                                 drop_risk_weight)  # fmt: skip
         self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
         self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
         self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
+        self.policy_kwargs["drop_risk_weight"] = self.policy.drop_risk_weight
+        # a weight of 0 keeps the classifier, so the saved agent loads with it
+        self.policy_kwargs["drop_risk_classifier"] = self.policy.drop_risk is not None
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
 
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:

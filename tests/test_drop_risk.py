@@ -74,3 +74,40 @@ def test_agent_learns_the_risk_of_its_real_drops_and_plans_with_it(tmp_path):
     torch.testing.assert_close(loaded.policy.drop_risk(torch.zeros(4)), risk)
     plain = PTLAgent("MPCPolicy", env, seed=0, **TINY)
     assert plain.policy.drop_risk is None
+
+
+def test_planning_without_the_drop_risk_keeps_the_classifier(tmp_path):
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_weight=0.5, drop_risk_lookahead=1,
+                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    agent.learn(total_timesteps=30)
+    obs, actions = torch.zeros(1, 4), torch.zeros(1, 3, 2, 2)
+    with_risk = agent.policy.predicted_returns(obs, actions)
+    without = agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.0)
+    assert torch.all(with_risk < without)
+    # evaluation only: training keeps its weight, deterministic planning scores without
+    agent.set_planning(drop_risk_weight=0.0, deterministic_only=True)
+    assert agent.policy.drop_risk_weight == 0.5
+    assert agent.policy.deterministic_planning == {"drop_risk_weight": 0.0}
+    # both modes, saved: the loaded agent plans without it and still has the classifier
+    agent.set_planning(drop_risk_weight=0.0)
+    assert agent.policy.drop_risk_weight == 0.0 and agent.policy.deterministic_planning == {}
+    torch.testing.assert_close(agent.policy.predicted_returns(obs, actions), without)
+    agent.save(tmp_path / "agent.zip")
+    loaded = PTLAgent.load(tmp_path / "agent.zip")
+    assert loaded.policy.drop_risk is not None and bool(loaded.policy.drop_risk_fitted)
+    torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), without)
+    loaded.set_planning(drop_risk_weight=0.5)
+    torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), with_risk)
+    # an agent without a classifier can plan at weight 0 only, and says why
+    plain = PTLAgent("MPCPolicy", env, seed=0, **TINY)
+    for change in (
+        lambda: plain.set_planning(drop_risk_weight=0.2),
+        lambda: plain.set_planning(drop_risk_weight=0.2, deterministic_only=True),
+        lambda: plain.set_deterministic_planning({"drop_risk_weight": 0.2}),
+    ):
+        with pytest.raises(ValueError, match="needs a drop-risk classifier"):
+            change()
+    assert plain.policy.drop_risk_weight == 0.0 and plain.policy.deterministic_planning == {}
+    with pytest.raises(ValueError, match="drop_risk_weight must be"):
+        plain.set_planning(drop_risk_weight=-1.0)

@@ -159,8 +159,10 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
         "n_samples": 64, "planner_kwargs": {"sigma": 0.5}}  # fmt: skip
     with pytest.raises(ConfigError, match="--plan sets n_samples"):
         planning_overrides(["horizon=3"])
-    for bad in ("n_samples=abc", "n_samples=true", "n_samples=", "risk_aversion=-1"):
-        with pytest.raises(ConfigError, match="--plan (n_samples|risk_aversion) must be"):
+    assert planning_overrides(["drop_risk_weight=0"]) == {"drop_risk_weight": 0.0}
+    for bad in ("n_samples=abc", "n_samples=true", "n_samples=", "risk_aversion=-1",
+                "drop_risk_weight=-0.1", "drop_risk_weight=nan"):  # fmt: skip
+        with pytest.raises(ConfigError, match=r"--plan \w+ must be a"):
             planning_overrides([bad])
 
 
