@@ -75,6 +75,7 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "risk_aversion": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "drop_risk_weight": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "drop_risk_lookahead": (_whole(1), "a whole number >= 1"),
+    "drop_risk_classifier": (_optional(lambda v: isinstance(v, bool)), "true, false or null"),
     "deterministic_planning": (
         _optional(lambda v: isinstance(v, dict) and set(v) <= set(PLANNING_KEYS)),
         f"null or a mapping with keys among {list(PLANNING_KEYS)}",
@@ -173,6 +174,15 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
         check_planning(overlay)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"bad deterministic_planning: {err}") from err
+    classifier = config.get("drop_risk_classifier")
+    if classifier is None:
+        classifier = config.get("drop_risk_weight", 0) > 0
+    for where, weight in (("drop_risk_weight", config.get("drop_risk_weight", 0)),
+                          ("deterministic_planning.drop_risk_weight",
+                           overlay.get("drop_risk_weight", 0))):  # fmt: skip
+        if weight > 0 and not classifier:
+            raise ConfigError(f"{where}={weight} needs a drop-risk classifier, and "
+                              "drop_risk_classifier is false")  # fmt: skip
     bad = sorted(set(overlay.get("planner_kwargs") or {}) - set(allowed_planner))
     if bad:
         raise ConfigError(

@@ -132,9 +132,11 @@ class PTLAgent(OffPolicyAlgorithm):
         drops at every training and adds ``-w * termination_penalty * p(drop within
         drop_risk_lookahead steps)`` per predicted state (see :mod:`ptl_agents.drop_risk`).
     :param drop_risk_lookahead: steps ahead within which a drop counts (5).
+    :param drop_risk_classifier: keep the classifier at ``drop_risk_weight=0`` (an agent
+        set to plan without its learned drop risk); None: iff ``drop_risk_weight > 0``.
     :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
-        plans with instead: ``n_samples``, ``planner_kwargs`` (merged) and
-        ``risk_aversion``; training rollouts keep the settings above. E.g. the ``cpu``
+        plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``
+        and ``drop_risk_weight``; training rollouts keep the settings above. E.g. the ``cpu``
         preset explores with kappa 20 and evaluates risk-averse (see
         :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
@@ -199,6 +201,7 @@ class PTLAgent(OffPolicyAlgorithm):
         risk_aversion: float = 0.0,
         drop_risk_weight: float = 0.0,
         drop_risk_lookahead: int = 5,
+        drop_risk_classifier: bool | None = None,
         deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
         reward_fn: RewardFn | None = None,
@@ -274,6 +277,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "risk_aversion": float(risk_aversion),
             "drop_risk_weight": float(drop_risk_weight),
             "drop_risk_lookahead": int(drop_risk_lookahead),
+            "drop_risk_classifier": drop_risk_classifier,
             "deterministic_planning": check_planning(deterministic_planning),
         }
         super().__init__(
@@ -397,7 +401,8 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
         """Replace what ``predict(..., deterministic=True)`` plans with: ``n_samples``,
-        ``planner_kwargs`` (merged into the training ones), ``risk_aversion``; None plans
+        ``planner_kwargs`` (merged into the training ones), ``risk_aversion``,
+        ``drop_risk_weight``; None plans
         as training does. The model is unchanged; a saved agent keeps it."""
         self.policy.set_deterministic_planning(planning)
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
@@ -943,6 +948,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "risk_aversion": pk.get("risk_aversion", 0.0),
             "drop_risk_weight": pk.get("drop_risk_weight", 0.0),
             "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
+            "drop_risk_classifier": pk.get("drop_risk_classifier"),
             "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
             "exploration_kwargs": dict(self.exploration_kwargs),
             "buffer_size": self.buffer_size,

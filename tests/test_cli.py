@@ -44,6 +44,12 @@ def test_preset_then_file_then_overrides(tmp_path):
         ("refit_every=-1", "refit_every: -1 \\(allowed: a whole number >= 0"),
         ("refit_epochs=true", "bad value for refit_epochs"),
         ("refit_every=5 reinitialize_model=true", "refit_every > 0 needs reinitialize_model"),
+        ("drop_risk_weight=0.2 drop_risk_classifier=false", "drop_risk_weight=0.2 needs a"),
+        (
+            "deterministic_planning.drop_risk_weight=0.2",
+            "deterministic_planning.drop_risk_weight=0.2 needs a drop-risk classifier",
+        ),
+        ("drop_risk_classifier=maybe", "true, false or null"),
         ("a.b.c=1", "may be nested"),
         ("horizon", "key=value"),
     ],

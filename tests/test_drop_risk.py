@@ -97,6 +97,10 @@ def test_planning_without_the_drop_risk_keeps_the_classifier(tmp_path):
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert loaded.policy.drop_risk is not None and bool(loaded.policy.drop_risk_fitted)
     torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), without)
+    # an agent rebuilt from its keywords (a transfer's target) keeps the classifier too
+    assert loaded._hyperparameters()["drop_risk_classifier"] is True
+    target = PTLAgent.transfer(loaded, env, method="finetune")
+    assert target.policy.drop_risk is not None and target.policy.drop_risk_weight == 0.0
     loaded.set_planning(drop_risk_weight=0.5)
     torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), with_risk)
     # an agent without a classifier can plan at weight 0 only, and says why
