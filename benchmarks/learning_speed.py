@@ -111,6 +111,13 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # the learned drop risk on top of cpu_float32: can foresight of drops move the safe
     # planner's frontier (more rotation at the same drop-free) where more steps did not
     "training_n_200_drop_risk": {**TRAINING_N_200, "drop_risk_weight": 0.2},
+    # the other way round (not yet run): training explores as cpu_float32 does and fits
+    # the classifier on its drops; only evaluation plans with the drop risk
+    "training_n_200_eval_drop_risk": {
+        **TRAINING_N_200,
+        "drop_risk_classifier": True,
+        "deterministic_planning.drop_risk_weight": 0.2,
+    },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

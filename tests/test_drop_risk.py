@@ -115,3 +115,16 @@ def test_planning_without_the_drop_risk_keeps_the_classifier(tmp_path):
     assert plain.policy.drop_risk_weight == 0.0 and plain.policy.deterministic_planning == {}
     with pytest.raises(ValueError, match="drop_risk_weight must be"):
         plain.set_planning(drop_risk_weight=-1.0)
+
+
+def test_a_classifier_at_weight_zero_is_fitted_for_evaluation_only():
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_lookahead=1, drop_risk_classifier=True,
+                     deterministic_planning={"drop_risk_weight": 0.5},
+                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    agent.learn(total_timesteps=30)
+    assert bool(agent.policy.drop_risk_fitted) and agent.policy.drop_risk_weight == 0.0
+    obs, actions = torch.zeros(1, 4), torch.zeros(1, 3, 2, 2)
+    training = agent.policy.predicted_returns(obs, actions)
+    evaluation = agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.5)
+    assert torch.all(evaluation < training)

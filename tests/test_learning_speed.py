@@ -274,3 +274,12 @@ def test_combined_row_is_exactly_its_two_levers(
         expected.update(changed)
     assert combined == expected
     assert combined["n_samples"] == 200
+
+
+def test_evaluation_only_drop_risk_row_trains_a_classifier_it_evaluates_with(
+    bench: types.ModuleType,
+) -> None:
+    row = bench.row_configs("cpu", [], bench.ABLATIONS)["training_n_200_eval_drop_risk"]
+    assert row.get("drop_risk_weight", 0.0) == 0 and row["drop_risk_classifier"] is True
+    assert row["deterministic_planning"]["drop_risk_weight"] == 0.2
+    assert evaluation_planner(row)["n_samples"] == 700  # the preset's evaluation keys stay
