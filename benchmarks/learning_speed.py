@@ -74,6 +74,8 @@ PERIODIC_REFIT: dict[str, Any] = {"refit_every": 50, "refit_epochs": 60}
 #: Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
 #: on float32-only cores planning is 80 % of a step, so this buys steps per minute.
 TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_samples": 700}
+#: The learned drop risk in training and evaluation planning.
+DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
 #: row turns one lever off or on relative to the preset.
@@ -101,7 +103,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "risk_averse": {"risk_aversion": 1.0},
     "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
     "include_mean": {"planner_kwargs.include_mean": True},
-    "drop_risk": {"drop_risk_weight": 0.2},
+    "drop_risk": DROP_RISK,
     "loss_horizon_4": {"loss_horizon": 4},
     "independent_batches": {"member_batches": "independent"},
     "periodic_refit": PERIODIC_REFIT,
@@ -110,13 +112,13 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "training_n_200_refit": {**TRAINING_N_200, **PERIODIC_REFIT},
     # the learned drop risk on top of cpu_float32: can foresight of drops move the safe
     # planner's frontier (more rotation at the same drop-free) where more steps did not
-    "training_n_200_drop_risk": {**TRAINING_N_200, "drop_risk_weight": 0.2},
+    "training_n_200_drop_risk": {**TRAINING_N_200, **DROP_RISK},
     # the other way round (not yet run): training explores as cpu_float32 does and fits
     # the classifier on its drops; only evaluation plans with the drop risk
     "training_n_200_eval_drop_risk": {
         **TRAINING_N_200,
         "drop_risk_classifier": True,
-        "deterministic_planning.drop_risk_weight": 0.2,
+        "deterministic_planning.drop_risk_weight": DROP_RISK["drop_risk_weight"],
     },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},

@@ -35,14 +35,9 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-def _check_risk_aversion(value: float) -> None:
+def _check_nonnegative(name: str, value: Any) -> None:
     if not _is_number(value) or not math.isfinite(value) or value < 0:
-        raise ValueError(f"risk_aversion must be a finite number >= 0, got {value!r}")
-
-
-def _check_drop_risk_weight(value: Any) -> None:
-    if not _is_number(value) or not math.isfinite(value) or value < 0:
-        raise ValueError(f"drop_risk_weight must be a finite number >= 0, got {value!r}")
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def _check_n_samples(value: Any) -> None:
@@ -69,10 +64,10 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
         _check_n_samples(samples)
         checked["n_samples"] = int(samples)
     if risk is not None:
-        _check_risk_aversion(risk)
+        _check_nonnegative("risk_aversion", risk)
         checked["risk_aversion"] = float(risk)
     if drop_risk is not None:
-        _check_drop_risk_weight(drop_risk)
+        _check_nonnegative("drop_risk_weight", drop_risk)
         checked["drop_risk_weight"] = float(drop_risk)
     if kwargs is not None:
         if not isinstance(kwargs, dict):
@@ -179,16 +174,11 @@ class MPCPolicy(BasePolicy):
         deterministic_planning: dict[str, Any] | None = None,
     ) -> None:
         check_precision(precision)
-        _check_risk_aversion(risk_aversion)
-        _check_drop_risk_weight(drop_risk_weight)
+        _check_nonnegative("risk_aversion", risk_aversion)
+        _check_nonnegative("drop_risk_weight", drop_risk_weight)
         has_classifier = (
             drop_risk_weight > 0 if drop_risk_classifier is None else bool(drop_risk_classifier)
         )
-        if drop_risk_weight > 0 and not has_classifier:
-            raise ValueError(
-                f"drop_risk_weight={drop_risk_weight} needs a drop-risk classifier; "
-                "drop_risk_classifier=False has none"
-            )
         if state_correction is not None and not callable(state_correction):
             raise TypeError(f"state_correction must be callable, got {state_correction!r}")
         for name, space in (("observation", observation_space), ("action", action_space)):
@@ -224,6 +214,7 @@ class MPCPolicy(BasePolicy):
             if has_classifier
             else None
         )
+        self._check_drop_risk_planning({"drop_risk_weight": self.drop_risk_weight})
         #: Set once the classifier has been fitted on data with drops (saved).
         self.register_buffer("drop_risk_fitted", torch.zeros((), dtype=torch.bool))
         self.dynamics = make_dynamics(
@@ -349,8 +340,8 @@ class MPCPolicy(BasePolicy):
         if planning.get("drop_risk_weight", 0.0) > 0 and self.drop_risk is None:
             raise ValueError(
                 f"drop_risk_weight={planning['drop_risk_weight']} needs a drop-risk "
-                "classifier, and this policy has none (it was built with "
-                "drop_risk_weight=0); only 0 is allowed"
+                "classifier, and this policy has none (drop_risk_weight=0 at build, or "
+                "drop_risk_classifier=False); only 0 is allowed"
             )
         return planning
 
