@@ -350,6 +350,7 @@ def preset_hint(config: dict[str, Any]) -> str | None:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
+    """``ptl train``: train an agent from scratch into a run folder, then evaluate it."""
     from ptl_agents.runs import evaluate_run, train_run
 
     config = _resolve(args)
@@ -386,6 +387,7 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
 
 
 def cmd_transfer(args: argparse.Namespace) -> None:
+    """``ptl transfer``: train a target agent from a source agent (a path or a shipped name)."""
     from ptl_agents.pretrained import is_pretrained_name, pretrained_files
     from ptl_agents.runs import evaluate_run, transfer_run
 
@@ -420,6 +422,7 @@ def cmd_transfer(args: argparse.Namespace) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
+    """``ptl evaluate``: evaluate agents beside the hold pose and write the tables."""
     from ptl_agents.evaluation import EVAL_SEED, evaluate_agents, write_results
 
     _at_least(args, "episodes")
@@ -483,6 +486,7 @@ def planning_overrides(texts: list[str]) -> dict[str, Any]:
 
 
 def cmd_render(args: argparse.Namespace) -> None:
+    """``ptl render``: an MP4 of one deterministic rollout of an agent."""
     from ptl_agents.runs import render_video
 
     _at_least(args, "steps")
@@ -492,6 +496,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 
 def cmd_experiment(args: argparse.Namespace) -> None:
+    """``ptl experiment``: run one of the paper's tables from a config."""
     from ptl_agents.experiments import run_experiment
 
     config = _resolve(args)
@@ -512,6 +517,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    """``ptl demo``: source, PTL and scratch transfer, evaluation, curves, video, end to end."""
     import ptl_gym  # noqa: F401  (registers the env ids)
     from ptl_agents.evaluation import (
         HOLD_POSE_LABEL,
@@ -607,6 +613,7 @@ def demo_source(config: dict) -> tuple[str | None, str]:
 
 
 def cmd_pretrained(args: argparse.Namespace) -> None:
+    """``ptl pretrained``: list the shipped source agents."""
     from ptl_agents.pretrained import describe
 
     del args

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -119,6 +119,7 @@ class EnsembleLinear(nn.Module):
             nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(E, B, in) -> (E, B, out): each member's own affine map, one batched matmul."""
         if self.bias is None:
             return torch.bmm(x, self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
@@ -221,7 +222,12 @@ def _cast(layer: EnsembleLinear, dtype: torch.dtype) -> tuple[torch.Tensor, torc
     return layer.weight.to(dtype), bias
 
 
-def _roll(model: EnsembleDynamics, obs: torch.Tensor, actions: torch.Tensor, step) -> torch.Tensor:
+def _roll(
+    model: EnsembleDynamics,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    step: Callable[[torch.Tensor, torch.Tensor, torch.Tensor, _Scratch], None],
+) -> torch.Tensor:
     """The planning loop shared by the fast paths: inputs and states preallocated.
 
     ``step(x, state, out, scratch)`` writes the next states of all members into
@@ -640,7 +646,7 @@ def _window_loss(
     start: torch.Tensor,
     horizon: int,
     noise_to_signal: float,
-    noisy,
+    noisy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
 ) -> torch.Tensor:
     """The multi-step loss of the windows beginning at rows ``start``.
 
@@ -857,6 +863,8 @@ class ProgressiveDynamics(EnsembleDynamics):
         return self.laterals[i](h_source)
 
     def normalized_delta(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The target column's output (normalized state change), fed by the frozen source's
+        hidden layers through the laterals, (E, *batch, obs)."""
         source_hidden = self._source_hidden(obs, actions)
         h, batch = self._members_input(self.normalizer.normalize_inputs(obs, actions))
         incoming = dict(zip(self.lateral_into, range(len(self.laterals)), strict=True))

@@ -300,7 +300,14 @@ class MPPIPlanner(Planner):
         decay = keep ** (steps + 1)
         return weights.to(like), decay.to(like)
 
-    def plan(self, obs, mean, evaluate, deterministic=False):
+    def plan(
+        self,
+        obs: torch.Tensor,
+        mean: torch.Tensor,
+        evaluate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One MPPI update: the filtered samples averaged with weights ``exp(kappa * R)``."""
         samples, _ = self.sample(mean, self._noise_generator(deterministic))
         returns = evaluate(obs, samples)
         weights = torch.exp(self.kappa * (returns - returns.max(dim=1, keepdim=True).values))
@@ -339,7 +346,14 @@ class CEMPlanner(Planner):
             )
         self.n_iterations, self.sigma, self.alpha = int(n_iterations), float(sigma), float(alpha)
 
-    def plan(self, obs, mean, evaluate, deterministic=False):
+    def plan(
+        self,
+        obs: torch.Tensor,
+        mean: torch.Tensor,
+        evaluate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n_iterations`` refits of the Gaussian to the elites; its mean is the plan."""
         gen = self._noise_generator(deterministic)
         mu = self.shift(mean)
         std = torch.full_like(mu, self.sigma)
@@ -359,7 +373,14 @@ class CEMPlanner(Planner):
 class RandomShootingPlanner(Planner):
     """Uniform random sequences in [-1, 1]; the best one's first action is executed."""
 
-    def plan(self, obs, mean, evaluate, deterministic=False):
+    def plan(
+        self,
+        obs: torch.Tensor,
+        mean: torch.Tensor,
+        evaluate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The best of uniform random sequences."""
         shape = (mean.shape[0], self.n_samples, self.horizon, self.action_dim)
         samples = self._rand(shape, self._noise_generator(deterministic), mean) * 2.0 - 1.0
         best = evaluate(obs, samples).argmax(dim=1)

@@ -23,7 +23,10 @@ import os
 import pathlib
 import shutil
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ptl_agents.ptl import PTLAgent
 
 #: Where the shipped agents and their registry live (package data).
 PRETRAINED_DIR = pathlib.Path(__file__).with_name("pretrained")
@@ -102,7 +105,9 @@ def pretrained_files(
     return checked
 
 
-def load_pretrained(name: str, env: Any = None, directory: str | pathlib.Path | None = None):
+def load_pretrained(
+    name: str, env: Any = None, directory: str | pathlib.Path | None = None
+) -> PTLAgent:
     """The checked agent ``name`` (:class:`~ptl_agents.PTLAgent`), loaded on ``env``."""
     from ptl_agents.ptl import PTLAgent
 

@@ -758,7 +758,9 @@ class PTLAgent(OffPolicyAlgorithm):
         return torch.cat([states, *(states[:, p] for p in perms)]), len(perms) + 1
 
     @torch.no_grad()
-    def _validation_loss(self, obs, actions, next_obs) -> float:
+    def _validation_loss(
+        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+    ) -> float:
         dynamics = self.policy.dynamics
         total = 0.0
         for i in range(0, obs.shape[0], _EVAL_CHUNK):

@@ -211,6 +211,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        """The hand at its rest pose (perturbed by ``reset_noise_scale``) and a new task."""
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
         qpos = self.rest_qpos.copy()
@@ -229,6 +230,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         return obs, {}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply one action in [-1, 1]^24 for ``frame_skip`` substeps (Gymnasium's 5-tuple)."""
         if self._last_obs is None:
             raise gym.error.ResetNeeded("Call reset() before step().")
         a = self._check_action(action)
@@ -363,6 +365,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # --- rendering ------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
+        """An RGB frame for ``render_mode='rgb_array'``; ``'human'`` syncs a viewer."""
         if self.render_mode is None:
             gym.logger.warn(
                 "render() was called without a render_mode; pass render_mode='rgb_array' "
@@ -382,6 +385,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         return None
 
     def close(self) -> None:
+        """Release the renderer and the viewer."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
