@@ -30,10 +30,13 @@ import re
 from collections import defaultdict
 from dataclasses import asdict, dataclass
 
+from ptl_agents.evaluation import HOLD_POSE_LABEL
+
 #: The bar of issue 10: rotation progress and drop-free fraction a model must reach.
 BAR_ROTATION, BAR_DROP_FREE = 0.5, 0.8
 EVALUATION_PLANNER = "evaluation"
-HOLD_POSE_PREFIX = "hold pose"
+#: The measures each point carries, as ``points.json`` and the evaluation tables name them.
+METRICS = ("drop_free_fraction", "rotation_progress", "reward", "mean_final_score")
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,14 @@ class FrontierPoint:
     reward: float
     mean_final_score: float
     source: str
+
+    @classmethod
+    def from_metrics(
+        cls, row: str, seed: int, planning: str, env_steps: int, metrics: dict, source: str
+    ) -> FrontierPoint:
+        """A point whose :data:`METRICS` are read (as floats) from ``metrics``."""
+        values = {key: float(metrics[key]) for key in METRICS}
+        return cls(row, seed, planning, env_steps, **values, source=source)
 
 
 def read_markdown_table(path: pathlib.Path) -> list[dict[str, str]]:
@@ -74,17 +85,14 @@ def run_points(folder: pathlib.Path) -> list[FrontierPoint]:
             continue
         last = max(runs, key=lambda point: point["training_minutes"])
         points.append(
-            FrontierPoint(
-                row=last["row"],
-                seed=int(last["seed"]),
-                planning=EVALUATION_PLANNER,
-                env_steps=int(last["env_steps"]),
-                drop_free_fraction=float(last["drop_free_fraction"]),
-                rotation_progress=float(last["rotation_progress"]),
-                reward=float(last["reward"]),
-                mean_final_score=float(last["mean_final_score"]),
-                source=str(path),
-            )
+            FrontierPoint.from_metrics(
+                last["row"],
+                int(last["seed"]),
+                EVALUATION_PLANNER,
+                int(last["env_steps"]),
+                last,
+                str(path),
+            )  # fmt: skip
         )
     return points
 
@@ -102,7 +110,7 @@ def evaluated_points(folder: pathlib.Path, runs: list[FrontierPoint]) -> list[Fr
     points = []
     for path in sorted(folder.rglob("evaluate/*.md")):
         for line in read_markdown_table(path):
-            if line["row"].startswith(HOLD_POSE_PREFIX):
+            if line["row"] == HOLD_POSE_LABEL:
                 continue
             steps = int(float(line["datapoints"]))
             run = by_steps.get(steps)
@@ -111,18 +119,9 @@ def evaluated_points(folder: pathlib.Path, runs: list[FrontierPoint]) -> list[Fr
                     f"{path}: no run in {folder} has {steps} env steps; the tables must sit "
                     f"beside the points.json of the models they evaluate"
                 )
+            planning = planning_name(path.stem, run.row)
             points.append(
-                FrontierPoint(
-                    row=run.row,
-                    seed=run.seed,
-                    planning=planning_name(path.stem, run.row),
-                    env_steps=steps,
-                    drop_free_fraction=float(line["drop_free_fraction"]),
-                    rotation_progress=float(line["rotation_progress"]),
-                    reward=float(line["reward"]),
-                    mean_final_score=float(line["mean_final_score"]),
-                    source=str(path),
-                )
+                FrontierPoint.from_metrics(run.row, run.seed, planning, steps, line, str(path))
             )
     return points
 
@@ -149,10 +148,8 @@ def seed_means(points: list[FrontierPoint]) -> list[dict[str, float | str | int]
         groups[point.row, point.planning].append(point)
     means = []
     for (row, planning), group in sorted(groups.items()):
-        if {point.seed for point in group} != seeds_of_row[row] or len(group) != len(
-            seeds_of_row[row]
-        ):
-            continue
+        if sorted(point.seed for point in group) != sorted(seeds_of_row[row]):
+            continue  # a planning not measured on every seed (or twice on one)
         means.append(
             {
                 "row": row,
@@ -160,13 +157,7 @@ def seed_means(points: list[FrontierPoint]) -> list[dict[str, float | str | int]
                 "seeds": len(group),
                 **{
                     key: sum(getattr(point, key) for point in group) / len(group)
-                    for key in (
-                        "env_steps",
-                        "reward",
-                        "mean_final_score",
-                        "drop_free_fraction",
-                        "rotation_progress",
-                    )
+                    for key in ("env_steps", *METRICS)
                 },
             }
         )

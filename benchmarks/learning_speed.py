@@ -113,8 +113,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # the learned drop risk on top of cpu_float32: can foresight of drops move the safe
     # planner's frontier (more rotation at the same drop-free) where more steps did not
     "training_n_200_drop_risk": {**TRAINING_N_200, **DROP_RISK},
-    # the other way round (not yet run): training explores as cpu_float32 does and fits
-    # the classifier on its drops; only evaluation plans with the drop risk
+    # the other way round: training explores as cpu_float32 does and fits the classifier
+    # on its drops; only evaluation plans with the drop risk (session 26: it stops nothing)
     "training_n_200_eval_drop_risk": {
         **TRAINING_N_200,
         "drop_risk_classifier": True,
