@@ -74,6 +74,11 @@ PERIODIC_REFIT: dict[str, Any] = {"refit_every": 50, "refit_epochs": 60}
 #: Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
 #: on float32-only cores planning is 80 % of a step, so this buys steps per minute.
 TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_samples": 700}
+#: A partial reset every 10th training (about every 3 minutes): the weights move a fifth
+#: of the way to a fresh initialization and train on as usual. It aims at what
+#: ``periodic_refit`` showed (a warm model fits its buffer worse than a fresh one) without
+#: the fresh fits' cost, 21 % of the steps on float32 cores (docs/results.md).
+SHRINK_PERTURB: dict[str, Any] = {"shrink_perturb_every": 10, "shrink_perturb_mix": 0.2}
 #: The learned drop risk in training and evaluation planning.
 DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
@@ -120,6 +125,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "drop_risk_classifier": True,
         "deterministic_planning.drop_risk_weight": DROP_RISK["drop_risk_weight"],
     },
+    "shrink_perturb": SHRINK_PERTURB,
+    # on cpu_float32: keeps its steps per minute where training_n_200_refit lost a fifth
+    "training_n_200_shrink_perturb": {**TRAINING_N_200, **SHRINK_PERTURB},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

@@ -57,6 +57,8 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "reinitialize_model": (lambda v: isinstance(v, bool), "true or false"),
     "refit_every": (_whole(0), "a whole number >= 0 (0: never)"),
     "refit_epochs": (_whole(1), "a whole number >= 1"),
+    "shrink_perturb_every": (_whole(0), "a whole number >= 0 (0: never)"),
+    "shrink_perturb_mix": (lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
     "n_random_rollouts": (_whole(0), "a whole number >= 0"),
     "random_rollout_length": (_whole(1), "a whole number >= 1"),
     "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),
@@ -159,9 +161,10 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
         check, allowed = SCHEMA[key]
         if not check(value):
             raise ConfigError(f"bad value for {key}: {value!r} (allowed: {allowed})")
-    if config.get("refit_every") and config.get("reinitialize_model"):
-        raise ConfigError("refit_every > 0 needs reinitialize_model: false (a model "
-                          "re-initialized at every training is always fresh)")  # fmt: skip
+    for key in ("refit_every", "shrink_perturb_every"):
+        if config.get(key) and config.get("reinitialize_model"):
+            raise ConfigError(f"{key} > 0 needs reinitialize_model: false (a model "
+                              "re-initialized at every training is always fresh)")  # fmt: skip
     allowed_planner = planner_keys(config["planner"])
     bad = sorted(set(config.get("planner_kwargs", {})) - set(allowed_planner))
     if bad:

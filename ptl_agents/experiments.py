@@ -263,7 +263,8 @@ def run_cell(
         if row.method == "finetune":
             # fine-tuning keeps the source's weights: the paper preset's re-initialization
             # (and periodic fresh fits) are for the other rows' own models
-            for key, off in (("reinitialize_model", False), ("refit_every", 0)):
+            for key, off in (("reinitialize_model", False), ("refit_every", 0),
+                             ("shrink_perturb_every", 0)):  # fmt: skip
                 if run_config.get(key):
                     run_config[key] = off
         if source is not None and is_pretrained_name(source):

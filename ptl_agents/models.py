@@ -299,6 +299,26 @@ class EnsembleDynamics(nn.Module):
         for layer in self.layers:
             layer.reset_parameters(self.weight_init)
 
+    @torch.no_grad()
+    def shrink_perturb(self, mix: float) -> None:
+        """Move the weights a share ``mix`` of the way to a fresh initialization.
+
+        ``w <- (1 - mix) * w + mix * w_fresh`` for every parameter that
+        :meth:`reset_parameters` re-draws (Ash & Adams 2020's shrink and perturb, in
+        its interpolation form): a warm-started model keeps most of what it computes
+        and regains some of a fresh one's ability to fit new data. Parameters that
+        :meth:`reset_parameters` leaves alone (a progressive model's source column)
+        stay as they are. The normalizer is kept.
+
+        :param mix: share of the fresh weights, in (0, 1]; 1 is :meth:`reset_parameters`.
+        """
+        if not (isinstance(mix, int | float) and 0 < mix <= 1):
+            raise ValueError(f"mix must be a number in (0, 1], got {mix!r}")
+        kept = [p.detach().clone() for p in self.parameters()]
+        self.reset_parameters()
+        for fresh, old in zip(self.parameters(), kept, strict=True):
+            fresh.mul_(mix).add_(old, alpha=1.0 - mix)
+
     def _output_layers(self) -> list[EnsembleLinear]:
         # Every product that adds into the output (the normalized delta).
         return [self.layers[-1]]

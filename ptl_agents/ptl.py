@@ -95,6 +95,12 @@ class PTLAgent(OffPolicyAlgorithm):
         :meth:`refit_model` does after a run; 0 never refits. A periodic reset: a
         warm model fits its buffer worse than a fresh one (docs/results.md).
     :param refit_epochs: epochs of each periodic fresh fit (``refit_every``).
+    :param shrink_perturb_every: k > 0: before the warm-started trainings numbered k,
+        2k, ... the model's weights move a share ``shrink_perturb_mix`` of the way to
+        a fresh initialization (shrink and perturb, Ash & Adams 2020), then train as
+        usual: a partial reset at no extra gradient steps, where ``refit_every``'s
+        fresh fits cost a full fit each; 0 never does.
+    :param shrink_perturb_mix: share of fresh weights mixed in, in (0, 1] (0.2).
     :param n_random_rollouts: random-exploration rollouts before the first training (100).
     :param random_rollout_length: steps of each random rollout (30).
     :param rollouts_per_iteration: MPC rollouts between two trainings (paper: 30).
@@ -186,6 +192,8 @@ class PTLAgent(OffPolicyAlgorithm):
         reinitialize_model: bool = True,
         refit_every: int = 0,
         refit_epochs: int = 40,
+        shrink_perturb_every: int = 0,
+        shrink_perturb_mix: float = 0.2,
         n_random_rollouts: int = 100,
         random_rollout_length: int = 30,
         rollouts_per_iteration: int = 30,
@@ -236,16 +244,27 @@ class PTLAgent(OffPolicyAlgorithm):
             ("n_random_rollouts", n_random_rollouts),
             ("random_steps_per_iteration", random_steps_per_iteration),
             ("refit_every", refit_every),
+            ("shrink_perturb_every", shrink_perturb_every),
         ):
             if isinstance(value, bool) or int(value) != value or value < 0:
                 bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
                              f"n_random_rollouts, random_steps_per_iteration, "
-                             f"refit_every): {bad}")  # fmt: skip
+                             f"refit_every, shrink_perturb_every): {bad}")  # fmt: skip
         if refit_every and reinitialize_model:
             raise ValueError("refit_every > 0 needs reinitialize_model=False: a model "
                              "re-initialized at every training is always fresh")  # fmt: skip
+        if shrink_perturb_every and reinitialize_model:
+            raise ValueError("shrink_perturb_every > 0 needs reinitialize_model=False: a "
+                             "model re-initialized at every training is always fresh")  # fmt: skip
+        if (
+            isinstance(shrink_perturb_mix, bool)
+            or not isinstance(shrink_perturb_mix, int | float)
+            or not 0 < shrink_perturb_mix <= 1
+        ):
+            raise ValueError(f"shrink_perturb_mix must be a number in (0, 1], "
+                             f"got {shrink_perturb_mix!r}")  # fmt: skip
         if not math.isfinite(train_noise) or train_noise < 0:
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
         if weight_init not in WEIGHT_INITS:
@@ -309,6 +328,8 @@ class PTLAgent(OffPolicyAlgorithm):
         self.reinitialize_model = bool(reinitialize_model)
         self.refit_every = int(refit_every)
         self.refit_epochs = int(refit_epochs)
+        self.shrink_perturb_every = int(shrink_perturb_every)
+        self.shrink_perturb_mix = float(shrink_perturb_mix)
         self.n_random_rollouts = int(n_random_rollouts)
         self.random_rollout_length = int(random_rollout_length)
         self.rollouts_per_iteration = int(rollouts_per_iteration)
@@ -700,6 +721,11 @@ class PTLAgent(OffPolicyAlgorithm):
             if self.reinitialize_model and not first:
                 dynamics.reset_parameters()
                 self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
+            every = self.shrink_perturb_every
+            shrink = bool(every) and not first and self.n_trainings % every == 0
+            if shrink:
+                dynamics.shrink_perturb(self.shrink_perturb_mix)
+            self.logger.record("train/shrink_perturb", int(shrink))
             self._update_learning_rate(self.policy.optimizer)
             cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
             epochs = self.n_initial_epochs if first else self.n_epochs
@@ -850,9 +876,10 @@ class PTLAgent(OffPolicyAlgorithm):
         :param lambda1: reward weight of eq. 1 (paper: 0.4).
         :param rho: probability spread of eq. 3 (paper: 0.1).
         :param agent_kwargs: other :class:`PTLAgent` keywords; by default the source's
-            hyperparameters are kept (``reinitialize_model`` defaults to False and
-            ``refit_every`` to 0; given, they re-initialize the target's own weights,
-            the target column of a progressive model, so ``"finetune"`` refuses them).
+            hyperparameters are kept (``reinitialize_model`` defaults to False,
+            ``refit_every`` and ``shrink_perturb_every`` to 0; given, they re-initialize
+            the target's own weights, the target column of a progressive model, so
+            ``"finetune"`` refuses them).
         """
         if method not in TRANSFER_METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {TRANSFER_METHODS}")
@@ -870,7 +897,7 @@ class PTLAgent(OffPolicyAlgorithm):
         src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
         # a re-initialized target model would throw the transferred weights away
         kwargs = {**src._hyperparameters(), "reinitialize_model": False, "refit_every": 0,
-                  **agent_kwargs}  # fmt: skip
+                  "shrink_perturb_every": 0, **agent_kwargs}  # fmt: skip
         if method in (*PROGRESSIVE_METHODS, "finetune"):
             for key in SOURCE_NETWORK_KEYS:
                 theirs = src.policy_kwargs[key]
@@ -879,9 +906,12 @@ class PTLAgent(OffPolicyAlgorithm):
                         f"method {method!r} reuses the source's networks, so {key} must be the "
                         f"source's {theirs}, got {kwargs[key]}"
                     )
-        if method == "finetune" and (kwargs["reinitialize_model"] or kwargs["refit_every"]):
-            raise ValueError("method 'finetune' cannot use reinitialize_model=True or "
-                             "refit_every > 0: both discard the source's weights")  # fmt: skip
+        if method == "finetune" and (
+            kwargs["reinitialize_model"] or kwargs["refit_every"] or kwargs["shrink_perturb_every"]
+        ):
+            raise ValueError("method 'finetune' cannot use reinitialize_model=True, "
+                             "refit_every > 0 or shrink_perturb_every > 0: each discards "
+                             "(some of) the source's weights")  # fmt: skip
         policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "model_method": method}
         buffer_kwargs = {
             **kwargs.pop("replay_buffer_kwargs", {}),
@@ -935,6 +965,8 @@ class PTLAgent(OffPolicyAlgorithm):
             "max_gradient_steps": self.max_gradient_steps,
             "refit_every": self.refit_every,
             "refit_epochs": self.refit_epochs,
+            "shrink_perturb_every": self.shrink_perturb_every,
+            "shrink_perturb_mix": self.shrink_perturb_mix,
             "n_random_rollouts": self.n_random_rollouts,
             "random_rollout_length": self.random_rollout_length,
             "rollouts_per_iteration": self.rollouts_per_iteration,

@@ -284,7 +284,7 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
             run(**bad)
     with pytest.raises(ValueError, match="refit_every > 0 needs reinitialize_model=False"):
         PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), refit_every=2)
-    with pytest.raises(ValueError, match="discard the source's weights"):
+    with pytest.raises(ValueError, match="discards"):
         PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
                           selection="none", refit_every=2)  # fmt: skip
     # a transfer does not inherit the source's periodic refits
@@ -320,3 +320,80 @@ def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkey
     n_trajectories = len(np.unique(data["trajectory"][~held]))
     assert int((~has).sum()) == 2 * n_trajectories  # one end per trajectory and image
     assert bool(((succ[has] >= n_train) == (torch.nonzero(has)[:, 0] >= n_train)).all())
+
+
+def test_shrink_perturb_interpolates_to_a_fresh_draw_and_spares_the_source_column():
+    model = EnsembleDynamics(OBS, ACT, ensemble_size=2, net_arch=[8, 8], weight_init="xavier")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)  # trained weights, far from any fresh draw (biases included)
+    before = [p.detach().clone() for p in model.parameters()]
+    torch.manual_seed(3)
+    model.reset_parameters()
+    fresh = [p.detach().clone() for p in model.parameters()]
+    for p, old in zip(model.parameters(), before, strict=True):
+        p.data.copy_(old)
+    torch.manual_seed(3)  # the same fresh draw
+    model.shrink_perturb(0.25)
+    for p, old, new in zip(model.parameters(), before, fresh, strict=True):
+        torch.testing.assert_close(p.detach(), 0.75 * old + 0.25 * new)
+    for bad in (0, 1.5, -0.1, "0.2"):
+        with pytest.raises(ValueError, match=r"mix must be a number in \(0, 1\]"):
+            model.shrink_perturb(bad)
+    # a progressive model re-draws its own column only: the source stays exact
+    target = ProgressiveDynamics(model, method="ptl")
+    source = [p.detach().clone() for p in target.source.parameters()]
+    own = [layer.weight.detach().clone() for layer in target.layers]
+    target.shrink_perturb(0.5)
+    for p, old in zip(target.source.parameters(), source, strict=True):
+        torch.testing.assert_close(p.detach(), old)
+    # (its Xavier biases are zero before and after, so the weights tell)
+    assert all(not torch.equal(layer.weight.detach(), old)
+               for layer, old in zip(target.layers, own, strict=True))  # fmt: skip
+
+
+def test_shrink_perturb_every_kth_warm_training_is_seeded_and_checked(monkeypatch):
+    def run(seed=0, **kwargs):
+        env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+        agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2,
+                         net_arch=[8], batch_size=8, n_epochs=1, n_random_rollouts=2,
+                         random_rollout_length=5, rollouts_per_iteration=1,
+                         reinitialize_model=False, max_gradient_steps=1, device="cpu",
+                         seed=seed, **kwargs)  # fmt: skip
+        mixes = []
+        shrink = agent.policy.dynamics.shrink_perturb
+        monkeypatch.setattr(
+            agent.policy.dynamics,
+            "shrink_perturb",
+            lambda mix: (mixes.append((agent.n_trainings, mix)), shrink(mix)),
+        )
+        agent.learn(total_timesteps=50)
+        return agent, mixes
+
+    agent, mixes = run(shrink_perturb_every=2, shrink_perturb_mix=0.3)
+    assert agent.n_trainings == 5
+    assert mixes == [(2, 0.3), (4, 0.3)]  # never the first training
+    twin, _ = run(shrink_perturb_every=2, shrink_perturb_mix=0.3)
+    torch.testing.assert_close(_weights(twin), _weights(agent))  # seeded
+    plain, plain_mixes = run()
+    assert plain_mixes == []
+    assert not torch.allclose(_weights(plain), _weights(agent))
+    # with periodic fresh fits, a fresh fit takes its turn and is not shrunk
+    _, both = run(shrink_perturb_every=1, refit_every=2)
+    assert [k for k, _ in both] == [1, 3]
+    assert agent._hyperparameters()["shrink_perturb_every"] == 2
+    for bad in ({"shrink_perturb_every": -1}, {"shrink_perturb_every": True}):
+        with pytest.raises(ValueError, match="whole numbers"):
+            run(**bad)
+    for bad in (0.0, 1.2, True):
+        with pytest.raises(ValueError, match="shrink_perturb_mix must be a number in"):
+            run(shrink_perturb_mix=bad)
+    with pytest.raises(ValueError, match="shrink_perturb_every > 0 needs reinitialize_model"):
+        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10),
+                 shrink_perturb_every=2)  # fmt: skip
+    with pytest.raises(ValueError, match="discards"):
+        PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
+                          selection="none", shrink_perturb_every=2)  # fmt: skip
+    target = PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10),
+                               method="finetune", selection="none")  # fmt: skip
+    assert target.shrink_perturb_every == 0
