@@ -312,7 +312,7 @@ class EnsembleDynamics(nn.Module):
 
         :param mix: share of the fresh weights, in (0, 1]; 1 is :meth:`reset_parameters`.
         """
-        if not (isinstance(mix, int | float) and 0 < mix <= 1):
+        if isinstance(mix, bool) or not (isinstance(mix, int | float) and 0 < mix <= 1):
             raise ValueError(f"mix must be a number in (0, 1], got {mix!r}")
         kept = [p.detach().clone() for p in self.parameters()]
         self.reset_parameters()

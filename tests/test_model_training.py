@@ -337,7 +337,7 @@ def test_shrink_perturb_interpolates_to_a_fresh_draw_and_spares_the_source_colum
     model.shrink_perturb(0.25)
     for p, old, new in zip(model.parameters(), before, fresh, strict=True):
         torch.testing.assert_close(p.detach(), 0.75 * old + 0.25 * new)
-    for bad in (0, 1.5, -0.1, "0.2"):
+    for bad in (0, 1.5, -0.1, "0.2", True):
         with pytest.raises(ValueError, match=r"mix must be a number in \(0, 1\]"):
             model.shrink_perturb(bad)
     # a progressive model re-draws its own column only: the source stays exact
