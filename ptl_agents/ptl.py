@@ -252,12 +252,11 @@ class PTLAgent(OffPolicyAlgorithm):
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
                              f"n_random_rollouts, random_steps_per_iteration, "
                              f"refit_every, shrink_perturb_every): {bad}")  # fmt: skip
-        if refit_every and reinitialize_model:
-            raise ValueError("refit_every > 0 needs reinitialize_model=False: a model "
-                             "re-initialized at every training is always fresh")  # fmt: skip
-        if shrink_perturb_every and reinitialize_model:
-            raise ValueError("shrink_perturb_every > 0 needs reinitialize_model=False: a "
-                             "model re-initialized at every training is always fresh")  # fmt: skip
+        for name, every in (("refit_every", refit_every),
+                            ("shrink_perturb_every", shrink_perturb_every)):  # fmt: skip
+            if every and reinitialize_model:
+                raise ValueError(f"{name} > 0 needs reinitialize_model=False: a model "
+                                 "re-initialized at every training is always fresh")  # fmt: skip
         if (
             isinstance(shrink_perturb_mix, bool)
             or not isinstance(shrink_perturb_mix, int | float)

@@ -227,6 +227,15 @@ def test_refit_model_trains_a_fresh_model_for_exactly_the_steps_given(tmp_path):
     assert max(float(layer.bias.detach().abs().max()) for layer in layers) <= 1.01e-3
 
 
+def _warm_agent(seed=0, **kwargs):
+    """A tiny warm-started agent whose trainings take one gradient step each."""
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    return PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
+                    batch_size=8, n_epochs=1, n_random_rollouts=2, random_rollout_length=5,
+                    rollouts_per_iteration=1, reinitialize_model=False, max_gradient_steps=1,
+                    device="cpu", seed=seed, **kwargs)  # fmt: skip
+
+
 def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
     import ptl_agents.ptl as ptl_module
 
@@ -241,13 +250,7 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
     monkeypatch.setattr(ptl_module, "fit_dynamics", recording_fit)
 
     def run(seed=0, **kwargs):
-        env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-        agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2,
-                         net_arch=[8], batch_size=8, n_epochs=1, n_random_rollouts=2,
-                         random_rollout_length=5, rollouts_per_iteration=1,
-                         reinitialize_model=False, max_gradient_steps=1,
-                         learning_rate=lambda progress: 5e-3 * progress, device="cpu",
-                         seed=seed, **kwargs)  # fmt: skip
+        agent = _warm_agent(seed, learning_rate=lambda progress: 5e-3 * progress, **kwargs)
         resets = []
         reset = agent.policy.dynamics.reset_parameters
         monkeypatch.setattr(agent.policy.dynamics, "reset_parameters",
@@ -282,15 +285,6 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
                 {"refit_epochs": 0}, {"refit_epochs": True}):  # fmt: skip
         with pytest.raises(ValueError, match="whole numbers"):
             run(**bad)
-    with pytest.raises(ValueError, match="refit_every > 0 needs reinitialize_model=False"):
-        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), refit_every=2)
-    with pytest.raises(ValueError, match="discards"):
-        PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
-                          selection="none", refit_every=2)  # fmt: skip
-    # a transfer does not inherit the source's periodic refits
-    target = PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10),
-                               method="finetune", selection="none")  # fmt: skip
-    assert target.refit_every == 0
 
 
 def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkeypatch):
@@ -354,12 +348,7 @@ def test_shrink_perturb_interpolates_to_a_fresh_draw_and_spares_the_source_colum
 
 def test_shrink_perturb_every_kth_warm_training_is_seeded_and_checked(monkeypatch):
     def run(seed=0, **kwargs):
-        env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-        agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2,
-                         net_arch=[8], batch_size=8, n_epochs=1, n_random_rollouts=2,
-                         random_rollout_length=5, rollouts_per_iteration=1,
-                         reinitialize_model=False, max_gradient_steps=1, device="cpu",
-                         seed=seed, **kwargs)  # fmt: skip
+        agent = _warm_agent(seed, **kwargs)
         mixes = []
         shrink = agent.policy.dynamics.shrink_perturb
         monkeypatch.setattr(
@@ -388,12 +377,18 @@ def test_shrink_perturb_every_kth_warm_training_is_seeded_and_checked(monkeypatc
     for bad in (0.0, 1.2, True):
         with pytest.raises(ValueError, match="shrink_perturb_mix must be a number in"):
             run(shrink_perturb_mix=bad)
-    with pytest.raises(ValueError, match="shrink_perturb_every > 0 needs reinitialize_model"):
-        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10),
-                 shrink_perturb_every=2)  # fmt: skip
+
+
+@pytest.mark.parametrize("key", ["refit_every", "shrink_perturb_every"])
+def test_a_periodic_reset_needs_a_warm_model_and_stays_with_its_source(key):
+    with pytest.raises(ValueError, match=f"{key} > 0 needs reinitialize_model=False"):
+        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), **{key: 2})
+    source = _warm_agent(**{key: 2})
+    source.learn(total_timesteps=20)
     with pytest.raises(ValueError, match="discards"):
-        PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
-                          selection="none", shrink_perturb_every=2)  # fmt: skip
-    target = PTLAgent.transfer(agent, gym.wrappers.TimeLimit(PointMassEnv(), 10),
+        PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
+                          selection="none", **{key: 2})  # fmt: skip
+    # a transfer does not inherit the source's periodic resets
+    target = PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10),
                                method="finetune", selection="none")  # fmt: skip
-    assert target.shrink_perturb_every == 0
+    assert getattr(target, key) == 0
