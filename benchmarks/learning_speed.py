@@ -79,6 +79,10 @@ TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_sa
 #: ``periodic_refit`` showed (a warm model fits its buffer worse than a fresh one) without
 #: the fresh fits' cost, 21 % of the steps on float32 cores (docs/results.md).
 SHRINK_PERTURB: dict[str, Any] = {"shrink_perturb_every": 10, "shrink_perturb_mix": 0.2}
+#: Half the preset's cap on one training's gradient steps (1,500). Session 18 found more
+#: training of the warm model did nothing for the planner; with N=200 in training the
+#: trainings are the larger share of a float32 step, so the cap buys env steps instead.
+HALF_TRAINING: dict[str, Any] = {"max_gradient_steps": 750}
 #: The learned drop risk in training and evaluation planning.
 DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
@@ -128,6 +132,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "shrink_perturb": SHRINK_PERTURB,
     # on cpu_float32: keeps its steps per minute where training_n_200_refit lost a fifth
     "training_n_200_shrink_perturb": {**TRAINING_N_200, **SHRINK_PERTURB},
+    "half_training": HALF_TRAINING,
+    # on cpu_float32: trades half of each training's gradient steps for env steps
+    "training_n_200_half_training": {**TRAINING_N_200, **HALF_TRAINING},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
