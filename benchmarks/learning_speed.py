@@ -83,6 +83,11 @@ SHRINK_PERTURB: dict[str, Any] = {"shrink_perturb_every": 10, "shrink_perturb_mi
 #: training of the warm model did nothing for the planner; with N=200 in training the
 #: trainings are the larger share of a float32 step, so the cap buys env steps instead.
 HALF_TRAINING: dict[str, Any] = {"max_gradient_steps": 750}
+#: Each ensemble member shuffles the data on its own: the members differ by more than
+#: their initial weights. Session 18's fresh-fit probe (one seed) was safer with it; the
+#: evaluation planner's risk aversion ranks on the members' disagreement, and the drops
+#: come from plans that leave the data where the members agree and are wrong.
+INDEPENDENT_BATCHES: dict[str, Any] = {"member_batches": "independent"}
 #: The learned drop risk in training and evaluation planning.
 DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
@@ -114,7 +119,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "include_mean": {"planner_kwargs.include_mean": True},
     "drop_risk": DROP_RISK,
     "loss_horizon_4": {"loss_horizon": 4},
-    "independent_batches": {"member_batches": "independent"},
+    "independent_batches": INDEPENDENT_BATCHES,
     "periodic_refit": PERIODIC_REFIT,
     "training_n_200": TRAINING_N_200,
     # both levers that were ahead at 120 minutes: N=200 frees time the fresh fits use
@@ -135,6 +140,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "half_training": HALF_TRAINING,
     # on cpu_float32: trades half of each training's gradient steps for env steps
     "training_n_200_half_training": {**TRAINING_N_200, **HALF_TRAINING},
+    # on cpu_float32: a better model from the same data (more diverse members), where
+    # three sources of more data at a weaker model stayed on the frontier (sessions 22-28)
+    "training_n_200_independent_batches": {**TRAINING_N_200, **INDEPENDENT_BATCHES},
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

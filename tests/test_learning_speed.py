@@ -261,6 +261,7 @@ def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleTy
         ("training_n_200_drop_risk", ("training_n_200", "drop_risk")),
         ("training_n_200_shrink_perturb", ("training_n_200", "shrink_perturb")),
         ("training_n_200_half_training", ("training_n_200", "half_training")),
+        ("training_n_200_independent_batches", ("training_n_200", "independent_batches")),
     ],
 )
 def test_combined_row_is_exactly_its_two_levers(
