@@ -1,0 +1,148 @@
+"""benchmarks/refit_probe.py in seconds: fresh fits of a tiny run's buffer beside its model."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import pathlib
+import types
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ptl_agents import PTLAgent
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ENV_ID = "PTL-Baoding-Big-v0"
+
+
+def load_script(name: str) -> types.ModuleType:
+    """A benchmark script as a module (benchmarks/ is no package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def probe() -> types.ModuleType:
+    return load_script("refit_probe")
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    """A finished tiny learning_speed run: agent.zip, replay_buffer.npz, config.yaml; its 12
+    random rollouts give the buffer held-out trajectories (every tenth)."""
+    output = tmp_path_factory.mktemp("speed")
+    bench = load_script("learning_speed")
+    bench.main(["--preset", "tiny", "--episodes", "1", "--seeds", "1", "--workers", "1",
+                "--steps", "120", "--eval-every-steps", "120", "--set", "n_random_rollouts=12",
+                "--output", str(output)])  # fmt: skip
+    folder = output / "preset" / "seed0"
+    assert (folder / "agent.zip").exists() and (folder / "replay_buffer.npz").exists()
+    return folder
+
+
+def weights(agent: PTLAgent) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in agent.policy.dynamics.parameters()]
+
+
+def test_rows_members_and_files(
+    probe: types.ModuleType, run_folder: pathlib.Path, tmp_path: pathlib.Path
+) -> None:
+    rows = probe.main([str(run_folder), "--steps", "30", "--members", "2,3", "--episodes", "2",
+                       "--ranking-states", "3", "--ranking-candidates", "20",
+                       "--output", str(tmp_path)])  # fmt: skip
+    labels = [r["label"] for r in rows]
+    assert labels == ["the run's model", "fresh fit, 2 members", "fresh fit, 3 members",
+                      "hold pose (zero action)"]  # fmt: skip
+    run_agent = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
+    assert rows[0]["members"] == run_agent.policy.dynamics.ensemble_size
+    for row, members in zip(rows[1:3], (2, 3), strict=True):
+        saved = PTLAgent.load(tmp_path / f"members{members}" / "agent.zip", env=gym.make(ENV_ID))
+        assert saved.policy.dynamics.ensemble_size == members == row["members"]
+        assert saved.num_timesteps == run_agent.num_timesteps  # the same data, not more
+        assert row["fit_seconds"] > 0
+        assert 0.0 <= row["drop_free_fraction"] <= 1.0
+    # a fresh fit is another model of the same data, so its held-out loss differs
+    losses = [r["validation_loss"] for r in rows[:3]]
+    assert all(np.isfinite(losses)) and min(losses) >= 0, losses
+    assert losses[1] != losses[0]
+    for row in rows[:3]:
+        assert -1.0 <= row["rank_correlation"] <= 1.0
+        assert 0.0 <= row["top_tenth_overlap"] <= 1.0
+    assert "rank_correlation" not in rows[3]  # the hold pose ranks nothing
+    with open(tmp_path / "results.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert [r["row"] for r in table] == labels
+    markdown = (tmp_path / "results.md").read_text()
+    assert "| fresh fit, 3 members | 3 | 30 |" in markdown
+    assert f"{run_agent.num_timesteps:,} env steps" in markdown
+    # --reuse-fits loads the saved fits: the same models, the fit columns from fit.json
+    again = probe.main([str(run_folder), "--steps", "30", "--members", "3", "--episodes", "1",
+                        "--reuse-fits", "--output", str(tmp_path)])  # fmt: skip
+    assert again[1]["validation_loss"] == rows[2]["validation_loss"]
+    assert again[1]["fit_seconds"] == rows[2]["fit_seconds"]
+    assert again[1]["gradient_steps"] == 30
+
+
+def test_fresh_fit_is_reproducible(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
+    first, _ = probe.fresh_fit(run_folder, ENV_ID, 2, 20, seed=5)
+    again, _ = probe.fresh_fit(run_folder, ENV_ID, 2, 20, seed=5)
+    other, _ = probe.fresh_fit(run_folder, ENV_ID, 2, 20, seed=6)
+    for a, b in zip(weights(first), weights(again), strict=True):
+        assert torch.equal(a, b)
+    assert any(not torch.equal(a, b) for a, b in zip(weights(first), weights(other), strict=True))
+
+
+def test_bad_input(
+    probe: types.ModuleType, run_folder: pathlib.Path, tmp_path: pathlib.Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    with pytest.raises(SystemExit):
+        probe.main([str(run_folder), "--members", "0,3"])
+    assert "--members takes whole numbers >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe.main([str(tmp_path)])  # an empty folder: no run
+    assert "has no agent.zip: not a finished run folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe.main([str(run_folder), "--steps", "0"])
+    assert "--steps and --episodes must be >= 1" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no config.yaml"):
+        probe.run_config(tmp_path)
+
+
+def test_rank_measures(probe: types.ModuleType) -> None:
+    x = torch.tensor([0.3, -1.0, 2.0, 0.1, 5.0, -0.2, 0.0, 1.5, -3.0, 0.7])
+    assert probe.spearman(x, x) == pytest.approx(1.0)
+    assert probe.spearman(x, -x) == pytest.approx(-1.0)
+    assert probe.spearman(x, 2 * x + 1) == pytest.approx(1.0)  # ranks, not values
+    assert probe.top_overlap(x, x) == 1.0
+    assert probe.top_overlap(x, -x) == 0.0  # the best by one is the worst by the other
+    assert probe.top_overlap(x, x, share=0.3) == 1.0
+
+
+class ExactScorer:
+    """An 'agent' whose returns are the simulator's: it must rank exactly as the truth."""
+
+    def __init__(self, env: gym.Env, horizon: int) -> None:
+        from ptl_agents import GroundTruthPolicy
+
+        self.policy = self
+        self._oracle = GroundTruthPolicy(env, horizon=horizon, n_threads=1)
+
+    def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor, **_: object):
+        return self._oracle.predicted_returns(obs, actions)
+
+
+def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
+    driver = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
+    env = gym.make(ENV_ID, reset_noise_scale=0.02)
+    exact = ExactScorer(env, driver.policy.horizon)
+    scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1)
+    assert scores[0] == {"rank_correlation": pytest.approx(1.0), "top_tenth_overlap": 1.0}
+    # the tiny model knows little: it ranks worse than the truth, within the measures' range
+    assert -1.0 <= scores[1]["rank_correlation"] < 1.0
+    assert 0.0 <= scores[1]["top_tenth_overlap"] <= 1.0
