@@ -26,7 +26,7 @@ tenth are averaged (``rank_correlation``, ``top_tenth_overlap``; 1 is perfect, 0
 chance for the correlation and 0.1 for the overlap).
 
     python benchmarks/refit_probe.py RUN_FOLDER [--env PTL-Baoding-Big-v0]
-        [--steps 20000] [--members 3,5] [--episodes 20] [--eval-seed 1000]
+        [--steps 20000] [--members 3,5] [--episodes 20 (0: none)] [--eval-seed 1000]
         [--reset-noise 0.02] [--seed 0] [--threads 1] [--ranking-states 0
         [--ranking-candidates 200]] [--output DIR]
 
@@ -138,8 +138,10 @@ def fresh_fit(
 
 def probe_row(agent: PTLAgent, label: str, args: argparse.Namespace, **fit: Any) -> dict:
     """One table row: the fit's columns, the validation loss and the evaluation."""
-    row = evaluate_policy_row(agent, args.env, args.episodes, args.eval_seed, label,
-                              args.reset_noise)  # fmt: skip
+    row: dict[str, Any] = {"label": label}
+    if args.episodes:
+        row = evaluate_policy_row(agent, args.env, args.episodes, args.eval_seed, label,
+                                  args.reset_noise)  # fmt: skip
     row.update(fit)
     row["members"] = agent.policy.dynamics.ensemble_size
     row["validation_loss"] = validation_loss(agent)
@@ -289,8 +291,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     )
     parser.add_argument("--output", type=pathlib.Path, default=None)
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.episodes < 1:
-        parser.error(f"--steps and --episodes must be >= 1, got {args.steps}, {args.episodes}")
+    if args.steps < 1 or args.episodes < 0:
+        parser.error(f"--steps must be >= 1 and --episodes >= 0 (0: no evaluation), got "
+                     f"{args.steps}, {args.episodes}")  # fmt: skip
     if args.ranking_states < 0 or args.ranking_candidates < 10:
         parser.error(f"--ranking-states must be >= 0 and --ranking-candidates >= 10, got "
                      f"{args.ranking_states}, {args.ranking_candidates}")  # fmt: skip
@@ -331,7 +334,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                                 args.ranking_candidates, args.eval_seed, args.threads)  # fmt: skip
         for row, score in zip(rows, scores, strict=True):
             row.update(score)
-    rows.append(hold_pose_row(args.env, args.episodes, args.eval_seed, args.reset_noise))
+    if args.episodes:
+        rows.append(hold_pose_row(args.env, args.episodes, args.eval_seed, args.reset_noise))
     ranking = ""
     if args.ranking_states:
         ranking = (f"ranking: {args.ranking_candidates} candidates at {args.ranking_states} "

@@ -81,8 +81,10 @@ def test_rows_members_and_files(
     assert "| fresh fit, 3 members | 3 | 30 |" in markdown
     assert f"{run_agent.num_timesteps:,} env steps" in markdown
     # --reuse-fits loads the saved fits: the same models, the fit columns from fit.json
-    again = probe.main([str(run_folder), "--steps", "30", "--members", "3", "--episodes", "1",
+    again = probe.main([str(run_folder), "--steps", "30", "--members", "3", "--episodes", "0",
                         "--reuse-fits", "--output", str(tmp_path)])  # fmt: skip
+    assert [r["label"] for r in again] == ["the run's model", "fresh fit, 3 members"]
+    assert "reward" not in again[1]  # --episodes 0: no evaluation
     assert again[1]["validation_loss"] == rows[2]["validation_loss"]
     assert again[1]["fit_seconds"] == rows[2]["fit_seconds"]
     assert again[1]["gradient_steps"] == 30
@@ -109,7 +111,7 @@ def test_bad_input(
     assert "has no agent.zip: not a finished run folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         probe.main([str(run_folder), "--steps", "0"])
-    assert "--steps and --episodes must be >= 1" in capsys.readouterr().err
+    assert "--steps must be >= 1 and --episodes >= 0" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no config.yaml"):
         probe.run_config(tmp_path)
 
