@@ -32,8 +32,8 @@ chance for the correlation and 0.1 for the overlap).
 
 Outputs in ``--output`` (default ``RUN_FOLDER/refit_probe``): ``results.md``,
 ``results.csv``, ``results.json`` and one ``members<E>/`` per fit (``agent.zip`` and
-``fit.json``); ``--reuse-fits`` loads those instead of fitting again (e.g. to add
-``--ranking-states`` to an earlier probe).
+``fit.json``); ``--reuse-fits DIR`` loads those of an earlier probe's output instead of
+fitting again (e.g. to add ``--ranking-states`` to it with ``--episodes 0``).
 """
 
 from __future__ import annotations
@@ -286,9 +286,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         help="states at which the models rank candidates (0: off)",
     )
     parser.add_argument("--ranking-candidates", type=int, default=200)
-    parser.add_argument(
-        "--reuse-fits", action="store_true", help="load the fits saved in --output instead"
-    )
+    parser.add_argument("--reuse-fits", type=pathlib.Path, default=None, metavar="DIR",
+                        help="load the fits an earlier probe saved in DIR instead")  # fmt: skip
     parser.add_argument("--output", type=pathlib.Path, default=None)
     args = parser.parse_args(argv)
     if args.steps < 1 or args.episodes < 0:
@@ -308,8 +307,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     steps_seen = run_agent.num_timesteps
     rows, agents = [probe_row(run_agent, "the run's model", args)], [run_agent]
     for members in args.members:
-        folder = output / f"members{members}"
-        if args.reuse_fits and (folder / AGENT_FILE).exists():
+        saved = None if args.reuse_fits is None else args.reuse_fits / f"members{members}"
+        if saved is not None and (saved / AGENT_FILE).exists():
+            folder = saved
             agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(args.env))
             agent.load_replay_buffer(args.run / BUFFER_FILE)
             if agent.policy.dynamics.ensemble_size != members:
@@ -321,6 +321,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             agent, seconds = fresh_fit(args.run, args.env, members, args.steps, args.seed,
                                        steps_seen)  # fmt: skip
             fit = {"gradient_steps": args.steps, "fit_seconds": seconds, "fit_seed": args.seed}
+            folder = output / f"members{members}"
             agent.save(folder / AGENT_FILE)
             write_atomically(folder / FIT_FILE, json.dumps(fit))
         rows.append(probe_row(agent, f"fresh fit, {members} members", args,

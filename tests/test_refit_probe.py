@@ -82,12 +82,15 @@ def test_rows_members_and_files(
     assert f"{run_agent.num_timesteps:,} env steps" in markdown
     # --reuse-fits loads the saved fits: the same models, the fit columns from fit.json
     again = probe.main([str(run_folder), "--steps", "30", "--members", "3", "--episodes", "0",
-                        "--reuse-fits", "--output", str(tmp_path)])  # fmt: skip
+                        "--reuse-fits", str(tmp_path),
+                        "--output", str(tmp_path / "again")])  # fmt: skip
     assert [r["label"] for r in again] == ["the run's model", "fresh fit, 3 members"]
     assert "reward" not in again[1]  # --episodes 0: no evaluation
     assert again[1]["validation_loss"] == rows[2]["validation_loss"]
     assert again[1]["fit_seconds"] == rows[2]["fit_seconds"]
     assert again[1]["gradient_steps"] == 30
+    assert (tmp_path / "results.md").read_text() == markdown  # the first probe's table stays
+    assert not (tmp_path / "again" / "members3").exists()  # nothing fitted again
 
 
 def test_fresh_fit_is_reproducible(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
