@@ -16,9 +16,11 @@ gradient steps and its wall seconds, so a lower loss can be read against what th
 planner does with it (session 31: lower loss did not mean fewer drops).
 
 ``--ranking-states K`` (0: off) adds how well each model ranks the planner's
-candidates, the quantity MPPI acts on: along ``K`` steps of the run's own model's
-evaluation episodes (the states its planner visits), ``--ranking-candidates`` sequences
-are drawn around the plan as the evaluation planner draws them, scored by every model
+candidates, the quantity MPPI acts on: at ``K`` states, every ``--ranking-every``-th
+step of episodes that the run's own model plans (deterministically, with its evaluation
+planner, from the evaluation seed: the states that planner visits),
+``--ranking-candidates`` sequences are drawn around the plan as the evaluation planner
+draws them, scored by every model
 (the evaluation planner's risk aversion) and by the simulator from the env's exact
 state (:class:`~ptl_agents.GroundTruthPolicy`'s returns), and per state the Spearman
 correlation of the two and the share of the model's top tenth that is in the true top
@@ -28,7 +30,7 @@ chance for the correlation and 0.1 for the overlap).
     python benchmarks/refit_probe.py RUN_FOLDER [--env PTL-Baoding-Big-v0]
         [--steps 20000] [--members 3,5] [--episodes 20 (0: none)] [--eval-seed 1000]
         [--reset-noise 0.02] [--seed 0] [--threads 1] [--ranking-states 0
-        [--ranking-candidates 200]] [--output DIR]
+        [--ranking-candidates 200] [--ranking-every 5]] [--reuse-fits DIR] [--output DIR]
 
 Outputs in ``--output`` (default ``RUN_FOLDER/refit_probe``): ``results.md``,
 ``results.csv``, ``results.json`` and one ``members<E>/`` per fit (``agent.zip`` and
@@ -171,12 +173,14 @@ def ranking_scores(
     n_candidates: int,
     seed: int,
     threads: int,
+    every: int = 1,
 ) -> list[dict[str, float]]:
     """Per agent the mean rank correlation and top-tenth overlap with the simulator's returns.
 
-    ``driver`` (the run's model) plans episodes of ``env`` deterministically; at each of
-    its first ``n_states`` steps the same candidates are scored by every agent (its
-    ``policy.predicted_returns``) and by the simulator from the env's exact state.
+    ``driver`` (the run's model) plans episodes of ``env`` deterministically; at every
+    ``every``-th of its steps, ``n_states`` in all, the same candidates are scored by every
+    agent (its ``policy.predicted_returns``) and by the simulator from the env's exact
+    state.
     """
     policy = driver.policy
     planning = policy.deterministic_planning or {}
@@ -190,15 +194,18 @@ def ranking_scores(
     scores = [{c: 0.0 for c in RANKING_COLUMNS} for _ in agents]
     obs, _ = env.reset(seed=seed)
     state, start = None, True
-    for _ in range(n_states):
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-        mean = warm_start_means(state, np.array([start]), 1, policy.horizon, policy.action_dim)
-        candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
-        true = oracle.predicted_returns(obs_t, candidates)[0]
-        for agent, score in zip(agents, scores, strict=True):
-            predicted = agent.policy.predicted_returns(obs_t, candidates, risk_aversion=risk)[0]
-            score["rank_correlation"] += spearman(predicted, true) / n_states
-            score["top_tenth_overlap"] += top_overlap(predicted, true) / n_states
+    for step in range(n_states * every):
+        if step % every == 0:
+            obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            mean = warm_start_means(state, np.array([start]), 1, policy.horizon,
+                                    policy.action_dim)  # fmt: skip
+            candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
+            true = oracle.predicted_returns(obs_t, candidates)[0]
+            for agent, score in zip(agents, scores, strict=True):
+                predicted = agent.policy.predicted_returns(obs_t, candidates,
+                                                           risk_aversion=risk)[0]  # fmt: skip
+                score["rank_correlation"] += spearman(predicted, true) / n_states
+                score["top_tenth_overlap"] += top_overlap(predicted, true) / n_states
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)
@@ -286,6 +293,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         help="states at which the models rank candidates (0: off)",
     )
     parser.add_argument("--ranking-candidates", type=int, default=200)
+    parser.add_argument("--ranking-every", type=int, default=5,
+                        help="rank at every k-th step (spreads the states)")  # fmt: skip
     parser.add_argument("--reuse-fits", type=pathlib.Path, default=None, metavar="DIR",
                         help="load the fits an earlier probe saved in DIR instead")  # fmt: skip
     parser.add_argument("--output", type=pathlib.Path, default=None)
@@ -293,9 +302,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.steps < 1 or args.episodes < 0:
         parser.error(f"--steps must be >= 1 and --episodes >= 0 (0: no evaluation), got "
                      f"{args.steps}, {args.episodes}")  # fmt: skip
-    if args.ranking_states < 0 or args.ranking_candidates < 10:
-        parser.error(f"--ranking-states must be >= 0 and --ranking-candidates >= 10, got "
-                     f"{args.ranking_states}, {args.ranking_candidates}")  # fmt: skip
+    if args.ranking_states < 0 or args.ranking_candidates < 10 or args.ranking_every < 1:
+        parser.error(f"--ranking-states must be >= 0, --ranking-candidates >= 10 and "
+                     f"--ranking-every >= 1, got {args.ranking_states}, "
+                     f"{args.ranking_candidates}, {args.ranking_every}")  # fmt: skip
     for name in (AGENT_FILE, BUFFER_FILE):
         if not (args.run / name).exists():
             parser.error(f"{args.run} has no {name}: not a finished run folder")
@@ -332,7 +342,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.ranking_states:
         env = gym.make(args.env, reset_noise_scale=args.reset_noise)
         scores = ranking_scores(run_agent, agents, env, args.ranking_states,
-                                args.ranking_candidates, args.eval_seed, args.threads)  # fmt: skip
+                                args.ranking_candidates, args.eval_seed, args.threads,
+                                args.ranking_every)  # fmt: skip
         for row, score in zip(rows, scores, strict=True):
             row.update(score)
     if args.episodes:
@@ -340,7 +351,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ranking = ""
     if args.ranking_states:
         ranking = (f"ranking: {args.ranking_candidates} candidates at {args.ranking_states} "
-                   "states of the run's model's episodes; ")  # fmt: skip
+                   f"states, every {args.ranking_every}th step of the run's model's "
+                   "episodes; ")  # fmt: skip
     header = (f"Fresh fits of `{args.run}` ({steps_seen:,} env steps), {args.steps:,} "
               f"gradient steps each (fit seed {args.seed}); {args.episodes} episodes, "
               f"evaluation seed {args.eval_seed}, reset noise {args.reset_noise}; {ranking}"

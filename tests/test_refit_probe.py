@@ -110,6 +110,12 @@ def test_bad_input(
         probe.main([str(run_folder), "--members", "0,3"])
     assert "--members takes whole numbers >= 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
+        probe.main([str(run_folder), "--ranking-states", "5", "--ranking-every", "0"])
+    assert "--ranking-every >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe.main([str(run_folder), "--members", "0,3"])
+    assert "--members takes whole numbers >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
         probe.main([str(tmp_path)])  # an empty folder: no run
     assert "has no agent.zip: not a finished run folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
@@ -146,7 +152,7 @@ def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> No
     driver = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
     env = gym.make(ENV_ID, reset_noise_scale=0.02)
     exact = ExactScorer(env, driver.policy.horizon)
-    scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1)
+    scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1, every=2)
     assert scores[0] == {"rank_correlation": pytest.approx(1.0), "top_tenth_overlap": 1.0}
     # the tiny model knows little: it ranks worse than the truth, within the measures' range
     assert -1.0 <= scores[1]["rank_correlation"] < 1.0
