@@ -353,8 +353,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         ranking = (f"ranking: {args.ranking_candidates} candidates at {args.ranking_states} "
                    f"states, every {args.ranking_every}th step of the run's model's "
                    "episodes; ")  # fmt: skip
-    header = (f"Fresh fits of `{args.run}` ({steps_seen:,} env steps), {args.steps:,} "
-              f"gradient steps each (fit seed {args.seed}); {args.episodes} episodes, "
+    fits = f"{args.steps:,} gradient steps each (fit seed {args.seed})"
+    if args.reuse_fits is not None:  # the saved fits' own steps are in the table
+        fits = f"fits loaded from `{args.reuse_fits}` where saved, else {fits}"
+    header = (f"Fresh fits of `{args.run}` ({steps_seen:,} env steps), {fits}; "
+              f"{args.episodes} episodes, "
               f"evaluation seed {args.eval_seed}, reset noise {args.reset_noise}; {ranking}"
               f"torch {torch.__version__}, {args.threads} thread(s).")  # fmt: skip
     write_results(rows, output, header)

@@ -91,6 +91,7 @@ def test_rows_members_and_files(
     assert again[1]["gradient_steps"] == 30
     assert (tmp_path / "results.md").read_text() == markdown  # the first probe's table stays
     assert not (tmp_path / "again" / "members3").exists()  # nothing fitted again
+    assert f"fits loaded from `{tmp_path}`" in (tmp_path / "again" / "results.md").read_text()
 
 
 def test_fresh_fit_is_reproducible(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
