@@ -25,7 +25,9 @@ draws them, scored by every model
 state (:class:`~ptl_agents.GroundTruthPolicy`'s returns), and per state the Spearman
 correlation of the two and the share of the model's top tenth that is in the true top
 tenth are averaged (``rank_correlation``, ``top_tenth_overlap``; 1 is perfect, 0 is
-chance for the correlation and 0.1 for the overlap).
+chance for the correlation and 0.1 for the overlap), with the share of the model's top
+tenth that truly drops a ball within the horizon (``top_tenth_drops``: what a planner
+that trusts the model's best candidates risks).
 
     python benchmarks/refit_probe.py RUN_FOLDER [--env PTL-Baoding-Big-v0]
         [--steps 20000] [--members 3,5] [--episodes 20 (0: none)] [--eval-seed 1000]
@@ -63,7 +65,7 @@ from ptl_agents.evaluation import (
     hold_pose_row,
 )
 from ptl_agents.ground_truth import GroundTruthPolicy
-from ptl_agents.planners import make_planner
+from ptl_agents.planners import make_planner, rollout_returns, split_reward
 from ptl_agents.policies import warm_start_means
 from ptl_agents.ptl import VALIDATION_EVERY
 from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
@@ -72,7 +74,7 @@ from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
 RUN_EXTRAS = ("command", "env", "preset")
 #: Columns of the table, after the row's name.
 FIT_COLUMNS = ("members", "gradient_steps", "fit_seconds", "validation_loss")
-RANKING_COLUMNS = ("rank_correlation", "top_tenth_overlap")
+RANKING_COLUMNS = ("rank_correlation", "top_tenth_overlap", "top_tenth_drops")
 #: Beside each saved fit: its gradient steps, wall seconds and seed (``--reuse-fits``).
 FIT_FILE = "fit.json"
 EVAL_COLUMNS = (
@@ -165,6 +167,28 @@ def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1)
     return len(mine & set(torch.topk(true, k).indices.tolist())) / k
 
 
+class RecordedTrajectory:
+    """A 'model' that returns one trajectory simulated before: the truth, scored twice."""
+
+    def __init__(self, states: torch.Tensor) -> None:
+        self.states = states
+
+    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.states
+
+
+def true_returns_and_drops(
+    oracle: GroundTruthPolicy, obs: torch.Tensor, candidates: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The simulator's returns (N,) of candidates (1, N, H, A) and whether each drops (N,)."""
+    states = oracle.dynamics.rollout(obs, candidates)  # (H + 1, 1, 1, N, obs)
+    returns = rollout_returns(RecordedTrajectory(states), oracle.reward_fn, obs, candidates, 1,
+                              oracle.termination_penalty)  # fmt: skip
+    step_actions = candidates.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)
+    _, terminated = split_reward(oracle.reward_fn(states[:-1], step_actions, states[1:]))
+    return returns[0], terminated.any(dim=0).reshape(-1)
+
+
 def ranking_scores(
     driver: PTLAgent,
     agents: list[Any],
@@ -175,7 +199,8 @@ def ranking_scores(
     threads: int,
     every: int = 1,
 ) -> list[dict[str, float]]:
-    """Per agent the mean rank correlation and top-tenth overlap with the simulator's returns.
+    """Per agent the mean rank correlation and top-tenth overlap with the simulator's
+    returns, and the share of its top tenth that truly drops within the horizon.
 
     ``driver`` (the run's model) plans episodes of ``env`` deterministically; at every
     ``every``-th of its steps, ``n_states`` in all, the same candidates are scored by every
@@ -200,12 +225,15 @@ def ranking_scores(
             mean = warm_start_means(state, np.array([start]), 1, policy.horizon,
                                     policy.action_dim)  # fmt: skip
             candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
-            true = oracle.predicted_returns(obs_t, candidates)[0]
+            true, drops = true_returns_and_drops(oracle, obs_t, candidates)
+            k = max(1, int(round(0.1 * n_candidates)))
             for agent, score in zip(agents, scores, strict=True):
                 predicted = agent.policy.predicted_returns(obs_t, candidates,
                                                            risk_aversion=risk)[0]  # fmt: skip
                 score["rank_correlation"] += spearman(predicted, true) / n_states
                 score["top_tenth_overlap"] += top_overlap(predicted, true) / n_states
+                top = torch.topk(predicted, k).indices
+                score["top_tenth_drops"] += float(drops[top].double().mean()) / n_states
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)

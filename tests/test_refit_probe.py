@@ -154,7 +154,39 @@ def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> No
     env = gym.make(ENV_ID, reset_noise_scale=0.02)
     exact = ExactScorer(env, driver.policy.horizon)
     scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1, every=2)
-    assert scores[0] == {"rank_correlation": pytest.approx(1.0), "top_tenth_overlap": 1.0}
+    assert scores[0]["rank_correlation"] == pytest.approx(1.0)
+    assert scores[0]["top_tenth_overlap"] == 1.0
+    assert all(0.0 <= score["top_tenth_drops"] <= 1.0 for score in scores)
     # the tiny model knows little: it ranks worse than the truth, within the measures' range
     assert -1.0 <= scores[1]["rank_correlation"] < 1.0
     assert 0.0 <= scores[1]["top_tenth_overlap"] <= 1.0
+
+
+def test_true_returns_and_drops_match_env_steps(probe: types.ModuleType) -> None:
+    """The simulator's returns are GroundTruthPolicy's; a drop is a terminated env.step."""
+    from ptl_agents import GroundTruthPolicy
+
+    env = gym.make(ENV_ID, reset_noise_scale=0.02)
+    obs, _ = env.reset(seed=11)
+    horizon, n = 7, 8
+    generator = torch.Generator().manual_seed(0)
+    candidates = (torch.rand(1, n, horizon, env.action_space.shape[0], generator=generator)
+                  * 2 - 1)  # fmt: skip
+    candidates[0, ::2] *= 0.05  # near the hold pose, which never drops; wide ones do
+    oracle = GroundTruthPolicy(env, horizon=horizon, n_threads=1)
+    obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+    returns, drops = probe.true_returns_and_drops(oracle, obs_t, candidates)
+    assert torch.allclose(returns, oracle.predicted_returns(obs_t, candidates)[0])
+    stepped = []
+    for i in range(n):
+        replay = gym.make(ENV_ID, reset_noise_scale=0.02)
+        replay.reset(seed=11)
+        dropped = False
+        for t in range(horizon):
+            _, _, terminated, _, _ = replay.step(candidates[0, i, t].numpy())
+            if terminated:
+                dropped = True
+                break
+        stepped.append(dropped)
+    assert drops.tolist() == stepped
+    assert any(stepped) and not all(stepped), stepped  # the case tests both outcomes
