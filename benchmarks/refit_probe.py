@@ -100,9 +100,9 @@ def run_config(folder: pathlib.Path) -> dict[str, Any]:
     return cfg.validate(config)
 
 
-@torch.no_grad()
 def validation_loss(agent: PTLAgent) -> float:
-    """Eq. 7 per member on the buffer's held-out trajectories (every tenth)."""
+    """Eq. 7 per member on the buffer's held-out trajectories (every tenth), as the
+    agent's own trainings log it (``train/model_val_loss``)."""
     data = agent.replay_buffer.transitions()
     held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
     if not held_out.any():
@@ -111,14 +111,7 @@ def validation_loss(agent: PTLAgent) -> float:
         torch.as_tensor(data[k][held_out], dtype=torch.float32, device=agent.device)
         for k in ("obs", "action", "next_obs")
     )
-    dynamics = agent.policy.dynamics
-    total, chunk = 0.0, 20_000
-    for i in range(0, obs.shape[0], chunk):
-        rows = slice(i, i + chunk)
-        total += (
-            dynamics.loss(obs[rows], action[rows], next_obs[rows]).item() * (obs[rows].shape[0])
-        )
-    return total / obs.shape[0] / dynamics.ensemble_size
+    return agent._validation_loss(obs, action, next_obs)
 
 
 def fresh_fit(
