@@ -29,15 +29,23 @@ chance for the correlation and 0.1 for the overlap), with the share of the model
 tenth that truly drops a ball within the horizon (``top_tenth_drops``: what a planner
 that trusts the model's best candidates risks).
 
+``--fit KEY=VALUE`` (repeatable) changes a config key of the fresh fits, as ``ptl
+train``'s overrides do (e.g. ``net_arch=[500,500]``, ``loss_horizon=4``,
+``train_noise=0.01``): a model lever screened at fixed data, by its loss, its
+ranking and its planning, in minutes instead of a 120-minute run.
+
     python benchmarks/refit_probe.py RUN_FOLDER [--env PTL-Baoding-Big-v0]
-        [--steps 20000] [--members 3,5] [--episodes 20 (0: none)] [--eval-seed 1000]
+        [--steps 20000] [--members 3,5] [--fit KEY=VALUE ...] [--episodes 20 (0: none)]
+        [--eval-seed 1000]
         [--reset-noise 0.02] [--seed 0] [--threads 1] [--ranking-states 0
         [--ranking-candidates 200] [--ranking-every 5]] [--reuse-fits DIR] [--output DIR]
 
 Outputs in ``--output`` (default ``RUN_FOLDER/refit_probe``): ``results.md``,
 ``results.csv``, ``results.json`` and one ``members<E>/`` per fit (``agent.zip`` and
-``fit.json``); ``--reuse-fits DIR`` loads those of an earlier probe's output instead of
-fitting again (e.g. to add ``--ranking-states`` to it with ``--episodes 0``).
+``fit.json``; with ``--fit`` the folder name carries the overrides, e.g.
+``members3_net_arch-500-500``); ``--reuse-fits DIR`` loads those of an earlier probe's
+output instead of fitting again (e.g. to add ``--ranking-states`` to it with
+``--episodes 0``).
 """
 
 from __future__ import annotations
@@ -47,6 +55,7 @@ import csv
 import io
 import json
 import pathlib
+import re
 import time
 from typing import Any
 
@@ -114,17 +123,39 @@ def validation_loss(agent: PTLAgent) -> float:
     return agent._validation_loss(obs, action, next_obs)
 
 
+def fit_config(folder: pathlib.Path, members: int, overrides: list[str] = ()) -> dict[str, Any]:
+    """The run's config with ``members`` members and the ``--fit KEY=VALUE`` overrides
+    (the model's keys, e.g. ``net_arch=[500,500]``), checked by :func:`cfg.validate`."""
+    config = run_config(folder)
+    config["ensemble_size"] = int(members)
+    for text in overrides:
+        cfg._set(config, *cfg.parse_override(text))
+    return cfg.validate(config)
+
+
+def fit_name(members: int, overrides: list[str] = ()) -> str:
+    """The folder of a fit: ``members3``, or ``members3_net_arch-500-500`` with overrides."""
+    slug = "_".join(re.sub(r"[^A-Za-z0-9_.]+", "-", text).strip("-") for text in overrides)
+    return f"members{members}" + (f"_{slug}" if slug else "")
+
+
 def fresh_fit(
-    folder: pathlib.Path, env_id: str, members: int, steps: int, seed: int, env_steps: int = 0
+    folder: pathlib.Path,
+    env_id: str,
+    members: int,
+    steps: int,
+    seed: int,
+    env_steps: int = 0,
+    overrides: list[str] = (),
 ) -> tuple[PTLAgent, float]:
-    """A new agent from the run's config with ``members`` members, fitted on its buffer.
+    """A new agent from the run's config with ``members`` members (and ``overrides``,
+    :func:`fit_config`), fitted on its buffer.
 
     ``env_steps`` becomes the agent's ``num_timesteps``: the run collected its data, so
     its tables (``ptl evaluate``) count the run's steps. Returns the agent and the fit's
     wall seconds.
     """
-    config = run_config(folder)
-    config["ensemble_size"] = int(members)
+    config = fit_config(folder, members, overrides)
     agent = PTLAgent("MPCPolicy", env_id, seed=seed, **cfg.agent_kwargs(config))
     agent.load_replay_buffer(folder / BUFFER_FILE)
     agent.num_timesteps = int(env_steps)
@@ -302,6 +333,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--steps", type=int, default=20_000, help="gradient steps per fit")
     parser.add_argument("--members", type=parse_members, default=[3],
                         help="ensemble sizes of the fresh fits, e.g. 3,5")  # fmt: skip
+    parser.add_argument("--fit", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config key of the fresh fits, e.g. net_arch=[500,500] "
+                             "(repeatable; the run's own value otherwise)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     parser.add_argument("--reset-noise", type=float, default=EVAL_RESET_NOISE)
@@ -330,15 +364,22 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     for name in (AGENT_FILE, BUFFER_FILE):
         if not (args.run / name).exists():
             parser.error(f"{args.run} has no {name}: not a finished run folder")
+    try:
+        for members in args.members:
+            fit_config(args.run, members, args.fit)
+    except (cfg.ConfigError, ValueError) as err:
+        parser.error(f"--fit: {err}")
     torch.set_num_threads(args.threads)
     output = args.output or args.run / "refit_probe"
+    settings = "".join(f", {text}" for text in args.fit)
 
     run_agent = PTLAgent.load(args.run / AGENT_FILE, env=gym.make(args.env))
     run_agent.load_replay_buffer(args.run / BUFFER_FILE)
     steps_seen = run_agent.num_timesteps
     rows, agents = [probe_row(run_agent, "the run's model", args)], [run_agent]
     for members in args.members:
-        saved = None if args.reuse_fits is None else args.reuse_fits / f"members{members}"
+        name = fit_name(members, args.fit)
+        saved = None if args.reuse_fits is None else args.reuse_fits / name
         if saved is not None and (saved / AGENT_FILE).exists():
             folder = saved
             agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(args.env))
@@ -348,14 +389,18 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                                  f" members, not {members}: not this probe's fit")  # fmt: skip
             fit_file = folder / FIT_FILE
             fit = json.loads(fit_file.read_text()) if fit_file.exists() else {}
+            if fit.get("overrides", []) != args.fit:
+                raise ValueError(f"{fit_file} was fitted with --fit {fit.get('overrides', [])}, "
+                                 f"not {args.fit}: not this probe's fit")  # fmt: skip
         else:
             agent, seconds = fresh_fit(args.run, args.env, members, args.steps, args.seed,
-                                       steps_seen)  # fmt: skip
-            fit = {"gradient_steps": args.steps, "fit_seconds": seconds, "fit_seed": args.seed}
-            folder = output / f"members{members}"
+                                       steps_seen, args.fit)  # fmt: skip
+            fit = {"gradient_steps": args.steps, "fit_seconds": seconds, "fit_seed": args.seed,
+                   "overrides": args.fit}  # fmt: skip
+            folder = output / name
             agent.save(folder / AGENT_FILE)
             write_atomically(folder / FIT_FILE, json.dumps(fit))
-        rows.append(probe_row(agent, f"fresh fit, {members} members", args,
+        rows.append(probe_row(agent, f"fresh fit, {members} members{settings}", args,
                               gradient_steps=fit.get("gradient_steps", ""),
                               fit_seconds=fit.get("fit_seconds", "")))  # fmt: skip
         agents.append(agent)
@@ -374,7 +419,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         ranking = (f"ranking: {args.ranking_candidates} candidates at {args.ranking_states} "
                    f"states, every {args.ranking_every}th step of the run's model's "
                    "episodes; ")  # fmt: skip
-    fits = f"{args.steps:,} gradient steps each (fit seed {args.seed})"
+    fits = f"{args.steps:,} gradient steps each (fit seed {args.seed}{settings})"
     if args.reuse_fits is not None:  # the saved fits' own steps are in the table
         fits = f"fits loaded from `{args.reuse_fits}` where saved, else {fits}"
     header = (f"Fresh fits of `{args.run}` ({steps_seen:,} env steps), {fits}; "

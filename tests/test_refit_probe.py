@@ -94,6 +94,34 @@ def test_rows_members_and_files(
     assert f"fits loaded from `{tmp_path}`" in (tmp_path / "again" / "results.md").read_text()
 
 
+def test_fit_overrides(
+    probe: types.ModuleType, run_folder: pathlib.Path, tmp_path: pathlib.Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """--fit changes the fresh fits' config; the folder, label and fit.json say how."""
+    rows = probe.main([str(run_folder), "--steps", "10", "--members", "2", "--episodes", "0",
+                       "--fit", "net_arch=[7,5]", "--output", str(tmp_path)])  # fmt: skip
+    assert rows[1]["label"] == "fresh fit, 2 members, net_arch=[7,5]"
+    folder = tmp_path / "members2_net_arch-7-5"
+    saved = PTLAgent.load(folder / "agent.zip", env=gym.make(ENV_ID))
+    assert saved.policy.dynamics.net_arch == [7, 5]
+    run_agent = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
+    assert run_agent.policy.dynamics.net_arch != [7, 5]  # the override, not the run's value
+    assert "net_arch=[7,5]" in (tmp_path / "results.md").read_text()
+    # a saved fit is reused only with the overrides it was fitted with
+    fit_file = folder / "fit.json"
+    fit_file.write_text(fit_file.read_text().replace("[7,5]", "[9,9]"))
+    with pytest.raises(ValueError, match="fitted with --fit"):
+        probe.main([str(run_folder), "--members", "2", "--episodes", "0",
+                    "--reuse-fits", str(tmp_path), "--fit", "net_arch=[7,5]",
+                    "--output", str(tmp_path / "again")])  # fmt: skip
+    for bad, message in (("net_arch=[0]", "a list of layer widths >= 1"),
+                         ("no_such_key=1", "unknown keys")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            probe.main([str(run_folder), "--fit", bad])
+        assert message in capsys.readouterr().err
+
+
 def test_fresh_fit_is_reproducible(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
     first, _ = probe.fresh_fit(run_folder, ENV_ID, 2, 20, seed=5)
     again, _ = probe.fresh_fit(run_folder, ENV_ID, 2, 20, seed=5)
