@@ -74,6 +74,7 @@ from ptl_agents.evaluation import (
     hold_pose_row,
 )
 from ptl_agents.ground_truth import GroundTruthPolicy
+from ptl_agents.ground_truth import rank_correlation as spearman
 from ptl_agents.planners import make_planner, rollout_returns, split_reward
 from ptl_agents.policies import warm_start_means
 from ptl_agents.ptl import VALIDATION_EVERY
@@ -174,14 +175,6 @@ def probe_row(agent: PTLAgent, label: str, args: argparse.Namespace, **fit: Any)
     row["members"] = agent.policy.dynamics.ensemble_size
     row["validation_loss"] = validation_loss(agent)
     return row
-
-
-def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Rank correlation of two score vectors (N,) (ties broken by position)."""
-    ranks = [torch.argsort(torch.argsort(x)).double() for x in (a, b)]
-    ra, rb = (r - r.mean() for r in ranks)
-    denominator = float(ra.norm() * rb.norm())
-    return float((ra * rb).sum()) / denominator if denominator > 0 else float("nan")
 
 
 def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1) -> float:

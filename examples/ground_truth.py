@@ -19,6 +19,13 @@ run), so a long calibration survives being stopped. Two cores can share one:
 (e.g. one process ``--episodes 10``, another ``--first-episode 10 --episodes 20``),
 and ``--join A.jsonl B.jsonl`` prints the table of the parts together. ``--plan
 NAME=VALUE`` sets any other MPPI keyword (e.g. ``low_noise_fraction=0.5``).
+
+``--return-noise EPS`` degrades the oracle: it ranks the candidates by their exact
+returns plus noise of EPS times their spread (see :class:`GroundTruthPolicy`), and each
+episode records how well it still ranked them (``rank_correlation``, Spearman against
+the exact returns). Learned models rank the planner's candidates at 0.27-0.50
+(``benchmarks/refit_probe.py --ranking-states``); a few EPS values show what ranking
+the task needs.
 """
 
 from __future__ import annotations
@@ -27,12 +34,14 @@ import argparse
 import dataclasses
 import inspect
 import json
+import math
 import os
 import pathlib
 import time
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import yaml
 
 import ptl_gym  # noqa: F401  (registers the env ids)
@@ -75,7 +84,11 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
         mppi[name] = yaml.safe_load(text)
     n_samples = args.n_samples or preset.get("n_samples", 200)
     horizon = args.horizon or preset.get("horizon", 7)
-    return {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
+    settings = {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
+    return_noise = float(getattr(args, "return_noise", 0.0))
+    if return_noise:  # absent at 0, so the files of exact oracles keep their header
+        settings["return_noise"] = return_noise
+    return settings
 
 
 def read_lines(path: pathlib.Path) -> list[dict[str, Any]]:
@@ -97,7 +110,22 @@ def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMet
     if not lines or lines[0] != {"settings": header}:
         raise SystemExit(f"{path} holds episodes of other settings ({lines[:1]}); this run: "
                          f"{header}. Give another --output.")  # fmt: skip
-    return [EpisodeMetrics(**line) for line in lines[1:]]
+    return [episode_from_line(line) for line in lines[1:]]
+
+
+#: The key of an episode line that is not an :class:`EpisodeMetrics` field.
+RANK_KEY = "rank_correlation"
+
+
+def episode_from_line(line: dict[str, Any]) -> EpisodeMetrics:
+    """An episode of an ``--output`` file (its ``rank_correlation``, if any, left aside)."""
+    return EpisodeMetrics(**{k: v for k, v in line.items() if k != RANK_KEY})
+
+
+def mean_rank_correlation(lines: list[dict[str, Any]]) -> float | None:
+    """The mean over episode lines of their ``rank_correlation`` (None: none recorded)."""
+    values = [line[RANK_KEY] for line in lines if RANK_KEY in line]
+    return sum(values) / len(values) if values else None
 
 
 def main() -> None:
@@ -117,6 +145,13 @@ def main() -> None:
     parser.add_argument("--plan", action="append", default=[], metavar="NAME=VALUE",
                         help="another MPPI keyword (repeatable), e.g. "
                              "low_noise_fraction=0.5")  # fmt: skip
+    parser.add_argument(
+        "--return-noise",
+        type=float,
+        default=0.0,
+        metavar="EPS",
+        help="noise on the exact returns, in units of their spread (0: exact)",
+    )
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
     parser.add_argument("--output", type=pathlib.Path, default=None,
@@ -138,6 +173,8 @@ def main() -> None:
     if args.join:
         join_parts(args.join)
         return
+    if not math.isfinite(args.return_noise) or args.return_noise < 0:
+        parser.error(f"--return-noise must be a finite number >= 0, got {args.return_noise}")
     if not 0 <= args.first_episode < args.episodes:
         parser.error(f"--first-episode must be in [0, --episodes), got {args.first_episode}")
     settings = planner_settings(args)
@@ -145,9 +182,10 @@ def main() -> None:
     if args.first_episode:  # absent at 0, so the files of whole runs keep their header
         header["first_episode"] = args.first_episode
     episodes = read_episodes(args.output, header) if args.output else []
+    lines = read_lines(args.output)[1 : 1 + len(episodes)] if episodes else []
     if args.output:  # rewritten whole (atomically), so a torn last line is dropped
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        lines = [{"settings": header}, *map(dataclasses.asdict, episodes)]
+        lines = [{"settings": header}, *lines]
         partial = args.output.with_suffix(".partial")
         partial.write_text("".join(json.dumps(line) + "\n" for line in lines))
         os.replace(partial, args.output)
@@ -157,24 +195,39 @@ def main() -> None:
         return GroundTruthPolicy(env, n_threads=args.threads, **settings)
 
     thresholds = None
+    lines = lines[1:]
     for k in range(args.first_episode + len(episodes), args.episodes):
-        new, thresholds, _ = policy_episodes(build, args.env, 1, args.seed, first_episode=k)
+        new, thresholds, policy = policy_episodes(build, args.env, 1, args.seed,
+                                                  first_episode=k)  # fmt: skip
         episodes.extend(new)
+        line = dataclasses.asdict(new[0])
+        if policy.rank_correlations:
+            line[RANK_KEY] = float(np.mean(policy.rank_correlations))
+        lines.append(line)
         if args.output:
             with open(args.output, "a") as handle:
-                handle.write(json.dumps(dataclasses.asdict(new[0])) + "\n")
-        print(f"episode {k}: {new[0]}", flush=True)
+                handle.write(json.dumps(line) + "\n")
+        print(f"episode {k}: {new[0]}" + (f", rank correlation {line[RANK_KEY]:.3f}"
+                                          if RANK_KEY in line else ""), flush=True)  # fmt: skip
     minutes = (time.perf_counter() - start) / 60
     episodes = episodes[: args.episodes - args.first_episode]
     print(f"{minutes:.1f} min this run")
-    print_table(header, episodes, thresholds)
+    print_table(header, episodes, thresholds, mean_rank_correlation(lines[: len(episodes)]))
 
 
 def print_table(
-    header: dict[str, Any], episodes: list[EpisodeMetrics], thresholds: tuple | None = None
+    header: dict[str, Any],
+    episodes: list[EpisodeMetrics],
+    thresholds: tuple | None = None,
+    rank: float | None = None,
 ) -> None:
-    """The oracle's row over ``episodes`` beside the hold pose's over the same episodes."""
+    """The oracle's row over ``episodes`` beside the hold pose's over the same episodes
+    (``rank``: the noisy oracle's mean rank correlation, in its label)."""
     label = "ground truth (simulator as model)"
+    if header.get("return_noise"):
+        label = f"ground truth, return noise {header['return_noise']:g}"
+        if rank is not None:
+            label += f" (rank correlation {rank:.2f})"
     # (RT, ST) from the runs above, or from a fresh env when every episode was in the file
     thresholds = thresholds or _thresholds(header["env"])
     oracle = aggregate_rows([row_from_episodes(episodes, label, *thresholds)], label)
@@ -202,14 +255,16 @@ def join_parts(paths: list[pathlib.Path]) -> None:
         parts.append((header.pop("first_episode", 0), header, lines[1:], path))
     parts.sort(key=lambda part: part[0])
     episodes: list[EpisodeMetrics] = []
+    every_line: list[dict[str, Any]] = []
     for first, header, lines, path in parts:
         if header != parts[0][1]:
             raise SystemExit(f"{path} was run with other settings: {header} vs {parts[0][1]}")
         if first != len(episodes):
             raise SystemExit(f"{path} starts at episode {first}, but the parts before it end "
                              f"at {len(episodes)}: the episodes must follow on")  # fmt: skip
-        episodes.extend(EpisodeMetrics(**line) for line in lines)
-    print_table(parts[0][1], episodes)
+        episodes.extend(episode_from_line(line) for line in lines)
+        every_line.extend(lines)
+    print_table(parts[0][1], episodes, rank=mean_rank_correlation(every_line))
 
 
 def _thresholds(env_id: str) -> tuple[float | None, float | None]:

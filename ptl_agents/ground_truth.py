@@ -7,10 +7,15 @@ batched over candidates with ``mujoco.rollout`` and threads). It needs no
 training, so it answers "is this task, at this size, solvable by this planner?"
 before hours of learning, and gives every results table an oracle row beside the
 hold pose. It is slow: each candidate step is 40 physics substeps.
+
+With ``return_noise`` > 0 the oracle scores candidates with noise added to their exact
+returns, so that it ranks them only as well as a learned model might: a calibration
+of how good a model's ranking has to be before the planner does the task.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -19,6 +24,14 @@ import torch
 
 from ptl_agents.planners import make_planner, rollout_returns
 from ptl_agents.policies import warm_start_means
+
+
+def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Spearman correlation of two score vectors (N,) (ties broken by position)."""
+    ranks = [torch.argsort(torch.argsort(x)).double() for x in (a, b)]
+    ra, rb = (r - r.mean() for r in ranks)
+    denominator = float(ra.norm() * rb.norm())
+    return float((ra * rb).sum()) / denominator if denominator > 0 else float("nan")
 
 
 class SimulatorDynamics:
@@ -80,6 +93,12 @@ class GroundTruthPolicy:
     :param termination_penalty: per-step penalty after a simulated drop (default: the
         task's ``drop_penalty``, as :class:`~ptl_agents.PTLAgent` plans).
     :param n_threads: threads of the batched simulation (default: the usable cores).
+    :param return_noise: scores are the exact returns plus Gaussian noise of this many
+        times their spread over the candidates (the interquartile range / 1.349, so the
+        few candidates that drop, far below the rest, do not set it); 0: exact. The
+        noise is seeded by ``seed``, the episode (as the planner's deterministic noise)
+        and the call, and :attr:`rank_correlations` records, per call, how well the
+        noisy scores still rank the candidates (Spearman, against the exact returns).
     """
 
     def __init__(
@@ -92,7 +111,10 @@ class GroundTruthPolicy:
         seed: int = 0,
         termination_penalty: float | None = None,
         n_threads: int | None = None,
+        return_noise: float = 0.0,
     ) -> None:
+        if not math.isfinite(return_noise) or return_noise < 0:
+            raise ValueError(f"return_noise must be a finite number >= 0, got {return_noise}")
         envs = getattr(env, "envs", None)
         if envs is not None:
             if len(envs) != 1:
@@ -109,11 +131,30 @@ class GroundTruthPolicy:
             getattr(task, "drop_penalty", None) if termination_penalty is None
             else termination_penalty
         )  # fmt: skip
+        self.seed, self.return_noise = int(seed), float(return_noise)
+        #: per scoring call with ``return_noise`` > 0: Spearman of noisy against exact returns
+        self.rank_correlations: list[float] = []
+        self._calls_this_episode = 0
 
     def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Exact returns (1, N) of candidate sequences (1, N, H, A) from the env's state."""
-        return rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
-                               self.termination_penalty)  # fmt: skip
+        """Returns (1, N) of candidate sequences (1, N, H, A) from the env's state: exact,
+        or with ``return_noise`` added."""
+        returns = rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
+                                  self.termination_penalty)  # fmt: skip
+        if self.return_noise == 0:
+            return returns
+        episode = int(getattr(self.planner, "deterministic_episode", 0))
+        generator = torch.Generator().manual_seed(
+            (self.seed * 1_000_003 + episode) * 1_000_003 + self._calls_this_episode
+        )
+        self._calls_this_episode += 1
+        quartiles = torch.quantile(returns.double(), torch.tensor([0.25, 0.75], dtype=torch.double),
+                                   dim=-1, keepdim=True)  # fmt: skip
+        spread = ((quartiles[1] - quartiles[0]) / 1.349).to(returns.dtype)
+        noise = torch.randn(returns.shape, generator=generator, dtype=returns.dtype)
+        noisy = returns + self.return_noise * spread * noise
+        self.rank_correlations.append(rank_correlation(noisy[0], returns[0]))
+        return noisy
 
     def predict(
         self,
@@ -135,6 +176,8 @@ class GroundTruthPolicy:
         if not np.all(np.isfinite(obs)):
             raise ValueError("the observation passed to predict() contains NaN or inf")
         obs_t = torch.as_tensor(obs.reshape(1, -1))
+        if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
+            self._calls_this_episode = 0
         mean = torch.as_tensor(
             warm_start_means(state, episode_start, 1, self.horizon, self.action_dim)
         )
@@ -143,4 +186,4 @@ class GroundTruthPolicy:
         return (action if vectorized else action[0]), new_mean.numpy()
 
 
-__all__ = ["GroundTruthPolicy", "SimulatorDynamics"]
+__all__ = ["GroundTruthPolicy", "SimulatorDynamics", "rank_correlation"]

@@ -67,6 +67,38 @@ def test_predicted_returns_are_the_rewards_the_env_pays():
     assert returns[0, 1].item() == pytest.approx(total, rel=1e-5)  # float32 reward vs float64
 
 
+def test_return_noise_degrades_the_ranking_reproducibly():
+    env, rng = _advanced_env("PTL-Baoding-Big-v0")
+    obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
+    candidates = torch.as_tensor(rng.uniform(-0.3, 0.3, (1, 40, 3, 24)), dtype=torch.float32)
+    exact = GroundTruthPolicy(env, horizon=3, n_threads=1).predicted_returns(obs, candidates)
+
+    def noisy(noise, seed=0, calls=1):
+        policy = GroundTruthPolicy(env, horizon=3, n_threads=1, seed=seed, return_noise=noise)
+        for _ in range(calls):
+            returns = policy.predicted_returns(obs, candidates)
+        return returns, policy.rank_correlations
+
+    same, ranks = noisy(0.0)
+    assert torch.equal(same, exact) and ranks == []  # 0: the exact oracle
+    small, small_ranks = noisy(0.3)
+    again, _ = noisy(0.3)
+    assert torch.equal(small, again)  # seeded
+    assert not torch.equal(noisy(0.3, seed=1)[0], small)  # another seed, other noise
+    second_call, ranks = noisy(0.3, calls=2)
+    assert not torch.equal(second_call, small) and len(ranks) == 2  # fresh noise each call
+    large, large_ranks = noisy(3.0)
+    assert not torch.equal(small, exact)
+    assert 0.0 < large_ranks[0] < small_ranks[0] < 1.0  # more noise ranks worse
+    # the noise scales with the returns' spread (the middle half), not with the drops
+    quartiles = torch.quantile(exact[0].double(), torch.tensor([0.25, 0.75], dtype=torch.double))
+    spread = float(quartiles[1] - quartiles[0]) / 1.349
+    assert float((small - exact).std()) == pytest.approx(0.3 * spread, rel=0.5)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="return_noise must be a finite number >= 0"):
+            GroundTruthPolicy(env, return_noise=bad)
+
+
 def test_predict_follows_the_sb3_contract_and_plans_reproducibly():
     vec = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=0)
     policy = GroundTruthPolicy(vec, horizon=2, n_samples=8, seed=1, n_threads=1)
@@ -154,6 +186,13 @@ def test_ground_truth_example_joins_parts_of_a_calibration(tmp_path, capsys):
     other = part("d.jsonl", 2, [episode(-30.0, False)], n_samples=700)
     with pytest.raises(SystemExit, match="other settings"):
         example.join_parts([head, other])
+    # a noisy oracle's episodes carry their rank correlation; the label shows the mean
+    ranked = [{**episode(-10.0, False), "rank_correlation": 0.4},
+              {**episode(-20.0, False), "rank_correlation": 0.6}]  # fmt: skip
+    example.join_parts([part("e.jsonl", 0, ranked, return_noise=2.0)])
+    assert "| ground truth, return noise 2 (rank correlation 0.50) | 1 | 2 |" in (
+        capsys.readouterr().out
+    )
 
 
 def test_ground_truth_example_sets_other_mppi_keywords():
@@ -169,3 +208,29 @@ def test_ground_truth_example_sets_other_mppi_keywords():
     for bad in (["temperature=3"], ["low_noise_fraction"]):
         with pytest.raises(SystemExit, match="--plan takes NAME=VALUE"):
             example.planner_settings(argparse.Namespace(**base, plan=bad))
+
+
+def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(
+    tmp_path, monkeypatch, capsys
+):
+    import json
+    import sys
+
+    example = _ground_truth_example()
+    output = tmp_path / "noisy.jsonl"
+    command = ["ground_truth.py", "--n-samples", "8", "--horizon", "2", "--threads", "1",
+               "--return-noise", "1.5", "--output", str(output)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", [*command, "--episodes", "1"])
+    example.main()
+    monkeypatch.setattr(sys, "argv", [*command, "--episodes", "2"])
+    example.main()  # resumes: runs episode 1 only, keeps episode 0's line as it was
+    lines = [json.loads(text) for text in output.read_text().splitlines()]
+    assert lines[0]["settings"]["return_noise"] == 1.5
+    assert len(lines) == 3 and all(0.0 < line["rank_correlation"] < 1.0 for line in lines[1:])
+    out = capsys.readouterr().out
+    assert out.count("episode 0:") == 1 and "episode 1:" in out
+    assert "ground truth, return noise 1.5 (rank correlation" in out
+    monkeypatch.setattr(sys, "argv", [*command[:-4], "--return-noise", "-1", "--episodes", "1"])
+    with pytest.raises(SystemExit):
+        example.main()
+    assert "--return-noise must be a finite number >= 0" in capsys.readouterr().err
