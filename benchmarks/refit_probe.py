@@ -27,7 +27,9 @@ correlation of the two and the share of the model's top tenth that is in the tru
 tenth are averaged (``rank_correlation``, ``top_tenth_overlap``; 1 is perfect, 0 is
 chance for the correlation and 0.1 for the overlap), with the share of the model's top
 tenth that truly drops a ball within the horizon (``top_tenth_drops``: what a planner
-that trusts the model's best candidates risks).
+that trusts the model's best candidates risks). ``--ranking-plan NAME=VALUE`` draws the
+candidates with other MPPI settings (e.g. ``sigma=0.9``, PDDM's, to compare with the
+noisy oracle of ``examples/ground_truth.py --return-noise``).
 
 ``--fit KEY=VALUE`` (repeatable) changes a config key of the fresh fits, as ``ptl
 train``'s overrides do (e.g. ``net_arch=[500,500]``, ``loss_horizon=4``,
@@ -38,7 +40,8 @@ ranking and its planning, in minutes instead of a 120-minute run.
         [--steps 20000] [--members 3,5] [--fit KEY=VALUE ...] [--episodes 20 (0: none)]
         [--eval-seed 1000]
         [--reset-noise 0.02] [--seed 0] [--threads 1] [--ranking-states 0
-        [--ranking-candidates 200] [--ranking-every 5]] [--reuse-fits DIR] [--output DIR]
+        [--ranking-candidates 200] [--ranking-every 5] [--ranking-plan sigma=0.9]]
+        [--reuse-fits DIR] [--output DIR]
 
 Outputs in ``--output`` (default ``RUN_FOLDER/refit_probe``): ``results.md``,
 ``results.csv``, ``results.json`` and one ``members<E>/`` per fit (``agent.zip`` and
@@ -215,6 +218,7 @@ def ranking_scores(
     seed: int,
     threads: int,
     every: int = 1,
+    candidate_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, float]]:
     """Per agent the mean rank correlation and top-tenth overlap with the simulator's
     returns, and the share of its top tenth that truly drops within the horizon.
@@ -222,11 +226,13 @@ def ranking_scores(
     ``driver`` (the run's model) plans episodes of ``env`` deterministically; at every
     ``every``-th of its steps, ``n_states`` in all, the same candidates are scored by every
     agent (its ``policy.predicted_returns``) and by the simulator from the env's exact
-    state.
+    state. ``candidate_kwargs`` (MPPI keywords, e.g. ``{"sigma": 0.9}``) change how the
+    candidates are drawn, not how the driver plans.
     """
     policy = driver.policy
     planning = policy.deterministic_planning or {}
-    kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {})}
+    kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {}),
+              **(candidate_kwargs or {})}  # fmt: skip
     risk = planning.get("risk_aversion", policy.risk_aversion)
     sampler = make_planner(policy.planner_name, policy.action_dim, policy.horizon, n_candidates,
                            seed, **kwargs)  # fmt: skip
@@ -343,6 +349,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--ranking-candidates", type=int, default=200)
     parser.add_argument("--ranking-every", type=int, default=5,
                         help="rank at every k-th step (spreads the states)")  # fmt: skip
+    parser.add_argument("--ranking-plan", action="append", default=[], metavar="NAME=VALUE",
+                        help="an MPPI keyword of the ranked candidates, e.g. sigma=0.9 "
+                             "(default: the evaluation planner's)")  # fmt: skip
     parser.add_argument("--reuse-fits", type=pathlib.Path, default=None, metavar="DIR",
                         help="load the fits an earlier probe saved in DIR instead")  # fmt: skip
     parser.add_argument("--output", type=pathlib.Path, default=None)
@@ -357,6 +366,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     for name in (AGENT_FILE, BUFFER_FILE):
         if not (args.run / name).exists():
             parser.error(f"{args.run} has no {name}: not a finished run folder")
+    candidate_kwargs = {}
+    for item in args.ranking_plan:
+        name, _, text = item.partition("=")
+        if not name or not text:
+            parser.error(f"--ranking-plan takes NAME=VALUE, got {item!r}")
+        candidate_kwargs[name] = yaml.safe_load(text)
     try:
         for members in args.members:
             fit_config(args.run, members, args.fit)
@@ -402,7 +417,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         env = gym.make(args.env, reset_noise_scale=args.reset_noise)
         scores = ranking_scores(run_agent, agents, env, args.ranking_states,
                                 args.ranking_candidates, args.eval_seed, args.threads,
-                                args.ranking_every)  # fmt: skip
+                                args.ranking_every, candidate_kwargs)  # fmt: skip
         for row, score in zip(rows, scores, strict=True):
             row.update(score)
     if args.episodes:
@@ -411,7 +426,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.ranking_states:
         ranking = (f"ranking: {args.ranking_candidates} candidates at {args.ranking_states} "
                    f"states, every {args.ranking_every}th step of the run's model's "
-                   "episodes; ")  # fmt: skip
+                   "episodes" + "".join(f", {item}" for item in args.ranking_plan)
+                   + "; ")  # fmt: skip
     fits = f"{args.steps:,} gradient steps each (fit seed {args.seed}{settings})"
     if args.reuse_fits is not None:  # the saved fits' own steps are in the table
         fits = f"fits loaded from `{args.reuse_fits}` where saved, else {fits}"

@@ -150,6 +150,9 @@ def test_bad_input(
     with pytest.raises(SystemExit):
         probe.main([str(run_folder), "--steps", "0"])
     assert "--steps must be >= 1 and --episodes >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe.main([str(run_folder), "--ranking-plan", "sigma"])
+    assert "--ranking-plan takes NAME=VALUE" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no config.yaml"):
         probe.run_config(tmp_path)
 
@@ -188,6 +191,12 @@ def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> No
     # the tiny model knows little: it ranks worse than the truth, within the measures' range
     assert -1.0 <= scores[1]["rank_correlation"] < 1.0
     assert 0.0 <= scores[1]["top_tenth_overlap"] <= 1.0
+    # other candidates (narrower than the tiny preset's sigma 0.9) at the same states:
+    # the truth still ranks exactly, the model's measures change
+    narrow = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1,
+                                every=2, candidate_kwargs={"sigma": 0.2})  # fmt: skip
+    assert narrow[0]["rank_correlation"] == pytest.approx(1.0)
+    assert narrow[1]["rank_correlation"] != scores[1]["rank_correlation"]
 
 
 def test_true_returns_and_drops_match_env_steps(probe: types.ModuleType) -> None:
