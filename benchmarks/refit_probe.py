@@ -76,9 +76,13 @@ from ptl_agents.evaluation import (
     evaluate_policy_row,
     hold_pose_row,
 )
-from ptl_agents.ground_truth import GroundTruthPolicy
-from ptl_agents.ground_truth import rank_correlation as spearman
-from ptl_agents.planners import make_planner, rollout_returns, split_reward
+from ptl_agents.ground_truth import (
+    GroundTruthPolicy,
+    ranking_quality,
+    top_overlap,  # noqa: F401 (tests)
+)
+from ptl_agents.ground_truth import rank_correlation as spearman  # noqa: F401 (tests)
+from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
 from ptl_agents.ptl import VALIDATION_EVERY
 from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
@@ -87,7 +91,8 @@ from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
 RUN_EXTRAS = ("command", "env", "preset")
 #: Columns of the table, after the row's name.
 FIT_COLUMNS = ("members", "gradient_steps", "fit_seconds", "validation_loss")
-RANKING_COLUMNS = ("rank_correlation", "top_tenth_overlap", "top_tenth_drops")
+RANKING_COLUMNS = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
+                   "top_tenth_drops")  # fmt: skip
 #: Beside each saved fit: its gradient steps, wall seconds and seed (``--reuse-fits``).
 FIT_FILE = "fit.json"
 EVAL_COLUMNS = (
@@ -180,33 +185,12 @@ def probe_row(agent: PTLAgent, label: str, args: argparse.Namespace, **fit: Any)
     return row
 
 
-def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1) -> float:
-    """Share of the ``share`` best candidates by ``predicted`` that are best by ``true``."""
-    k = max(1, int(round(share * predicted.shape[0])))
-    mine = set(torch.topk(predicted, k).indices.tolist())
-    return len(mine & set(torch.topk(true, k).indices.tolist())) / k
-
-
-class RecordedTrajectory:
-    """A 'model' that returns one trajectory simulated before: the truth, scored twice."""
-
-    def __init__(self, states: torch.Tensor) -> None:
-        self.states = states
-
-    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.states
-
-
 def true_returns_and_drops(
     oracle: GroundTruthPolicy, obs: torch.Tensor, candidates: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The simulator's returns (N,) of candidates (1, N, H, A) and whether each drops (N,)."""
-    states = oracle.dynamics.rollout(obs, candidates)  # (H + 1, 1, 1, N, obs)
-    returns = rollout_returns(RecordedTrajectory(states), oracle.reward_fn, obs, candidates, 1,
-                              oracle.termination_penalty)  # fmt: skip
-    step_actions = candidates.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)
-    _, terminated = split_reward(oracle.reward_fn(states[:-1], step_actions, states[1:]))
-    return returns[0], terminated.any(dim=0).reshape(-1)
+    returns, drops = oracle.returns_and_drops(obs, candidates)
+    return returns[0], drops[0]
 
 
 def ranking_scores(
@@ -220,8 +204,10 @@ def ranking_scores(
     every: int = 1,
     candidate_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, float]]:
-    """Per agent the mean rank correlation and top-tenth overlap with the simulator's
-    returns, and the share of its top tenth that truly drops within the horizon.
+    """Per agent the means over states of :func:`~ptl_agents.ground_truth.ranking_quality`
+    against the simulator's returns: rank correlation (all candidates, and among those
+    that keep the balls), top-tenth overlap, and the share of its top tenth that truly
+    drops within the horizon.
 
     ``driver`` (the run's model) plans episodes of ``env`` deterministically; at every
     ``every``-th of its steps, ``n_states`` in all, the same candidates are scored by every
@@ -239,7 +225,7 @@ def ranking_scores(
     oracle = GroundTruthPolicy(env, horizon=policy.horizon, n_samples=n_candidates,
                                n_threads=threads)  # fmt: skip
     generator = torch.Generator().manual_seed(seed)
-    scores = [{c: 0.0 for c in RANKING_COLUMNS} for _ in agents]
+    measured: list[list[dict[str, float]]] = [[] for _ in agents]
     obs, _ = env.reset(seed=seed)
     state, start = None, True
     for step in range(n_states * every):
@@ -249,21 +235,24 @@ def ranking_scores(
                                     policy.action_dim)  # fmt: skip
             candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
             true, drops = true_returns_and_drops(oracle, obs_t, candidates)
-            k = max(1, int(round(0.1 * n_candidates)))
-            for agent, score in zip(agents, scores, strict=True):
+            for agent, records in zip(agents, measured, strict=True):
                 predicted = agent.policy.predicted_returns(obs_t, candidates,
                                                            risk_aversion=risk)[0]  # fmt: skip
-                score["rank_correlation"] += spearman(predicted, true) / n_states
-                score["top_tenth_overlap"] += top_overlap(predicted, true) / n_states
-                top = torch.topk(predicted, k).indices
-                score["top_tenth_drops"] += float(drops[top].double().mean()) / n_states
+                records.append(ranking_quality(predicted, true, drops))
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)
         start = terminated or truncated
         if start:
             obs, _ = env.reset()
-    return scores
+    return [{c: _nan_mean([r[c] for r in records]) for c in RANKING_COLUMNS}
+            for records in measured]  # fmt: skip
+
+
+def _nan_mean(values: list[float]) -> float:
+    # a state where fewer than 3 candidates keep the balls has no kept ranking
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
 
 
 def write_atomically(path: pathlib.Path, text: str) -> None:

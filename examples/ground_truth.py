@@ -21,11 +21,12 @@ and ``--join A.jsonl B.jsonl`` prints the table of the parts together. ``--plan
 NAME=VALUE`` sets any other MPPI keyword (e.g. ``low_noise_fraction=0.5``).
 
 ``--return-noise EPS`` degrades the oracle: it ranks the candidates by their exact
-returns plus noise of EPS times their spread (see :class:`GroundTruthPolicy`), and each
-episode records how well it still ranked them (``rank_correlation``, Spearman against
-the exact returns). Learned models rank the planner's candidates at 0.27-0.50
-(``benchmarks/refit_probe.py --ranking-states``); a few EPS values show what ranking
-the task needs.
+returns plus noise of EPS times the spread of the returns of the candidates that keep the balls (see
+:class:`GroundTruthPolicy`), and each episode records how well it still ranked them
+(Spearman against the exact returns over all candidates and among those that keep
+the balls, and the top-tenth overlap), as ``benchmarks/refit_probe.py
+--ranking-states`` measures learned models: a few EPS values show what ranking the
+task needs.
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ import time
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import yaml
 
 import ptl_gym  # noqa: F401  (registers the env ids)
@@ -113,19 +113,32 @@ def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMet
     return [episode_from_line(line) for line in lines[1:]]
 
 
-#: The key of an episode line that is not an :class:`EpisodeMetrics` field.
-RANK_KEY = "rank_correlation"
+#: Keys of an episode line that are no :class:`EpisodeMetrics` field: a noisy oracle's
+#: ranking (:func:`~ptl_agents.ground_truth.ranking_quality`, the episode's mean).
+RANKING_KEYS = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
+                "top_tenth_drops")  # fmt: skip
 
 
 def episode_from_line(line: dict[str, Any]) -> EpisodeMetrics:
-    """An episode of an ``--output`` file (its ``rank_correlation``, if any, left aside)."""
-    return EpisodeMetrics(**{k: v for k, v in line.items() if k != RANK_KEY})
+    """An episode of an ``--output`` file (its ranking measures, if any, left aside)."""
+    return EpisodeMetrics(**{k: v for k, v in line.items() if k not in RANKING_KEYS})
 
 
-def mean_rank_correlation(lines: list[dict[str, Any]]) -> float | None:
-    """The mean over episode lines of their ``rank_correlation`` (None: none recorded)."""
-    values = [line[RANK_KEY] for line in lines if RANK_KEY in line]
-    return sum(values) / len(values) if values else None
+def mean_ranking(lines: list[dict[str, Any]]) -> dict[str, float]:
+    """The mean over episode lines of each ranking measure they record (nan-free)."""
+    means = {}
+    for key in RANKING_KEYS:
+        values = [line[key] for line in lines if math.isfinite(line.get(key, math.nan))]
+        if values:
+            means[key] = sum(values) / len(values)
+    return means
+
+
+def ranking_text(ranking: dict[str, float]) -> str:
+    """``"rank correlation 0.61, kept 0.35, top tenth 0.30"`` (the measures present)."""
+    names = {"rank_correlation": "rank correlation", "kept_rank_correlation": "kept",
+             "top_tenth_overlap": "top tenth"}  # fmt: skip
+    return ", ".join(f"{names[k]} {ranking[k]:.2f}" for k in names if k in ranking)
 
 
 def main() -> None:
@@ -200,34 +213,32 @@ def main() -> None:
         new, thresholds, policy = policy_episodes(build, args.env, 1, args.seed,
                                                   first_episode=k)  # fmt: skip
         episodes.extend(new)
-        line = dataclasses.asdict(new[0])
-        if policy.rank_correlations:
-            line[RANK_KEY] = float(np.mean(policy.rank_correlations))
+        line = {**dataclasses.asdict(new[0]), **mean_ranking(policy.ranking)}
         lines.append(line)
         if args.output:
             with open(args.output, "a") as handle:
                 handle.write(json.dumps(line) + "\n")
-        print(f"episode {k}: {new[0]}" + (f", rank correlation {line[RANK_KEY]:.3f}"
-                                          if RANK_KEY in line else ""), flush=True)  # fmt: skip
+        ranking = ranking_text(mean_ranking([line]))
+        print(f"episode {k}: {new[0]}" + (f", {ranking}" if ranking else ""), flush=True)
     minutes = (time.perf_counter() - start) / 60
     episodes = episodes[: args.episodes - args.first_episode]
     print(f"{minutes:.1f} min this run")
-    print_table(header, episodes, thresholds, mean_rank_correlation(lines[: len(episodes)]))
+    print_table(header, episodes, thresholds, mean_ranking(lines[: len(episodes)]))
 
 
 def print_table(
     header: dict[str, Any],
     episodes: list[EpisodeMetrics],
     thresholds: tuple | None = None,
-    rank: float | None = None,
+    ranking: dict[str, float] | None = None,
 ) -> None:
     """The oracle's row over ``episodes`` beside the hold pose's over the same episodes
-    (``rank``: the noisy oracle's mean rank correlation, in its label)."""
+    (``ranking``: the noisy oracle's mean ranking measures, in its label)."""
     label = "ground truth (simulator as model)"
     if header.get("return_noise"):
         label = f"ground truth, return noise {header['return_noise']:g}"
-        if rank is not None:
-            label += f" (rank correlation {rank:.2f})"
+        if ranking:
+            label += f" ({ranking_text(ranking)})"
     # (RT, ST) from the runs above, or from a fresh env when every episode was in the file
     thresholds = thresholds or _thresholds(header["env"])
     oracle = aggregate_rows([row_from_episodes(episodes, label, *thresholds)], label)
@@ -264,7 +275,7 @@ def join_parts(paths: list[pathlib.Path]) -> None:
                              f"at {len(episodes)}: the episodes must follow on")  # fmt: skip
         episodes.extend(episode_from_line(line) for line in lines)
         every_line.extend(lines)
-    print_table(parts[0][1], episodes, rank=mean_rank_correlation(every_line))
+    print_table(parts[0][1], episodes, ranking=mean_ranking(every_line))
 
 
 def _thresholds(env_id: str) -> tuple[float | None, float | None]:

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ptl_agents.planners import make_planner, rollout_returns
+from ptl_agents.planners import make_planner, rollout_returns, split_reward
 from ptl_agents.policies import warm_start_means
 
 
@@ -32,6 +32,47 @@ def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
     ra, rb = (r - r.mean() for r in ranks)
     denominator = float(ra.norm() * rb.norm())
     return float((ra * rb).sum()) / denominator if denominator > 0 else float("nan")
+
+
+def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1) -> float:
+    """Share of the ``share`` best candidates by ``predicted`` that are best by ``true``."""
+    k = max(1, int(round(share * predicted.shape[0])))
+    mine = set(torch.topk(predicted, k).indices.tolist())
+    return len(mine & set(torch.topk(true, k).indices.tolist())) / k
+
+
+def ranking_quality(
+    predicted: torch.Tensor, true: torch.Tensor, drops: torch.Tensor
+) -> dict[str, float]:
+    """How well scores (N,) rank candidates against their true returns (N,).
+
+    ``rank_correlation``: Spearman over all candidates, which the gap between those
+    that drop a ball (``drops``, (N,) bool) and those that keep them can dominate;
+    ``kept_rank_correlation``: Spearman among the candidates that keep the balls (nan
+    with fewer than 3); ``top_tenth_overlap``: :func:`top_overlap`; ``top_tenth_drops``:
+    the share of the best tenth by ``predicted`` that drops.
+    """
+    k = max(1, int(round(0.1 * predicted.shape[0])))
+    kept = ~drops
+    top = torch.topk(predicted, k).indices
+    return {
+        "rank_correlation": rank_correlation(predicted, true),
+        "kept_rank_correlation": (
+            rank_correlation(predicted[kept], true[kept]) if int(kept.sum()) >= 3 else float("nan")
+        ),  # fmt: skip
+        "top_tenth_overlap": top_overlap(predicted, true),
+        "top_tenth_drops": float(drops[top].double().mean()),
+    }
+
+
+class _Recorded:
+    """A 'model' that returns states simulated before: the truth, scored as a model's."""
+
+    def __init__(self, states: torch.Tensor) -> None:
+        self.states = states
+
+    def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.states
 
 
 class SimulatorDynamics:
@@ -94,11 +135,11 @@ class GroundTruthPolicy:
         task's ``drop_penalty``, as :class:`~ptl_agents.PTLAgent` plans).
     :param n_threads: threads of the batched simulation (default: the usable cores).
     :param return_noise: scores are the exact returns plus Gaussian noise of this many
-        times their spread over the candidates (the interquartile range / 1.349, so the
-        few candidates that drop, far below the rest, do not set it); 0: exact. The
-        noise is seeded by ``seed``, the episode (as the planner's deterministic noise)
-        and the call, and :attr:`rank_correlations` records, per call, how well the
-        noisy scores still rank the candidates (Spearman, against the exact returns).
+        times the spread (std) of the exact returns of the candidates that keep the balls,
+        so the noise confuses the order among those and hardly that of a drop (hundreds
+        below); 0: exact. The noise is seeded by ``seed``, the episode (as the planner's
+        deterministic noise) and the call, and :attr:`ranking` records, per call, how
+        well the noisy scores still rank the candidates (:func:`ranking_quality`).
     """
 
     def __init__(
@@ -132,29 +173,42 @@ class GroundTruthPolicy:
             else termination_penalty
         )  # fmt: skip
         self.seed, self.return_noise = int(seed), float(return_noise)
-        #: per scoring call with ``return_noise`` > 0: Spearman of noisy against exact returns
-        self.rank_correlations: list[float] = []
+        #: per scoring call with ``return_noise`` > 0: :func:`ranking_quality` of the noisy
+        #: scores against the exact returns
+        self.ranking: list[dict[str, float]] = []
         self._calls_this_episode = 0
 
     def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Returns (1, N) of candidate sequences (1, N, H, A) from the env's state: exact,
         or with ``return_noise`` added."""
-        returns = rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
-                                  self.termination_penalty)  # fmt: skip
         if self.return_noise == 0:
-            return returns
+            return rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
+                                   self.termination_penalty)  # fmt: skip
+        returns, drops = self.returns_and_drops(obs, actions)
         episode = int(getattr(self.planner, "deterministic_episode", 0))
         generator = torch.Generator().manual_seed(
             (self.seed * 1_000_003 + episode) * 1_000_003 + self._calls_this_episode
         )
         self._calls_this_episode += 1
-        quartiles = torch.quantile(returns.double(), torch.tensor([0.25, 0.75], dtype=torch.double),
-                                   dim=-1, keepdim=True)  # fmt: skip
-        spread = ((quartiles[1] - quartiles[0]) / 1.349).to(returns.dtype)
+        kept = returns[0][~drops[0]]
+        spread = (kept if kept.numel() >= 2 else returns[0]).std()
         noise = torch.randn(returns.shape, generator=generator, dtype=returns.dtype)
         noisy = returns + self.return_noise * spread * noise
-        self.rank_correlations.append(rank_correlation(noisy[0], returns[0]))
+        self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0]))
         return noisy
+
+    @torch.no_grad()
+    def returns_and_drops(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact returns (1, N) of candidates (1, N, H, A) and whether each drops a ball
+        within the horizon (1, N), from one simulation."""
+        states = self.dynamics.rollout(obs, actions)  # (H + 1, 1, 1, N, obs)
+        returns = rollout_returns(_Recorded(states), self.reward_fn, obs, actions, 1,
+                                  self.termination_penalty)  # fmt: skip
+        step_actions = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)
+        _, terminated = split_reward(self.reward_fn(states[:-1], step_actions, states[1:]))
+        return returns, terminated.any(dim=0).reshape(1, -1)
 
     def predict(
         self,
@@ -186,4 +240,10 @@ class GroundTruthPolicy:
         return (action if vectorized else action[0]), new_mean.numpy()
 
 
-__all__ = ["GroundTruthPolicy", "SimulatorDynamics", "rank_correlation"]
+__all__ = [
+    "GroundTruthPolicy",
+    "SimulatorDynamics",
+    "rank_correlation",
+    "ranking_quality",
+    "top_overlap",
+]

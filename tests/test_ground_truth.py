@@ -71,13 +71,14 @@ def test_return_noise_degrades_the_ranking_reproducibly():
     env, rng = _advanced_env("PTL-Baoding-Big-v0")
     obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
     candidates = torch.as_tensor(rng.uniform(-0.3, 0.3, (1, 40, 3, 24)), dtype=torch.float32)
+    candidates[0, :8] = torch.as_tensor(rng.choice([-1.0, 1.0], (8, 3, 24)))  # these drop
     exact = GroundTruthPolicy(env, horizon=3, n_threads=1).predicted_returns(obs, candidates)
 
     def noisy(noise, seed=0, calls=1):
         policy = GroundTruthPolicy(env, horizon=3, n_threads=1, seed=seed, return_noise=noise)
         for _ in range(calls):
             returns = policy.predicted_returns(obs, candidates)
-        return returns, policy.rank_correlations
+        return returns, policy.ranking
 
     same, ranks = noisy(0.0)
     assert torch.equal(same, exact) and ranks == []  # 0: the exact oracle
@@ -89,11 +90,17 @@ def test_return_noise_degrades_the_ranking_reproducibly():
     assert not torch.equal(second_call, small) and len(ranks) == 2  # fresh noise each call
     large, large_ranks = noisy(3.0)
     assert not torch.equal(small, exact)
-    assert 0.0 < large_ranks[0] < small_ranks[0] < 1.0  # more noise ranks worse
-    # the noise scales with the returns' spread (the middle half), not with the drops
-    quartiles = torch.quantile(exact[0].double(), torch.tensor([0.25, 0.75], dtype=torch.double))
-    spread = float(quartiles[1] - quartiles[0]) / 1.349
-    assert float((small - exact).std()) == pytest.approx(0.3 * spread, rel=0.5)
+    for key in ("rank_correlation", "kept_rank_correlation"):  # more noise ranks worse
+        assert 0.0 < large_ranks[0][key] < small_ranks[0][key] < 1.0
+    # the noise scales with the spread of the candidates that keep the balls
+    returns, drops = GroundTruthPolicy(env, horizon=3, n_threads=1).returns_and_drops(
+        obs, candidates
+    )
+    assert torch.allclose(returns, exact)
+    assert bool(drops.any()) and not bool(drops.all())  # the case has both kinds
+    spread = float(exact[0][~drops[0]].std())
+    assert float((small - exact).std()) == pytest.approx(0.3 * spread, rel=0.3)
+    assert small_ranks[0]["top_tenth_drops"] == 0.0  # small noise: no drop looks best
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="return_noise must be a finite number >= 0"):
             GroundTruthPolicy(env, return_noise=bad)
@@ -187,12 +194,13 @@ def test_ground_truth_example_joins_parts_of_a_calibration(tmp_path, capsys):
     with pytest.raises(SystemExit, match="other settings"):
         example.join_parts([head, other])
     # a noisy oracle's episodes carry their rank correlation; the label shows the mean
-    ranked = [{**episode(-10.0, False), "rank_correlation": 0.4},
-              {**episode(-20.0, False), "rank_correlation": 0.6}]  # fmt: skip
+    ranked = [{**episode(-10.0, False), "rank_correlation": 0.4,
+               "kept_rank_correlation": 0.2, "top_tenth_overlap": 0.1},
+              {**episode(-20.0, False), "rank_correlation": 0.6,
+               "kept_rank_correlation": float("nan"), "top_tenth_overlap": 0.3}]  # fmt: skip
     example.join_parts([part("e.jsonl", 0, ranked, return_noise=2.0)])
-    assert "| ground truth, return noise 2 (rank correlation 0.50) | 1 | 2 |" in (
-        capsys.readouterr().out
-    )
+    label = "ground truth, return noise 2 (rank correlation 0.50, kept 0.20, top tenth 0.20)"
+    assert f"| {label} | 1 | 2 |" in capsys.readouterr().out
 
 
 def test_ground_truth_example_sets_other_mppi_keywords():
@@ -227,6 +235,7 @@ def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(
     lines = [json.loads(text) for text in output.read_text().splitlines()]
     assert lines[0]["settings"]["return_noise"] == 1.5
     assert len(lines) == 3 and all(0.0 < line["rank_correlation"] < 1.0 for line in lines[1:])
+    assert all(0.0 <= line["top_tenth_overlap"] <= 1.0 for line in lines[1:])
     out = capsys.readouterr().out
     assert out.count("episode 0:") == 1 and "episode 1:" in out
     assert "ground truth, return noise 1.5 (rank correlation" in out
