@@ -187,7 +187,7 @@ class GroundTruthPolicy:
         returns, drops = self.returns_and_drops(obs, actions)
         episode = int(getattr(self.planner, "deterministic_episode", 0))
         generator = torch.Generator().manual_seed(
-            (self.seed * 1_000_003 + episode) * 1_000_003 + self._calls_this_episode
+            ((self.seed * 1_000_003 + episode) * 1_000_003 + self._calls_this_episode) % 2**63
         )
         self._calls_this_episode += 1
         kept = returns[0][~drops[0]]

@@ -86,6 +86,7 @@ def test_return_noise_degrades_the_ranking_reproducibly():
     again, _ = noisy(0.3)
     assert torch.equal(small, again)  # seeded
     assert not torch.equal(noisy(0.3, seed=1)[0], small)  # another seed, other noise
+    assert torch.isfinite(noisy(0.3, seed=2**32 - 1)[0]).all()  # any seed SB3 may pass
     second_call, ranks = noisy(0.3, calls=2)
     assert not torch.equal(second_call, small) and len(ranks) == 2  # fresh noise each call
     large, large_ranks = noisy(3.0)
