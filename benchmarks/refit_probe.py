@@ -77,11 +77,11 @@ from ptl_agents.evaluation import (
     hold_pose_row,
 )
 from ptl_agents.ground_truth import (
+    RANKING_MEASURES,
     GroundTruthPolicy,
+    mean_ranking,
     ranking_quality,
-    top_overlap,  # noqa: F401 (tests)
 )
-from ptl_agents.ground_truth import rank_correlation as spearman  # noqa: F401 (tests)
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
 from ptl_agents.ptl import VALIDATION_EVERY
@@ -91,8 +91,7 @@ from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
 RUN_EXTRAS = ("command", "env", "preset")
 #: Columns of the table, after the row's name.
 FIT_COLUMNS = ("members", "gradient_steps", "fit_seconds", "validation_loss")
-RANKING_COLUMNS = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
-                   "top_tenth_drops")  # fmt: skip
+RANKING_COLUMNS = RANKING_MEASURES
 #: Beside each saved fit: its gradient steps, wall seconds and seed (``--reuse-fits``).
 FIT_FILE = "fit.json"
 EVAL_COLUMNS = (
@@ -185,14 +184,6 @@ def probe_row(agent: PTLAgent, label: str, args: argparse.Namespace, **fit: Any)
     return row
 
 
-def true_returns_and_drops(
-    oracle: GroundTruthPolicy, obs: torch.Tensor, candidates: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The simulator's returns (N,) of candidates (1, N, H, A) and whether each drops (N,)."""
-    returns, drops = oracle.returns_and_drops(obs, candidates)
-    return returns[0], drops[0]
-
-
 def ranking_scores(
     driver: PTLAgent,
     agents: list[Any],
@@ -234,25 +225,18 @@ def ranking_scores(
             mean = warm_start_means(state, np.array([start]), 1, policy.horizon,
                                     policy.action_dim)  # fmt: skip
             candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
-            true, drops = true_returns_and_drops(oracle, obs_t, candidates)
+            true, drops = oracle.returns_and_drops(obs_t, candidates)
             for agent, records in zip(agents, measured, strict=True):
                 predicted = agent.policy.predicted_returns(obs_t, candidates,
                                                            risk_aversion=risk)[0]  # fmt: skip
-                records.append(ranking_quality(predicted, true, drops))
+                records.append(ranking_quality(predicted, true[0], drops[0]))
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)
         start = terminated or truncated
         if start:
             obs, _ = env.reset()
-    return [{c: _nan_mean([r[c] for r in records]) for c in RANKING_COLUMNS}
-            for records in measured]  # fmt: skip
-
-
-def _nan_mean(values: list[float]) -> float:
-    # a state where fewer than 3 candidates keep the balls has no kept ranking
-    finite = [v for v in values if np.isfinite(v)]
-    return float(np.mean(finite)) if finite else float("nan")
+    return [mean_ranking(records) for records in measured]
 
 
 def write_atomically(path: pathlib.Path, text: str) -> None:
@@ -358,8 +342,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     candidate_kwargs = {}
     for item in args.ranking_plan:
         name, _, text = item.partition("=")
-        if not name or not text:
-            parser.error(f"--ranking-plan takes NAME=VALUE, got {item!r}")
+        allowed = cfg.planner_keys(run_config(args.run)["planner"])
+        if name not in allowed or not text:
+            parser.error(f"--ranking-plan takes NAME=VALUE with NAME one of {allowed}, "
+                         f"got {item!r}")  # fmt: skip
         candidate_kwargs[name] = yaml.safe_load(text)
     try:
         for members in args.members:

@@ -55,7 +55,7 @@ from ptl_agents.evaluation import (
     policy_episodes,
     row_from_episodes,
 )
-from ptl_agents.ground_truth import GroundTruthPolicy
+from ptl_agents.ground_truth import RANKING_MEASURES, GroundTruthPolicy, mean_ranking
 from ptl_agents.metrics import EpisodeMetrics
 from ptl_agents.planners import MPPIPlanner
 from ptl_agents.presets import evaluation_planner
@@ -113,25 +113,9 @@ def read_episodes(path: pathlib.Path, header: dict[str, Any]) -> list[EpisodeMet
     return [episode_from_line(line) for line in lines[1:]]
 
 
-#: Keys of an episode line that are no :class:`EpisodeMetrics` field: a noisy oracle's
-#: ranking (:func:`~ptl_agents.ground_truth.ranking_quality`, the episode's mean).
-RANKING_KEYS = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
-                "top_tenth_drops")  # fmt: skip
-
-
 def episode_from_line(line: dict[str, Any]) -> EpisodeMetrics:
     """An episode of an ``--output`` file (its ranking measures, if any, left aside)."""
-    return EpisodeMetrics(**{k: v for k, v in line.items() if k not in RANKING_KEYS})
-
-
-def mean_ranking(lines: list[dict[str, Any]]) -> dict[str, float]:
-    """The mean over episode lines of each ranking measure they record (nan-free)."""
-    means = {}
-    for key in RANKING_KEYS:
-        values = [line[key] for line in lines if math.isfinite(line.get(key, math.nan))]
-        if values:
-            means[key] = sum(values) / len(values)
-    return means
+    return EpisodeMetrics(**{k: v for k, v in line.items() if k not in RANKING_MEASURES})
 
 
 def ranking_text(ranking: dict[str, float]) -> str:
@@ -195,12 +179,13 @@ def main() -> None:
     if args.first_episode:  # absent at 0, so the files of whole runs keep their header
         header["first_episode"] = args.first_episode
     episodes = read_episodes(args.output, header) if args.output else []
+    # the episodes' lines as written, with their ranking measures
     lines = read_lines(args.output)[1 : 1 + len(episodes)] if episodes else []
     if args.output:  # rewritten whole (atomically), so a torn last line is dropped
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        lines = [{"settings": header}, *lines]
         partial = args.output.with_suffix(".partial")
-        partial.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        partial.write_text("".join(json.dumps(line) + "\n"
+                                   for line in [{"settings": header}, *lines]))  # fmt: skip
         os.replace(partial, args.output)
     start = time.perf_counter()
 
@@ -208,7 +193,6 @@ def main() -> None:
         return GroundTruthPolicy(env, n_threads=args.threads, **settings)
 
     thresholds = None
-    lines = lines[1:]
     for k in range(args.first_episode + len(episodes), args.episodes):
         new, thresholds, policy = policy_episodes(build, args.env, 1, args.seed,
                                                   first_episode=k)  # fmt: skip

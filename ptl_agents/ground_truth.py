@@ -65,6 +65,23 @@ def ranking_quality(
     }
 
 
+#: The measures of :func:`ranking_quality`, in table order.
+RANKING_MEASURES = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
+                    "top_tenth_drops")  # fmt: skip
+
+
+def mean_ranking(records: list[dict[str, float]]) -> dict[str, float]:
+    """The mean of each :data:`RANKING_MEASURES` entry over records (nan entries left
+    out: a state where fewer than 3 candidates keep the balls has no kept ranking; a
+    measure with no finite value is absent)."""
+    means = {}
+    for key in RANKING_MEASURES:
+        values = [r[key] for r in records if math.isfinite(r.get(key, math.nan))]
+        if values:
+            means[key] = sum(values) / len(values)
+    return means
+
+
 class _Recorded:
     """A 'model' that returns states simulated before: the truth, scored as a model's."""
 
@@ -241,8 +258,10 @@ class GroundTruthPolicy:
 
 
 __all__ = [
+    "RANKING_MEASURES",
     "GroundTruthPolicy",
     "SimulatorDynamics",
+    "mean_ranking",
     "rank_correlation",
     "ranking_quality",
     "top_overlap",

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from ptl_agents import PTLAgent
+from ptl_agents.ground_truth import rank_correlation, top_overlap
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV_ID = "PTL-Baoding-Big-v0"
@@ -157,14 +158,14 @@ def test_bad_input(
         probe.run_config(tmp_path)
 
 
-def test_rank_measures(probe: types.ModuleType) -> None:
+def test_rank_measures() -> None:
     x = torch.tensor([0.3, -1.0, 2.0, 0.1, 5.0, -0.2, 0.0, 1.5, -3.0, 0.7])
-    assert probe.spearman(x, x) == pytest.approx(1.0)
-    assert probe.spearman(x, -x) == pytest.approx(-1.0)
-    assert probe.spearman(x, 2 * x + 1) == pytest.approx(1.0)  # ranks, not values
-    assert probe.top_overlap(x, x) == 1.0
-    assert probe.top_overlap(x, -x) == 0.0  # the best by one is the worst by the other
-    assert probe.top_overlap(x, x, share=0.3) == 1.0
+    assert rank_correlation(x, x) == pytest.approx(1.0)
+    assert rank_correlation(x, -x) == pytest.approx(-1.0)
+    assert rank_correlation(x, 2 * x + 1) == pytest.approx(1.0)  # ranks, not values
+    assert top_overlap(x, x) == 1.0
+    assert top_overlap(x, -x) == 0.0  # the best by one is the worst by the other
+    assert top_overlap(x, x, share=0.3) == 1.0
 
 
 class ExactScorer:
@@ -199,7 +200,7 @@ def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> No
     assert narrow[1]["rank_correlation"] != scores[1]["rank_correlation"]
 
 
-def test_true_returns_and_drops_match_env_steps(probe: types.ModuleType) -> None:
+def test_true_returns_and_drops_match_env_steps() -> None:
     """The simulator's returns are GroundTruthPolicy's; a drop is a terminated env.step."""
     from ptl_agents import GroundTruthPolicy
 
@@ -212,7 +213,7 @@ def test_true_returns_and_drops_match_env_steps(probe: types.ModuleType) -> None
     candidates[0, ::2] *= 0.05  # near the hold pose, which never drops; wide ones do
     oracle = GroundTruthPolicy(env, horizon=horizon, n_threads=1)
     obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-    returns, drops = probe.true_returns_and_drops(oracle, obs_t, candidates)
+    returns, drops = (x[0] for x in oracle.returns_and_drops(obs_t, candidates))
     assert torch.allclose(returns, oracle.predicted_returns(obs_t, candidates)[0])
     stepped = []
     for i in range(n):
