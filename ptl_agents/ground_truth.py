@@ -10,7 +10,10 @@ hold pose. It is slow: each candidate step is 40 physics substeps.
 
 With ``return_noise`` > 0 the oracle scores candidates with noise added to their exact
 returns, so that it ranks them only as well as a learned model might: a calibration
-of how good a model's ranking has to be before the planner does the task.
+of how good a model's ranking has to be before the planner does the task. With
+``return_noise_persistence`` > 0 part of that noise is a model-like bias rather than
+independent luck: the same for candidates that differ in the same direction, and the
+same all episode long.
 """
 
 from __future__ import annotations
@@ -157,6 +160,11 @@ class GroundTruthPolicy:
         below); 0: exact. The noise is seeded by ``seed``, the episode (as the planner's
         deterministic noise) and the call, and :attr:`ranking` records, per call, how
         well the noisy scores still rank the candidates (:func:`ranking_quality`).
+    :param return_noise_persistence: the share (0 to 1) of the noise's variance that is
+        persistent: a linear function of the candidates' action sequences, standardized
+        over the candidates, along a direction drawn once per episode. Candidates that
+        deviate alike get alike errors and the planner is misled the same way at every
+        step, as by a biased model; 0: independent noise per candidate and call.
     """
 
     def __init__(
@@ -170,9 +178,15 @@ class GroundTruthPolicy:
         termination_penalty: float | None = None,
         n_threads: int | None = None,
         return_noise: float = 0.0,
+        return_noise_persistence: float = 0.0,
     ) -> None:
         if not math.isfinite(return_noise) or return_noise < 0:
             raise ValueError(f"return_noise must be a finite number >= 0, got {return_noise}")
+        if not 0.0 <= return_noise_persistence <= 1.0:  # NaN fails too
+            raise ValueError(
+                f"return_noise_persistence must be a share in [0, 1], got "
+                f"{return_noise_persistence}"
+            )
         envs = getattr(env, "envs", None)
         if envs is not None:
             if len(envs) != 1:
@@ -190,6 +204,7 @@ class GroundTruthPolicy:
             else termination_penalty
         )  # fmt: skip
         self.seed, self.return_noise = int(seed), float(return_noise)
+        self.return_noise_persistence = float(return_noise_persistence)
         #: per scoring call with ``return_noise`` > 0: :func:`ranking_quality` of the noisy
         #: scores against the exact returns
         self.ranking: list[dict[str, float]] = []
@@ -203,13 +218,23 @@ class GroundTruthPolicy:
                                    self.termination_penalty)  # fmt: skip
         returns, drops = self.returns_and_drops(obs, actions)
         episode = int(getattr(self.planner, "deterministic_episode", 0))
-        generator = torch.Generator().manual_seed(
-            ((self.seed * 1_000_003 + episode) * 1_000_003 + self._calls_this_episode) % 2**63
-        )
+        episode_seed = (self.seed * 1_000_003 + episode) * 1_000_003
+        generator = torch.Generator().manual_seed((episode_seed + self._calls_this_episode) % 2**63)
         self._calls_this_episode += 1
         kept = returns[0][~drops[0]]
         spread = (kept if kept.numel() >= 2 else returns[0]).std()
         noise = torch.randn(returns.shape, generator=generator, dtype=returns.dtype)
+        share = self.return_noise_persistence
+        if share > 0:
+            # the direction depends on the episode only, so the bias persists across calls
+            direction = torch.randn(
+                actions[0, 0].numel(),
+                generator=torch.Generator().manual_seed((episode_seed - 1) % 2**63),
+                dtype=returns.dtype,
+            )
+            projection = actions[0].reshape(actions.shape[1], -1).to(returns.dtype) @ direction
+            bias = (projection - projection.mean()) / projection.std().clamp(min=1e-12)
+            noise = math.sqrt(1.0 - share) * noise + math.sqrt(share) * bias.reshape(noise.shape)
         noisy = returns + self.return_noise * spread * noise
         self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0]))
         return noisy

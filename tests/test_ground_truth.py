@@ -107,6 +107,48 @@ def test_return_noise_degrades_the_ranking_reproducibly():
             GroundTruthPolicy(env, return_noise=bad)
 
 
+def test_persistent_return_noise_is_a_bias_along_one_direction_per_episode():
+    env, rng = _advanced_env("PTL-Baoding-Big-v0")
+    obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
+    candidates = torch.as_tensor(rng.uniform(-0.3, 0.3, (1, 40, 3, 24)), dtype=torch.float32)
+    exact = GroundTruthPolicy(env, horizon=3, n_threads=1).predicted_returns(obs, candidates)
+
+    def policy(share, seed=0):
+        return GroundTruthPolicy(env, horizon=3, n_threads=1, seed=seed, return_noise=1.0,
+                                 return_noise_persistence=share)  # fmt: skip
+
+    biased = policy(1.0)
+    first = biased.predicted_returns(obs, candidates) - exact
+    second = biased.predicted_returns(obs, candidates) - exact
+    # all of it persistent: the same error for the same candidates at every call
+    assert torch.allclose(first, second, atol=1e-3 * float(first.std()))
+    # and linear in the action sequences: a candidate halfway between two others
+    # gets the mean of their errors (the standardization is shared by the call)
+    middle = candidates.clone()
+    middle[0, 0] = 0.5 * (candidates[0, 1] + candidates[0, 2])
+    shifted = (
+        biased.predicted_returns(obs, middle)[0]
+        - GroundTruthPolicy(env, horizon=3, n_threads=1).predicted_returns(obs, middle)[0]
+    )
+    slope_check = shifted[0] - 0.5 * (shifted[1] + shifted[2])
+    assert abs(float(slope_check)) < 1e-3 * float(shifted.std())
+    assert not torch.allclose(
+        policy(1.0, seed=1).predicted_returns(obs, candidates) - exact, first
+    )  # fmt: skip  (another seed, another direction)
+    # the total noise keeps its size: the persistent part only replaces the fresh part
+    _, drops = GroundTruthPolicy(env, horizon=3, n_threads=1).returns_and_drops(obs, candidates)
+    assert not bool(drops.any())  # so the spread is that of all candidates
+    spread = float(exact[0].std())
+    assert float(first.std()) == pytest.approx(spread, rel=0.05)
+    half = policy(0.5)
+    a, b = (half.predicted_returns(obs, candidates) - exact for _ in range(2))
+    correlation = float(torch.corrcoef(torch.cat([a, b]))[0, 1])
+    assert 0.2 < correlation < 0.8  # half shared between calls, half fresh
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"persistence must be a share in \[0, 1\]"):
+            GroundTruthPolicy(env, return_noise=1.0, return_noise_persistence=bad)
+
+
 def test_predict_follows_the_sb3_contract_and_plans_reproducibly():
     vec = make_vec_env("PTL-Baoding-Big-v0", n_envs=1, seed=0)
     policy = GroundTruthPolicy(vec, horizon=2, n_samples=8, seed=1, n_threads=1)
@@ -244,3 +286,24 @@ def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(
     with pytest.raises(SystemExit):
         example.main()
     assert "--return-noise must be a finite number >= 0" in capsys.readouterr().err
+
+
+def test_noisy_oracle_example_records_its_persistent_share(tmp_path, monkeypatch, capsys):
+    import json
+    import sys
+
+    example = _ground_truth_example()
+    output = tmp_path / "biased.jsonl"
+    command = ["ground_truth.py", "--n-samples", "8", "--horizon", "2", "--threads", "1",
+               "--episodes", "1", "--return-noise", "1", "--output", str(output)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", [*command, "--return-noise-persistence", "0.5"])
+    example.main()
+    header = json.loads(output.read_text().splitlines()[0])["settings"]
+    assert header["return_noise"] == 1.0 and header["return_noise_persistence"] == 0.5
+    assert "return noise 1, 0.5 of it persistent (rank correlation" in capsys.readouterr().out
+    for bad in (["--return-noise-persistence", "1.2"],
+                ["--return-noise", "0", "--return-noise-persistence", "0.5"]):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", [*command, *bad])
+        with pytest.raises(SystemExit):
+            example.main()
+        assert "--return-noise-persistence must be in [0, 1]" in capsys.readouterr().err
