@@ -26,8 +26,10 @@ returns plus noise of EPS times the spread of the returns of the candidates that
 (Spearman against the exact returns over all candidates and among those that keep
 the balls, and the top-tenth overlap), as ``benchmarks/refit_probe.py
 --ranking-states`` measures learned models: a few EPS values show what ranking the
-task needs. ``--return-noise-persistence P`` makes the share P of that noise a bias
-that stays all episode, as a model's errors do, rather than fresh luck per step.
+task needs. ``--return-noise-bias P`` makes the share P of that noise a bias
+along a direction of the action sequences, as a model's errors are, rather than
+fresh luck per candidate; ``--return-noise-memory RHO`` is how much of that
+direction carries over to the next step (1, the default: all episode).
 """
 
 from __future__ import annotations
@@ -89,9 +91,12 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     return_noise = float(getattr(args, "return_noise", 0.0))
     if return_noise:  # absent at 0, so the files of exact oracles keep their header
         settings["return_noise"] = return_noise
-    persistence = float(getattr(args, "return_noise_persistence", 0.0))
-    if persistence:  # absent at 0, so the files of independent noise keep their header
-        settings["return_noise_persistence"] = persistence
+    bias = float(getattr(args, "return_noise_bias", 0.0))
+    if bias:  # absent at 0, so the files of independent noise keep their header
+        settings["return_noise_bias"] = bias
+        memory = float(getattr(args, "return_noise_memory", 1.0))
+        if memory != 1.0:  # absent at 1, the bias fixed for the episode
+            settings["return_noise_memory"] = memory
     return settings
 
 
@@ -154,11 +159,18 @@ def main() -> None:
         help="noise on the exact returns, in units of their spread (0: exact)",
     )
     parser.add_argument(
-        "--return-noise-persistence",
+        "--return-noise-bias",
         type=float,
         default=0.0,
         metavar="P",
-        help="share of that noise that is a bias fixed for the episode (0: independent)",
+        help="share of that noise that is a bias along an action-space direction (0: independent)",
+    )
+    parser.add_argument(
+        "--return-noise-memory",
+        type=float,
+        default=1.0,
+        metavar="RHO",
+        help="step-to-step correlation of the bias's direction (1: fixed all episode)",
     )
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
@@ -183,11 +195,13 @@ def main() -> None:
         return
     if not math.isfinite(args.return_noise) or args.return_noise < 0:
         parser.error(f"--return-noise must be a finite number >= 0, got {args.return_noise}")
-    if not 0.0 <= args.return_noise_persistence <= 1.0 or (
-        args.return_noise_persistence and not args.return_noise
+    if not 0.0 <= args.return_noise_bias <= 1.0 or (
+        args.return_noise_bias and not args.return_noise
     ):
-        parser.error(f"--return-noise-persistence must be in [0, 1], with --return-noise > 0; "
-                     f"got {args.return_noise_persistence}")  # fmt: skip
+        parser.error(f"--return-noise-bias must be in [0, 1], with --return-noise > 0; "
+                     f"got {args.return_noise_bias}")  # fmt: skip
+    if not 0.0 <= args.return_noise_memory <= 1.0:
+        parser.error(f"--return-noise-memory must be in [0, 1], got {args.return_noise_memory}")
     if not 0 <= args.first_episode < args.episodes:
         parser.error(f"--first-episode must be in [0, --episodes), got {args.first_episode}")
     settings = planner_settings(args)
@@ -237,8 +251,9 @@ def print_table(
     label = "ground truth (simulator as model)"
     if header.get("return_noise"):
         label = f"ground truth, return noise {header['return_noise']:g}"
-        if header.get("return_noise_persistence"):
-            label += f", {header['return_noise_persistence']:g} of it persistent"
+        if header.get("return_noise_bias"):
+            label += f", {header['return_noise_bias']:g} of it a bias"
+            label += f" (memory {header.get('return_noise_memory', 1.0):g})"
         if ranking:
             label += f" ({ranking_text(ranking)})"
     # (RT, ST) from the runs above, or from a fresh env when every episode was in the file

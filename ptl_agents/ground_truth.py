@@ -11,9 +11,9 @@ hold pose. It is slow: each candidate step is 40 physics substeps.
 With ``return_noise`` > 0 the oracle scores candidates with noise added to their exact
 returns, so that it ranks them only as well as a learned model might: a calibration
 of how good a model's ranking has to be before the planner does the task. With
-``return_noise_persistence`` > 0 part of that noise is a model-like bias rather than
-independent luck: the same for candidates that differ in the same direction, and the
-same all episode long.
+``return_noise_bias`` > 0 part of that noise is a model-like bias rather than
+independent luck: alike for candidates that deviate alike, and, by
+``return_noise_memory``, carried over from step to step.
 """
 
 from __future__ import annotations
@@ -160,11 +160,14 @@ class GroundTruthPolicy:
         below); 0: exact. The noise is seeded by ``seed``, the episode (as the planner's
         deterministic noise) and the call, and :attr:`ranking` records, per call, how
         well the noisy scores still rank the candidates (:func:`ranking_quality`).
-    :param return_noise_persistence: the share (0 to 1) of the noise's variance that is
-        persistent: a linear function of the candidates' action sequences, standardized
-        over the candidates, along a direction drawn once per episode. Candidates that
-        deviate alike get alike errors and the planner is misled the same way at every
-        step, as by a biased model; 0: independent noise per candidate and call.
+    :param return_noise_bias: the share (0 to 1) of the noise's variance that is a bias:
+        a linear function of the candidates' action sequences along a random direction,
+        standardized over the candidates, so candidates that deviate alike get alike
+        errors, as from a model; 0: independent noise per candidate and call.
+    :param return_noise_memory: how the bias's direction carries over from one planning
+        step to the next: the correlation rho of an AR(1) walk of it (1: one direction
+        all episode, which misleads the planner the same way at every step; 0: a fresh
+        direction every step).
     """
 
     def __init__(
@@ -178,14 +181,18 @@ class GroundTruthPolicy:
         termination_penalty: float | None = None,
         n_threads: int | None = None,
         return_noise: float = 0.0,
-        return_noise_persistence: float = 0.0,
+        return_noise_bias: float = 0.0,
+        return_noise_memory: float = 1.0,
     ) -> None:
         if not math.isfinite(return_noise) or return_noise < 0:
             raise ValueError(f"return_noise must be a finite number >= 0, got {return_noise}")
-        if not 0.0 <= return_noise_persistence <= 1.0:  # NaN fails too
+        if not 0.0 <= return_noise_bias <= 1.0:  # NaN fails too
             raise ValueError(
-                f"return_noise_persistence must be a share in [0, 1], got "
-                f"{return_noise_persistence}"
+                f"return_noise_bias must be a share in [0, 1], got {return_noise_bias}"
+            )
+        if not 0.0 <= return_noise_memory <= 1.0:
+            raise ValueError(
+                f"return_noise_memory must be a correlation in [0, 1], got {return_noise_memory}"
             )
         envs = getattr(env, "envs", None)
         if envs is not None:
@@ -204,7 +211,9 @@ class GroundTruthPolicy:
             else termination_penalty
         )  # fmt: skip
         self.seed, self.return_noise = int(seed), float(return_noise)
-        self.return_noise_persistence = float(return_noise_persistence)
+        self.return_noise_bias = float(return_noise_bias)
+        self.return_noise_memory = float(return_noise_memory)
+        self._bias_direction: torch.Tensor | None = None
         #: per scoring call with ``return_noise`` > 0: :func:`ranking_quality` of the noisy
         #: scores against the exact returns
         self.ranking: list[dict[str, float]] = []
@@ -224,20 +233,30 @@ class GroundTruthPolicy:
         kept = returns[0][~drops[0]]
         spread = (kept if kept.numel() >= 2 else returns[0]).std()
         noise = torch.randn(returns.shape, generator=generator, dtype=returns.dtype)
-        share = self.return_noise_persistence
+        share = self.return_noise_bias
         if share > 0:
-            # the direction depends on the episode only, so the bias persists across calls
-            direction = torch.randn(
-                actions[0, 0].numel(),
-                generator=torch.Generator().manual_seed((episode_seed - 1) % 2**63),
-                dtype=returns.dtype,
-            )
+            direction = self._next_bias_direction(actions[0, 0].numel(), episode_seed,
+                                                  generator, returns.dtype)  # fmt: skip
             projection = actions[0].reshape(actions.shape[1], -1).to(returns.dtype) @ direction
             bias = (projection - projection.mean()) / projection.std().clamp(min=1e-12)
             noise = math.sqrt(1.0 - share) * noise + math.sqrt(share) * bias.reshape(noise.shape)
         noisy = returns + self.return_noise * spread * noise
         self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0]))
         return noisy
+
+    def _next_bias_direction(
+        self, size: int, episode_seed: int, generator: torch.Generator, dtype: torch.dtype
+    ) -> torch.Tensor:
+        """The bias direction of this call: the episode's first, then an AR(1) step of it
+        (the step's innovation from the call's generator, after its independent noise)."""
+        rho = self.return_noise_memory
+        if self._calls_this_episode == 1 or self._bias_direction is None:
+            first = torch.Generator().manual_seed((episode_seed - 1) % 2**63)
+            self._bias_direction = torch.randn(size, generator=first, dtype=dtype)
+        elif rho < 1.0:
+            fresh = torch.randn(size, generator=generator, dtype=dtype)
+            self._bias_direction = rho * self._bias_direction + math.sqrt(1 - rho**2) * fresh
+        return self._bias_direction
 
     @torch.no_grad()
     def returns_and_drops(

@@ -107,20 +107,20 @@ def test_return_noise_degrades_the_ranking_reproducibly():
             GroundTruthPolicy(env, return_noise=bad)
 
 
-def test_persistent_return_noise_is_a_bias_along_one_direction_per_episode():
+def test_biased_return_noise_is_linear_in_the_actions_and_walks_by_its_memory():
     env, rng = _advanced_env("PTL-Baoding-Big-v0")
     obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
     candidates = torch.as_tensor(rng.uniform(-0.3, 0.3, (1, 40, 3, 24)), dtype=torch.float32)
     exact = GroundTruthPolicy(env, horizon=3, n_threads=1).predicted_returns(obs, candidates)
 
-    def policy(share, seed=0):
+    def policy(share, seed=0, memory=1.0):
         return GroundTruthPolicy(env, horizon=3, n_threads=1, seed=seed, return_noise=1.0,
-                                 return_noise_persistence=share)  # fmt: skip
+                                 return_noise_bias=share, return_noise_memory=memory)  # fmt: skip
 
     biased = policy(1.0)
     first = biased.predicted_returns(obs, candidates) - exact
     second = biased.predicted_returns(obs, candidates) - exact
-    # all of it persistent: the same error for the same candidates at every call
+    # all of it a bias with full memory: the same error for the same candidates at every call
     assert torch.allclose(first, second, atol=1e-3 * float(first.std()))
     # and linear in the action sequences: a candidate halfway between two others
     # gets the mean of their errors (the standardization is shared by the call)
@@ -135,7 +135,7 @@ def test_persistent_return_noise_is_a_bias_along_one_direction_per_episode():
     assert not torch.allclose(
         policy(1.0, seed=1).predicted_returns(obs, candidates) - exact, first
     )  # fmt: skip  (another seed, another direction)
-    # the total noise keeps its size: the persistent part only replaces the fresh part
+    # the total noise keeps its size: the bias only replaces the fresh part
     _, drops = GroundTruthPolicy(env, horizon=3, n_threads=1).returns_and_drops(obs, candidates)
     assert not bool(drops.any())  # so the spread is that of all candidates
     spread = float(exact[0].std())
@@ -144,9 +144,26 @@ def test_persistent_return_noise_is_a_bias_along_one_direction_per_episode():
     a, b = (half.predicted_returns(obs, candidates) - exact for _ in range(2))
     correlation = float(torch.corrcoef(torch.cat([a, b]))[0, 1])
     assert 0.2 < correlation < 0.8  # half shared between calls, half fresh
+
+    def call_correlation(memory, calls=2):
+        walking = policy(1.0, memory=memory)
+        errors = [biased_error(walking) for _ in range(calls)]
+        return float(torch.corrcoef(torch.cat([errors[0], errors[-1]]))[0, 1])
+
+    def biased_error(walking):
+        return walking.predicted_returns(obs, candidates) - exact
+
+    # memory 0: a fresh direction each call; in between, the direction drifts
+    assert abs(call_correlation(0.0)) < 0.5
+    assert call_correlation(0.9) > 0.6
+    assert call_correlation(0.9, calls=10) < call_correlation(0.9)
+    assert call_correlation(1.0, calls=10) > 0.999
     for bad in (-0.1, 1.5, float("nan")):
-        with pytest.raises(ValueError, match=r"persistence must be a share in \[0, 1\]"):
-            GroundTruthPolicy(env, return_noise=1.0, return_noise_persistence=bad)
+        with pytest.raises(ValueError, match=r"bias must be a share in \[0, 1\]"):
+            GroundTruthPolicy(env, return_noise=1.0, return_noise_bias=bad)
+        with pytest.raises(ValueError, match=r"memory must be a correlation in \[0, 1\]"):
+            GroundTruthPolicy(env, return_noise=1.0, return_noise_bias=0.5,
+                              return_noise_memory=bad)  # fmt: skip
 
 
 def test_predict_follows_the_sb3_contract_and_plans_reproducibly():
@@ -288,7 +305,7 @@ def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(
     assert "--return-noise must be a finite number >= 0" in capsys.readouterr().err
 
 
-def test_noisy_oracle_example_records_its_persistent_share(tmp_path, monkeypatch, capsys):
+def test_noisy_oracle_example_records_its_bias_share_and_memory(tmp_path, monkeypatch, capsys):
     import json
     import sys
 
@@ -296,14 +313,21 @@ def test_noisy_oracle_example_records_its_persistent_share(tmp_path, monkeypatch
     output = tmp_path / "biased.jsonl"
     command = ["ground_truth.py", "--n-samples", "8", "--horizon", "2", "--threads", "1",
                "--episodes", "1", "--return-noise", "1", "--output", str(output)]  # fmt: skip
-    monkeypatch.setattr(sys, "argv", [*command, "--return-noise-persistence", "0.5"])
+    monkeypatch.setattr(sys, "argv", [*command, "--return-noise-bias", "0.5",
+                                      "--return-noise-memory", "0.8"])  # fmt: skip
     example.main()
     header = json.loads(output.read_text().splitlines()[0])["settings"]
-    assert header["return_noise"] == 1.0 and header["return_noise_persistence"] == 0.5
-    assert "return noise 1, 0.5 of it persistent (rank correlation" in capsys.readouterr().out
-    for bad in (["--return-noise-persistence", "1.2"],
-                ["--return-noise", "0", "--return-noise-persistence", "0.5"]):  # fmt: skip
+    assert header["return_noise"] == 1.0 and header["return_noise_bias"] == 0.5
+    assert header["return_noise_memory"] == 0.8
+    out = capsys.readouterr().out
+    assert "return noise 1, 0.5 of it a bias (memory 0.8) (rank correlation" in out
+    for bad in (["--return-noise-bias", "1.2"],
+                ["--return-noise", "0", "--return-noise-bias", "0.5"]):  # fmt: skip
         monkeypatch.setattr(sys, "argv", [*command, *bad])
         with pytest.raises(SystemExit):
             example.main()
-        assert "--return-noise-persistence must be in [0, 1]" in capsys.readouterr().err
+        assert "--return-noise-bias must be in [0, 1]" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", [*command, "--return-noise-memory", "-0.5"])
+    with pytest.raises(SystemExit):
+        example.main()
+    assert "--return-noise-memory must be in [0, 1]" in capsys.readouterr().err
