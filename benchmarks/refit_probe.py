@@ -27,7 +27,12 @@ correlation of the two and the share of the model's top tenth that is in the tru
 tenth are averaged (``rank_correlation``, ``top_tenth_overlap``; 1 is perfect, 0 is
 chance for the correlation and 0.1 for the overlap), with the share of the model's top
 tenth that truly drops a ball within the horizon (``top_tenth_drops``: what a planner
-that trusts the model's best candidates risks). ``--ranking-plan NAME=VALUE`` draws the
+that trusts the model's best candidates risks), how far MPPI's first action under the
+model's scores lands from the one under the true returns, relative to the true
+update (``step_error``), and the mean cosine of those action errors at consecutive
+ranked states (``step_error_persistence``: near 0 for fresh luck, near 1 for a bias
+that pushes the plan the same way; rank at every step, ``--ranking-every 1``, to read
+it beside the noisy oracle's, which is per step). ``--ranking-plan NAME=VALUE`` draws the
 candidates with other MPPI settings (e.g. ``sigma=0.9``, PDDM's, to compare with the
 noisy oracle of ``examples/ground_truth.py --return-noise``).
 
@@ -57,6 +62,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import pathlib
 import re
 import time
@@ -80,7 +86,9 @@ from ptl_agents.ground_truth import (
     RANKING_MEASURES,
     GroundTruthPolicy,
     mean_ranking,
+    planned_step_error,
     ranking_quality,
+    step_error_persistence,
 )
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
@@ -198,7 +206,9 @@ def ranking_scores(
     """Per agent the means over states of :func:`~ptl_agents.ground_truth.ranking_quality`
     against the simulator's returns: rank correlation (all candidates, and among those
     that keep the balls), top-tenth overlap, and the share of its top tenth that truly
-    drops within the horizon.
+    drops within the horizon; with MPPI candidates, how far MPPI's first action lands
+    from the true returns' (``step_error``) and how alike those errors are from one
+    ranked state to the next (``step_error_persistence``, ``every`` steps apart).
 
     ``driver`` (the run's model) plans episodes of ``env`` deterministically; at every
     ``every``-th of its steps, ``n_states`` in all, the same candidates are scored by every
@@ -217,6 +227,8 @@ def ranking_scores(
                                n_threads=threads)  # fmt: skip
     generator = torch.Generator().manual_seed(seed)
     measured: list[list[dict[str, float]]] = [[] for _ in agents]
+    kappa = getattr(sampler, "kappa", None)  # MPPI's: the step errors need its weights
+    step_errors: list[list[torch.Tensor | None]] = [[] for _ in agents]
     obs, _ = env.reset(seed=seed)
     state, start = None, True
     for step in range(n_states * every):
@@ -226,17 +238,27 @@ def ranking_scores(
                                     policy.action_dim)  # fmt: skip
             candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
             true, drops = oracle.returns_and_drops(obs_t, candidates)
-            for agent, records in zip(agents, measured, strict=True):
+            for agent, records, errors in zip(agents, measured, step_errors, strict=True):
                 predicted = agent.policy.predicted_returns(obs_t, candidates,
                                                            risk_aversion=risk)[0]  # fmt: skip
-                records.append(ranking_quality(predicted, true[0], drops[0]))
+                records.append(ranking_quality(predicted, true[0], drops[0], candidates[0],
+                                               kappa))  # fmt: skip
+                if kappa is not None:
+                    errors.append(planned_step_error(predicted, true[0], candidates[0], kappa))
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)
         start = terminated or truncated
         if start:
             obs, _ = env.reset()
-    return [mean_ranking(records) for records in measured]
+            for errors in step_errors:
+                errors.append(None)  # the next state does not follow this one
+    means = [mean_ranking(records) for records in measured]
+    for mean, errors in zip(means, step_errors, strict=True):
+        persistence = step_error_persistence(errors)
+        if math.isfinite(persistence):
+            mean["step_error_persistence"] = persistence
+    return means
 
 
 def write_atomically(path: pathlib.Path, text: str) -> None:

@@ -58,7 +58,12 @@ from ptl_agents.evaluation import (
     policy_episodes,
     row_from_episodes,
 )
-from ptl_agents.ground_truth import RANKING_MEASURES, GroundTruthPolicy, mean_ranking
+from ptl_agents.ground_truth import (
+    RANKING_MEASURES,
+    GroundTruthPolicy,
+    mean_ranking,
+    step_error_persistence,
+)
 from ptl_agents.metrics import EpisodeMetrics
 from ptl_agents.planners import MPPIPlanner
 from ptl_agents.presets import evaluation_planner
@@ -128,9 +133,11 @@ def episode_from_line(line: dict[str, Any]) -> EpisodeMetrics:
 
 
 def ranking_text(ranking: dict[str, float]) -> str:
-    """``"rank correlation 0.61, kept 0.35, top tenth 0.30"`` (the measures present)."""
+    """``"rank correlation 0.61, kept 0.35, top tenth 0.30, step error 0.90, persistence
+    0.05"`` (the measures present)."""
     names = {"rank_correlation": "rank correlation", "kept_rank_correlation": "kept",
-             "top_tenth_overlap": "top tenth"}  # fmt: skip
+             "top_tenth_overlap": "top tenth", "step_error": "step error",
+             "step_error_persistence": "persistence"}  # fmt: skip
     return ", ".join(f"{names[k]} {ranking[k]:.2f}" for k in names if k in ranking)
 
 
@@ -228,6 +235,9 @@ def main() -> None:
                                                   first_episode=k)  # fmt: skip
         episodes.extend(new)
         line = {**dataclasses.asdict(new[0]), **mean_ranking(policy.ranking)}
+        persistence = step_error_persistence(policy.step_errors)
+        if math.isfinite(persistence):
+            line["step_error_persistence"] = persistence
         lines.append(line)
         if args.output:
             with open(args.output, "a") as handle:

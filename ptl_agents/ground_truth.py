@@ -44,8 +44,40 @@ def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1)
     return len(mine & set(torch.topk(true, k).indices.tolist())) / k
 
 
+def planned_action(scores: torch.Tensor, candidates: torch.Tensor, kappa: float) -> torch.Tensor:
+    """MPPI's first action (A,) from scores (N,) of candidates (N, H, A): their first
+    actions averaged with weights ``exp(kappa * score)``."""
+    weights = torch.softmax(kappa * scores.double(), dim=0)
+    return weights @ candidates[:, 0].double()
+
+
+def planned_step_error(
+    predicted: torch.Tensor, true: torch.Tensor, candidates: torch.Tensor, kappa: float
+) -> torch.Tensor:
+    """How far (A,) MPPI's first action under ``predicted`` scores lands from the one
+    under the true returns, for the same candidates (N, H, A)."""
+    return planned_action(predicted, candidates, kappa) - planned_action(true, candidates, kappa)
+
+
+def step_error_persistence(errors: list[torch.Tensor | None]) -> float:
+    """Mean cosine between consecutive :func:`planned_step_error` vectors (``None``
+    breaks the chain, e.g. at an episode's start): about 0 when the scores' errors are
+    fresh each step, near 1 when they push the plan the same way step after step, as a
+    biased model's do; nan without a consecutive pair."""
+    cosines = [
+        float(torch.nn.functional.cosine_similarity(a, b, dim=0))
+        for a, b in zip(errors, errors[1:], strict=False)
+        if a is not None and b is not None and bool(a.any()) and bool(b.any())
+    ]
+    return sum(cosines) / len(cosines) if cosines else math.nan
+
+
 def ranking_quality(
-    predicted: torch.Tensor, true: torch.Tensor, drops: torch.Tensor
+    predicted: torch.Tensor,
+    true: torch.Tensor,
+    drops: torch.Tensor,
+    candidates: torch.Tensor | None = None,
+    kappa: float | None = None,
 ) -> dict[str, float]:
     """How well scores (N,) rank candidates against their true returns (N,).
 
@@ -53,24 +85,35 @@ def ranking_quality(
     that drop a ball (``drops``, (N,) bool) and those that keep them can dominate;
     ``kept_rank_correlation``: Spearman among the candidates that keep the balls (nan
     with fewer than 3); ``top_tenth_overlap``: :func:`top_overlap`; ``top_tenth_drops``:
-    the share of the best tenth by ``predicted`` that drops.
+    the share of the best tenth by ``predicted`` that drops. With the ``candidates``
+    (N, H, A) and MPPI's ``kappa``, ``step_error``: the size of
+    :func:`planned_step_error` relative to the true plan's move away from the plain
+    mean of the candidates' first actions (0: MPPI acts as on the true returns; about
+    1 or more: its action is as far off as the true update is large).
     """
     k = max(1, int(round(0.1 * predicted.shape[0])))
     kept = ~drops
     top = torch.topk(predicted, k).indices
-    return {
+    quality = {
         "rank_correlation": rank_correlation(predicted, true),
         "kept_rank_correlation": (
             rank_correlation(predicted[kept], true[kept]) if int(kept.sum()) >= 3 else float("nan")
         ),  # fmt: skip
         "top_tenth_overlap": top_overlap(predicted, true),
         "top_tenth_drops": float(drops[top].double().mean()),
+        "step_error": math.nan,
     }
+    if candidates is not None and kappa is not None:
+        true_move = planned_action(true, candidates, kappa) - candidates[:, 0].double().mean(0)
+        error = planned_step_error(predicted, true, candidates, kappa)
+        quality["step_error"] = float(error.norm() / true_move.norm().clamp(min=1e-12))
+    return quality
 
 
-#: The measures of :func:`ranking_quality`, in table order.
+#: The measures of :func:`ranking_quality`, in table order, and the persistence of the
+#: step errors over consecutive states (:func:`step_error_persistence`).
 RANKING_MEASURES = ("rank_correlation", "kept_rank_correlation", "top_tenth_overlap",
-                    "top_tenth_drops")  # fmt: skip
+                    "top_tenth_drops", "step_error", "step_error_persistence")  # fmt: skip
 
 
 def mean_ranking(records: list[dict[str, float]]) -> dict[str, float]:
@@ -217,6 +260,9 @@ class GroundTruthPolicy:
         #: per scoring call with ``return_noise`` > 0: :func:`ranking_quality` of the noisy
         #: scores against the exact returns
         self.ranking: list[dict[str, float]] = []
+        #: per MPPI scoring call with ``return_noise`` > 0: :func:`planned_step_error`,
+        #: ``None`` where an episode starts (for :func:`step_error_persistence`)
+        self.step_errors: list[torch.Tensor | None] = []
         self._calls_this_episode = 0
 
     def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -241,7 +287,10 @@ class GroundTruthPolicy:
             bias = (projection - projection.mean()) / projection.std().clamp(min=1e-12)
             noise = math.sqrt(1.0 - share) * noise + math.sqrt(share) * bias.reshape(noise.shape)
         noisy = returns + self.return_noise * spread * noise
-        self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0]))
+        kappa = getattr(self.planner, "kappa", None)  # MPPI's; None for CEM and random
+        self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0], actions[0], kappa))
+        if kappa is not None:
+            self.step_errors.append(planned_step_error(noisy[0], returns[0], actions[0], kappa))
         return noisy
 
     def _next_bias_direction(
@@ -293,6 +342,7 @@ class GroundTruthPolicy:
         obs_t = torch.as_tensor(obs.reshape(1, -1))
         if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
             self._calls_this_episode = 0
+            self.step_errors.append(None)
         mean = torch.as_tensor(
             warm_start_means(state, episode_start, 1, self.horizon, self.action_dim)
         )
@@ -306,7 +356,10 @@ __all__ = [
     "GroundTruthPolicy",
     "SimulatorDynamics",
     "mean_ranking",
+    "planned_action",
+    "planned_step_error",
     "rank_correlation",
     "ranking_quality",
+    "step_error_persistence",
     "top_overlap",
 ]

@@ -1,5 +1,7 @@
 """The simulator as the planner's model: HandEnv.simulate and GroundTruthPolicy."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -331,3 +333,48 @@ def test_noisy_oracle_example_records_its_bias_share_and_memory(tmp_path, monkey
     with pytest.raises(SystemExit):
         example.main()
     assert "--return-noise-memory must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_step_errors_measure_how_far_and_how_alike_the_plan_is_pushed():
+    from ptl_agents.ground_truth import (
+        planned_action,
+        planned_step_error,
+        ranking_quality,
+        step_error_persistence,
+    )
+
+    rng = np.random.default_rng(0)
+    candidates = torch.as_tensor(rng.uniform(-1, 1, (50, 3, 4)))
+    true = torch.as_tensor(rng.normal(size=50))
+    drops = torch.zeros(50, dtype=torch.bool)
+    # a sharp kappa picks the best candidate's first action
+    assert torch.allclose(planned_action(true, candidates, 1e4), candidates[int(true.argmax()), 0])
+    assert float(planned_step_error(true, true, candidates, 20.0).abs().max()) == 0.0
+    exact = ranking_quality(true, true, drops, candidates, 20.0)
+    assert exact["step_error"] == 0.0
+    assert math.isnan(ranking_quality(true, true, drops)["step_error"])  # no candidates given
+    wrong = ranking_quality(-true, true, drops, candidates, 20.0)
+    assert wrong["step_error"] > 1.0  # the opposite order moves the plan the other way
+    a, b = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
+    assert step_error_persistence([a, a, a]) == pytest.approx(1.0)
+    assert step_error_persistence([a, -a]) == pytest.approx(-1.0)
+    assert step_error_persistence([a, b, None, a, 2 * a]) == pytest.approx(0.5)  # (0 + 1) / 2
+    assert math.isnan(step_error_persistence([a, None, b]))
+
+
+def test_noisy_oracle_records_step_errors_that_persist_only_when_biased():
+    from ptl_agents.ground_truth import step_error_persistence
+
+    env, rng = _advanced_env("PTL-Baoding-Big-v0")
+    obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
+    candidates = torch.as_tensor(rng.uniform(-0.3, 0.3, (1, 40, 3, 24)), dtype=torch.float32)
+
+    def persistence(**noise):
+        policy = GroundTruthPolicy(env, horizon=3, n_threads=1, return_noise=1.0, **noise)
+        for _ in range(6):
+            policy.predicted_returns(obs, candidates)
+        assert len(policy.step_errors) == 6 and all(r["step_error"] > 0 for r in policy.ranking)
+        return step_error_persistence(policy.step_errors)
+
+    assert persistence(return_noise_bias=1.0) == pytest.approx(1.0)
+    assert abs(persistence()) < 0.5  # fresh noise pushes the plan a fresh way each call

@@ -188,6 +188,10 @@ def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> No
     scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1, every=2)
     assert scores[0]["rank_correlation"] == pytest.approx(1.0)
     assert scores[0]["top_tenth_overlap"] == 1.0
+    assert scores[0]["step_error"] == pytest.approx(0.0, abs=1e-9)  # MPPI acts as on the truth
+    assert scores[1]["step_error"] > 0.0  # the model's scores move the plan elsewhere
+    assert -1.0 <= scores[1]["step_error_persistence"] <= 1.0
+    assert "step_error_persistence" not in scores[0]  # no error, nothing to persist
     assert all(0.0 <= score["top_tenth_drops"] <= 1.0 for score in scores)
     # the tiny model knows little: it ranks worse than the truth, within the measures' range
     assert -1.0 <= scores[1]["rank_correlation"] < 1.0
