@@ -62,7 +62,6 @@ import argparse
 import csv
 import io
 import json
-import math
 import pathlib
 import re
 import time
@@ -88,7 +87,6 @@ from ptl_agents.ground_truth import (
     mean_ranking,
     planned_step_error,
     ranking_quality,
-    step_error_persistence,
 )
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
@@ -241,10 +239,11 @@ def ranking_scores(
             for agent, records, errors in zip(agents, measured, step_errors, strict=True):
                 predicted = agent.policy.predicted_returns(obs_t, candidates,
                                                            risk_aversion=risk)[0]  # fmt: skip
-                records.append(ranking_quality(predicted, true[0], drops[0], candidates[0],
-                                               kappa))  # fmt: skip
+                error = None
                 if kappa is not None:
-                    errors.append(planned_step_error(predicted, true[0], candidates[0], kappa))
+                    error = planned_step_error(predicted, true[0], candidates[0], kappa)
+                    errors.append(error)
+                records.append(ranking_quality(predicted, true[0], drops[0], error))
         action, state = driver.predict(obs, state, episode_start=np.array([start]),
                                        deterministic=True)  # fmt: skip
         obs, _, terminated, truncated, _ = env.step(action)
@@ -253,12 +252,8 @@ def ranking_scores(
             obs, _ = env.reset()
             for errors in step_errors:
                 errors.append(None)  # the next state does not follow this one
-    means = [mean_ranking(records) for records in measured]
-    for mean, errors in zip(means, step_errors, strict=True):
-        persistence = step_error_persistence(errors)
-        if math.isfinite(persistence):
-            mean["step_error_persistence"] = persistence
-    return means
+    return [mean_ranking(records, errors)
+            for records, errors in zip(measured, step_errors, strict=True)]  # fmt: skip
 
 
 def write_atomically(path: pathlib.Path, text: str) -> None:

@@ -58,12 +58,7 @@ from ptl_agents.evaluation import (
     policy_episodes,
     row_from_episodes,
 )
-from ptl_agents.ground_truth import (
-    RANKING_MEASURES,
-    GroundTruthPolicy,
-    mean_ranking,
-    step_error_persistence,
-)
+from ptl_agents.ground_truth import RANKING_MEASURES, GroundTruthPolicy, mean_ranking
 from ptl_agents.metrics import EpisodeMetrics
 from ptl_agents.planners import MPPIPlanner
 from ptl_agents.presets import evaluation_planner
@@ -234,10 +229,7 @@ def main() -> None:
         new, thresholds, policy = policy_episodes(build, args.env, 1, args.seed,
                                                   first_episode=k)  # fmt: skip
         episodes.extend(new)
-        line = {**dataclasses.asdict(new[0]), **mean_ranking(policy.ranking)}
-        persistence = step_error_persistence(policy.step_errors)
-        if math.isfinite(persistence):
-            line["step_error_persistence"] = persistence
+        line = {**dataclasses.asdict(new[0]), **mean_ranking(policy.ranking, policy.step_errors)}
         lines.append(line)
         if args.output:
             with open(args.output, "a") as handle:

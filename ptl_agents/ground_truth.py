@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ptl_agents.planners import make_planner, rollout_returns, split_reward
+from ptl_agents.planners import make_planner, mppi_weights, rollout_returns, split_reward
 from ptl_agents.policies import warm_start_means
 
 
@@ -46,17 +46,22 @@ def top_overlap(predicted: torch.Tensor, true: torch.Tensor, share: float = 0.1)
 
 def planned_action(scores: torch.Tensor, candidates: torch.Tensor, kappa: float) -> torch.Tensor:
     """MPPI's first action (A,) from scores (N,) of candidates (N, H, A): their first
-    actions averaged with weights ``exp(kappa * score)``."""
-    weights = torch.softmax(kappa * scores.double(), dim=0)
-    return weights @ candidates[:, 0].double()
+    actions averaged with MPPI's weights (:func:`~ptl_agents.planners.mppi_weights`)."""
+    return mppi_weights(scores.double(), kappa) @ candidates[:, 0].double()
 
 
 def planned_step_error(
     predicted: torch.Tensor, true: torch.Tensor, candidates: torch.Tensor, kappa: float
 ) -> torch.Tensor:
     """How far (A,) MPPI's first action under ``predicted`` scores lands from the one
-    under the true returns, for the same candidates (N, H, A)."""
-    return planned_action(predicted, candidates, kappa) - planned_action(true, candidates, kappa)
+    under the true returns, for the same candidates (N, H, A), in units of the true
+    plan's move away from the plain mean of the candidates' first actions (its norm:
+    0 when MPPI acts as on the true returns; about 1 or more when its action is as far
+    off as the true update is long)."""
+    true_action = planned_action(true, candidates, kappa)
+    true_move = true_action - candidates[:, 0].double().mean(0)
+    error = planned_action(predicted, candidates, kappa) - true_action
+    return error / true_move.norm().clamp(min=1e-12)
 
 
 def step_error_persistence(errors: list[torch.Tensor | None]) -> float:
@@ -76,8 +81,7 @@ def ranking_quality(
     predicted: torch.Tensor,
     true: torch.Tensor,
     drops: torch.Tensor,
-    candidates: torch.Tensor | None = None,
-    kappa: float | None = None,
+    step_error: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """How well scores (N,) rank candidates against their true returns (N,).
 
@@ -85,29 +89,21 @@ def ranking_quality(
     that drop a ball (``drops``, (N,) bool) and those that keep them can dominate;
     ``kept_rank_correlation``: Spearman among the candidates that keep the balls (nan
     with fewer than 3); ``top_tenth_overlap``: :func:`top_overlap`; ``top_tenth_drops``:
-    the share of the best tenth by ``predicted`` that drops. With the ``candidates``
-    (N, H, A) and MPPI's ``kappa``, ``step_error``: the size of
-    :func:`planned_step_error` relative to the true plan's move away from the plain
-    mean of the candidates' first actions (0: MPPI acts as on the true returns; about
-    1 or more: its action is as far off as the true update is large).
+    the share of the best tenth by ``predicted`` that drops; ``step_error``: the norm of
+    the :func:`planned_step_error` given (nan without one).
     """
     k = max(1, int(round(0.1 * predicted.shape[0])))
     kept = ~drops
     top = torch.topk(predicted, k).indices
-    quality = {
+    return {
         "rank_correlation": rank_correlation(predicted, true),
         "kept_rank_correlation": (
             rank_correlation(predicted[kept], true[kept]) if int(kept.sum()) >= 3 else float("nan")
         ),  # fmt: skip
         "top_tenth_overlap": top_overlap(predicted, true),
         "top_tenth_drops": float(drops[top].double().mean()),
-        "step_error": math.nan,
+        "step_error": math.nan if step_error is None else float(step_error.norm()),
     }
-    if candidates is not None and kappa is not None:
-        true_move = planned_action(true, candidates, kappa) - candidates[:, 0].double().mean(0)
-        error = planned_step_error(predicted, true, candidates, kappa)
-        quality["step_error"] = float(error.norm() / true_move.norm().clamp(min=1e-12))
-    return quality
 
 
 #: The measures of :func:`ranking_quality`, in table order, and the persistence of the
@@ -116,15 +112,21 @@ RANKING_MEASURES = ("rank_correlation", "kept_rank_correlation", "top_tenth_over
                     "top_tenth_drops", "step_error", "step_error_persistence")  # fmt: skip
 
 
-def mean_ranking(records: list[dict[str, float]]) -> dict[str, float]:
+def mean_ranking(
+    records: list[dict[str, float]], step_errors: list[torch.Tensor | None] | None = None
+) -> dict[str, float]:
     """The mean of each :data:`RANKING_MEASURES` entry over records (nan entries left
     out: a state where fewer than 3 candidates keep the balls has no kept ranking; a
-    measure with no finite value is absent)."""
+    measure with no finite value is absent), with the :func:`step_error_persistence` of
+    ``step_errors`` where they have a consecutive pair."""
     means = {}
     for key in RANKING_MEASURES:
         values = [r[key] for r in records if math.isfinite(r.get(key, math.nan))]
         if values:
             means[key] = sum(values) / len(values)
+    persistence = step_error_persistence(step_errors or [])
+    if math.isfinite(persistence):
+        means["step_error_persistence"] = persistence
     return means
 
 
@@ -288,9 +290,11 @@ class GroundTruthPolicy:
             noise = math.sqrt(1.0 - share) * noise + math.sqrt(share) * bias.reshape(noise.shape)
         noisy = returns + self.return_noise * spread * noise
         kappa = getattr(self.planner, "kappa", None)  # MPPI's; None for CEM and random
-        self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0], actions[0], kappa))
+        error = None
         if kappa is not None:
-            self.step_errors.append(planned_step_error(noisy[0], returns[0], actions[0], kappa))
+            error = planned_step_error(noisy[0], returns[0], actions[0], kappa)
+            self.step_errors.append(error)
+        self.ranking.append(ranking_quality(noisy[0], returns[0], drops[0], error))
         return noisy
 
     def _next_bias_direction(
@@ -299,7 +303,7 @@ class GroundTruthPolicy:
         """The bias direction of this call: the episode's first, then an AR(1) step of it
         (the step's innovation from the call's generator, after its independent noise)."""
         rho = self.return_noise_memory
-        if self._calls_this_episode == 1 or self._bias_direction is None:
+        if self._bias_direction is None:  # the episode's first call
             first = torch.Generator().manual_seed((episode_seed - 1) % 2**63)
             self._bias_direction = torch.randn(size, generator=first, dtype=dtype)
         elif rho < 1.0:
@@ -341,7 +345,7 @@ class GroundTruthPolicy:
             raise ValueError("the observation passed to predict() contains NaN or inf")
         obs_t = torch.as_tensor(obs.reshape(1, -1))
         if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
-            self._calls_this_episode = 0
+            self._calls_this_episode, self._bias_direction = 0, None
             self.step_errors.append(None)
         mean = torch.as_tensor(
             warm_start_means(state, episode_start, 1, self.horizon, self.action_dim)

@@ -310,10 +310,15 @@ class MPPIPlanner(Planner):
         """One MPPI update: the filtered samples averaged with weights ``exp(kappa * R)``."""
         samples, _ = self.sample(mean, self._noise_generator(deterministic))
         returns = evaluate(obs, samples)
-        weights = torch.exp(self.kappa * (returns - returns.max(dim=1, keepdim=True).values))
-        weights = weights / (weights.sum(dim=1, keepdim=True) + 1e-10)
+        weights = mppi_weights(returns, self.kappa)
         new_mean = torch.einsum("bn,bnha->bha", weights, samples)
         return new_mean[:, 0], new_mean
+
+
+def mppi_weights(returns: torch.Tensor, kappa: float) -> torch.Tensor:
+    """MPPI's weights over the candidates (last axis): ``exp(kappa * R)``, normalized."""
+    weights = torch.exp(kappa * (returns - returns.max(dim=-1, keepdim=True).values))
+    return weights / (weights.sum(dim=-1, keepdim=True) + 1e-10)
 
 
 class CEMPlanner(Planner):

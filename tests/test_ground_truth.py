@@ -350,10 +350,10 @@ def test_step_errors_measure_how_far_and_how_alike_the_plan_is_pushed():
     # a sharp kappa picks the best candidate's first action
     assert torch.allclose(planned_action(true, candidates, 1e4), candidates[int(true.argmax()), 0])
     assert float(planned_step_error(true, true, candidates, 20.0).abs().max()) == 0.0
-    exact = ranking_quality(true, true, drops, candidates, 20.0)
+    exact = ranking_quality(true, true, drops, planned_step_error(true, true, candidates, 20.0))
     assert exact["step_error"] == 0.0
-    assert math.isnan(ranking_quality(true, true, drops)["step_error"])  # no candidates given
-    wrong = ranking_quality(-true, true, drops, candidates, 20.0)
+    assert math.isnan(ranking_quality(true, true, drops)["step_error"])  # no step error given
+    wrong = ranking_quality(-true, true, drops, planned_step_error(-true, true, candidates, 20.0))
     assert wrong["step_error"] > 1.0  # the opposite order moves the plan the other way
     a, b = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
     assert step_error_persistence([a, a, a]) == pytest.approx(1.0)
