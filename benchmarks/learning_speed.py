@@ -88,6 +88,12 @@ HALF_TRAINING: dict[str, Any] = {"max_gradient_steps": 750}
 #: evaluation planner's risk aversion ranks on the members' disagreement, and the drops
 #: come from plans that leave the data where the members agree and are wrong.
 INDEPENDENT_BATCHES: dict[str, Any] = {"member_batches": "independent"}
+#: Gaussian noise of std 0.1 on the training rollouts' executed actions (the [-1, 1]
+#: box). The executed action is MPPI's weighted mean, which varies little at a state,
+#: while its candidates deviate by about 0.2 per coordinate (sigma 0.3 filtered at beta
+#: 0.6): the noise puts data where the planner ranks, so the model can learn what an
+#: action changes rather than what the planner usually does there.
+ACTION_NOISE: dict[str, Any] = {"action_noise": 0.1}
 #: The learned drop risk in training and evaluation planning.
 DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
@@ -143,6 +149,12 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # on cpu_float32: a better model from the same data (more diverse members), where
     # three sources of more data at a weaker model stayed on the frontier (sessions 22-28)
     "training_n_200_independent_batches": {**TRAINING_N_200, **INDEPENDENT_BATCHES},
+    # on top of that: executed-action noise, for data around the planner's candidates
+    "training_n_200_independent_batches_action_noise": {
+        **TRAINING_N_200,
+        **INDEPENDENT_BATCHES,
+        **ACTION_NOISE,
+    },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best

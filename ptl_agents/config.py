@@ -83,6 +83,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
         f"null or a mapping with keys among {list(PLANNING_KEYS)}",
     ),
     "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
+    "action_noise": (
+        _optional(lambda v: _number(v) and v >= 0),
+        "null or a number >= 0 (std of Gaussian noise on the training rollouts' actions)",
+    ),
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),
     "device": (lambda v: isinstance(v, str), "a torch device name"),

@@ -26,6 +26,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, VectorizedActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
@@ -146,6 +147,12 @@ class PTLAgent(OffPolicyAlgorithm):
         preset explores with kappa 20 and evaluates risk-averse (see
         :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
+    :param action_noise: noise added to the planned actions of the training rollouts
+        (SB3's convention: an :class:`~stable_baselines3.common.noise.ActionNoise`, reset
+        at each episode's end), then clipped to the action box; a number s > 0 is
+        Gaussian noise of std s on every coordinate of the [-1, 1] actions. The planner
+        plans from the real states either way; evaluation (``deterministic=True``) and
+        the random phase are never noised. None or 0: none (PDDM).
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
         ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
         through ``env.get_attr("task")`` (or the env's own ``reward_fn``).
@@ -212,6 +219,7 @@ class PTLAgent(OffPolicyAlgorithm):
         drop_risk_classifier: bool | None = None,
         deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
+        action_noise: ActionNoise | float | None = None,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
         buffer_size: int = 200_000,
@@ -344,6 +352,7 @@ class PTLAgent(OffPolicyAlgorithm):
         #: one (the task's ``observation_symmetries``), used when ``symmetry_augmentation``.
         self.observation_symmetries: list[np.ndarray] = []
         self.exploration_kwargs = dict(exploration_kwargs or {})
+        self.action_noise = self._make_action_noise(action_noise)
         self.reward_threshold: float | None = None
         self.score_threshold: float | None = None
         self.random_rollouts_done = 0
@@ -532,9 +541,44 @@ class PTLAgent(OffPolicyAlgorithm):
         callback.update_locals(locals())
         return bool(callback.on_step())
 
+    def _make_action_noise(self, action_noise: ActionNoise | float | None) -> ActionNoise | None:
+        """``action_noise`` as an :class:`ActionNoise` (a number: Gaussian of that std)."""
+        if action_noise is None or isinstance(action_noise, ActionNoise):
+            return action_noise
+        if isinstance(action_noise, bool) or not isinstance(action_noise, int | float):
+            raise TypeError(f"action_noise must be an ActionNoise, a number >= 0 or None, "
+                            f"got {type(action_noise).__name__}")  # fmt: skip
+        if not math.isfinite(action_noise) or action_noise < 0:
+            raise ValueError(f"action_noise must be a finite number >= 0 (the std on the "
+                             f"[-1, 1] actions), got {action_noise}")  # fmt: skip
+        if action_noise == 0:
+            return None
+        shape = self.action_space.shape
+        return NormalActionNoise(np.zeros(shape), np.full(shape, float(action_noise)))
+
+    def _noised(self, actions: np.ndarray) -> np.ndarray:
+        """Training actions with the exploration noise added, clipped to [-1, 1]."""
+        if self.action_noise is None:
+            return actions
+        noise = np.asarray(self.action_noise(), dtype=actions.dtype).reshape(actions.shape)
+        return np.clip(actions + noise, -1.0, 1.0)
+
+    def _reset_action_noise(self, dones: np.ndarray) -> None:
+        """Restart the noise process of every env whose episode ended (SB3's order)."""
+        if self.action_noise is None:
+            return
+        if not isinstance(self.action_noise, VectorizedActionNoise):
+            if dones.any():
+                self.action_noise.reset()
+            return
+        indices = [int(i) for i in np.flatnonzero(dones)]
+        if indices:
+            self.action_noise.reset(indices=indices)
+
     def _restart_envs(self) -> None:
         self._last_obs = self.env.reset()
         self._last_episode_starts = np.ones(self.env.num_envs, dtype=bool)
+        self._reset_action_noise(self._last_episode_starts)
         self.replay_buffer.end_open_trajectories()
         self._tracker.reset()
         self._mpc_state = None
@@ -605,8 +649,9 @@ class PTLAgent(OffPolicyAlgorithm):
             )
             self._timers["plan"] += time.perf_counter() - start
             self._timers["plan_calls"] += 1
-            if not self._step_env(actions.cpu().numpy(), callback):
+            if not self._step_env(self._noised(actions.cpu().numpy()), callback):
                 return False
+            self._reset_action_noise(self._last_episode_starts)
             finished += int(self._last_episode_starts.sum())
         callback.on_rollout_end()
         return True

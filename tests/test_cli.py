@@ -50,6 +50,7 @@ def test_preset_then_file_then_overrides(tmp_path):
             "deterministic_planning.drop_risk_weight=0.2 needs a drop-risk classifier",
         ),
         ("drop_risk_classifier=maybe", "true, false or null"),
+        ("action_noise=-0.1", "action_noise: -0.1 \\(allowed: null or a number >= 0"),
         ("a.b.c=1", "may be nested"),
         ("horizon", "key=value"),
     ],

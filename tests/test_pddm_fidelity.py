@@ -9,6 +9,7 @@ import pytest
 import torch
 from point_mass import PointMassEnv
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 
 from ptl_agents import PTLAgent
 from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
@@ -214,3 +215,69 @@ def test_known_targets_survive_save_and_load(tmp_path):
     obs = agent.env.reset()
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0],
                                agent.predict(obs, deterministic=True)[0], atol=1e-6)  # fmt: skip
+
+
+class _CountingNoise(ActionNoise):
+    """A constant offset that counts its draws and resets (SB3's ActionNoise interface)."""
+
+    def __init__(self, offset: float, dim: int) -> None:
+        super().__init__()
+        self.offset, self.dim, self.draws, self.resets = offset, dim, 0, 0
+
+    def __call__(self) -> np.ndarray:
+        self.draws += 1
+        return np.full(self.dim, self.offset, dtype=np.float32)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_action_noise_moves_only_the_training_rollouts_actions():
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
+    plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(total_timesteps=4 + 10)
+    noise = _CountingNoise(0.25, 2)
+    noised = PTLAgent("MPCPolicy", env, seed=0, action_noise=noise, **kwargs)
+    noised.learn(total_timesteps=4 + 10)
+    a, b = plain.replay_buffer.transitions()["action"], noised.replay_buffer.transitions()["action"]
+    # the random phase is never noised; the first MPC step is planned from the same
+    # state by the same seeded planner, so it differs by the offset (clipped to the box)
+    np.testing.assert_array_equal(a[:4], b[:4])
+    np.testing.assert_allclose(b[4], np.clip(a[4] + 0.25, -1.0, 1.0), atol=1e-6)
+    assert noise.draws == 10  # one draw per MPC step
+    assert noise.resets >= 2  # at the MPC rollout's start and at its end
+    # evaluation plans without it
+    obs, _ = env.reset(seed=3)
+    before = noise.draws
+    noised.predict(obs, deterministic=True)
+    assert noise.draws == before
+
+
+def test_action_noise_number_is_seeded_gaussian_and_checked():
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
+    runs = [PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, **kwargs).learn(4 + 20)
+            for _ in range(2)]  # fmt: skip
+    plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(4 + 20)
+    first, second = (run.replay_buffer.transitions()["action"] for run in runs)
+    np.testing.assert_array_equal(first, second)
+    moved = first[4:] - plain.replay_buffer.transitions()["action"][4:]
+    assert np.abs(moved).max() > 0.05  # the noise reached the stored actions
+    assert np.abs(first).max() <= 1.0
+    assert PTLAgent("MPCPolicy", env, action_noise=0.0, **kwargs).action_noise is None
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="action_noise must be a finite number >= 0"):
+            PTLAgent("MPCPolicy", env, action_noise=bad, **kwargs)
+    with pytest.raises(TypeError, match="action_noise must be an ActionNoise"):
+        PTLAgent("MPCPolicy", env, action_noise="0.1", **kwargs)
+
+
+def test_action_noise_is_vectorized_over_envs():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    vec = make_vec_env(lambda: gym.wrappers.TimeLimit(PointMassEnv(), 10), n_envs=2, seed=0)
+    kwargs = {**TINY, "n_random_rollouts": 2, "random_rollout_length": 4}
+    agent = PTLAgent("MPCPolicy", vec, seed=0, action_noise=0.2, **kwargs)
+    agent.learn(total_timesteps=8 + 20)
+    assert isinstance(agent.action_noise, VectorizedActionNoise)
+    assert agent.num_timesteps == 28
