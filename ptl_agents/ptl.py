@@ -565,15 +565,13 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def _reset_action_noise(self, dones: np.ndarray) -> None:
         """Restart the noise process of every env whose episode ended (SB3's order)."""
-        if self.action_noise is None:
+        ended = np.flatnonzero(dones).tolist()
+        if self.action_noise is None or not ended:
             return
-        if not isinstance(self.action_noise, VectorizedActionNoise):
-            if dones.any():
-                self.action_noise.reset()
-            return
-        indices = [int(i) for i in np.flatnonzero(dones)]
-        if indices:
-            self.action_noise.reset(indices=indices)
+        if isinstance(self.action_noise, VectorizedActionNoise):
+            self.action_noise.reset(indices=ended)
+        else:
+            self.action_noise.reset()
 
     def _restart_envs(self) -> None:
         self._last_obs = self.env.reset()
