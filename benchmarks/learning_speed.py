@@ -94,6 +94,13 @@ INDEPENDENT_BATCHES: dict[str, Any] = {"member_batches": "independent"}
 #: 0.6): the noise puts data where the planner ranks, so the model can learn what an
 #: action changes rather than what the planner usually does there.
 ACTION_NOISE: dict[str, Any] = {"action_noise": 0.1}
+#: Twice that: the candidates' own deviation (about 0.2), the question being how far from
+#: the executed mean the data must reach before the extra drops in training cost more.
+LARGE_ACTION_NOISE: dict[str, Any] = {"action_noise": 0.2}
+#: ACTION_NOISE's std as Ornstein-Uhlenbeck noise correlated 0.8 from step to step (about
+#: 5 steps, the planning horizon's scale): it moves the states off the planner's usual
+#: paths, where white noise mostly varies the action at the same states.
+CORRELATED_ACTION_NOISE: dict[str, Any] = {**ACTION_NOISE, "action_noise_correlation": 0.8}
 #: The learned drop risk in training and evaluation planning.
 DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
 
@@ -154,6 +161,16 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         **TRAINING_N_200,
         **INDEPENDENT_BATCHES,
         **ACTION_NOISE,
+    },
+    "training_n_200_independent_batches_action_noise_0.2": {
+        **TRAINING_N_200,
+        **INDEPENDENT_BATCHES,
+        **LARGE_ACTION_NOISE,
+    },
+    "training_n_200_independent_batches_action_noise_ou": {
+        **TRAINING_N_200,
+        **INDEPENDENT_BATCHES,
+        **CORRELATED_ACTION_NOISE,
     },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},

@@ -87,6 +87,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
         _optional(lambda v: _number(v) and v >= 0),
         "null or a number >= 0 (std of Gaussian noise on the training rollouts' actions)",
     ),
+    "action_noise_correlation": (
+        lambda v: _number(v) and 0 <= v < 1,
+        "a number in [0, 1) (the action noise's step-to-step correlation)",
+    ),
     "termination_penalty": (_optional(_number), "a number or null"),
     "buffer_size": (_whole(1), "a whole number >= 1"),
     "device": (lambda v: isinstance(v, str), "a torch device name"),
@@ -169,6 +173,9 @@ def validate(config: dict[str, Any]) -> dict[str, Any]:
         if config.get(key) and config.get("reinitialize_model"):
             raise ConfigError(f"{key} > 0 needs reinitialize_model: false (a model "
                               "re-initialized at every training is always fresh)")  # fmt: skip
+    if config.get("action_noise_correlation") and not config.get("action_noise"):
+        raise ConfigError("action_noise_correlation > 0 needs action_noise > 0 (the std of "
+                          "the correlated noise)")  # fmt: skip
     allowed_planner = planner_keys(config["planner"])
     bad = sorted(set(config.get("planner_kwargs", {})) - set(allowed_planner))
     if bad:

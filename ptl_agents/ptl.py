@@ -26,7 +26,12 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.noise import (
+    ActionNoise,
+    NormalActionNoise,
+    OrnsteinUhlenbeckActionNoise,
+    VectorizedActionNoise,
+)
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
@@ -153,6 +158,10 @@ class PTLAgent(OffPolicyAlgorithm):
         Gaussian noise of std s on every coordinate of the [-1, 1] actions. The planner
         plans from the real states either way; evaluation (``deterministic=True``) and
         the random phase are never noised. None or 0: none (PDDM).
+    :param action_noise_correlation: with a number ``action_noise`` s, the noise's
+        correlation from one step to the next, rho in [0, 1): an Ornstein-Uhlenbeck
+        (AR(1)) process ``x' = rho x + s sqrt(1 - rho^2) eps`` whose steady std is s,
+        restarted at 0 each episode. 0: white Gaussian noise.
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
         ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
         through ``env.get_attr("task")`` (or the env's own ``reward_fn``).
@@ -220,6 +229,7 @@ class PTLAgent(OffPolicyAlgorithm):
         deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
         action_noise: ActionNoise | float | None = None,
+        action_noise_correlation: float = 0.0,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
         buffer_size: int = 200_000,
@@ -352,7 +362,7 @@ class PTLAgent(OffPolicyAlgorithm):
         #: one (the task's ``observation_symmetries``), used when ``symmetry_augmentation``.
         self.observation_symmetries: list[np.ndarray] = []
         self.exploration_kwargs = dict(exploration_kwargs or {})
-        self.action_noise = self._make_action_noise(action_noise)
+        self.action_noise = self._make_action_noise(action_noise, action_noise_correlation)
         self.reward_threshold: float | None = None
         self.score_threshold: float | None = None
         self.random_rollouts_done = 0
@@ -541,8 +551,21 @@ class PTLAgent(OffPolicyAlgorithm):
         callback.update_locals(locals())
         return bool(callback.on_step())
 
-    def _make_action_noise(self, action_noise: ActionNoise | float | None) -> ActionNoise | None:
-        """``action_noise`` as an :class:`ActionNoise` (a number: Gaussian of that std)."""
+    def _make_action_noise(
+        self, action_noise: ActionNoise | float | None, correlation: float = 0.0
+    ) -> ActionNoise | None:
+        """``action_noise`` as an :class:`ActionNoise` (a number: Gaussian of that std,
+        white or, at ``correlation`` rho > 0, an Ornstein-Uhlenbeck process)."""
+        if (
+            isinstance(correlation, bool)
+            or not isinstance(correlation, int | float)
+            or not 0 <= correlation < 1
+        ):  # also rejects NaN
+            raise ValueError(f"action_noise_correlation must be a number in [0, 1), "
+                             f"got {correlation!r}")  # fmt: skip
+        if correlation and not (isinstance(action_noise, int | float) and action_noise > 0):
+            raise ValueError("action_noise_correlation needs a number action_noise > 0 (the "
+                             f"noise's std), got action_noise={action_noise!r}")  # fmt: skip
         if action_noise is None or isinstance(action_noise, ActionNoise):
             return action_noise
         if isinstance(action_noise, bool) or not isinstance(action_noise, int | float):
@@ -554,6 +577,13 @@ class PTLAgent(OffPolicyAlgorithm):
         if action_noise == 0:
             return None
         shape = self.action_space.shape
+        if correlation:
+            # SB3's process with dt = 1 step: x' = (1 - theta) x + sigma eps, so theta is
+            # 1 - rho and sigma scales the innovations to a steady std of action_noise
+            innovation = float(action_noise) * math.sqrt(1.0 - correlation**2)
+            return OrnsteinUhlenbeckActionNoise(
+                np.zeros(shape), np.full(shape, innovation), theta=1.0 - correlation, dt=1.0
+            )
         return NormalActionNoise(np.zeros(shape), np.full(shape, float(action_noise)))
 
     def _noised(self, actions: np.ndarray) -> np.ndarray:

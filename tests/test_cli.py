@@ -51,6 +51,8 @@ def test_preset_then_file_then_overrides(tmp_path):
         ),
         ("drop_risk_classifier=maybe", "true, false or null"),
         ("action_noise=-0.1", "action_noise: -0.1 \\(allowed: null or a number >= 0"),
+        ("action_noise_correlation=1", "allowed: a number in \\[0, 1\\)"),
+        ("action_noise_correlation=0.5", "action_noise_correlation > 0 needs action_noise > 0"),
         ("a.b.c=1", "may be nested"),
         ("horizon", "key=value"),
     ],

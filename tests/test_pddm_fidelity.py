@@ -272,6 +272,31 @@ def test_action_noise_number_is_seeded_gaussian_and_checked():
         PTLAgent("MPCPolicy", env, action_noise="0.1", **kwargs)
 
 
+def test_action_noise_correlation_gives_an_ou_process_with_the_given_steady_std():
+    env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
+    agent = PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, action_noise_correlation=0.8,
+                     **TINY)  # fmt: skip
+    draws = np.stack([agent.action_noise() for _ in range(20_000)])[100:]  # past the start
+    np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.05)
+    lag1 = [np.corrcoef(draws[:-1, i], draws[1:, i])[0, 1] for i in range(draws.shape[1])]
+    np.testing.assert_allclose(lag1, 0.8, atol=0.03)
+    firsts = []
+    for _ in range(2_000):  # each episode starts the process at 0: one innovation's std
+        agent.action_noise.reset()
+        firsts.append(agent.action_noise())
+    np.testing.assert_allclose(np.std(firsts), 0.2 * np.sqrt(1 - 0.8**2), rtol=0.1)
+    white = PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, **TINY).action_noise
+    samples = np.stack([white() for _ in range(5_000)])
+    assert abs(np.corrcoef(samples[:-1, 0], samples[1:, 0])[0, 1]) < 0.05
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(
+            ValueError, match=r"action_noise_correlation must be a number in \[0, 1\)"
+        ):
+            PTLAgent("MPCPolicy", env, action_noise=0.2, action_noise_correlation=bad, **TINY)
+    with pytest.raises(ValueError, match="needs a number action_noise > 0"):
+        PTLAgent("MPCPolicy", env, action_noise_correlation=0.5, **TINY)
+
+
 def test_action_noise_is_vectorized_over_envs():
     from stable_baselines3.common.env_util import make_vec_env
 
