@@ -345,8 +345,9 @@ def preset_hint(config: dict[str, Any]) -> str | None:
         return None
     return ("note: this CPU has no native bfloat16, so the cpu preset plans in float32, where "
             "planning is most of a step; --preset cpu_float32 plans its training rollouts with "
-            "200 candidates instead of 700 and evaluates as cpu does (on 2 such cores: about "
-            "1.4x the steps in 120 minutes and a better model; docs/results.md)")  # fmt: skip
+            "200 candidates instead of 700 (1.4x the steps in 120 minutes on 2 such cores), "
+            "adds action noise and evaluates with kappa 15: rotation 0.37-0.45 in its 120-"
+            "minute runs there (docs/results.md)")  # fmt: skip
 
 
 def cmd_train(args: argparse.Namespace) -> None:

@@ -89,16 +89,27 @@ CPU: dict[str, Any] = {
 #: (docs/results.md, session 21). Untested on Baoding, which keeps ``cpu``.
 CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "sigma": 0.15}}
 
-#: The ``cpu`` agent for CPUs that compute in float32 (no AMX or AVX512-BF16): training
-#: plans with N=200 candidates instead of 700, evaluation keeps the ``cpu`` planner at
-#: N=700. There planning is about 80 % of a ``cpu`` step; on Baoding-Big (120 minutes,
-#: 2 seeds, 2 AVX2 cores) this bought 1.4 times the env steps, and its models kept the
-#: balls in 39 of 40 evaluation episodes against ``cpu``'s 34 (docs/results.md).
+#: The ``cpu`` agent for CPUs that compute in float32 (no AMX or AVX512-BF16). There
+#: planning is about 80 % of a ``cpu`` step, so training plans with N=200 candidates
+#: instead of 700 (1.4 times the env steps in 120 minutes on 2 AVX2 cores); each
+#: ensemble member shuffles its own minibatches; the training rollouts' actions get
+#: Gaussian noise of std 0.1, which nearly doubled the rotation of both 120-minute seeds
+#: (0.28 and 0.23 against 0.14 and 0.14; std 0.2 drops more in training and takes fewer
+#: steps). Evaluation plans as ``cpu`` does at N=700 but with kappa 15, chosen on
+#: held-out episodes: rotation 0.37-0.45 where kappa 10 gave 0.23-0.29, and the
+#: paper's RT in 65-80 % of the episodes, at 0.80-0.90 drop-free against 0.90-1.00, so
+#: the mean reward is lower (a drop costs about -500; docs/results.md, sessions 34-35).
 CPU_FLOAT32: dict[str, Any] = {
     **CPU,
     "n_samples": 200,
     "precision": "float32",
-    "deterministic_planning": {**CPU["deterministic_planning"], "n_samples": 700},
+    "member_batches": "independent",
+    "action_noise": 0.1,
+    "deterministic_planning": {
+        **CPU["deterministic_planning"],
+        "n_samples": 700,
+        "planner_kwargs": {**CPU["deterministic_planning"]["planner_kwargs"], "kappa": 15.0},
+    },
 }
 
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1

@@ -181,17 +181,28 @@ def test_cpu_cube_is_the_cpu_agent_with_narrower_planner_noise() -> None:
     assert get_preset("cpu")["planner_kwargs"]["sigma"] == 0.3
 
 
-def test_cpu_float32_trains_with_fewer_candidates_and_evaluates_as_cpu() -> None:
+def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n() -> None:
     lean, cpu = cfg.resolve("cpu_float32"), cfg.resolve("cpu")
     assert (lean["n_samples"], cpu["n_samples"]) == (200, 700)
     assert lean["precision"] == "float32"
-    changed = {"n_samples", "precision", "deterministic_planning", "preset"}
-    assert set(lean) == set(cpu)
+    assert (lean["member_batches"], lean["action_noise"]) == ("independent", 0.1)
+    assert "member_batches" not in cpu or cpu["member_batches"] == "shared"
+    assert cpu.get("action_noise") is None
+    changed = {"n_samples", "precision", "deterministic_planning", "preset",
+               "member_batches", "action_noise"}  # fmt: skip
     assert {k: lean[k] for k in set(lean) - changed} == {k: cpu[k] for k in set(cpu) - changed}
-    # deterministic=True plans exactly as the cpu agent does, N=700 included
-    assert evaluation_planner(lean) == evaluation_planner(cpu)
-    lean_overlay = {k: v for k, v in lean["deterministic_planning"].items() if k != "n_samples"}
-    assert lean_overlay == cpu["deterministic_planning"]
+    # deterministic=True plans as the cpu agent does (N=700, risk 1, the noise-free mean)
+    # except for the sharper weighting
+    lean_eval, cpu_eval = evaluation_planner(lean), evaluation_planner(cpu)
+    assert lean_eval["n_samples"] == cpu_eval["n_samples"] == 700
+    assert (lean_eval["planner_kwargs"]["kappa"], cpu_eval["planner_kwargs"]["kappa"]) == (15, 10)
+    unsharpened = {**lean_eval["planner_kwargs"], "kappa": cpu_eval["planner_kwargs"]["kappa"]}
+    assert unsharpened == cpu_eval["planner_kwargs"]
+    assert (
+        lean["deterministic_planning"]["risk_aversion"]
+        == cpu["deterministic_planning"]["risk_aversion"]
+    )
     agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", **{**get_preset("cpu_float32"), "seed": 0})
     assert agent.policy.n_samples == 200
+    assert agent.action_noise is not None and agent.member_batches == "independent"
     assert get_preset("cpu")["deterministic_planning"].get("n_samples") is None
