@@ -172,6 +172,15 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         **INDEPENDENT_BATCHES,
         **CORRELATED_ACTION_NOISE,
     },
+    # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
+    # levers and its evaluation kappa, with the fresh fits that turned most on AMX
+    # (session 19, one seed)
+    "independent_batches_action_noise_refit": {
+        **INDEPENDENT_BATCHES,
+        **ACTION_NOISE,
+        **PERIODIC_REFIT,
+        "deterministic_planning.planner_kwargs.kappa": 15.0,
+    },
     # every row is evaluated with the preset's deterministic_planning; this one as trained
     "evaluate_as_trained": {"deterministic_planning": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
