@@ -10,6 +10,7 @@ training the model on all the data.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import math
@@ -586,6 +587,18 @@ class PTLAgent(OffPolicyAlgorithm):
             )
         return NormalActionNoise(np.zeros(shape), np.full(shape, float(action_noise)))
 
+    def _fresh_action_noise(self) -> ActionNoise | None:
+        """A restarted copy of the training noise, for one env: a transfer's target may
+        run another number of envs, and its agent vectorizes the copy again."""
+        noise = self.action_noise
+        if isinstance(noise, VectorizedActionNoise):
+            noise = noise.base_noise
+        if noise is None:
+            return None
+        noise = copy.deepcopy(noise)
+        noise.reset()
+        return noise
+
     def _noised(self, actions: np.ndarray) -> np.ndarray:
         """Training actions with the exploration noise added, clipped to [-1, 1]."""
         if self.action_noise is None:
@@ -951,7 +964,8 @@ class PTLAgent(OffPolicyAlgorithm):
             hyperparameters are kept (``reinitialize_model`` defaults to False,
             ``refit_every`` and ``shrink_perturb_every`` to 0; given, they re-initialize
             the target's own weights, the target column of a progressive model, so
-            ``"finetune"`` refuses them).
+            ``"finetune"`` refuses them). The target's training rollouts get a restarted
+            copy of the source's ``action_noise``; ``action_noise=0`` turns it off.
         """
         if method not in TRANSFER_METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {TRANSFER_METHODS}")
@@ -1057,6 +1071,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "drop_risk_classifier": pk.get("drop_risk_classifier"),
             "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
             "exploration_kwargs": dict(self.exploration_kwargs),
+            "action_noise": self._fresh_action_noise(),
             "buffer_size": self.buffer_size,
             "precision": self.precision,
         }

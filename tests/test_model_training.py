@@ -392,3 +392,26 @@ def test_a_periodic_reset_needs_a_warm_model_and_stays_with_its_source(key):
     target = PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10),
                                method="finetune", selection="none")  # fmt: skip
     assert getattr(target, key) == 0
+
+
+def test_a_transfer_inherits_the_action_noise_restarted_and_can_turn_it_off():
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    source = _warm_agent(action_noise=0.2, action_noise_correlation=0.5)
+    source.learn(total_timesteps=20)
+    source.action_noise()  # as if mid-episode: the source's process has moved
+    assert np.all(source.action_noise.noise_prev != 0)
+
+    def transfer(**kwargs):
+        return PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10),
+                                 method="finetune", selection="none", **kwargs)  # fmt: skip
+
+    noise = transfer().action_noise
+    assert isinstance(noise, OrnsteinUhlenbeckActionNoise) and noise is not source.action_noise
+    assert (noise._theta, noise._dt) == (source.action_noise._theta, 1.0)
+    np.testing.assert_allclose(noise._sigma, source.action_noise._sigma)
+    np.testing.assert_array_equal(noise.noise_prev, 0.0)  # restarted, not the source's state
+    assert transfer(action_noise=0).action_noise is None
+    white = transfer(action_noise=0.3).action_noise
+    assert not isinstance(white, OrnsteinUhlenbeckActionNoise)
+    np.testing.assert_allclose(white._sigma, 0.3)
