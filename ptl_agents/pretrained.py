@@ -153,6 +153,15 @@ def describe(directory: str | pathlib.Path | None = None) -> str:
     return "\n".join(lines).rstrip()
 
 
+def _as_json(hyperparameters: dict[str, Any]) -> dict[str, Any]:
+    """``hyperparameters`` as plain JSON values; an ``ActionNoise`` object (what a
+    transfer inherits) is recorded by its description."""
+    noise = hyperparameters.get("action_noise")
+    if noise is not None and not isinstance(noise, int | float):
+        hyperparameters = {**hyperparameters, "action_noise": repr(noise)}
+    return json.loads(json.dumps(hyperparameters))
+
+
 def register(
     name: str,
     run_folder: str | pathlib.Path,
@@ -185,7 +194,9 @@ def register(
     from ptl_agents.ptl import PTLAgent, read_replay_buffer
 
     # everything that can fail comes before a shipped file is replaced
-    hyperparameters = PTLAgent.load(run_folder / "agent.zip", device="cpu")._hyperparameters()
+    hyperparameters = _as_json(
+        PTLAgent.load(run_folder / "agent.zip", device="cpu")._hyperparameters()
+    )
     env = gym.make(env_id)
     buffer = read_replay_buffer(buffer_file(run_folder), env.observation_space,
                                 env.action_space, "cpu")  # fmt: skip

@@ -74,6 +74,19 @@ def test_the_cli_lists_and_transfers_by_name(registry, tmp_path, capsys):
     assert (out / "agent.zip").exists()
 
 
+def test_register_records_an_agents_action_noise_by_its_description(tmp_path):
+    run = tmp_path / "run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, action_noise=0.2, **TINY)
+    agent.learn(total_timesteps=12)
+    agent.save(run / "agent.zip")
+    agent.save_replay_buffer(run / "replay_buffer.npz")
+    pre.register("noisy", run, "PTL-Baoding-Big-v0", {"command": "test"}, [],
+                 directory=tmp_path / "shipped")  # fmt: skip
+    recorded = pre.read_registry(tmp_path / "shipped")["noisy"].hyperparameters
+    assert recorded["action_noise"].startswith("NormalActionNoise(")
+    assert "0.2" in recorded["action_noise"]
+
+
 def test_register_can_keep_only_the_latest_trajectories(tmp_path):
     run = tmp_path / "run"
     agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=30)
