@@ -220,7 +220,7 @@ def register(
     files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
     digests = {role: _digest(root / relative) for role, relative in files.items()}
     entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes,
-                            json.loads(json.dumps(hyperparameters)))  # fmt: skip
+                            hyperparameters)  # fmt: skip
     entries = {**read_registry(root), name: entry}
     temporary = root / f".{REGISTRY_FILE}.{os.getpid()}.tmp"
     temporary.write_text(json.dumps([e.__dict__ for e in entries.values()], indent=2) + "\n")
