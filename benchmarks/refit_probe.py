@@ -219,6 +219,7 @@ def ranking_scores(
     kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {}),
               **(candidate_kwargs or {})}  # fmt: skip
     risk = planning.get("risk_aversion", policy.risk_aversion)
+    margin = planning.get("drop_margin", policy.drop_margin)
     sampler = make_planner(policy.planner_name, policy.action_dim, policy.horizon, n_candidates,
                            seed, **kwargs)  # fmt: skip
     oracle = GroundTruthPolicy(env, horizon=policy.horizon, n_samples=n_candidates,
@@ -237,8 +238,9 @@ def ranking_scores(
             candidates, _ = sampler.sample(torch.as_tensor(mean), generator)
             true, drops = oracle.returns_and_drops(obs_t, candidates)
             for agent, records, errors in zip(agents, measured, step_errors, strict=True):
-                predicted = agent.policy.predicted_returns(obs_t, candidates,
-                                                           risk_aversion=risk)[0]  # fmt: skip
+                predicted = agent.policy.predicted_returns(
+                    obs_t, candidates, risk_aversion=risk, drop_margin=margin
+                )[0]
                 error = None
                 if kappa is not None:
                     error = planned_step_error(predicted, true[0], candidates[0], kappa)

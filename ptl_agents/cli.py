@@ -236,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--label", default="agent", help="name of the agents' row")
     evaluate.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE",
                           help="plan with this setting instead of the agent's own: n_samples, "
-                               "risk_aversion, drop_risk_weight or planner_kwargs.<name> (e.g. "
+                               "risk_aversion, drop_risk_weight, drop_margin (m) or "
+                               "planner_kwargs.<name> (e.g. "
                                "planner_kwargs.sigma=0.5), on top of the agent's evaluation "
                                "settings; deterministic_planning=null drops those first (plan "
                                "as trained); repeatable")  # fmt: skip
@@ -474,13 +475,17 @@ def planning_overrides(texts: list[str]) -> dict[str, Any]:
             if not number or not math.isfinite(value) or value < 0:
                 raise _usage_error(f"--plan drop_risk_weight must be a number >= 0, got {text!r}")
             planning["drop_risk_weight"] = float(value)
+        elif path == ["drop_margin"]:
+            if not number or not math.isfinite(value) or value < 0:
+                raise _usage_error(f"--plan drop_margin must be a number >= 0 (m), got {text!r}")
+            planning["drop_margin"] = float(value)
         elif len(path) == 2 and path[0] == "planner_kwargs":
             planning.setdefault("planner_kwargs", {})[path[1]] = value
         elif path == ["deterministic_planning"] and value is None:
             planning["deterministic_planning"] = None  # evaluate as the agent trained
         else:
             raise _usage_error(
-                f"--plan sets n_samples, risk_aversion, drop_risk_weight, "
+                f"--plan sets n_samples, risk_aversion, drop_risk_weight, drop_margin, "
                 f"planner_kwargs.<name> or deterministic_planning=null; got {text!r}"
             )
     return planning

@@ -14,6 +14,7 @@ policy sets ``squash_output`` and maps actions with SB3's ``unscale_action``;
 from __future__ import annotations
 
 import functools
+import inspect
 import math
 import numbers
 from collections.abc import Sequence
@@ -46,7 +47,9 @@ def _check_n_samples(value: Any) -> None:
 
 
 #: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
-PLANNING_KEYS = ("n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight")
+PLANNING_KEYS = (
+    "n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight", "drop_margin",
+)  # fmt: skip
 
 
 def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
@@ -59,7 +62,7 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
     checked: dict[str, Any] = {}
-    samples, kwargs, risk, drop_risk = (planning.get(k) for k in PLANNING_KEYS)
+    samples, kwargs, risk, drop_risk, margin = (planning.get(k) for k in PLANNING_KEYS)
     if samples is not None:
         _check_n_samples(samples)
         checked["n_samples"] = int(samples)
@@ -69,12 +72,26 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if drop_risk is not None:
         _check_nonnegative("drop_risk_weight", drop_risk)
         checked["drop_risk_weight"] = float(drop_risk)
+    if margin is not None:
+        _check_nonnegative("drop_margin", margin)
+        checked["drop_margin"] = float(margin)
     if kwargs is not None:
         if not isinstance(kwargs, dict):
             raise TypeError(f"planner_kwargs must be a dict, got {kwargs!r}")
         if kwargs:
             checked["planner_kwargs"] = dict(kwargs)
     return checked
+
+
+def accepts_drop_margin(reward_fn: Any) -> bool:
+    """Whether ``reward_fn`` takes the ``drop_margin`` keyword (the ptl_gym tasks' do)."""
+    try:
+        parameters = inspect.signature(reward_fn).parameters.values()
+    except (TypeError, ValueError):  # a callable without a signature
+        return False
+    return any(
+        p.name == "drop_margin" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters
+    )
 
 
 def _is_unit_box(space: spaces.Box) -> bool:
@@ -135,15 +152,22 @@ class MPCPolicy(BasePolicy):
     :param drop_risk_weight: w > 0 adds ``-w * termination_penalty * p(drop soon)`` for
         every predicted state, p from a classifier learned on the buffer's real drops
         (:mod:`ptl_agents.drop_risk`); 0 (default) has no classifier.
+    :param drop_margin: the planner's safety margin (m): a predicted object this far
+        above the task's drop height already counts as dropped (the penalty, and the
+        termination penalty after it). Gives the planner about a step more warning of
+        a fall than the drop height itself; needs a ``reward_fn`` with a
+        ``drop_margin`` keyword, as the ptl_gym tasks'. 0 (default): the task's
+        reward as the env computes it.
     :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
     :param drop_risk_classifier: keep a classifier even at ``drop_risk_weight=0`` (an
         agent trained with one and set to plan without it keeps it, so a later weight
         > 0 uses it again); None: a classifier iff ``drop_risk_weight > 0``.
     :param deterministic_planning: settings that replace the ones above when planning
         with ``deterministic=True`` (evaluation and deployment): ``n_samples``,
-        ``planner_kwargs`` (merged into ``planner_kwargs``), ``risk_aversion`` and
-        ``drop_risk_weight``. Training rollouts plan with ``deterministic=False`` and keep
-        the others, so an agent can explore in training and play safe when evaluated.
+        ``planner_kwargs`` (merged into ``planner_kwargs``), ``risk_aversion``,
+        ``drop_risk_weight`` and ``drop_margin``. Training rollouts plan with
+        ``deterministic=False`` and keep the others, so an agent can explore in training
+        and play safe when evaluated.
         ``None``: the same settings.
     """
 
@@ -172,10 +196,12 @@ class MPCPolicy(BasePolicy):
         drop_risk_lookahead: int = 5,
         drop_risk_classifier: bool | None = None,
         deterministic_planning: dict[str, Any] | None = None,
+        drop_margin: float = 0.0,
     ) -> None:
         check_precision(precision)
         _check_nonnegative("risk_aversion", risk_aversion)
         _check_nonnegative("drop_risk_weight", drop_risk_weight)
+        _check_nonnegative("drop_margin", drop_margin)
         has_classifier = (
             drop_risk_weight > 0 if drop_risk_classifier is None else bool(drop_risk_classifier)
         )
@@ -208,13 +234,16 @@ class MPCPolicy(BasePolicy):
         self.risk_aversion = float(risk_aversion)
         self.drop_risk_weight = float(drop_risk_weight)
         self.drop_risk_lookahead = int(drop_risk_lookahead)
+        self.drop_margin = float(drop_margin)
         #: The learned drop-risk classifier (see ``drop_risk_classifier``), else None.
         self.drop_risk = (
             DropRiskClassifier(observation_space.shape[0], lookahead=drop_risk_lookahead)
             if has_classifier
             else None
         )
-        self._check_drop_risk_planning({"drop_risk_weight": self.drop_risk_weight})
+        self._check_supported_planning(
+            {"drop_risk_weight": self.drop_risk_weight, "drop_margin": self.drop_margin}
+        )
         #: Set once the classifier has been fitted on data with drops (saved).
         self.register_buffer("drop_risk_fitted", torch.zeros((), dtype=torch.bool))
         self.dynamics = make_dynamics(
@@ -225,7 +254,7 @@ class MPCPolicy(BasePolicy):
             planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
             **self.planner_kwargs,
         )  # fmt: skip
-        self.deterministic_planning = self._check_drop_risk_planning(
+        self.deterministic_planning = self._check_supported_planning(
             check_planning(deterministic_planning)
         )
         self._deterministic_planner = self._make_deterministic_planner(
@@ -260,6 +289,7 @@ class MPCPolicy(BasePolicy):
             drop_risk_lookahead=self.drop_risk_lookahead,
             drop_risk_classifier=self.drop_risk is not None,
             deterministic_planning=self.deterministic_planning,
+            drop_margin=self.drop_margin,
         )
         return data
 
@@ -279,6 +309,7 @@ class MPCPolicy(BasePolicy):
         risk_aversion: float | None = None,
         deterministic_only: bool = False,
         drop_risk_weight: float | None = None,
+        drop_margin: float | None = None,
     ) -> None:
         """Plan with other settings from now on; the model is unchanged.
 
@@ -291,14 +322,17 @@ class MPCPolicy(BasePolicy):
             modes: they leave ``deterministic_planning``, which keeps its other keys.
         :param drop_risk_weight: the learned drop risk's weight (0: plan without it);
             > 0 needs the agent's classifier (trained with ``drop_risk_weight > 0``).
+        :param drop_margin: the planner's safety margin (m) on the drop height.
         """
-        given = self._check_drop_risk_planning(check_planning(
+        given = self._check_supported_planning(check_planning(
             {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
-             "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight}
+             "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight,
+             "drop_margin": drop_margin}
         ))  # fmt: skip
         overlay = {**self.deterministic_planning}
         base_kwargs, base_samples = dict(self.planner_kwargs), self.n_samples
         base_risk, base_drop_risk = self.risk_aversion, self.drop_risk_weight
+        base_margin = self.drop_margin
         if deterministic_only:
             overlay.update({k: v for k, v in given.items() if k != "planner_kwargs"})
             if "planner_kwargs" in given:
@@ -311,7 +345,8 @@ class MPCPolicy(BasePolicy):
             base_samples = given.get("n_samples", base_samples)
             base_risk = given.get("risk_aversion", base_risk)
             base_drop_risk = given.get("drop_risk_weight", base_drop_risk)
-            for key in ("n_samples", "risk_aversion", "drop_risk_weight"):
+            base_margin = given.get("drop_margin", base_margin)
+            for key in ("n_samples", "risk_aversion", "drop_risk_weight", "drop_margin"):
                 if key in given:
                     overlay.pop(key, None)
             left = {
@@ -333,21 +368,27 @@ class MPCPolicy(BasePolicy):
         planner.deterministic_episode = self.planner.deterministic_episode
         self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
         self.risk_aversion, self.deterministic_planning = base_risk, overlay
-        self.drop_risk_weight = base_drop_risk
+        self.drop_risk_weight, self.drop_margin = base_drop_risk, base_margin
         self._deterministic_planner = deterministic
 
-    def _check_drop_risk_planning(self, planning: dict[str, Any]) -> dict[str, Any]:
+    def _check_supported_planning(self, planning: dict[str, Any]) -> dict[str, Any]:
         if planning.get("drop_risk_weight", 0.0) > 0 and self.drop_risk is None:
             raise ValueError(
                 f"drop_risk_weight={planning['drop_risk_weight']} needs a drop-risk "
                 "classifier, and this policy has none (drop_risk_weight=0 at build, or "
                 "drop_risk_classifier=False); only 0 is allowed"
             )
+        if planning.get("drop_margin", 0.0) > 0 and not accepts_drop_margin(self.reward_fn):
+            raise ValueError(
+                f"drop_margin={planning['drop_margin']} needs a reward_fn with a "
+                "drop_margin keyword (as the ptl_gym tasks' reward_fn), and this one "
+                f"({self.reward_fn!r}) has none; only 0 is allowed"
+            )
         return planning
 
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
         """Replace what ``deterministic=True`` plans with (None: the training settings)."""
-        checked = self._check_drop_risk_planning(check_planning(planning))
+        checked = self._check_supported_planning(check_planning(planning))
         deterministic = self._make_deterministic_planner(
             self.planner, self.planner_kwargs, self.n_samples, checked
         )  # built first: bad keywords leave the policy as it was
@@ -384,10 +425,18 @@ class MPCPolicy(BasePolicy):
             self.drop_risk_optimizer = torch.optim.Adam(self.drop_risk.parameters(), lr=1e-3)
 
     # --- planning ----------------------------------------------------------------------
-    def _env_reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+    def _env_reward(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        next_obs: torch.Tensor,
+        drop_margin: float = 0.0,
+    ):
         if self.squash_output:
             action = self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
-        return self.reward_fn(obs, action, next_obs)
+        if drop_margin > 0:
+            return self.reward_fn(obs, action, next_obs, drop_margin=drop_margin)
+        return self.reward_fn(obs, action, next_obs)  # user reward_fns need no keyword
 
     def predicted_returns(
         self,
@@ -395,11 +444,13 @@ class MPCPolicy(BasePolicy):
         actions: torch.Tensor,
         risk_aversion: float | None = None,
         drop_risk_weight: float | None = None,
+        drop_margin: float | None = None,
     ) -> torch.Tensor:
         """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1].
 
         :param risk_aversion: k of ``mean - k * std``; None: the policy's ``risk_aversion``.
         :param drop_risk_weight: the drop risk's weight; None: the policy's.
+        :param drop_margin: the safety margin on the drop height; None: the policy's.
         """
         self.dynamics.compute_dtype = self.compute_dtype
         risk = self.risk_aversion if risk_aversion is None else risk_aversion
@@ -407,8 +458,10 @@ class MPCPolicy(BasePolicy):
         penalty = None
         if weight > 0 and self.drop_risk is not None and bool(self.drop_risk_fitted):
             penalty = functools.partial(self._drop_risk_penalty, weight=weight)
+        margin = self.drop_margin if drop_margin is None else drop_margin
+        reward = functools.partial(self._env_reward, drop_margin=margin)
         return rollout_returns(
-            self.dynamics, self._env_reward, obs, actions, self.ensemble_size,
+            self.dynamics, reward, obs, actions, self.ensemble_size,
             self.termination_penalty, self.state_correction, risk, penalty,
         )  # fmt: skip
 
@@ -441,8 +494,12 @@ class MPCPolicy(BasePolicy):
                 planner.deterministic_episode = self.planner.deterministic_episode
             risk = self.deterministic_planning.get("risk_aversion", self.risk_aversion)
             weight = self.deterministic_planning.get("drop_risk_weight", self.drop_risk_weight)
+            margin = self.deterministic_planning.get("drop_margin", self.drop_margin)
             evaluate = functools.partial(
-                self.predicted_returns, risk_aversion=risk, drop_risk_weight=weight
+                self.predicted_returns,
+                risk_aversion=risk,
+                drop_risk_weight=weight,
+                drop_margin=margin,
             )
         actions, new_mean = planner.plan(obs, mean_t, evaluate, deterministic=deterministic)
         return actions, new_mean.cpu().numpy()

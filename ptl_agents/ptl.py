@@ -147,10 +147,13 @@ class PTLAgent(OffPolicyAlgorithm):
     :param drop_risk_lookahead: steps ahead within which a drop counts (5).
     :param drop_risk_classifier: keep the classifier at ``drop_risk_weight=0`` (an agent
         set to plan without its learned drop risk); None: iff ``drop_risk_weight > 0``.
+    :param drop_margin: the planner's safety margin (m): a predicted ball (or cube) this
+        far above the task's drop height already counts as dropped; 0: the env's own
+        reward (see :class:`~ptl_agents.MPCPolicy`).
     :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
-        plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``
-        and ``drop_risk_weight``; training rollouts keep the settings above. E.g. the ``cpu``
-        preset explores with kappa 20 and evaluates risk-averse (see
+        plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``,
+        ``drop_risk_weight`` and ``drop_margin``; training rollouts keep the settings
+        above. E.g. the ``cpu`` preset explores with kappa 20 and evaluates risk-averse (see
         :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
     :param action_noise: noise added to the planned actions of the training rollouts
@@ -227,6 +230,7 @@ class PTLAgent(OffPolicyAlgorithm):
         drop_risk_weight: float = 0.0,
         drop_risk_lookahead: int = 5,
         drop_risk_classifier: bool | None = None,
+        drop_margin: float = 0.0,
         deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
         action_noise: ActionNoise | float | None = None,
@@ -315,6 +319,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "drop_risk_weight": float(drop_risk_weight),
             "drop_risk_lookahead": int(drop_risk_lookahead),
             "drop_risk_classifier": drop_risk_classifier,
+            "drop_margin": float(drop_margin),
             "deterministic_planning": check_planning(deterministic_planning),
         }
         super().__init__(
@@ -422,6 +427,7 @@ class PTLAgent(OffPolicyAlgorithm):
         risk_aversion: float | None = None,
         deterministic_only: bool = False,
         drop_risk_weight: float | None = None,
+        drop_margin: float | None = None,
     ) -> None:
         """Plan with other settings from now on (e.g. to evaluate a trained model with
         another sigma, or without its learned drop risk); the model is unchanged, and a
@@ -430,11 +436,12 @@ class PTLAgent(OffPolicyAlgorithm):
         See :meth:`MPCPolicy.set_planning`.
         """
         self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only,
-                                 drop_risk_weight)  # fmt: skip
+                                 drop_risk_weight, drop_margin)  # fmt: skip
         self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
         self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
         self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
         self.policy_kwargs["drop_risk_weight"] = self.policy.drop_risk_weight
+        self.policy_kwargs["drop_margin"] = self.policy.drop_margin
         # a weight of 0 keeps the classifier, so the saved agent loads with it
         self.policy_kwargs["drop_risk_classifier"] = self.policy.drop_risk is not None
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
@@ -442,7 +449,7 @@ class PTLAgent(OffPolicyAlgorithm):
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
         """Replace what ``predict(..., deterministic=True)`` plans with: ``n_samples``,
         ``planner_kwargs`` (merged into the training ones), ``risk_aversion``,
-        ``drop_risk_weight``; None plans
+        ``drop_risk_weight``, ``drop_margin``; None plans
         as training does. The model is unchanged; a saved agent keeps it."""
         self.policy.set_deterministic_planning(planning)
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
@@ -1069,6 +1076,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "drop_risk_weight": pk.get("drop_risk_weight", 0.0),
             "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
             "drop_risk_classifier": pk.get("drop_risk_classifier"),
+            "drop_margin": pk.get("drop_margin", 0.0),
             "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
             "exploration_kwargs": dict(self.exploration_kwargs),
             "action_noise": self._fresh_action_noise(),

@@ -151,9 +151,14 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     # --- the planner-facing task interface ------------------------------------------
     task: Any
 
-    def reward_fn(self, obs: Any, action: Any, next_obs: Any) -> tuple[Any, Any]:
-        """Batched reward and termination of the task (numpy or torch, any batch shape)."""
-        return self.task.reward_fn(obs, action, next_obs)
+    def reward_fn(
+        self, obs: Any, action: Any, next_obs: Any, drop_margin: float = 0.0
+    ) -> tuple[Any, Any]:
+        """Batched reward and termination of the task (numpy or torch, any batch shape).
+
+        :param drop_margin: a planner's safety margin (m) on the task's drop height.
+        """
+        return self.task.reward_fn(obs, action, next_obs, drop_margin)
 
     def score_fn(self, obs: Any) -> Any:
         """Batched score of the task (numpy or torch, any batch shape)."""

@@ -373,37 +373,49 @@ class BaodingTask:
         d2 = euclidean_distance(obs[..., BALL2_POS][..., :2], obs[..., TARGET2_XY])
         return d1, d2
 
-    def is_drop(self, obs: Any) -> Any:
-        """True where either ball is below its drop height."""
-        return (obs[..., BALL1_POS.start + 2] < self.drop_heights[0]) | (
-            obs[..., BALL2_POS.start + 2] < self.drop_heights[1]
+    def is_drop(self, obs: Any, margin: float = 0.0) -> Any:
+        """True where either ball is below its drop height (raised by ``margin``, m)."""
+        return (obs[..., BALL1_POS.start + 2] < self.drop_heights[0] + margin) | (
+            obs[..., BALL2_POS.start + 2] < self.drop_heights[1] + margin
         )
 
     def is_wrist_too_high(self, obs: Any) -> Any:
         """True where the wrist (WRJ0) is lifted above the threshold."""
         return obs[..., WRIST_INDEX] > self.wrist_threshold
 
-    def reward_terms(self, next_obs: Any) -> dict[str, Any]:
-        """The four terms of eq. 8, each already weighted; their sum is the reward."""
+    def reward_terms(self, next_obs: Any, drop_margin: float = 0.0) -> dict[str, Any]:
+        """The four terms of eq. 8, each already weighted; their sum is the reward.
+
+        :param drop_margin: count a drop this far (m) above the drop heights (see
+            :meth:`reward_fn`); 0 is eq. 8.
+        """
         d1, d2 = self.distances(next_obs)
+        dropped = self.is_drop(next_obs, drop_margin)
         return {
             "reward_distance_1": -self.distance_weight * d1,
             "reward_distance_2": -self.distance_weight * d2,
-            "reward_drop": -self.drop_penalty * as_float(self.is_drop(next_obs)),
+            "reward_drop": -self.drop_penalty * as_float(dropped),
             "reward_wrist": -self.wrist_penalty * as_float(self.is_wrist_too_high(next_obs)),
         }
 
-    def reward_fn(self, obs: Any, action: Any, next_obs: Any) -> tuple[Any, Any]:
-        """Eq. 8 on the next observation, and whether the episode terminates (a drop)."""
+    def reward_fn(
+        self, obs: Any, action: Any, next_obs: Any, drop_margin: float = 0.0
+    ) -> tuple[Any, Any]:
+        """Eq. 8 on the next observation, and whether the episode terminates (a drop).
+
+        :param drop_margin: a planner's safety margin (m): a ball this far above its
+            drop height already counts as dropped (penalty and termination). The env
+            uses 0, eq. 8 itself.
+        """
         del obs, action  # the reward depends on the state reached only
-        terms = self.reward_terms(next_obs)
+        terms = self.reward_terms(next_obs, drop_margin)
         reward = (
             terms["reward_distance_1"]
             + terms["reward_distance_2"]
             + terms["reward_drop"]
             + terms["reward_wrist"]
         )
-        return reward, self.is_drop(next_obs)
+        return reward, self.is_drop(next_obs, drop_margin)
 
     def score_fn(self, obs: Any) -> Any:
         """Eq. 9: minus the summed xy distances of the balls to their targets."""

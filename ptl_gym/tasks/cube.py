@@ -44,22 +44,33 @@ class CubeTask:
         """Euclidean distance between the cube's and the target's hinge angles."""
         return euclidean_distance(obs[..., CUBE_RPY], obs[..., TARGET_RPY])
 
-    def is_drop(self, obs: Any) -> Any:
-        """True where the cube centre is below the drop height."""
-        return obs[..., CUBE_POS.start + 2] < self.drop_height
+    def is_drop(self, obs: Any, margin: float = 0.0) -> Any:
+        """True where the cube centre is below the drop height (raised by ``margin``, m)."""
+        return obs[..., CUBE_POS.start + 2] < self.drop_height + margin
 
-    def reward_terms(self, next_obs: Any) -> dict[str, Any]:
-        """The two terms of eq. 10, weighted; their sum is the reward."""
+    def reward_terms(self, next_obs: Any, drop_margin: float = 0.0) -> dict[str, Any]:
+        """The two terms of eq. 10, weighted; their sum is the reward.
+
+        :param drop_margin: count a drop this far (m) above the drop height; 0 is eq. 10.
+        """
+        dropped = self.is_drop(next_obs, drop_margin)
         return {
             "reward_orientation": -self.orientation_weight * self.orientation_error(next_obs),
-            "reward_drop": -self.drop_penalty * as_float(self.is_drop(next_obs)),
+            "reward_drop": -self.drop_penalty * as_float(dropped),
         }
 
-    def reward_fn(self, obs: Any, action: Any, next_obs: Any) -> tuple[Any, Any]:
-        """Eq. 10 on the next observation, and whether the episode terminates (a drop)."""
+    def reward_fn(
+        self, obs: Any, action: Any, next_obs: Any, drop_margin: float = 0.0
+    ) -> tuple[Any, Any]:
+        """Eq. 10 on the next observation, and whether the episode terminates (a drop).
+
+        :param drop_margin: a planner's safety margin (m): a cube this far above the drop
+            height already counts as dropped. The env uses 0, eq. 10 itself.
+        """
         del obs, action
-        terms = self.reward_terms(next_obs)
-        return terms["reward_orientation"] + terms["reward_drop"], self.is_drop(next_obs)
+        terms = self.reward_terms(next_obs, drop_margin)
+        dropped = self.is_drop(next_obs, drop_margin)
+        return terms["reward_orientation"] + terms["reward_drop"], dropped
 
     def score_fn(self, obs: Any) -> Any:
         """Eq. 11: minus the orientation error."""
