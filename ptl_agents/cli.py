@@ -17,6 +17,7 @@ import argparse
 import json
 import math
 import pathlib
+import re
 import sys
 import time
 import zipfile
@@ -423,6 +424,17 @@ def cmd_transfer(args: argparse.Namespace) -> None:
     print(f"run folder: {output}")
 
 
+def default_evaluate_output(agent_path: pathlib.Path) -> pathlib.Path:
+    """Where ``ptl evaluate`` writes without ``--output``: the agent's folder, except for
+    an agent shipped inside the package (``ptl_agents/pretrained``), whose results go to
+    ``outputs/evaluate/<its folder name>`` rather than into the installed package."""
+    folder = pathlib.Path(agent_path).parent
+    package = pathlib.Path(__file__).resolve().parent
+    if folder.resolve().is_relative_to(package):
+        return pathlib.Path("outputs") / "evaluate" / folder.name
+    return folder
+
+
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """``ptl evaluate``: evaluate agents beside the hold pose and write the tables."""
     from ptl_agents.evaluation import EVAL_SEED, evaluate_agents, write_results
@@ -442,13 +454,13 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     notes = list(args.plan) + held_out
     if notes:
         label = f"{label} ({', '.join(notes)})"
-    if planning:
-        name += "-plan"
+    if planning:  # one file per setting: a second --plan must not overwrite the first
+        name += "-plan-" + re.sub(r"[^A-Za-z0-9._=-]", "-", "_".join(args.plan))
     if args.eval_seed != EVAL_SEED:
         name += f"-seed{args.eval_seed}"
     rows = evaluate_agents(args.agents, args.env_id, args.episodes, seed=args.eval_seed,
                            label=label, planning=planning)  # fmt: skip
-    output = args.output or args.agents[0].parent
+    output = args.output or default_evaluate_output(args.agents[0])
     write_results(rows, output, name)
     _print_table(rows)
     print(f"written: {output}/{name}.md, {name}.csv, {name}.json")

@@ -1,6 +1,7 @@
 """The ptl command and its configuration: every command on the tiny preset, resuming, Ray."""
 
 import json
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -10,7 +11,7 @@ import pytest
 import yaml
 
 from ptl_agents import config as cfg
-from ptl_agents.cli import main
+from ptl_agents.cli import default_evaluate_output, main
 from ptl_agents.presets import TINY
 
 FAST = ["--preset", "tiny", "--set", "eval_episodes=1"]
@@ -206,6 +207,25 @@ def test_evaluate_on_held_out_episodes(trained, tmp_path, capsys):
     # other start states: the agent and the hold pose score otherwise
     assert default[0]["mean_final_score"] != held_out[0]["mean_final_score"]
     assert default[1]["reward"] != held_out[1]["reward"]
+
+
+def test_evaluations_with_other_plans_keep_each_others_files(trained, tmp_path):
+    agent = str(trained / "agent.zip")
+    out = tmp_path / "eval"
+    for margin in ("0.02", "0.04"):
+        assert main(["evaluate", agent, "PTL-Baoding-Big-v0", "--episodes", "1", "--plan",
+                     f"drop_margin={margin}", "--output", str(out)]) == 0  # fmt: skip
+    labels = {json.loads((out / f"results-plan-drop_margin={m}.json").read_text())[0]["label"]
+              for m in ("0.02", "0.04")}  # fmt: skip
+    assert labels == {"agent (drop_margin=0.02)", "agent (drop_margin=0.04)"}
+
+
+def test_a_shipped_agent_is_evaluated_into_outputs_not_into_the_package(trained):
+    from ptl_agents import cli
+
+    shipped = pathlib.Path(cli.__file__).parent / "pretrained" / "baoding-big" / "agent.zip"
+    assert default_evaluate_output(shipped) == pathlib.Path("outputs/evaluate/baoding-big")
+    assert default_evaluate_output(trained / "agent.zip") == trained
 
 
 def test_a_baoding_agent_on_a_cube_env_names_both_shapes(trained, tmp_path, capsys):
