@@ -376,6 +376,9 @@ class PTLAgent(OffPolicyAlgorithm):
         self.n_trainings = 0
         #: Wall-clock seconds spent in ``learn()`` so far (the paper's training time).
         self.training_seconds = 0.0
+        #: Wall-clock seconds of the last periodic fresh fit (``refit_every``); 0 before
+        #: the first. A wall-clock budget uses it to start no fit it cannot finish.
+        self.last_fresh_fit_seconds = 0.0
         #: Set by :meth:`transfer`: method, selection, source, removal schedule.
         self.transfer_config: dict[str, Any] | None = None
         self._train_rng = np.random.default_rng(seed)
@@ -720,10 +723,18 @@ class PTLAgent(OffPolicyAlgorithm):
         :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
-        if self.refit_every and self.n_trainings and self.n_trainings % self.refit_every == 0:
+        if self.next_training_is_fresh_fit:
+            start = time.perf_counter()
             self._fit_model(gradient_steps, batch_size, afresh=True, epochs=self.refit_epochs)
+            self.last_fresh_fit_seconds = time.perf_counter() - start
             return
         self._fit_model(gradient_steps, batch_size, afresh=False)
+
+    @property
+    def next_training_is_fresh_fit(self) -> bool:
+        """Whether the next :meth:`train` is a periodic fresh fit (``refit_every``)."""
+        every = self.refit_every
+        return bool(every and self.n_trainings and self.n_trainings % every == 0)
 
     def refit_model(self, gradient_steps: int, batch_size: int | None = None) -> None:
         """Re-initialize the model and fit it afresh on the whole buffer.

@@ -47,14 +47,26 @@ class RunConflict(cfg.ConfigError):
 
 
 class WallClockLimit(BaseCallback):
-    """Stops ``learn()`` once ``minutes`` of wall-clock time have passed."""
+    """Stops ``learn()`` once ``minutes`` of wall-clock time have passed.
+
+    It also stops early where the agent's next training is a periodic fresh fit
+    (``refit_every``) that would not end before the deadline, judged by the last fresh
+    fit's length: a fit begun just before the deadline ran several minutes past it
+    (docs/results.md, session 36), and what the budget buys must fit in the budget.
+    """
 
     def __init__(self, minutes: float) -> None:
         super().__init__()
         self.deadline = time.monotonic() + 60.0 * minutes
 
     def _on_step(self) -> bool:
-        return time.monotonic() < self.deadline
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            return False
+        agent = self.model
+        if getattr(agent, "next_training_is_fresh_fit", False):
+            return getattr(agent, "last_fresh_fit_seconds", 0.0) < left
+        return True
 
 
 class StepLimit(BaseCallback):

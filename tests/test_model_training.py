@@ -415,3 +415,38 @@ def test_a_transfer_inherits_the_action_noise_restarted_and_can_turn_it_off():
     white = transfer(action_noise=0.3).action_noise
     assert not isinstance(white, OrnsteinUhlenbeckActionNoise)
     np.testing.assert_allclose(white._sigma, 0.3)
+
+
+def test_a_wall_clock_budget_starts_no_fresh_fit_it_cannot_finish():
+    from point_mass import PointMassEnv
+    from test_pddm_fidelity import TINY
+
+    from ptl_agents.runs import StepLimit, WallClockLimit
+
+    agent = PTLAgent(
+        "MPCPolicy",
+        PointMassEnv(),
+        seed=0,
+        refit_every=1,
+        refit_epochs=1,
+        reinitialize_model=False,
+        **TINY,
+    )
+    # the random phase and the first (warm) training, then an iteration (30 steps) and
+    # its training, the first fresh fit
+    agent.learn(10**6, callback=StepLimit(agent.random_rollout_length * 3 + 31))
+    assert agent.n_trainings == 2
+    assert agent.last_fresh_fit_seconds > 0  # the fresh fit ran and was timed
+    assert agent.next_training_is_fresh_fit  # refit_every=1: every later one is fresh
+    trainings, steps = agent.n_trainings, agent.num_timesteps
+    # a fit measured at an hour does not fit in 30 minutes: stop before its rollouts
+    agent.last_fresh_fit_seconds = 3600.0
+    # (the step limit only stops a regression from running on)
+    agent.learn(10**6, callback=[WallClockLimit(30.0), StepLimit(steps + 40)],
+                reset_num_timesteps=False)  # fmt: skip
+    assert (agent.n_trainings, agent.num_timesteps) == (trainings, steps + 1)
+    # a short one does: the same budget trains on (stopped here by the step limit)
+    agent.last_fresh_fit_seconds = 0.01
+    agent.learn(10**6, callback=[WallClockLimit(30.0), StepLimit(steps + 41)],
+                reset_num_timesteps=False)  # fmt: skip
+    assert agent.n_trainings > trainings
