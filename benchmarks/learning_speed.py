@@ -172,6 +172,11 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         **INDEPENDENT_BATCHES,
         **CORRELATED_ACTION_NOISE,
     },
+    # run under --preset cpu_float32: that preset as it is, plus a drop-risk classifier
+    # fitted on its buffer and used by no planner in the run, so the same models can be
+    # planned with and without it afterwards (session 36: what stops the action-noise
+    # models at kappa 15 is drops, and session 26's eval-only drop risk had none to stop)
+    "drop_risk_classifier": {"drop_risk_classifier": True},
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
     # (session 19, one seed)
