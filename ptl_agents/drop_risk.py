@@ -44,6 +44,15 @@ def drop_labels(done: np.ndarray, trajectory: np.ndarray, lookahead: int) -> np.
     return labels.astype(np.float32)
 
 
+def check_lookahead(value: object) -> int:
+    """``value`` as a lookahead (a whole number of steps >= 1), else a ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer)):
+        raise ValueError(f"lookahead must be a whole number >= 1, got {value!r}")
+    if int(value) != value or value < 1:
+        raise ValueError(f"lookahead must be a whole number >= 1, got {value!r}")
+    return int(value)
+
+
 class DropRiskClassifier(nn.Module):
     """``p(drop within lookahead steps | state)``: a small MLP on the normalized state.
 

@@ -26,7 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
-from ptl_agents.drop_risk import DropRiskClassifier
+from ptl_agents.drop_risk import DropRiskClassifier, check_lookahead
 from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout_returns
 from ptl_agents.precision import check_precision, resolve_precision
@@ -423,6 +423,22 @@ class MPCPolicy(BasePolicy):
         )
         if self.drop_risk is not None:
             self.drop_risk_optimizer = torch.optim.Adam(self.drop_risk.parameters(), lr=1e-3)
+
+    def add_drop_risk_classifier(self, lookahead: int | None = None) -> DropRiskClassifier:
+        """A new, unfitted drop-risk classifier in place of the policy's (if any).
+
+        For a model trained without one: :meth:`PTLAgent.fit_drop_risk` fits it on the
+        replay buffer afterwards. The planning weight stays as it is (0: unused).
+
+        :param lookahead: steps ahead within which a drop counts; None: the policy's.
+        """
+        lookahead = check_lookahead(self.drop_risk_lookahead if lookahead is None else lookahead)
+        classifier = DropRiskClassifier(self.obs_dim, lookahead=lookahead)
+        self.drop_risk = classifier.to(self.device)
+        self.drop_risk_lookahead = lookahead
+        self.drop_risk_optimizer = torch.optim.Adam(self.drop_risk.parameters(), lr=1e-3)
+        self.drop_risk_fitted.fill_(False)
+        return self.drop_risk
 
     # --- planning ----------------------------------------------------------------------
     def _env_reward(

@@ -39,7 +39,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
-from ptl_agents.drop_risk import drop_labels
+from ptl_agents.drop_risk import check_lookahead, drop_labels
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import (
     EpisodeMetrics,
@@ -855,7 +855,75 @@ class PTLAgent(OffPolicyAlgorithm):
             self._fit_drop_risk(data, ~held_out)
         log("time/train_s", time.perf_counter() - start)
 
-    def _fit_drop_risk(self, data: dict[str, np.ndarray], mask: np.ndarray) -> None:
+    def fit_drop_risk(
+        self,
+        gradient_steps: int = 20_000,
+        lookahead: int | None = None,
+        batch_size: int | None = None,
+    ) -> float:
+        """Learn the drop-risk classifier afresh from the replay buffer's real drops.
+
+        Gives a trained agent the learned drop risk without retraining its model: the
+        dynamics model is untouched, and so is every planning setting (plan with it by
+        ``set_planning(drop_risk_weight=w)`` or ``ptl evaluate --plan
+        drop_risk_weight=w`` on the saved agent). An agent without a classifier gets one
+        (saved with it from now on); one with a classifier gets a new one. It trains on
+        the model's training trajectories (the held-out tenth left out), with the same
+        labels and symmetry images as during :meth:`learn`. Call it after :meth:`learn`
+        and a loaded agent's :meth:`load_replay_buffer`.
+
+        :param gradient_steps: class-balanced minibatch steps (>= 1); :meth:`learn`
+            gives each training 300, so a long run's classifier has seen about 100,000.
+        :param lookahead: steps ahead within which a drop counts; None: the agent's (5).
+        :param batch_size: minibatch size (default: ``batch_size``).
+        :return: the last minibatch's loss.
+        :raises RuntimeError: the buffer has no drop, or nothing but drops, to learn from.
+        """
+        if (
+            isinstance(gradient_steps, bool)
+            or int(gradient_steps) != gradient_steps
+            or gradient_steps < 1
+        ):
+            raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
+        if getattr(self, "_learn_start", None) is not None:
+            raise RuntimeError("fit_drop_risk() is for after learn(), not inside it (a callback)")
+        data = self.replay_buffer.transitions()
+        if data["obs"].shape[0] < 2:
+            raise RuntimeError(
+                "the replay buffer holds fewer than 2 transitions to learn from "
+                "(load the agent's buffer with load_replay_buffer first)"
+            )
+        lookahead = check_lookahead(
+            self.policy.drop_risk_lookahead if lookahead is None else lookahead
+        )
+        held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
+        if held_out.all():
+            held_out[:] = False
+        labels = drop_labels(data["done"], data["trajectory"], lookahead)[~held_out]
+        if labels.min() == labels.max():
+            kind = "drops only" if labels.min() else "no drop"
+            raise RuntimeError(f"the replay buffer's training trajectories hold {kind}: the "
+                               "classifier has nothing to tell apart, and the agent was left "
+                               "as it was")  # fmt: skip
+        if not hasattr(self, "_logger"):
+            self._logger = Logger(folder=None, output_formats=[])
+        with torch.random.fork_rng():
+            # the classifier's initial weights follow the agent's seed, not the global RNG
+            torch.manual_seed(0 if self.seed is None else int(self.seed))
+            self.policy.add_drop_risk_classifier(lookahead)
+        self.policy_kwargs["drop_risk_classifier"] = True
+        self.policy_kwargs["drop_risk_lookahead"] = self.policy.drop_risk_lookahead
+        loss = self._fit_drop_risk(data, ~held_out, int(gradient_steps), batch_size)
+        self.logger.dump(self.num_timesteps)
+        return loss
+
+    def _fit_drop_risk(
+        self,
+        data: dict[str, np.ndarray],
+        mask: np.ndarray,
+        steps: int = DROP_RISK_STEPS,
+        batch_size: int | None = None,
+    ) -> float:
         """Fit the drop-risk classifier on the real drops of the training trajectories."""
         policy = self.policy
         labels = drop_labels(data["done"], data["trajectory"], policy.drop_risk.lookahead)
@@ -864,12 +932,13 @@ class PTLAgent(OffPolicyAlgorithm):
         targets = torch.as_tensor(labels[mask], device=self.device)
         states, copies = self._with_images(states)
         targets = targets.repeat(copies)
-        loss = policy.drop_risk.fit(states, targets, policy.drop_risk_optimizer,
-                                    DROP_RISK_STEPS, self.batch_size, self._train_rng)  # fmt: skip
+        loss = policy.drop_risk.fit(states, targets, policy.drop_risk_optimizer, steps,
+                                    batch_size or self.batch_size, self._train_rng)  # fmt: skip
         if math.isfinite(loss):
             policy.drop_risk_fitted.fill_(True)
         self.logger.record("train/drop_risk_loss", loss)
         self.logger.record("train/drop_fraction", float(targets.mean()))
+        return loss
 
     def _augmented(
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor

@@ -128,3 +128,58 @@ def test_a_classifier_at_weight_zero_is_fitted_for_evaluation_only():
     training = agent.policy.predicted_returns(obs, actions)
     evaluation = agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.5)
     assert torch.all(evaluation < training)
+
+
+def test_a_trained_agent_gets_a_drop_risk_afterwards_and_its_model_is_untouched(tmp_path):
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    agent.learn(total_timesteps=30)
+    assert agent.policy.drop_risk is None
+    agent.save(tmp_path / "agent.zip")
+    agent.save_replay_buffer(tmp_path / "buffer.npz")
+    model_before = {k: v.clone() for k, v in agent.policy.dynamics.state_dict().items()}
+    obs, actions = torch.zeros(1, 4), torch.zeros(1, 3, 2, 2)
+    without = agent.policy.predicted_returns(obs, actions)
+
+    agent.fit_drop_risk(200, lookahead=1)
+    assert agent.policy.drop_risk is not None and bool(agent.policy.drop_risk_fitted)
+    assert agent.policy.drop_risk_lookahead == 1 and agent.policy.drop_risk_weight == 0.0
+    for key, value in agent.policy.dynamics.state_dict().items():
+        torch.testing.assert_close(value, model_before[key])
+    torch.testing.assert_close(agent.policy.predicted_returns(obs, actions), without)
+    risk = agent.policy.drop_risk(torch.zeros(4))
+    assert 0 < risk < 1
+    assert torch.all(agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.5) < without)
+
+    agent.set_planning(drop_risk_weight=0.5, deterministic_only=True)
+    agent.save(tmp_path / "with_risk.zip")
+    loaded = PTLAgent.load(tmp_path / "with_risk.zip")
+    assert loaded.policy.deterministic_planning == {"drop_risk_weight": 0.5}
+    torch.testing.assert_close(loaded.policy.drop_risk(torch.zeros(4)), risk)
+
+    # the same agent and buffer give the same classifier
+    again = PTLAgent.load(tmp_path / "agent.zip")
+    again.load_replay_buffer(tmp_path / "buffer.npz")
+    again.fit_drop_risk(200, lookahead=1)
+    torch.testing.assert_close(again.policy.drop_risk(torch.zeros(4)), risk)
+
+
+def test_fitting_a_drop_risk_refuses_what_it_cannot_learn_from(tmp_path):
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="gradient_steps"):
+            agent.fit_drop_risk(bad)
+    with pytest.raises(RuntimeError, match="load_replay_buffer"):
+        agent.fit_drop_risk(10)
+    agent.learn(total_timesteps=30)
+    with pytest.raises(ValueError, match="lookahead"):
+        agent.fit_drop_risk(10, lookahead=0)
+    assert agent.policy.drop_risk is None
+    # a buffer without a drop: nothing to learn, and the agent stays as it was
+    never_drops = gym.wrappers.TimeLimit(_DropsAfter(life=10_000), 6)
+    safe = PTLAgent("MPCPolicy", never_drops, seed=0, **TINY)
+    safe.learn(total_timesteps=12)
+    with pytest.raises(RuntimeError, match="no drop"):
+        safe.fit_drop_risk(10)
+    assert safe.policy.drop_risk is None and not safe.policy_kwargs["drop_risk_classifier"]
