@@ -90,7 +90,7 @@ from ptl_agents.ground_truth import (
 )
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
-from ptl_agents.ptl import VALIDATION_EVERY
+from ptl_agents.ptl import held_out_rows
 from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
 
 #: Keys a run's ``config.yaml`` holds beside the agent's keywords (``cfg.save``'s extras).
@@ -127,7 +127,7 @@ def validation_loss(agent: PTLAgent) -> float:
     """Eq. 7 per member on the buffer's held-out trajectories (every tenth), as the
     agent's own trainings log it (``train/model_val_loss``)."""
     data = agent.replay_buffer.transitions()
-    held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
+    held_out = held_out_rows(data["trajectory"])
     if not held_out.any():
         return float("nan")
     obs, action, next_obs = (

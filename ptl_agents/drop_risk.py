@@ -23,6 +23,25 @@ from torch import nn
 _MIN_STD = 1e-6
 
 
+def steps_to_drop(done: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
+    """Per step, how many steps after it its trajectory terminates (0: the terminating
+    step itself); -1 in trajectories that did not terminate.
+
+    :param done: per step, 1 where the step terminated the episode (not truncation).
+    :param trajectory: per step, its trajectory id; steps of one trajectory in time order.
+    """
+    done = np.asarray(done).astype(bool).ravel()
+    trajectory = np.asarray(trajectory).ravel()
+    order = np.argsort(trajectory, kind="stable")  # groups trajectories, keeps time order
+    ids = trajectory[order]
+    ends = np.r_[np.flatnonzero(ids[1:] != ids[:-1]), ids.size - 1]  # last step of each
+    end_of = np.repeat(ends, np.diff(np.r_[-1, ends]))  # each sorted step's group end
+    sorted_left = np.where(done[order][end_of], end_of - np.arange(ids.size), -1)
+    steps_left = np.empty_like(sorted_left)
+    steps_left[order] = sorted_left
+    return steps_left
+
+
 def drop_labels(done: np.ndarray, trajectory: np.ndarray, lookahead: int) -> np.ndarray:
     """1 where the step's trajectory terminates within ``lookahead`` steps (this one included).
 
@@ -31,17 +50,8 @@ def drop_labels(done: np.ndarray, trajectory: np.ndarray, lookahead: int) -> np.
     """
     if lookahead < 1:
         raise ValueError(f"lookahead must be >= 1, got {lookahead}")
-    done = np.asarray(done).astype(bool).ravel()
-    trajectory = np.asarray(trajectory).ravel()
-    order = np.argsort(trajectory, kind="stable")  # groups trajectories, keeps time order
-    ids = trajectory[order]
-    ends = np.r_[np.flatnonzero(ids[1:] != ids[:-1]), ids.size - 1]  # last step of each
-    end_of = np.repeat(ends, np.diff(np.r_[-1, ends]))  # each sorted step's group end
-    steps_left = end_of - np.arange(ids.size)
-    sorted_labels = done[order][end_of] & (steps_left < lookahead)
-    labels = np.empty_like(sorted_labels)
-    labels[order] = sorted_labels
-    return labels.astype(np.float32)
+    steps_left = steps_to_drop(done, trajectory)
+    return ((steps_left >= 0) & (steps_left < lookahead)).astype(np.float32)
 
 
 def check_lookahead(value: object) -> int:

@@ -66,6 +66,17 @@ CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
 VALIDATION_EVERY = 10
 _EVAL_CHUNK = 8192
+
+
+def held_out_rows(trajectory: np.ndarray) -> np.ndarray:
+    """The rows of the held-out trajectories (every :data:`VALIDATION_EVERY`-th), which
+    no training fits; none while every row would be held out (a buffer this small)."""
+    held_out = np.asarray(trajectory) % VALIDATION_EVERY == VALIDATION_EVERY - 1
+    if held_out.all():
+        held_out[:] = False
+    return held_out
+
+
 #: Gradient steps of the drop-risk classifier per training (a small MLP: about 0.3 s).
 DROP_RISK_STEPS = 300
 
@@ -782,9 +793,7 @@ class PTLAgent(OffPolicyAlgorithm):
         data = self.replay_buffer.transitions()
         if data["obs"].shape[0] < 2:
             raise RuntimeError("the replay buffer holds fewer than 2 transitions to train on")
-        held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
-        if held_out.all():
-            held_out[:] = False
+        held_out = held_out_rows(data["trajectory"])
 
         def tensors(mask: np.ndarray) -> tuple[torch.Tensor, ...]:
             return tuple(
@@ -896,9 +905,7 @@ class PTLAgent(OffPolicyAlgorithm):
         lookahead = check_lookahead(
             self.policy.drop_risk_lookahead if lookahead is None else lookahead
         )
-        held_out = data["trajectory"] % VALIDATION_EVERY == VALIDATION_EVERY - 1
-        if held_out.all():
-            held_out[:] = False
+        held_out = held_out_rows(data["trajectory"])
         labels = drop_labels(data["done"], data["trajectory"], lookahead)[~held_out]
         if labels.min() == labels.max():
             kind = "drops only" if labels.min() else "no drop"

@@ -1,0 +1,225 @@
+"""How far ahead does an agent's drop-risk classifier see a drop coming?
+
+The dynamics model of a 120-minute Baoding agent foresees few drops more than a step or
+two ahead, so the planner walks into them. This probe measures the learned drop risk
+(:mod:`ptl_agents.drop_risk`) on real states instead of predicted ones:
+
+- **On the buffer's held-out trajectories** (every tenth, which no fit trains on): for
+  each k = 0..``--max-steps``, the states exactly k steps before a real drop (k = 0 is
+  the dropped state itself) against the safe states (in a trajectory that did not
+  drop, or more than ``--max-steps`` before its drop): the AUC (the chance that such a
+  state scores above a safe one; 0.5 is blind), the mean risk, and the share above
+  ``--threshold``; the safe states' share above it is the false-alarm rate.
+- **On evaluation episodes** (``--episodes K``, 0: none): the agent plans with its
+  evaluation planner (and, with ``--plan drop_risk_weight=w``, with the risk), and the
+  classifier scores every real state it meets; per episode, whether and when it
+  dropped, and the first step and the number of steps above the threshold.
+
+An agent without a classifier gets one fitted on its buffer first
+(:meth:`~ptl_agents.PTLAgent.fit_drop_risk`, ``--fit-steps``); ``--refit`` fits a new
+one for an agent that has one. The agent file is not changed.
+
+    python benchmarks/drop_foresight.py AGENT_OR_RUN_FOLDER [--buffer PATH]
+        [--fit-steps 20000] [--lookahead 5] [--refit] [--max-steps 8] [--threshold 0.5]
+        [--episodes 0] [--eval-seed 2000] [--plan drop_risk_weight=W]
+        [--env PTL-Baoding-Big-v0] [--threads 1] [--output DIR]
+
+Outputs in ``--output`` (default: ``drop_foresight/`` beside the agent): ``foresight.md``
+and ``foresight.csv`` (the held-out table), ``episodes.md`` and ``episodes.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import pathlib
+from typing import Any
+
+import numpy as np
+import torch
+
+from ptl_agents import PTLAgent
+from ptl_agents.drop_risk import steps_to_drop
+from ptl_agents.evaluation import policy_episodes
+from ptl_agents.ptl import held_out_rows
+
+
+def auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(a positive scores above a negative), ties counted half (Mann-Whitney U / n m)."""
+    positive, negative = np.asarray(positive).ravel(), np.asarray(negative).ravel()
+    if positive.size == 0 or negative.size == 0:
+        return float("nan")
+    scores = np.r_[positive, negative]
+    values, inverse, counts = np.unique(scores, return_inverse=True, return_counts=True)
+    first_rank = np.cumsum(counts) - counts  # 0-based rank of each distinct value's first
+    average_rank = first_rank + (counts - 1) / 2.0
+    ranks = average_rank[inverse]
+    u = ranks[: positive.size].sum() - positive.size * (positive.size - 1) / 2.0
+    return float(u / (positive.size * negative.size))
+
+
+def foresight_table(
+    risk: np.ndarray, steps_left: np.ndarray, max_steps: int, threshold: float
+) -> list[dict[str, Any]]:
+    """One row per k = 0..max_steps steps before a drop, and one for the safe states."""
+    risk, steps_left = np.asarray(risk).ravel(), np.asarray(steps_left).ravel()
+    safe = (steps_left < 0) | (steps_left > max_steps)
+    rows = []
+    for k in range(max_steps + 1):
+        before = risk[steps_left == k]
+        rows.append({
+            "steps_before_drop": k,
+            "states": int(before.size),
+            "auc_vs_safe": auc(before, risk[safe]),
+            "mean_risk": float(before.mean()) if before.size else float("nan"),
+            "above_threshold": float((before > threshold).mean()) if before.size else float("nan"),
+        })  # fmt: skip
+    rows.append({
+        "steps_before_drop": "safe",
+        "states": int(safe.sum()),
+        "auc_vs_safe": float("nan"),
+        "mean_risk": float(risk[safe].mean()) if safe.any() else float("nan"),
+        "above_threshold": float((risk[safe] > threshold).mean()) if safe.any() else float("nan"),
+    })  # fmt: skip
+    return rows
+
+
+def held_out_foresight(agent: PTLAgent, max_steps: int, threshold: float) -> list[dict[str, Any]]:
+    """:func:`foresight_table` on the held-out trajectories of the agent's buffer; the
+    risk of a transition is the classifier's on the state it led to (as it is trained)."""
+    data = agent.replay_buffer.transitions()
+    held_out = held_out_rows(data["trajectory"])
+    if not held_out.any():
+        raise RuntimeError("the buffer has no held-out trajectory (every tenth) to measure on")
+    left = steps_to_drop(data["done"], data["trajectory"])[held_out]
+    states = data["next_obs"][held_out].reshape(int(held_out.sum()), -1)
+    risk = agent.policy.drop_risk(torch.as_tensor(states, dtype=torch.float32)).numpy()
+    return foresight_table(risk, left, max_steps, threshold)
+
+
+class _RiskRecorder:
+    """The agent as a policy that also records the classifier's risk of each real state."""
+
+    def __init__(self, agent: PTLAgent) -> None:
+        self.agent, self.policy, self.risk = agent, agent.policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        observed = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+        self.risk.append(float(self.agent.policy.drop_risk(observed)[0]))
+        return self.agent.predict(obs, state=state, episode_start=episode_start,
+                                  deterministic=deterministic)  # fmt: skip
+
+
+def episode_foresight(
+    agent: PTLAgent, env_id: str, n_episodes: int, eval_seed: int, threshold: float
+) -> list[dict[str, Any]]:
+    """Per evaluation episode: its length, drop and rotation, and where the risk of the
+    real states it met rose above ``threshold`` (the last state before a drop is the
+    one its final action was chosen in)."""
+    recorder = _RiskRecorder(agent)
+    episodes, _, _ = policy_episodes(recorder, env_id, n_episodes, eval_seed)
+    rows, start = [], 0
+    for i, episode in enumerate(episodes):
+        risk = np.asarray(recorder.risk[start : start + episode.length])
+        start += episode.length
+        flagged = np.flatnonzero(risk > threshold)
+        rows.append({
+            "episode": i,
+            "length": episode.length,
+            "dropped": bool(episode.dropped),
+            "rotation_progress": episode.rotation_progress,
+            "first_flagged_step": int(flagged[0]) if flagged.size else -1,
+            "flagged_steps": int(flagged.size),
+            "max_risk": float(risk.max()),
+        })  # fmt: skip
+    return rows
+
+
+def _write(rows: list[dict[str, Any]], path: pathlib.Path, title: str) -> None:
+    keys = list(rows[0])
+    with open(path.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+
+    def cell(value: Any) -> str:
+        return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+    lines = [f"# {title}", "", "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(cell(row[k]) for k in keys) + " |" for row in rows]
+    path.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def _planning(texts: list[str]) -> dict[str, float]:
+    planning = {}
+    for text in texts:
+        key, _, value = text.partition("=")
+        if key not in ("drop_risk_weight", "risk_aversion") or not value:
+            raise SystemExit(f"--plan takes drop_risk_weight=W or risk_aversion=K, got {text!r}")
+        planning[key] = float(value)
+    return planning
+
+
+def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("agent", type=pathlib.Path, help="agent.zip, or a run folder with one")
+    parser.add_argument(
+        "--buffer",
+        type=pathlib.Path,
+        default=None,
+        help="its replay buffer (default: replay_buffer.npz beside it)",
+    )
+    parser.add_argument("--fit-steps", type=int, default=20_000)
+    parser.add_argument(
+        "--lookahead",
+        type=int,
+        default=None,
+        help="the fitted classifier's lookahead (default: the agent's, 5)",
+    )
+    parser.add_argument(
+        "--refit", action="store_true", help="fit a new classifier even if the agent has one"
+    )
+    parser.add_argument("--max-steps", type=int, default=8)
+    parser.add_argument("--threshold", type=float, default=0.5)
+    parser.add_argument("--episodes", type=int, default=0)
+    parser.add_argument("--eval-seed", type=int, default=2000)
+    parser.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--env", default="PTL-Baoding-Big-v0")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--output", type=pathlib.Path, default=None)
+    args = parser.parse_args(argv)
+    if args.max_steps < 0 or not 0 < args.threshold < 1 or args.episodes < 0:
+        parser.error("--max-steps must be >= 0, --threshold in (0, 1), --episodes >= 0")
+    planning = _planning(args.plan)
+    torch.set_num_threads(args.threads)
+    path = args.agent / "agent.zip" if args.agent.is_dir() else args.agent
+    buffer = args.buffer or path.with_name("replay_buffer.npz")
+    agent = PTLAgent.load(path, device="cpu")
+    if not buffer.exists():
+        parser.error(f"no replay buffer at {buffer} (pass --buffer)")
+    agent.load_replay_buffer(buffer)
+    fitted = agent.policy.drop_risk is None or args.refit
+    if fitted:
+        agent.fit_drop_risk(args.fit_steps, lookahead=args.lookahead)
+    if planning:
+        agent.set_planning(**planning, deterministic_only=True)
+    output = args.output or path.with_name("drop_foresight")
+    output.mkdir(parents=True, exist_ok=True)
+    source = f"{path} ({'a classifier fitted here' if fitted else 'its own classifier'})"
+    held_out = held_out_foresight(agent, args.max_steps, args.threshold)
+    _write(held_out, output / "foresight", f"Drop foresight on held-out trajectories: {source}")
+    print((output / "foresight.md").read_text())
+    results = {"held_out": held_out, "episodes": []}
+    if args.episodes:
+        episodes = episode_foresight(agent, args.env, args.episodes, args.eval_seed,
+                                     args.threshold)  # fmt: skip
+        _write(episodes, output / "episodes",
+               f"Risk of the real states in {args.episodes} episodes (evaluation seed "
+               f"{args.eval_seed}, planning {planning or 'the agent'}): {source}")  # fmt: skip
+        print((output / "episodes.md").read_text())
+        results["episodes"] = episodes
+    return results
+
+
+if __name__ == "__main__":
+    main()

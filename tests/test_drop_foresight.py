@@ -1,0 +1,74 @@
+"""benchmarks/drop_foresight.py: how far ahead a drop-risk classifier sees real drops."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_pddm_fidelity import TINY, _DropsAfter
+from test_refit_probe import load_script
+
+from ptl_agents import PTLAgent
+from ptl_agents.drop_risk import drop_labels, steps_to_drop
+
+
+@pytest.fixture(scope="module")
+def probe():
+    return load_script("drop_foresight")
+
+
+def test_steps_to_drop_counts_down_to_a_termination_only():
+    # two envs interleaved: trajectory 0 terminates at its 4th step, 1 is truncated
+    trajectory = np.array([0, 1, 0, 1, 0, 1, 0])
+    done = np.array([0, 0, 0, 0, 0, 0, 1])
+    left = steps_to_drop(done, trajectory)
+    np.testing.assert_array_equal(left[trajectory == 0], [3, 2, 1, 0])
+    np.testing.assert_array_equal(left[trajectory == 1], [-1, -1, -1])
+    # the classifier's labels are the steps within the lookahead of a termination
+    np.testing.assert_array_equal(drop_labels(done, trajectory, 2), (left >= 0) & (left < 2))
+
+
+def test_auc_is_a_rank_probability_with_ties_counted_half(probe):
+    assert probe.auc(np.array([0.9, 0.8]), np.array([0.1, 0.2, 0.3])) == 1.0
+    assert probe.auc(np.array([0.1]), np.array([0.5, 0.9])) == 0.0
+    assert probe.auc(np.array([0.5, 0.5]), np.array([0.5])) == 0.5
+    assert probe.auc(np.array([0.4, 0.6]), np.array([0.5])) == 0.5
+    assert np.isnan(probe.auc(np.array([]), np.array([0.5])))
+
+
+def test_foresight_table_separates_the_steps_before_a_drop_from_the_safe_states(probe):
+    # a risk that rises over the last three steps before each drop
+    steps_left = np.array([-1, -1, 5, 4, 3, 2, 1, 0, -1])
+    risk = np.array([0.0, 0.1, 0.0, 0.1, 0.2, 0.6, 0.9, 1.0, 0.05])
+    rows = probe.foresight_table(risk, steps_left, max_steps=3, threshold=0.5)
+    by_k = {row["steps_before_drop"]: row for row in rows}
+    assert [by_k[k]["states"] for k in (0, 1, 2, 3)] == [1, 1, 1, 1]
+    assert by_k[0]["auc_vs_safe"] == 1.0 and by_k[0]["above_threshold"] == 1.0
+    assert by_k[3]["above_threshold"] == 0.0 and by_k[3]["auc_vs_safe"] == 1.0
+    # safe: never dropping, or more than 3 steps before the drop (5 states)
+    assert by_k["safe"]["states"] == 5 and by_k["safe"]["above_threshold"] == 0.0
+    assert by_k["safe"]["mean_risk"] == pytest.approx(0.05)
+
+
+def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    agent.learn(total_timesteps=60)
+    agent.save(tmp_path / "agent.zip")
+    agent.save_replay_buffer(tmp_path / "replay_buffer.npz")
+    before = (tmp_path / "agent.zip").read_bytes()
+    results = probe.main([str(tmp_path), "--fit-steps", "50", "--lookahead", "1",
+                          "--max-steps", "1",
+                          "--output", str(tmp_path / "out")])  # fmt: skip
+    assert (tmp_path / "agent.zip").read_bytes() == before  # the agent file is left alone
+    with open(tmp_path / "out" / "foresight.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["steps_before_drop"] for r in rows] == ["0", "1", "safe"]
+    # every trajectory of this env drops at its 2nd step: no held-out state is safe
+    assert [r["steps_before_drop"] for r in results["held_out"]] == [0, 1, "safe"]
+    assert results["held_out"][0]["states"] == results["held_out"][1]["states"] > 0
+    assert results["held_out"][2]["states"] == 0
+    with pytest.raises(SystemExit):
+        probe.main([str(tmp_path), "--threshold", "1.5"])
