@@ -25,7 +25,9 @@ one for an agent that has one. The agent file is not changed.
         [--env PTL-Baoding-Big-v0] [--threads 1] [--output DIR]
 
 Outputs in ``--output`` (default: ``drop_foresight/`` beside the agent): ``foresight.md``
-and ``foresight.csv`` (the held-out table), ``episodes.md`` and ``episodes.csv``.
+and ``foresight.csv`` (the held-out table), ``episodes.md`` and ``episodes.csv``, and
+``episodes_summary.md`` / ``.csv`` (their means, the drops flagged 3 or more steps before
+their last state, the safe episodes with a false alarm).
 """
 
 from __future__ import annotations
@@ -127,12 +129,33 @@ def episode_foresight(
             "episode": i,
             "length": episode.length,
             "dropped": bool(episode.dropped),
+            "reward": episode.total_reward,
+            "mean_final_score": episode.mean_final_score,
             "rotation_progress": episode.rotation_progress,
             "first_flagged_step": int(flagged[0]) if flagged.size else -1,
             "flagged_steps": int(flagged.size),
             "max_risk": float(risk.max()),
         })  # fmt: skip
     return rows
+
+
+def episode_summary(rows: list[dict[str, Any]], lead: int = 3) -> dict[str, Any]:
+    """The episodes' means (as ``ptl evaluate`` reports them), the drops flagged at least
+    ``lead`` steps before their last state, and the safe episodes with a false alarm."""
+    dropped = [r for r in rows if r["dropped"]]
+    safe = [r for r in rows if not r["dropped"]]
+    return {
+        "episodes": len(rows),
+        "reward": float(np.mean([r["reward"] for r in rows])),
+        "mean_final_score": float(np.nanmean([r["mean_final_score"] for r in rows])),
+        "drop_free_fraction": len(safe) / len(rows),
+        "rotation_progress": float(np.nanmean([r["rotation_progress"] for r in rows])),
+        "drops": len(dropped),
+        f"drops_flagged_{lead}_steps_ahead": sum(
+            0 <= r["first_flagged_step"] <= r["length"] - 1 - lead for r in dropped
+        ),
+        "safe_episodes_with_a_flag": sum(r["flagged_steps"] > 0 for r in safe),
+    }
 
 
 def _write(rows: list[dict[str, Any]], path: pathlib.Path, title: str) -> None:
@@ -217,6 +240,9 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
                f"Risk of the real states in {args.episodes} episodes (evaluation seed "
                f"{args.eval_seed}, planning {planning or 'the agent'}): {source}")  # fmt: skip
         print((output / "episodes.md").read_text())
+        summary = episode_summary(episodes)
+        _write([summary], output / "episodes_summary", "Summary of the episodes")
+        print((output / "episodes_summary.md").read_text())
         results["episodes"] = episodes
     return results
 

@@ -72,3 +72,33 @@ def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
     assert results["held_out"][2]["states"] == 0
     with pytest.raises(SystemExit):
         probe.main([str(tmp_path), "--threshold", "1.5"])
+
+
+def test_evaluation_episodes_record_the_risk_of_every_real_state(probe):
+    env = gym.make("PTL-Baoding-Big-v0")
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "n_random_rollouts": 6})
+    agent.learn(total_timesteps=30)  # random rollouts: a Baoding ball falls within steps
+    agent.fit_drop_risk(20, lookahead=2)
+    rows = probe.episode_foresight(agent, "PTL-Baoding-Big-v0", 2, 0, threshold=0.5)
+    assert [r["episode"] for r in rows] == [0, 1]
+    for row in rows:
+        assert 1 <= row["length"] <= 100 and row["dropped"] == (row["length"] < 100)
+        assert 0 <= row["flagged_steps"] <= row["length"] and 0 <= row["max_risk"] <= 1
+        assert (row["first_flagged_step"] == -1) == (row["flagged_steps"] == 0)
+    summary = probe.episode_summary(rows)
+    assert summary["episodes"] == 2 and summary["drops"] == sum(r["dropped"] for r in rows)
+    assert summary["drop_free_fraction"] == 1 - summary["drops"] / 2
+
+
+def test_the_summary_counts_early_warnings_and_false_alarms(probe):
+    def row(length, dropped, first, flagged):
+        return {"length": length, "dropped": dropped, "first_flagged_step": first,
+                "flagged_steps": flagged, "reward": -1.0, "mean_final_score": -0.1,
+                "rotation_progress": 0.5}  # fmt: skip
+
+    rows = [row(20, True, 10, 5), row(20, True, 18, 2), row(20, True, -1, 0),
+            row(100, False, -1, 0), row(100, False, 40, 1)]  # fmt: skip
+    summary = probe.episode_summary(rows, lead=3)
+    # the last state is step 19: a flag at step 16 or before is 3 steps ahead
+    assert summary["drops"] == 3 and summary["drops_flagged_3_steps_ahead"] == 1
+    assert summary["safe_episodes_with_a_flag"] == 1 and summary["drop_free_fraction"] == 0.4
