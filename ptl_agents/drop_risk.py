@@ -58,7 +58,7 @@ def check_lookahead(value: object) -> int:
     """``value`` as a lookahead (a whole number of steps >= 1), else a ValueError."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer)):
         raise ValueError(f"lookahead must be a whole number >= 1, got {value!r}")
-    if int(value) != value or value < 1:
+    if not np.isfinite(value) or int(value) != value or value < 1:
         raise ValueError(f"lookahead must be a whole number >= 1, got {value!r}")
     return int(value)
 

@@ -173,8 +173,9 @@ def test_fitting_a_drop_risk_refuses_what_it_cannot_learn_from(tmp_path):
     with pytest.raises(RuntimeError, match="load_replay_buffer"):
         agent.fit_drop_risk(10)
     agent.learn(total_timesteps=30)
-    with pytest.raises(ValueError, match="lookahead"):
-        agent.fit_drop_risk(10, lookahead=0)
+    for bad in (0, 1.5, float("nan"), "5"):
+        with pytest.raises(ValueError, match="lookahead must be a whole number"):
+            agent.fit_drop_risk(10, lookahead=bad)
     assert agent.policy.drop_risk is None
     # a buffer without a drop: nothing to learn, and the agent stays as it was
     never_drops = gym.wrappers.TimeLimit(_DropsAfter(life=10_000), 6)
