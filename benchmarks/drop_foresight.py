@@ -41,8 +41,10 @@ import numpy as np
 import torch
 
 from ptl_agents import PTLAgent
+from ptl_agents.cli import planning_overrides
+from ptl_agents.config import ConfigError
 from ptl_agents.drop_risk import steps_to_drop
-from ptl_agents.evaluation import policy_episodes
+from ptl_agents.evaluation import apply_planning, policy_episodes
 from ptl_agents.ptl import held_out_rows
 
 
@@ -173,16 +175,6 @@ def _write(rows: list[dict[str, Any]], path: pathlib.Path, title: str) -> None:
     path.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
-def _planning(texts: list[str]) -> dict[str, float]:
-    planning = {}
-    for text in texts:
-        key, _, value = text.partition("=")
-        if key not in ("drop_risk_weight", "risk_aversion") or not value:
-            raise SystemExit(f"--plan takes drop_risk_weight=W or risk_aversion=K, got {text!r}")
-        planning[key] = float(value)
-    return planning
-
-
 def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("agent", type=pathlib.Path, help="agent.zip, or a run folder with one")
@@ -206,14 +198,23 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
     parser.add_argument("--threshold", type=float, default=0.5)
     parser.add_argument("--episodes", type=int, default=0)
     parser.add_argument("--eval-seed", type=int, default=2000)
-    parser.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--plan",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="plan with this setting, as ptl evaluate --plan (repeatable)",
+    )
     parser.add_argument("--env", default="PTL-Baoding-Big-v0")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--output", type=pathlib.Path, default=None)
     args = parser.parse_args(argv)
     if args.max_steps < 0 or not 0 < args.threshold < 1 or args.episodes < 0:
         parser.error("--max-steps must be >= 0, --threshold in (0, 1), --episodes >= 0")
-    planning = _planning(args.plan)
+    try:
+        planning = planning_overrides(args.plan)
+    except ConfigError as error:
+        parser.error(str(error))
     torch.set_num_threads(args.threads)
     path = args.agent / "agent.zip" if args.agent.is_dir() else args.agent
     buffer = args.buffer or path.with_name("replay_buffer.npz")
@@ -224,8 +225,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
     fitted = agent.policy.drop_risk is None or args.refit
     if fitted:
         agent.fit_drop_risk(args.fit_steps, lookahead=args.lookahead)
-    if planning:
-        agent.set_planning(**planning, deterministic_only=True)
+    apply_planning(agent, planning)
     output = args.output or path.with_name("drop_foresight")
     output.mkdir(parents=True, exist_ok=True)
     source = f"{path} ({'a classifier fitted here' if fitted else 'its own classifier'})"

@@ -154,16 +154,24 @@ def evaluate_agents(
     for agent in agents:
         if not hasattr(agent, "predict"):
             agent = PTLAgent.load(agent, env=gym.make(env_id))
-        if planning:
-            planning = dict(planning)
-            if "deterministic_planning" in planning:
-                agent.set_deterministic_planning(planning.pop("deterministic_planning"))
-            agent.set_planning(**planning)
+        apply_planning(agent, planning)
         per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label, reset_noise))
     rows = [aggregate_rows(per_agent, label)]
     if include_hold_pose:
         rows.append(hold_pose_row(env_id, n_episodes, seed, reset_noise))
     return rows
+
+
+def apply_planning(agent: Any, planning: dict[str, Any] | None) -> None:
+    """Plan with ``planning`` from now on (``ptl evaluate --plan``'s settings, as
+    :func:`ptl_agents.cli.planning_overrides` gives them): ``deterministic_planning``
+    replaces the agent's evaluation settings first, the rest go to ``set_planning``."""
+    if not planning:
+        return
+    planning = dict(planning)
+    if "deterministic_planning" in planning:
+        agent.set_deterministic_planning(planning.pop("deterministic_planning"))
+    agent.set_planning(**planning)
 
 
 def hold_pose_row(

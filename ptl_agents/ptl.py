@@ -747,6 +747,22 @@ class PTLAgent(OffPolicyAlgorithm):
         every = self.refit_every
         return bool(every and self.n_trainings and self.n_trainings % every == 0)
 
+    def _check_fit_after_learn(self, method: str, gradient_steps: Any, why: str = "") -> None:
+        """The checks of a fit called after :meth:`learn` (``refit_model``,
+        ``fit_drop_risk``), and a logger for a loaded agent that has not learned here."""
+        if (
+            isinstance(gradient_steps, bool)
+            or int(gradient_steps) != gradient_steps
+            or gradient_steps < 1
+        ):
+            raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
+        if getattr(self, "_learn_start", None) is not None:
+            raise RuntimeError(f"{method}() is for after learn(), not inside it (a callback){why}")
+        if not hasattr(self, "_logger"):
+            # A silent logger, not marked as the user's own, so a later learn() still
+            # sets up its stdout/TensorBoard logging.
+            self._logger = Logger(folder=None, output_formats=[])
+
     def refit_model(self, gradient_steps: int, batch_size: int | None = None) -> None:
         """Re-initialize the model and fit it afresh on the whole buffer.
 
@@ -763,19 +779,8 @@ class PTLAgent(OffPolicyAlgorithm):
         :param gradient_steps: gradient steps of the fresh fit (>= 1).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
-        if (
-            isinstance(gradient_steps, bool)
-            or int(gradient_steps) != gradient_steps
-            or (gradient_steps < 1)
-        ):
-            raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
-        if getattr(self, "_learn_start", None) is not None:
-            raise RuntimeError("refit_model() is for after learn(), not inside it (a callback): "
-                               "learn() would count its time twice")  # fmt: skip
-        if not hasattr(self, "_logger"):
-            # A loaded agent that has not learned here: a silent logger, not marked as the
-            # user's own, so a later learn() still sets up its stdout/TensorBoard logging.
-            self._logger = Logger(folder=None, output_formats=[])
+        self._check_fit_after_learn("refit_model", gradient_steps,
+                                    ": learn() would count its time twice")  # fmt: skip
         start = time.perf_counter()
         # every epoch takes at least one step, so the cap is what stops it
         self._fit_model(int(gradient_steps), batch_size, afresh=True, epochs=int(gradient_steps))
@@ -888,14 +893,7 @@ class PTLAgent(OffPolicyAlgorithm):
         :return: the last minibatch's loss.
         :raises RuntimeError: the buffer has no drop, or nothing but drops, to learn from.
         """
-        if (
-            isinstance(gradient_steps, bool)
-            or int(gradient_steps) != gradient_steps
-            or gradient_steps < 1
-        ):
-            raise ValueError(f"gradient_steps must be a whole number >= 1, got {gradient_steps}")
-        if getattr(self, "_learn_start", None) is not None:
-            raise RuntimeError("fit_drop_risk() is for after learn(), not inside it (a callback)")
+        self._check_fit_after_learn("fit_drop_risk", gradient_steps)
         data = self.replay_buffer.transitions()
         if data["obs"].shape[0] < 2:
             raise RuntimeError(
@@ -912,8 +910,6 @@ class PTLAgent(OffPolicyAlgorithm):
             raise RuntimeError(f"the replay buffer's training trajectories hold {kind}: the "
                                "classifier has nothing to tell apart, and the agent was left "
                                "as it was")  # fmt: skip
-        if not hasattr(self, "_logger"):
-            self._logger = Logger(folder=None, output_formats=[])
         with torch.random.fork_rng():
             # the classifier's initial weights follow the agent's seed, not the global RNG
             torch.manual_seed(0 if self.seed is None else int(self.seed))

@@ -70,8 +70,9 @@ def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
     assert [r["steps_before_drop"] for r in results["held_out"]] == [0, 1, "safe"]
     assert results["held_out"][0]["states"] == results["held_out"][1]["states"] > 0
     assert results["held_out"][2]["states"] == 0
-    with pytest.raises(SystemExit):
-        probe.main([str(tmp_path), "--threshold", "1.5"])
+    for bad in (["--threshold", "1.5"], ["--plan", "drop_risk_weight=-1"]):
+        with pytest.raises(SystemExit):
+            probe.main([str(tmp_path), *bad])
 
 
 def test_evaluation_episodes_record_the_risk_of_every_real_state(probe):
