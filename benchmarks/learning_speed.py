@@ -177,6 +177,10 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # planned with and without it afterwards (session 36: what stops the action-noise
     # models at kappa 15 is drops, and session 26's eval-only drop risk had none to stop)
     "drop_risk_classifier": {"drop_risk_classifier": True},
+    # run under --preset cpu_float32: that row with the transitions within 5 steps of a
+    # real drop weighted 5 times in the model's loss (session 38: the classifier sees the
+    # drops coming, and the model is least accurate in just those states)
+    "pre_drop_weight_5": {"drop_risk_classifier": True, "pre_drop_weight": 5.0},
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
     # (session 19, one seed)

@@ -457,20 +457,29 @@ class EnsembleDynamics(nn.Module):
         return base + self.normalizer.denormalize_delta(norm_delta)
 
     def loss(
-        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        row_weight: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 7: MSE between predicted and true normalized state changes, summed over members.
 
         Inputs of shape (E, B, dim) give each member its own minibatch; inputs of shape
-        (B, dim) are shared by all members (PDDM's scheme).
+        (B, dim) are shared by all members (PDDM's scheme). ``row_weight`` (the inputs'
+        leading shape) makes each member's mean over rows a weighted mean.
         """
         self._check(obs, actions)
         target = self.normalizer.normalize_delta(next_obs - obs)
         pred = self.normalized_delta(obs, actions)
         if target.ndim == pred.ndim - 1:
             target = target.unsqueeze(0)
-        per_member = ((pred.float() - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
-        return per_member.sum()
+        if row_weight is None:
+            per_member = ((pred.float() - target) ** 2).mean(dim=tuple(range(1, pred.ndim)))
+            return per_member.sum()
+        per_row = ((pred.float() - target) ** 2).mean(dim=-1)  # (E, B)
+        weight = row_weight.expand_as(per_row)
+        return ((per_row * weight).sum(dim=1) / weight.sum(dim=1)).sum()
 
     def multistep_loss(
         self,
@@ -478,6 +487,7 @@ class EnsembleDynamics(nn.Module):
         actions: torch.Tensor,
         next_obs: torch.Tensor,
         valid: torch.Tensor,
+        row_weight: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 7 along open-loop predictions of windows of consecutive transitions.
 
@@ -488,12 +498,15 @@ class EnsembleDynamics(nn.Module):
         trajectory's end counts only its own steps; see :func:`transition_windows`).
         Each member rolls its own prediction forward; step t's error is the normalized
         state change it would need from its predicted state to reach the true one, so
-        every step weighs the same and with H = 1 this is :meth:`loss`.
+        every step weighs the same and with H = 1 this is :meth:`loss`. ``row_weight``
+        (the shape of ``valid``) weighs each step's error instead.
         """
         self._check(start_obs, actions[0])
         norm = self.normalizer
         state = start_obs
         total = start_obs.new_zeros(self.ensemble_size)
+        if row_weight is not None:
+            valid_weight = torch.where(valid, row_weight, 0.0)
         for t in range(actions.shape[0]):
             action = actions[t]
             if state.ndim == 3 and action.ndim == 2:
@@ -502,10 +515,14 @@ class EnsembleDynamics(nn.Module):
             target = norm.normalize_delta(next_obs[t] - state)
             per_row = ((pred - target) ** 2).mean(dim=-1)  # (E, B)
             # where, not a product: a step past a window's end may hold any value
-            total = total + torch.where(valid[t], per_row, 0.0).sum(dim=1)
+            masked = torch.where(valid[t], per_row, 0.0)
+            if row_weight is not None:
+                masked = masked * valid_weight[t]
+            total = total + masked.sum(dim=1)
             state = state + norm.denormalize_delta(pred)
+        counted = valid if row_weight is None else valid_weight
         # windows of their own per member (E, B rows) count per member
-        count = valid.sum(dim=(0, 2)) if valid.ndim == 3 else valid.sum()
+        count = counted.sum(dim=(0, 2)) if counted.ndim == 3 else counted.sum()
         return (total / count).sum()
 
     def _check(self, obs: torch.Tensor, actions: torch.Tensor) -> None:
@@ -569,6 +586,7 @@ def fit_dynamics(
     horizon: int = 1,
     successor: torch.Tensor | None = None,
     member_batches: str = "shared",
+    row_weight: torch.Tensor | None = None,
 ) -> tuple[int, int, list[float]]:
     """PDDM's training loop: per epoch one shuffle, minibatches shared by all members
     (or each member's own, ``member_batches``).
@@ -592,6 +610,10 @@ def fit_dynamics(
     each epoch and trains on its own minibatches (same count and size), so the
     members differ by more than their initial weights.
 
+    ``row_weight`` (N,), positive, weighs each transition's error in the loss (each
+    minibatch's mean becomes a weighted mean; a window's steps carry their own rows'
+    weights); None weighs all alike.
+
     :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
     """
     if member_batches not in MEMBER_BATCHES:
@@ -605,6 +627,13 @@ def fit_dynamics(
             f"horizon {horizon} needs successor, one index per transition ({obs.shape[0]}), "
             f"got {None if successor is None else tuple(successor.shape)}"
         )
+    if row_weight is not None and (
+        row_weight.shape != obs.shape[:1]
+        or not bool(torch.isfinite(row_weight).all())
+        or bool((row_weight <= 0).any())
+    ):
+        raise ValueError(f"row_weight must hold one finite weight > 0 per transition "
+                         f"({obs.shape[0]}), got shape {tuple(row_weight.shape)}")  # fmt: skip
     size = obs.shape[0]
     norm = model.normalizer
     noise_gen = torch.Generator(device=obs.device)
@@ -635,7 +664,7 @@ def fit_dynamics(
             if horizon > 1:
                 with autocast:
                     loss = _window_loss(model, obs, actions, next_obs, successor, idx,
-                                        horizon, noise_to_signal, noisy)  # fmt: skip
+                                        horizon, noise_to_signal, noisy, row_weight)  # fmt: skip
             else:
                 batch_obs, batch_act, batch_next = obs[idx], actions[idx], next_obs[idx]
                 if noise_to_signal > 0:
@@ -643,8 +672,9 @@ def fit_dynamics(
                     batch_obs = noisy(batch_obs, norm.obs_std)
                     batch_act = noisy(batch_act, norm.action_std)
                     batch_next = batch_obs + delta
+                batch_weight = None if row_weight is None else row_weight[idx]
                 with autocast:
-                    loss = model.loss(batch_obs, batch_act, batch_next)
+                    loss = model.loss(batch_obs, batch_act, batch_next, batch_weight)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -667,6 +697,7 @@ def _window_loss(
     horizon: int,
     noise_to_signal: float,
     noisy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    row_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The multi-step loss of the windows beginning at rows ``start``.
 
@@ -683,7 +714,8 @@ def _window_loss(
         start_obs = noisy(start_obs, norm.obs_std)
         window_next = start_obs + deltas.cumsum(dim=0)
         window_actions = noisy(window_actions, norm.action_std)
-    return model.multistep_loss(start_obs, window_actions, window_next, valid)
+    window_weight = None if row_weight is None else row_weight[rows]
+    return model.multistep_loss(start_obs, window_actions, window_next, valid, window_weight)
 
 
 #: Transfer variants of Table I: how a target model is built from a source ensemble.

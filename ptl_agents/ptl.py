@@ -140,6 +140,10 @@ class PTLAgent(OffPolicyAlgorithm):
     :param member_batches: ``"shared"`` (PDDM: every member trains on the same
         minibatches, so the members differ only by their initial weights) or
         ``"independent"`` (each member shuffles the data on its own, PETS-like).
+    :param pre_drop_weight: weight in the model's loss of the transitions that end
+        within ``drop_risk_lookahead`` steps of a real drop (the last one included),
+        against 1 for every other: they are a few percent of the buffer, and the states
+        where the planner most needs the model to rank a recovery (1: all alike, eq. 7).
     :param weight_init: ``"xavier"`` (PDDM: Glorot-uniform weights, zero biases) or
         ``"torch"`` (``nn.Linear``'s default).
     :param normalizer_update: how each training updates the normalizer: ``"refit"``,
@@ -234,6 +238,7 @@ class PTLAgent(OffPolicyAlgorithm):
         train_noise: float = 0.01,
         loss_horizon: int = 1,
         member_batches: str = "shared",
+        pre_drop_weight: float = 1.0,
         weight_init: str = "xavier",
         normalizer_update: str | None = None,
         known_targets: bool = True,
@@ -300,6 +305,14 @@ class PTLAgent(OffPolicyAlgorithm):
                              f"got {shrink_perturb_mix!r}")  # fmt: skip
         if not math.isfinite(train_noise) or train_noise < 0:
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
+        if (
+            isinstance(pre_drop_weight, bool)
+            or not isinstance(pre_drop_weight, int | float)
+            or not math.isfinite(pre_drop_weight)
+            or pre_drop_weight <= 0
+        ):
+            raise ValueError(f"pre_drop_weight must be a finite number > 0 (1: every "
+                             f"transition weighs the same), got {pre_drop_weight!r}")  # fmt: skip
         if weight_init not in WEIGHT_INITS:
             raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
         if member_batches not in MEMBER_BATCHES:
@@ -373,6 +386,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self.train_noise = float(train_noise)
         self.loss_horizon = int(loss_horizon)
         self.member_batches = member_batches
+        self.pre_drop_weight = float(pre_drop_weight)
         self.normalizer_update = normalizer_update
         self.known_targets = bool(known_targets)
         #: Index permutations of the observation that map a transition to another valid
@@ -847,11 +861,13 @@ class PTLAgent(OffPolicyAlgorithm):
             cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
             epochs = self.n_initial_epochs if first else self.n_epochs
         optimizer = self.policy.optimizer
+        row_weight = self._pre_drop_weights(data, ~held_out, train_obs.shape[0])
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
                            noise_to_signal=self.train_noise, horizon=self.loss_horizon,
-                           successor=successor, member_batches=self.member_batches)  # fmt: skip
+                           successor=successor, member_batches=self.member_batches,
+                           row_weight=row_weight)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
         self._n_updates += steps
@@ -942,6 +958,19 @@ class PTLAgent(OffPolicyAlgorithm):
         self.logger.record("train/drop_risk_loss", loss)
         self.logger.record("train/drop_fraction", float(targets.mean()))
         return loss
+
+    def _pre_drop_weights(
+        self, data: dict[str, np.ndarray], mask: np.ndarray, rows: int
+    ) -> torch.Tensor | None:
+        """The weights in the model's loss (``pre_drop_weight``) of the ``rows`` training
+        rows (the transitions of ``mask`` and their symmetry images), or None."""
+        if self.pre_drop_weight == 1.0:
+            return None
+        lookahead = self.policy_kwargs.get("drop_risk_lookahead", 5)
+        soon = drop_labels(data["done"], data["trajectory"], lookahead)[mask]
+        weight = torch.as_tensor(1.0 + (self.pre_drop_weight - 1.0) * soon, device=self.device)
+        # the symmetry images follow the rows in the same order (see _augmented)
+        return weight.repeat(rows // weight.shape[0])
 
     def _augmented(
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
@@ -1152,6 +1181,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "train_noise": self.train_noise,
             "loss_horizon": self.loss_horizon,
             "member_batches": self.member_batches,
+            "pre_drop_weight": self.pre_drop_weight,
             "weight_init": pk.get("weight_init", "torch"),
             "normalizer_update": self.normalizer_update,
             "known_targets": self.known_targets,
