@@ -9,6 +9,7 @@ raise :class:`ConfigError` saying what is allowed.
 from __future__ import annotations
 
 import inspect
+import math
 import pathlib
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -68,6 +69,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
     "loss_horizon": (_whole(1), "a whole number >= 1"),
     "member_batches": (lambda v: v in MEMBER_BATCHES, f"one of {list(MEMBER_BATCHES)}"),
+    "pre_drop_weight": (
+        lambda v: _number(v) and math.isfinite(v) and v > 0,
+        "a finite number > 0 (1: every transition weighs the same)",
+    ),
     "weight_init": (lambda v: v in WEIGHT_INITS, f"one of {list(WEIGHT_INITS)}"),
     "normalizer_update": (
         _optional(lambda v: v in NORMALIZER_UPDATES),
