@@ -10,6 +10,13 @@ two ahead, so the planner walks into them. This probe measures the learned drop 
   drop, or more than ``--max-steps`` before its drop): the AUC (the chance that such a
   state scores above a safe one; 0.5 is blind), the mean risk, and the share above
   ``--threshold``; the safe states' share above it is the false-alarm rate.
+- **The dynamics model beside it, on the same states**: ``model_sees_drop``, the share
+  of ensemble members that, rolled open-loop from the state with the actions that were
+  really taken next, predict the drop (the task's termination on a predicted state)
+  by the step it happened (k >= 1; for the safe states, a predicted drop within the
+  planning horizon: the model's false alarms), and ``model_error``, the model's
+  one-step error (eq. 7, normalized, the members' mean) on the transition into the
+  state: a model-side lever such as ``pre_drop_weight`` is read in these two columns.
 - **On evaluation episodes** (``--episodes K``, 0: none): the agent plans with its
   evaluation planner (and, with ``--plan drop_risk_weight=w``, with the risk), and the
   classifier scores every real state it meets; per episode, whether and when it
@@ -45,6 +52,8 @@ from ptl_agents.cli import planning_overrides
 from ptl_agents.config import ConfigError
 from ptl_agents.drop_risk import steps_to_drop
 from ptl_agents.evaluation import apply_planning, policy_episodes
+from ptl_agents.models import successor_index, transition_windows
+from ptl_agents.planners import split_reward
 from ptl_agents.ptl import held_out_rows
 
 
@@ -62,30 +71,100 @@ def auc(positive: np.ndarray, negative: np.ndarray) -> float:
     return float(u / (positive.size * negative.size))
 
 
+def _mean(values: np.ndarray) -> float:
+    """The mean of the finite values, NaN if there are none."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
 def foresight_table(
-    risk: np.ndarray, steps_left: np.ndarray, max_steps: int, threshold: float
+    risk: np.ndarray,
+    steps_left: np.ndarray,
+    max_steps: int,
+    threshold: float,
+    per_state: dict[str, np.ndarray] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per k = 0..max_steps steps before a drop, and one for the safe states."""
+    """One row per k = 0..max_steps steps before a drop, and one for the safe states.
+
+    ``per_state`` adds a column per name: the mean of its finite values in the row.
+    """
     risk, steps_left = np.asarray(risk).ravel(), np.asarray(steps_left).ravel()
     safe = (steps_left < 0) | (steps_left > max_steps)
+    extra = {name: np.asarray(v, dtype=float).ravel() for name, v in (per_state or {}).items()}
+    groups = [(k, steps_left == k) for k in range(max_steps + 1)] + [("safe", safe)]
     rows = []
-    for k in range(max_steps + 1):
-        before = risk[steps_left == k]
+    for k, members in groups:
+        chosen = risk[members]
         rows.append({
             "steps_before_drop": k,
-            "states": int(before.size),
-            "auc_vs_safe": auc(before, risk[safe]),
-            "mean_risk": float(before.mean()) if before.size else float("nan"),
-            "above_threshold": float((before > threshold).mean()) if before.size else float("nan"),
+            "states": int(chosen.size),
+            "auc_vs_safe": float("nan") if k == "safe" else auc(chosen, risk[safe]),
+            "mean_risk": float(chosen.mean()) if chosen.size else float("nan"),
+            "above_threshold": float((chosen > threshold).mean()) if chosen.size else float("nan"),
+            **{name: _mean(values[members]) for name, values in extra.items()},
         })  # fmt: skip
-    rows.append({
-        "steps_before_drop": "safe",
-        "states": int(safe.sum()),
-        "auc_vs_safe": float("nan"),
-        "mean_risk": float(risk[safe].mean()) if safe.any() else float("nan"),
-        "above_threshold": float((risk[safe] > threshold).mean()) if safe.any() else float("nan"),
-    })  # fmt: skip
     return rows
+
+
+@torch.no_grad()
+def model_sees_drop(
+    dynamics: Any,
+    reward_fn: Any,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    successor: np.ndarray,
+    steps_left: np.ndarray,
+    max_steps: int,
+    horizon: int,
+) -> np.ndarray:
+    """Per transition, the share of members that foresee what follows the state it led to.
+
+    From each transition's next state (``obs`` of its ``successor``) the model rolls
+    open-loop with the actions really taken after it. A transition ``steps_left`` = k
+    in 1..``max_steps`` steps before a drop: the share of members whose prediction has
+    terminated by the k-th step (when the real one did). A safe one (no drop within
+    ``max_steps``): the share predicting a termination within ``horizon`` steps (or
+    the trajectory's end, if sooner): a false alarm (with ``max_steps`` below
+    ``horizon``, some of those alarms are real drops further ahead). NaN where nothing
+    follows (k = 0, a trajectory's last transition).
+    """
+    steps_left = np.asarray(steps_left)
+    safe = (steps_left < 0) | (steps_left > max_steps)
+    result = np.full(steps_left.shape[0], np.nan)
+    measured = (successor >= 0) & (safe | ((steps_left >= 1) & (steps_left <= max_steps)))
+    if not measured.any():
+        return result
+    length = max(max_steps, horizon)
+    starts = torch.as_tensor(successor[measured])
+    rows, valid = transition_windows(torch.as_tensor(successor), starts, length)
+    window_actions = torch.as_tensor(actions, dtype=torch.float32)[rows]  # (W, B, A)
+    start_obs = torch.as_tensor(obs, dtype=torch.float32)[starts]
+    predicted = dynamics.rollout(start_obs, window_actions.permute(1, 0, 2).unsqueeze(1))
+    steps = window_actions.unsqueeze(1).unsqueeze(3).expand(-1, predicted.shape[1], -1, -1, -1)
+    _, terminated = split_reward(reward_fn(predicted[:-1], steps, predicted[1:]))
+    dropped_by = terminated[..., 0].cumsum(0) > 0  # (W, E, B)
+    # the step by which a drop counts: the real one's, or the horizon's / window's end
+    left = torch.as_tensor(steps_left[measured])
+    window_length = valid.sum(dim=0)
+    by = torch.where(torch.as_tensor(safe[measured]), window_length.clamp(max=horizon), left)
+    seen = dropped_by.gather(0, (by - 1).view(1, 1, -1).expand(1, dropped_by.shape[1], -1))
+    result[measured] = seen[0].float().mean(dim=0).numpy()
+    return result
+
+
+@torch.no_grad()
+def one_step_error(
+    dynamics: Any, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray
+) -> np.ndarray:
+    """Per transition, eq. 7's normalized squared error, the mean over dims and members."""
+    obs_t, act_t, next_t = (torch.as_tensor(x, dtype=torch.float32)
+                            for x in (obs, actions, next_obs))  # fmt: skip
+    errors = []
+    for chunk in torch.split(torch.arange(obs_t.shape[0]), 4096):
+        target = dynamics.normalizer.normalize_delta(next_t[chunk] - obs_t[chunk])
+        predicted = dynamics.normalized_delta(obs_t[chunk], act_t[chunk]).float()
+        errors.append(((predicted - target) ** 2).mean(dim=-1).mean(dim=0))
+    return torch.cat(errors).numpy() if errors else np.zeros(0)
 
 
 def held_out_foresight(agent: PTLAgent, max_steps: int, threshold: float) -> list[dict[str, Any]]:
@@ -95,10 +174,19 @@ def held_out_foresight(agent: PTLAgent, max_steps: int, threshold: float) -> lis
     held_out = held_out_rows(data["trajectory"])
     if not held_out.any():
         raise RuntimeError("the buffer has no held-out trajectory (every tenth) to measure on")
+    rows = int(held_out.sum())
     left = steps_to_drop(data["done"], data["trajectory"])[held_out]
-    states = data["next_obs"][held_out].reshape(int(held_out.sum()), -1)
+    obs, actions, states = (data[k][held_out].reshape(rows, -1)
+                            for k in ("obs", "action", "next_obs"))  # fmt: skip
     risk = agent.policy.drop_risk(torch.as_tensor(states, dtype=torch.float32)).numpy()
-    return foresight_table(risk, left, max_steps, threshold)
+    policy = agent.policy
+    successor = successor_index(data["trajectory"][held_out], data["step"][held_out])
+    model = {
+        "model_sees_drop": model_sees_drop(policy.dynamics, policy.reward_fn, obs, actions,
+                                           successor, left, max_steps, policy.horizon),
+        "model_error": one_step_error(policy.dynamics, obs, actions, states),
+    }  # fmt: skip
+    return foresight_table(risk, left, max_steps, threshold, model)
 
 
 class _RiskRecorder:

@@ -7,11 +7,13 @@ import csv
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from test_pddm_fidelity import TINY, _DropsAfter
 from test_refit_probe import load_script
 
 from ptl_agents import PTLAgent
 from ptl_agents.drop_risk import drop_labels, steps_to_drop
+from ptl_agents.models import successor_index
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +105,58 @@ def test_the_summary_counts_early_warnings_and_false_alarms(probe):
     # the last state is step 19: a flag at step 16 or before is 3 steps ahead
     assert summary["drops"] == 3 and summary["drops_flagged_3_steps_ahead"] == 1
     assert summary["safe_episodes_with_a_flag"] == 1 and summary["drop_free_fraction"] == 0.4
+
+
+class _LineModel:
+    """Two members on x' = x + a: member 0 is exact, member 1 never moves."""
+
+    ensemble_size = 2
+
+    def rollout(self, obs, actions):  # obs (B, 1), actions (B, N, H, 1)
+        steps = actions.permute(2, 0, 1, 3)  # (H, B, N, 1)
+        exact = torch.cat([obs[None, :, None].expand(1, -1, actions.shape[1], -1),
+                           obs[None, :, None] + steps.cumsum(0)])  # fmt: skip
+        still = obs[None, :, None].expand_as(exact)
+        return torch.stack([exact, still], dim=1)  # (H + 1, E, B, N, 1)
+
+
+def _below_zero(obs, action, next_obs):
+    return -next_obs[..., 0], next_obs[..., 0] < 0
+
+
+def test_the_model_foresight_counts_members_that_predict_the_real_drop(probe):
+    # trajectory 9: one transition whose action would end any padded window in a drop;
+    # trajectory 0 falls from x = 3 to -1, one step a transition (steps left 3, 2, 1, 0);
+    # trajectories 1 and 2 stay at 5 and 0.5 while their actions push down: the exact
+    # member predicts x = 4, 3 (no drop in its short window) and -0.5 (a false alarm)
+    trajectory = np.array([9, 0, 0, 0, 0, 1, 1, 1, 2, 2])
+    obs = np.array([[7.0], [3.0], [2.0], [1.0], [0.0], [5.0], [5.0], [5.0], [0.5], [0.5]])
+    actions = np.full((10, 1), -1.0)
+    actions[0] = -50.0
+    done = np.array([0, 0, 0, 0, 1, 0, 0, 0, 0, 0])
+    step = np.array([0, 0, 1, 2, 3, 0, 1, 2, 0, 1])
+    successor = successor_index(trajectory, step)
+    left = steps_to_drop(done, trajectory)
+    seen = probe.model_sees_drop(_LineModel(), _below_zero, obs, actions, successor, left,
+                                 max_steps=3, horizon=3)  # fmt: skip
+    # before the drop: the exact member foresees it, the still one does not
+    np.testing.assert_allclose(seen[1:4], [0.5, 0.5, 0.5])
+    assert np.isnan(seen[4])  # the dropped state: nothing follows
+    # the steps past a window's end (here the first row's action) count for nothing
+    np.testing.assert_allclose(seen[5:7], [0.0, 0.0])
+    assert seen[8] == 0.5  # the exact member's false alarm
+    assert np.isnan(seen[[0, 7, 9]]).all()  # nothing follows a trajectory's end
+    # the drop 3 steps ahead is out of a 2-step horizon only for the safe states
+    beyond = probe.model_sees_drop(_LineModel(), _below_zero, obs, actions, successor, left,
+                                   max_steps=1, horizon=2)  # fmt: skip
+    np.testing.assert_allclose(beyond[[1, 2, 3]], [0.0, 0.5, 0.5])
+
+
+def test_the_foresight_table_averages_extra_columns_per_group(probe):
+    steps_left = np.array([-1, 2, 1, 0, -1])
+    risk = np.zeros(5)
+    extra = {"model_sees_drop": np.array([0.0, 1.0, np.nan, np.nan, 1.0])}
+    rows = probe.foresight_table(risk, steps_left, 1, 0.5, extra)
+    by_k = {row["steps_before_drop"]: row for row in rows}
+    assert np.isnan(by_k[0]["model_sees_drop"]) and np.isnan(by_k[1]["model_sees_drop"])
+    assert by_k["safe"]["model_sees_drop"] == pytest.approx(2 / 3)  # steps left -1, 2, -1
