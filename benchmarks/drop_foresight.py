@@ -22,6 +22,19 @@ two ahead, so the planner walks into them. This probe measures the learned drop 
   classifier scores every real state it meets; per episode, whether and when it
   dropped, and the first step and the number of steps above the threshold.
 
+- **Was there a recovery?** (``--recovery-states K`` with ``--episodes``, 0: off): each
+  evaluation episode that dropped is replayed (the same episode: same start, same
+  planner noise) and at each of its last K states before the drop ``--candidates``
+  sequences are drawn as the evaluation planner draws them and scored by the model
+  and by the simulator from the env's exact state: the share of them that truly keep
+  the balls over the horizon (``true_safe``: is a recovery among the candidates?),
+  the share the model thinks safe (no member predicts a drop), the share of the model's
+  best tenth that truly drops, and whether MPPI's plan (the candidates weighted with
+  the evaluation kappa) truly drops within the horizon under the model's scores and
+  under the true returns. Read by k steps before the drop: where the true returns
+  still find a safe plan and the model's do not, the model is what fails; where no
+  candidate is safe, the planner acted too late or searched too narrowly.
+
 An agent without a classifier gets one fitted on its buffer first
 (:meth:`~ptl_agents.PTLAgent.fit_drop_risk`, ``--fit-steps``); ``--refit`` fits a new
 one for an agent that has one. The agent file is not changed.
@@ -29,12 +42,15 @@ one for an agent that has one. The agent file is not changed.
     python benchmarks/drop_foresight.py AGENT_OR_RUN_FOLDER [--buffer PATH]
         [--fit-steps 20000] [--lookahead 5] [--refit] [--max-steps 8] [--threshold 0.5]
         [--episodes 0] [--eval-seed 2000] [--plan drop_risk_weight=W]
+        [--recovery-states 0] [--candidates 200]
         [--env PTL-Baoding-Big-v0] [--threads 1] [--output DIR]
 
 Outputs in ``--output`` (default: ``drop_foresight/`` beside the agent): ``foresight.md``
 and ``foresight.csv`` (the held-out table), ``episodes.md`` and ``episodes.csv``, and
 ``episodes_summary.md`` / ``.csv`` (their means, the drops flagged 3 or more steps before
-their last state, the safe episodes with a false alarm).
+their last state, the safe episodes with a false alarm); with ``--recovery-states``,
+``recovery.md`` / ``.csv`` (one line per replayed state) and ``recovery_summary.md`` /
+``.csv`` (their means per k steps before the drop).
 """
 
 from __future__ import annotations
@@ -52,8 +68,10 @@ from ptl_agents.cli import planning_overrides
 from ptl_agents.config import ConfigError
 from ptl_agents.drop_risk import steps_to_drop
 from ptl_agents.evaluation import apply_planning, policy_episodes
+from ptl_agents.ground_truth import GroundTruthPolicy, ranking_quality
 from ptl_agents.models import successor_index, transition_windows
-from ptl_agents.planners import split_reward
+from ptl_agents.planners import make_planner, mppi_weights, split_reward
+from ptl_agents.policies import warm_start_means
 from ptl_agents.ptl import held_out_rows
 
 
@@ -107,6 +125,18 @@ def foresight_table(
 
 
 @torch.no_grad()
+def predicted_drops(
+    dynamics: Any, reward_fn: Any, obs: torch.Tensor, actions: torch.Tensor
+) -> torch.Tensor:
+    """Whether each member's prediction has dropped (the task's termination) by each step,
+    (H, E, B, N), for sequences ``actions`` (B, N, H, A) from ``obs`` (B, obs_dim)."""
+    predicted = dynamics.rollout(obs, actions)  # (H + 1, E, B, N, obs)
+    steps = actions.permute(2, 0, 1, 3).unsqueeze(1).expand(-1, predicted.shape[1], -1, -1, -1)
+    _, terminated = split_reward(reward_fn(predicted[:-1], steps, predicted[1:]))
+    return terminated.cumsum(0) > 0
+
+
+@torch.no_grad()
 def model_sees_drop(
     dynamics: Any,
     reward_fn: Any,
@@ -139,10 +169,8 @@ def model_sees_drop(
     rows, valid = transition_windows(torch.as_tensor(successor), starts, length)
     window_actions = torch.as_tensor(actions, dtype=torch.float32)[rows]  # (W, B, A)
     start_obs = torch.as_tensor(obs, dtype=torch.float32)[starts]
-    predicted = dynamics.rollout(start_obs, window_actions.permute(1, 0, 2).unsqueeze(1))
-    steps = window_actions.unsqueeze(1).unsqueeze(3).expand(-1, predicted.shape[1], -1, -1, -1)
-    _, terminated = split_reward(reward_fn(predicted[:-1], steps, predicted[1:]))
-    dropped_by = terminated[..., 0].cumsum(0) > 0  # (W, E, B)
+    sequences = window_actions.permute(1, 0, 2).unsqueeze(1)  # (B, 1, W, A)
+    dropped_by = predicted_drops(dynamics, reward_fn, start_obs, sequences)[..., 0]  # (W, E, B)
     # the step by which a drop counts: the real one's, or the horizon's / window's end
     left = torch.as_tensor(steps_left[measured])
     window_length = valid.sum(dim=0)
@@ -229,6 +257,116 @@ def episode_foresight(
     return rows
 
 
+class _RecoveryRecorder:
+    """The agent as a policy that, at chosen steps of its episode, scores candidate
+    sequences with its model and with the simulator from the env's exact state."""
+
+    def __init__(self, agent: PTLAgent, env: Any, steps: set[int], n_candidates: int,
+                 seed: int, threads: int) -> None:  # fmt: skip
+        self.agent, self.policy, self.steps = agent, agent.policy, steps
+        self.step, self.records = 0, []
+        policy = agent.policy
+        planning = policy.deterministic_planning or {}
+        self.kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {})}
+        self.scoring = {
+            "risk_aversion": planning.get("risk_aversion", policy.risk_aversion),
+            "drop_risk_weight": planning.get("drop_risk_weight", policy.drop_risk_weight),
+            "drop_margin": planning.get("drop_margin", policy.drop_margin),
+        }
+        self.sampler = make_planner(policy.planner_name, policy.action_dim, policy.horizon,
+                                    n_candidates, seed, **self.kwargs)  # fmt: skip
+        self.oracle = GroundTruthPolicy(env, horizon=policy.horizon, n_samples=n_candidates,
+                                        n_threads=threads)  # fmt: skip
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        if self.step in self.steps:
+            self.records.append({"step": self.step, **self._score(obs, state, episode_start)})
+        self.step += 1
+        return self.agent.predict(obs, state=state, episode_start=episode_start,
+                                  deterministic=deterministic)  # fmt: skip
+
+    def _score(self, obs: Any, state: Any, episode_start: Any) -> dict[str, float]:
+        policy = self.policy
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        mean = warm_start_means(state, episode_start, 1, policy.horizon, policy.action_dim)
+        candidates, _ = self.sampler.sample(torch.as_tensor(mean), self.generator)
+        true, drops = self.oracle.returns_and_drops(obs_t, candidates)
+        scores = policy.predicted_returns(obs_t, candidates, **self.scoring)[0]
+        model_drops = predicted_drops(policy.dynamics, policy.reward_fn, obs_t, candidates)
+        kappa = float(self.kwargs.get("kappa", 1.0))
+        plans = torch.stack([
+            torch.einsum("n,nha->ha", mppi_weights(scores.double(), kappa),
+                         candidates[0].double()),
+            torch.einsum("n,nha->ha", mppi_weights(true[0].double(), kappa),
+                         candidates[0].double()),
+        ]).float()[None]  # fmt: skip
+        _, plan_drops = self.oracle.returns_and_drops(obs_t, plans)
+        quality = ranking_quality(scores, true[0], drops[0])
+        return {
+            "risk": float(policy.drop_risk(obs_t)[0]) if policy.drop_risk is not None
+            else float("nan"),
+            "true_safe": float((~drops[0]).double().mean()),
+            "model_safe": float((~model_drops[-1, :, 0].any(dim=0)).double().mean()),
+            "model_top_tenth_drops": quality["top_tenth_drops"],
+            "rank_correlation": quality["rank_correlation"],
+            "model_plan_drops": float(plan_drops[0, 0]),
+            "true_plan_drops": float(plan_drops[0, 1]),
+        }  # fmt: skip
+
+
+def recovery_states(
+    agent: PTLAgent,
+    env_id: str,
+    episodes: list[dict[str, Any]],
+    eval_seed: int,
+    before: int,
+    n_candidates: int,
+    threads: int,
+) -> list[dict[str, Any]]:
+    """One row per state in the last ``before`` steps of each dropped episode of
+    :func:`episode_foresight`'s ``episodes``, replayed: the candidates' true and
+    predicted safety there (see the module's text). ``steps_before_drop`` k = 1 is the
+    state whose action dropped the balls."""
+    rows = []
+    for episode in episodes:
+        if not episode["dropped"]:
+            continue
+        length = episode["length"]
+        steps = set(range(max(0, length - before), length))
+
+        def recorder(env: Any, steps: set[int] = steps, index: int = episode["episode"]):
+            return _RecoveryRecorder(agent, env, steps, n_candidates, eval_seed + index, threads)
+
+        replayed, _, policy = policy_episodes(recorder, env_id, 1, eval_seed,
+                                              first_episode=episode["episode"])  # fmt: skip
+        if replayed[0].length != length:
+            raise RuntimeError(f"episode {episode['episode']} replayed with length "
+                               f"{replayed[0].length}, not {length}: not reproducible")  # fmt: skip
+        for record in policy.records:
+            rows.append({"episode": episode["episode"],
+                         "steps_before_drop": length - record["step"], **record})  # fmt: skip
+    return rows
+
+
+RECOVERY_MEASURES = ("risk", "true_safe", "model_safe", "model_top_tenth_drops",
+                     "rank_correlation", "model_plan_drops", "true_plan_drops")  # fmt: skip
+
+
+def recovery_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The means of :func:`recovery_states`' measures per k steps before the drop."""
+    summary = []
+    for k in sorted({row["steps_before_drop"] for row in rows}):
+        chosen = [row for row in rows if row["steps_before_drop"] == k]
+        summary.append({
+            "steps_before_drop": k,
+            "states": len(chosen),
+            **{m: _mean(np.array([row[m] for row in chosen], dtype=float))
+               for m in RECOVERY_MEASURES},
+        })  # fmt: skip
+    return summary
+
+
 def episode_summary(rows: list[dict[str, Any]], lead: int = 3) -> dict[str, Any]:
     """The episodes' means (as ``ptl evaluate`` reports them), the drops flagged at least
     ``lead`` steps before their last state, and the safe episodes with a false alarm."""
@@ -293,12 +431,23 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
         metavar="KEY=VALUE",
         help="plan with this setting, as ptl evaluate --plan (repeatable)",
     )
+    parser.add_argument(
+        "--recovery-states",
+        type=int,
+        default=0,
+        help="with --episodes: replay each dropped episode and score its last K states",
+    )
+    parser.add_argument("--candidates", type=int, default=200)
     parser.add_argument("--env", default="PTL-Baoding-Big-v0")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--output", type=pathlib.Path, default=None)
     args = parser.parse_args(argv)
     if args.max_steps < 0 or not 0 < args.threshold < 1 or args.episodes < 0:
         parser.error("--max-steps must be >= 0, --threshold in (0, 1), --episodes >= 0")
+    if args.recovery_states < 0 or args.candidates < 2:
+        parser.error("--recovery-states must be >= 0 and --candidates >= 2")
+    if args.recovery_states and not args.episodes:
+        parser.error("--recovery-states needs --episodes (the episodes whose drops it replays)")
     try:
         planning = planning_overrides(args.plan)
     except ConfigError as error:
@@ -332,6 +481,25 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
         _write([summary], output / "episodes_summary", "Summary of the episodes")
         print((output / "episodes_summary.md").read_text())
         results["episodes"] = episodes
+        if args.recovery_states:
+            states = recovery_states(agent, args.env, episodes, args.eval_seed,
+                                     args.recovery_states, args.candidates,
+                                     args.threads)  # fmt: skip
+            if not states:
+                print("no episode dropped: no drop to replay")
+                results["recovery"] = []
+                return results
+            _write(states, output / "recovery",
+                   f"Candidates at the last {args.recovery_states} states before each drop "
+                   f"({args.candidates} candidates, model and simulator): {source}")  # fmt: skip
+            summary = recovery_summary(states)
+            _write(
+                summary,
+                output / "recovery_summary",
+                "Recovery by steps before the drop (means over the replayed states)",
+            )
+            print((output / "recovery_summary.md").read_text())
+            results["recovery"] = states
     return results
 
 

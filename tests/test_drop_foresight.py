@@ -160,3 +160,29 @@ def test_the_foresight_table_averages_extra_columns_per_group(probe):
     by_k = {row["steps_before_drop"]: row for row in rows}
     assert np.isnan(by_k[0]["model_sees_drop"]) and np.isnan(by_k[1]["model_sees_drop"])
     assert by_k["safe"]["model_sees_drop"] == pytest.approx(2 / 3)  # steps left -1, 2, -1
+
+
+def test_replayed_drops_score_the_candidates_of_their_last_states(probe, tmp_path):
+    env = gym.make("PTL-Baoding-Big-v0")
+    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "n_random_rollouts": 6})
+    agent.learn(total_timesteps=30)
+    agent.fit_drop_risk(20, lookahead=2)
+    episodes = probe.episode_foresight(agent, "PTL-Baoding-Big-v0", 2, 0, threshold=0.5)
+    dropped = [e for e in episodes if e["dropped"]]
+    assert dropped  # a TINY model drops the balls within steps
+    rows = probe.recovery_states(agent, "PTL-Baoding-Big-v0", episodes, 0, before=3,
+                                 n_candidates=8, threads=1)  # fmt: skip
+    # every dropped episode replayed to the same length (else it raises), its last 3 states
+    assert len(rows) == sum(min(3, e["length"]) for e in dropped)
+    for row in rows:
+        assert 1 <= row["steps_before_drop"] <= 3
+        for share in ("true_safe", "model_safe", "model_top_tenth_drops",
+                      "model_plan_drops", "true_plan_drops"):  # fmt: skip
+            assert 0.0 <= row[share] <= 1.0
+    summary = probe.recovery_summary(rows)
+    assert [r["steps_before_drop"] for r in summary] == sorted({r["steps_before_drop"]
+                                                                 for r in rows})  # fmt: skip
+    assert sum(r["states"] for r in summary) == len(rows)
+    agent.save(tmp_path / "agent.zip")
+    with pytest.raises(SystemExit):
+        probe.main([str(tmp_path), "--recovery-states", "3"])  # needs --episodes
