@@ -266,13 +266,7 @@ class _RecoveryRecorder:
         self.agent, self.policy, self.steps = agent, agent.policy, steps
         self.step, self.records = 0, []
         policy = agent.policy
-        planning = policy.deterministic_planning or {}
-        self.kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {})}
-        self.scoring = {
-            "risk_aversion": planning.get("risk_aversion", policy.risk_aversion),
-            "drop_risk_weight": planning.get("drop_risk_weight", policy.drop_risk_weight),
-            "drop_margin": planning.get("drop_margin", policy.drop_margin),
-        }
+        self.kwargs, self.scoring = policy.evaluation_planner_kwargs(), policy.evaluation_scoring()
         self.sampler = make_planner(policy.planner_name, policy.action_dim, policy.horizon,
                                     n_candidates, seed, **self.kwargs)  # fmt: skip
         self.oracle = GroundTruthPolicy(env, horizon=policy.horizon, n_samples=n_candidates,

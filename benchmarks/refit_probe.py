@@ -215,11 +215,10 @@ def ranking_scores(
     candidates are drawn, not how the driver plans.
     """
     policy = driver.policy
-    planning = policy.deterministic_planning or {}
-    kwargs = {**policy.planner_kwargs, **planning.get("planner_kwargs", {}),
-              **(candidate_kwargs or {})}  # fmt: skip
-    risk = planning.get("risk_aversion", policy.risk_aversion)
-    margin = planning.get("drop_margin", policy.drop_margin)
+    kwargs = {**policy.evaluation_planner_kwargs(), **(candidate_kwargs or {})}
+    scoring = policy.evaluation_scoring()
+    # each model keeps its own drop-risk weight (predicted_returns' default), as before
+    risk, margin = scoring["risk_aversion"], scoring["drop_margin"]
     sampler = make_planner(policy.planner_name, policy.action_dim, policy.horizon, n_candidates,
                            seed, **kwargs)  # fmt: skip
     oracle = GroundTruthPolicy(env, horizon=policy.horizon, n_samples=n_candidates,

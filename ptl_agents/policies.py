@@ -394,6 +394,20 @@ class MPCPolicy(BasePolicy):
         )  # built first: bad keywords leave the policy as it was
         self.deterministic_planning, self._deterministic_planner = checked, deterministic
 
+    def evaluation_scoring(self) -> dict[str, float]:
+        """The ``predicted_returns`` keywords that ``deterministic=True`` scores with."""
+        overlay = self.deterministic_planning or {}
+        return {
+            "risk_aversion": overlay.get("risk_aversion", self.risk_aversion),
+            "drop_risk_weight": overlay.get("drop_risk_weight", self.drop_risk_weight),
+            "drop_margin": overlay.get("drop_margin", self.drop_margin),
+        }
+
+    def evaluation_planner_kwargs(self) -> dict[str, Any]:
+        """The planner keywords that ``deterministic=True`` plans with."""
+        overlay = (self.deterministic_planning or {}).get("planner_kwargs", {})
+        return {**self.planner_kwargs, **overlay}
+
     def _make_deterministic_planner(
         self, planner: Any, kwargs: dict[str, Any], n_samples: int, overlay: dict[str, Any]
     ) -> list[Any]:
@@ -508,15 +522,7 @@ class MPCPolicy(BasePolicy):
             if self._deterministic_planner:
                 planner = self._deterministic_planner[0].to(self.device)
                 planner.deterministic_episode = self.planner.deterministic_episode
-            risk = self.deterministic_planning.get("risk_aversion", self.risk_aversion)
-            weight = self.deterministic_planning.get("drop_risk_weight", self.drop_risk_weight)
-            margin = self.deterministic_planning.get("drop_margin", self.drop_margin)
-            evaluate = functools.partial(
-                self.predicted_returns,
-                risk_aversion=risk,
-                drop_risk_weight=weight,
-                drop_margin=margin,
-            )
+            evaluate = functools.partial(self.predicted_returns, **self.evaluation_scoring())
         actions, new_mean = planner.plan(obs, mean_t, evaluate, deterministic=deterministic)
         return actions, new_mean.cpu().numpy()
 

@@ -184,3 +184,19 @@ def test_fitting_a_drop_risk_refuses_what_it_cannot_learn_from(tmp_path):
     with pytest.raises(RuntimeError, match="no drop"):
         safe.fit_drop_risk(10)
     assert safe.policy.drop_risk is None and not safe.policy_kwargs["drop_risk_classifier"]
+
+
+def test_evaluation_scoring_is_the_deterministic_overlay_over_the_training_settings():
+    env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
+    agent = PTLAgent("MPCPolicy", env, seed=0, risk_aversion=0.5, drop_risk_classifier=True,
+                     planner_kwargs={"kappa": 20.0, "sigma": 0.3},
+                     deterministic_planning={"risk_aversion": 1.0, "drop_risk_weight": 0.2,
+                                             "planner_kwargs": {"kappa": 10.0}},
+                     **TINY)  # fmt: skip
+    policy = agent.policy
+    assert policy.evaluation_scoring() == {"risk_aversion": 1.0, "drop_risk_weight": 0.2,
+                                           "drop_margin": 0.0}  # fmt: skip
+    assert policy.evaluation_planner_kwargs() == {"kappa": 10.0, "sigma": 0.3}
+    agent.set_deterministic_planning(None)
+    assert policy.evaluation_scoring()["risk_aversion"] == 0.5
+    assert policy.evaluation_planner_kwargs() == {"kappa": 20.0, "sigma": 0.3}
