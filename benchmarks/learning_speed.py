@@ -181,6 +181,11 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # real drop weighted 5 times in the model's loss (session 38: the classifier sees the
     # drops coming, and the model is least accurate in just those states)
     "pre_drop_weight_5": {"drop_risk_classifier": True, "pre_drop_weight": 5.0},
+    # run under --preset cpu_float32: six short rollouts per iteration restarted from the
+    # states 3-8 steps before the training rollouts' real drops (session 39: there a
+    # recovery is among the candidates and the model ranks them badly; one-step weighting
+    # of the few transitions it has there did not help, more of them may)
+    "pre_drop_restarts_6": {"pre_drop_restarts": 6, "pre_drop_restart_steps": 10},
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
     # (session 19, one seed)

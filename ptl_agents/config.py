@@ -65,6 +65,17 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),
     "random_phase_in_steps": (lambda v: isinstance(v, bool), "true or false"),
     "random_steps_per_iteration": (_whole(0), "a whole number >= 0"),
+    "pre_drop_restarts": (_whole(0), "a whole number >= 0 (0: none)"),
+    "pre_drop_lookback": (
+        lambda v: (
+            isinstance(v, list | tuple)
+            and len(v) == 2
+            and all(_whole(1)(k) for k in v)
+            and v[0] <= v[1]
+        ),
+        "two whole numbers [nearest, farthest] of steps before a drop, 1 <= nearest <= farthest",
+    ),
+    "pre_drop_restart_steps": (_whole(1), "a whole number >= 1"),
     "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
     "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
     "loss_horizon": (_whole(1), "a whole number >= 1"),

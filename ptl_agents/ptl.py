@@ -61,6 +61,7 @@ from ptl_agents.planners import RewardFn
 from ptl_agents.policies import MPCPolicy, check_planning
 from ptl_agents.precision import check_precision, describe_precision
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
+from ptl_agents.restarts import PreDropStates, check_lookback
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
@@ -127,6 +128,18 @@ class PTLAgent(OffPolicyAlgorithm):
         False counts rollouts, so early drops shorten it (the old behaviour).
     :param random_steps_per_iteration: random-exploration steps added to every
         iteration before its MPC rollouts (PDDM adds a few; default 0).
+    :param pre_drop_restarts: rollouts added to every iteration (before its MPC
+        rollouts) that start again from a state the training rollouts passed through a
+        few steps before one of their real drops (``env.reset(options={"snapshot":
+        ...})``, see :mod:`ptl_agents.restarts`), and plan from there as training does
+        for at most ``pre_drop_restart_steps`` steps: data on what other actions do where
+        the drops are decided. Needs envs with ``snapshot()`` (the ``ptl_gym`` envs).
+        Their steps count as env steps; their partial episodes stay out of the rollout
+        statistics. 0: none (PDDM).
+    :param pre_drop_lookback: ``(nearest, farthest)`` steps before a drop from which a
+        restart may start, drawn uniformly ((3, 8): the window where recoveries exist).
+    :param pre_drop_restart_steps: steps of a restart rollout at most (it ends earlier
+        at a drop or at the episode's step limit).
     :param symmetry_augmentation: train on each transition and its images under the
         task's ``observation_symmetries`` (Baoding with equal balls: the ball swap,
         which doubles the data; none for the cube or unequal balls).
@@ -234,6 +247,9 @@ class PTLAgent(OffPolicyAlgorithm):
         rollouts_per_iteration: int = 30,
         random_phase_in_steps: bool = True,
         random_steps_per_iteration: int = 0,
+        pre_drop_restarts: int = 0,
+        pre_drop_lookback: tuple[int, int] = (3, 8),
+        pre_drop_restart_steps: int = 15,
         symmetry_augmentation: bool = True,
         train_noise: float = 0.01,
         loss_horizon: int = 1,
@@ -275,6 +291,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "buffer_size": buffer_size,
             "loss_horizon": loss_horizon,
             "refit_epochs": refit_epochs,
+            "pre_drop_restart_steps": pre_drop_restart_steps,
         }
         # a bool is an int to Python, but True is no count of anything
         bad = {k: v for k, v in checks.items()
@@ -284,13 +301,15 @@ class PTLAgent(OffPolicyAlgorithm):
             ("random_steps_per_iteration", random_steps_per_iteration),
             ("refit_every", refit_every),
             ("shrink_perturb_every", shrink_perturb_every),
+            ("pre_drop_restarts", pre_drop_restarts),
         ):
             if isinstance(value, bool) or int(value) != value or value < 0:
                 bad[name] = value
         if bad:
             raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
                              f"n_random_rollouts, random_steps_per_iteration, "
-                             f"refit_every, shrink_perturb_every): {bad}")  # fmt: skip
+                             f"refit_every, shrink_perturb_every, pre_drop_restarts): "
+                             f"{bad}")  # fmt: skip
         for name, every in (("refit_every", refit_every),
                             ("shrink_perturb_every", shrink_perturb_every)):  # fmt: skip
             if every and reinitialize_model:
@@ -303,6 +322,7 @@ class PTLAgent(OffPolicyAlgorithm):
         ):
             raise ValueError(f"shrink_perturb_mix must be a number in (0, 1], "
                              f"got {shrink_perturb_mix!r}")  # fmt: skip
+        lookback = check_lookback(pre_drop_lookback)
         if not math.isfinite(train_noise) or train_noise < 0:
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
         if (
@@ -382,6 +402,11 @@ class PTLAgent(OffPolicyAlgorithm):
         self.rollouts_per_iteration = int(rollouts_per_iteration)
         self.random_phase_in_steps = bool(random_phase_in_steps)
         self.random_steps_per_iteration = int(random_steps_per_iteration)
+        self.pre_drop_restarts = int(pre_drop_restarts)
+        self.pre_drop_lookback = lookback
+        self.pre_drop_restart_steps = int(pre_drop_restart_steps)
+        #: Rollouts restarted from pre-drop states so far (``pre_drop_restarts``).
+        self.restart_rollouts_done = 0
         self.symmetry_augmentation = bool(symmetry_augmentation)
         self.train_noise = float(train_noise)
         self.loss_horizon = int(loss_horizon)
@@ -409,6 +434,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self._train_rng = np.random.default_rng(seed)
         self._exploration: VelocityExploration | None = None
         self._mpc_state: np.ndarray | None = None
+        self._pre_drop_states: PreDropStates | None = None
         self._iteration_episodes: list[EpisodeMetrics] = []
         self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
         if _init_setup_model:
@@ -433,6 +459,22 @@ class PTLAgent(OffPolicyAlgorithm):
                 self.action_space.shape[0], self.n_envs, seed=self.seed, **self.exploration_kwargs
             )
         self._tracker = EpisodeTracker(self.n_envs)
+        self._pre_drop_states = None
+        self.pre_drop_lookback = check_lookback(self.pre_drop_lookback)  # a list once loaded
+        if self.pre_drop_restarts:
+            self._check_snapshots(self.env)
+            # a seed of its own: the draws leave every other random stream as it was
+            seed = None if self.seed is None else [int(self.seed), 1]
+            self._pre_drop_states = PreDropStates(self.n_envs, self.pre_drop_lookback, seed=seed)
+
+    @staticmethod
+    def _check_snapshots(env: VecEnv | None) -> None:
+        if env is not None and not env.has_attr("snapshot"):
+            raise ValueError(
+                "pre_drop_restarts > 0 restarts rollouts from recorded states, which needs "
+                "envs with a snapshot() method and reset(options={'snapshot': ...}), as the "
+                "ptl_gym envs have; this env has none (use pre_drop_restarts=0)"
+            )
 
     @property
     def precision(self) -> str:
@@ -507,6 +549,9 @@ class PTLAgent(OffPolicyAlgorithm):
             "_mpc_state",
             "_tracker",
             "_learn_start",
+            # env snapshots, refilled from the next drops: an agent loaded on another env
+            # must not restart in this one's states
+            "_pre_drop_states",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -564,24 +609,44 @@ class PTLAgent(OffPolicyAlgorithm):
         return self
 
     def _step_env(
-        self, buffer_actions: np.ndarray, callback: BaseCallback, truncate: bool = False
+        self,
+        buffer_actions: np.ndarray,
+        callback: BaseCallback,
+        truncate: bool = False,
+        episode_statistics: bool = True,
+        record_pre_drop: bool = False,
     ) -> bool:
-        """One vectorized env step: store it, track episodes, call the callback."""
+        """One vectorized env step: store it, track episodes, call the callback.
+
+        :param truncate: end every env's episode with this step (a time limit).
+        :param episode_statistics: count the episodes it ends in the rollout statistics
+            (False for restarted rollouts, which are partial episodes).
+        :param record_pre_drop: keep the envs' states before drops (``pre_drop_restarts``).
+        """
         env_actions = buffer_actions
         if self.policy.squash_output:
             env_actions = self.policy.unscale_action(buffer_actions)
+        pre_drop = self._pre_drop_states if record_pre_drop else None
+        if pre_drop is not None:
+            pre_drop.record(self.env.env_method("snapshot"))
         new_obs, rewards, dones, infos = self.env.step(env_actions)
+        if pre_drop is not None:
+            drops = np.array([bool(info.get("is_drop")) for info in infos])
+            pre_drop.end_step(dones, drops & dones)
         if truncate:
             for i in np.flatnonzero(~dones):
                 dones[i] = True
                 infos[i]["TimeLimit.truncated"] = True
                 infos[i]["terminal_observation"] = np.array(new_obs[i])
         self.num_timesteps += self.env.num_envs
-        self._episode_num += int(dones.sum())
-        self._update_info_buffer(infos, dones)
+        if episode_statistics:
+            self._episode_num += int(dones.sum())
+            self._update_info_buffer(infos, dones)
         # Stored before the callback runs, so a checkpoint taken there holds this step.
         self._store_transition(self.replay_buffer, buffer_actions, new_obs, rewards, dones, infos)
-        self._iteration_episodes.extend(self._tracker.update(rewards, dones, infos))
+        ended = self._tracker.update(rewards, dones, infos)
+        if episode_statistics:
+            self._iteration_episodes.extend(ended)
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self._last_episode_starts = dones
         callback.update_locals(locals())
@@ -658,6 +723,8 @@ class PTLAgent(OffPolicyAlgorithm):
         self.replay_buffer.end_open_trajectories()
         self._tracker.reset()
         self._mpc_state = None
+        if self._pre_drop_states is not None:
+            self._pre_drop_states.forget_recent()
 
     @property
     def random_phase_done(self) -> bool:
@@ -711,24 +778,67 @@ class PTLAgent(OffPolicyAlgorithm):
             if not self._collect_random_rollouts(callback, total_timesteps, remaining):
                 return False
             remaining -= self.num_timesteps - before
+        if not self._collect_pre_drop_restarts(callback, total_timesteps):
+            return False
         return self._collect_mpc_rollouts(callback, total_timesteps)
+
+    def _mpc_step(self, callback: BaseCallback, **step_kwargs: Any) -> bool:
+        """Plan for every env as training does (noised), take the step."""
+        start = time.perf_counter()
+        obs = torch.as_tensor(np.asarray(self._last_obs), device=self.device)
+        actions, self._mpc_state = self.policy.plan(
+            obs, self._mpc_state, self._last_episode_starts, deterministic=False
+        )
+        self._timers["plan"] += time.perf_counter() - start
+        self._timers["plan_calls"] += 1
+        noised = self._noised(actions.cpu().numpy())
+        if not self._step_env(noised, callback, record_pre_drop=True, **step_kwargs):
+            return False
+        self._reset_action_noise(self._last_episode_starts)
+        return True
 
     def _collect_mpc_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
         """Step the envs with MPC until ``rollouts_per_iteration`` rollouts have ended."""
         callback.on_rollout_start()
         finished = 0
         while finished < self.rollouts_per_iteration and self.num_timesteps < total_timesteps:
-            start = time.perf_counter()
-            obs = torch.as_tensor(np.asarray(self._last_obs), device=self.device)
-            actions, self._mpc_state = self.policy.plan(
-                obs, self._mpc_state, self._last_episode_starts, deterministic=False
-            )
-            self._timers["plan"] += time.perf_counter() - start
-            self._timers["plan_calls"] += 1
-            if not self._step_env(self._noised(actions.cpu().numpy()), callback):
+            if not self._mpc_step(callback):
                 return False
-            self._reset_action_noise(self._last_episode_starts)
             finished += int(self._last_episode_starts.sum())
+        callback.on_rollout_end()
+        return True
+
+    def _collect_pre_drop_restarts(self, callback: BaseCallback, total_timesteps: int) -> bool:
+        """``pre_drop_restarts`` MPC rollouts from recorded pre-drop states (none before
+        the training rollouts have dropped); the envs then start afresh."""
+        pool = self._pre_drop_states
+        if pool is None or not len(pool):
+            return True
+        callback.on_rollout_start()
+        spec = first_env_attr(self.env, "spec")
+        step_limit = getattr(spec, "max_episode_steps", None)
+        n_envs = self.env.num_envs
+        for _ in range(-(-self.pre_drop_restarts // n_envs)):
+            if self.num_timesteps >= total_timesteps:
+                break
+            snapshots = pool.draw(n_envs)
+            length = self.pre_drop_restart_steps
+            if step_limit is not None:  # the episode's own limit, which reset() cannot carry
+                length = min(length, *(step_limit - s.step for s in snapshots))
+            self.env.set_options([{"snapshot": s} for s in snapshots])
+            self._restart_envs()
+            ended = np.zeros(n_envs, dtype=bool)
+            for t in range(max(length, 0)):
+                if self.num_timesteps >= total_timesteps or ended.all():
+                    break
+                keep_going = self._mpc_step(
+                    callback, truncate=t == length - 1, episode_statistics=False
+                )
+                if not keep_going:
+                    return False
+                ended |= self._last_episode_starts
+            self.restart_rollouts_done += n_envs
+        self._restart_envs()
         callback.on_rollout_end()
         return True
 
@@ -1022,6 +1132,8 @@ class PTLAgent(OffPolicyAlgorithm):
         if calls:
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
+        if self.pre_drop_restarts:
+            self.logger.record("rollout/restart_rollouts", self.restart_rollouts_done)
         # cumulative over resumed learn() calls (SB3's time_elapsed restarts with each)
         self.bank_training_time()
         self.logger.record("time/training_minutes", self.training_seconds / 60.0)
@@ -1177,6 +1289,9 @@ class PTLAgent(OffPolicyAlgorithm):
             "rollouts_per_iteration": self.rollouts_per_iteration,
             "random_phase_in_steps": self.random_phase_in_steps,
             "random_steps_per_iteration": self.random_steps_per_iteration,
+            "pre_drop_restarts": self.pre_drop_restarts,
+            "pre_drop_lookback": self.pre_drop_lookback,
+            "pre_drop_restart_steps": self.pre_drop_restart_steps,
             "symmetry_augmentation": self.symmetry_augmentation,
             "train_noise": self.train_noise,
             "loss_horizon": self.loss_horizon,

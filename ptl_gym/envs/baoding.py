@@ -340,6 +340,13 @@ class BaodingEnv(HandEnv):
         self._place_targets()
         self._rotation = 0.0
 
+    def _task_state(self) -> dict[str, Any]:
+        return {"rotation": self._rotation}
+
+    def _restore_task(self, state: dict[str, Any]) -> None:
+        self._rotation = float(state["rotation"])
+        self._place_targets()
+
     def _before_substeps(self) -> None:
         self._place_targets()
 

@@ -38,6 +38,33 @@ class Scene:
     act_lower: np.ndarray
 
 
+#: What a snapshot holds of MuJoCo's state: the physics with the solver's warm start and
+#: the controls, so that a restored episode continues bit for bit.
+SNAPSHOT_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+@dataclass(frozen=True)
+class HandSnapshot:
+    """A hand env's whole state at one step (:meth:`HandEnv.snapshot`).
+
+    ``env.reset(options={"snapshot": s})`` puts an env of the same class and scene back
+    in this state: the same actions then give the same observations, rewards and infos
+    as the episode the snapshot was taken in. Picklable, so it crosses process-based
+    vector envs.
+
+    :param env_class: the class of the env it was taken from.
+    :param physics: ``mj_getState`` of :data:`SNAPSHOT_STATE`.
+    :param step: control steps the episode had taken.
+    :param task_state: what the task keeps beyond the physics (Baoding: the rotation so
+        far; cube: the goal).
+    """
+
+    env_class: str
+    physics: np.ndarray
+    step: int
+    task_state: dict[str, Any]
+
+
 #: PDDM's commanded-position rate limit: each joint target within this many radians of
 #: the joint's position when the command is given (its ``vel_bounds`` of 3 rad/s x 0.1 s).
 COMMAND_RATE_LIMIT = 0.3
@@ -216,8 +243,16 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """The hand at its rest pose (perturbed by ``reset_noise_scale``) and a new task."""
+        """The hand at its rest pose (perturbed by ``reset_noise_scale``) and a new task.
+
+        ``options={"snapshot": s}`` instead restores a :class:`HandSnapshot` taken by
+        :meth:`snapshot`, mid-episode: its step count and task carry on from there
+        (a ``TimeLimit`` wrapper counts its steps anew).
+        """
         super().reset(seed=seed)
+        snapshot = (options or {}).get("snapshot")
+        if snapshot is not None:
+            return self._restore(snapshot), {}
         mujoco.mj_resetData(self.model, self.data)
         qpos = self.rest_qpos.copy()
         if self.reset_noise_scale > 0:
@@ -233,6 +268,39 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return obs, {}
+
+    def snapshot(self) -> HandSnapshot:
+        """The env's state now, for ``reset(options={"snapshot": ...})`` (:class:`HandSnapshot`)."""
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("Call reset() before snapshot().")
+        physics = np.empty(mujoco.mj_stateSize(self.model, SNAPSHOT_STATE))
+        mujoco.mj_getState(self.model, self.data, physics, SNAPSHOT_STATE)
+        return HandSnapshot(type(self).__name__, physics, self._step_count, self._task_state())
+
+    def _restore(self, snapshot: Any) -> np.ndarray:
+        if not isinstance(snapshot, HandSnapshot):
+            raise TypeError(f"options['snapshot'] must be a HandSnapshot (from env.snapshot()), "
+                            f"got {type(snapshot).__name__}")  # fmt: skip
+        size = mujoco.mj_stateSize(self.model, SNAPSHOT_STATE)
+        if snapshot.env_class != type(self).__name__ or np.shape(snapshot.physics) != (size,):
+            raise ValueError(
+                f"this snapshot is of a {snapshot.env_class} with a state of "
+                f"{np.size(snapshot.physics)} numbers; this env is a {type(self).__name__} "
+                f"whose state has {size}: restore a snapshot of the same env and scene"
+            )
+        if not np.all(np.isfinite(snapshot.physics)) or snapshot.step < 0:
+            raise ValueError("this snapshot's state is not finite or its step is negative")
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_setState(self.model, self.data, snapshot.physics, SNAPSHOT_STATE)
+        self._step_count = int(snapshot.step)
+        self._restore_task(snapshot.task_state)
+        mujoco.mj_forward(self.model, self.data)
+        obs = self._get_obs()
+        self._last_obs = obs
+        self._on_reset(obs)
+        if self.render_mode == "human":
+            self.render()
+        return obs
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply one action in [-1, 1]^24 for ``frame_skip`` substeps (Gymnasium's 5-tuple)."""
@@ -360,6 +428,14 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         """Called with the first observation of an episode."""
 
     def _reset_task(self) -> None:
+        raise NotImplementedError
+
+    def _task_state(self) -> dict[str, Any]:
+        """What the task keeps beyond MuJoCo's state, for a snapshot."""
+        raise NotImplementedError
+
+    def _restore_task(self, state: dict[str, Any]) -> None:
+        """Set the task back to a snapshot's ``_task_state`` (the step count already is)."""
         raise NotImplementedError
 
     def _get_obs(self) -> np.ndarray:

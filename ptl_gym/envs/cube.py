@@ -279,6 +279,14 @@ class CubeEnv(HandEnv):
         self.goal = np.asarray(CUBE_GOALS[self.goal_name], dtype=np.float64)
         self.data.mocap_quat[self._goal_mocap] = hinge_quat(self.goal)
 
+    def _task_state(self) -> dict[str, Any]:
+        return {"goal_name": self.goal_name}
+
+    def _restore_task(self, state: dict[str, Any]) -> None:
+        # the goal's marker (a mocap body) is in the physics state already
+        self.goal_name = str(state["goal_name"])
+        self.goal = np.asarray(CUBE_GOALS[self.goal_name], dtype=np.float64)
+
     def _get_obs(self, data: mujoco.MjData | None = None) -> np.ndarray:
         data = self.data if data is None else data
         q = data.qpos[self._qpos_adr : self._qpos_adr + 6]
