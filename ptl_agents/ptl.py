@@ -632,7 +632,7 @@ class PTLAgent(OffPolicyAlgorithm):
         new_obs, rewards, dones, infos = self.env.step(env_actions)
         if pre_drop is not None:
             drops = np.array([bool(info.get("is_drop")) for info in infos])
-            pre_drop.end_step(dones, drops & dones)
+            pre_drop.end_step(dones, drops)
         if truncate:
             for i in np.flatnonzero(~dones):
                 dones[i] = True
@@ -828,7 +828,7 @@ class PTLAgent(OffPolicyAlgorithm):
             self.env.set_options([{"snapshot": s} for s in snapshots])
             self._restart_envs()
             ended = np.zeros(n_envs, dtype=bool)
-            for t in range(max(length, 0)):
+            for t in range(length):  # >= 1: a step was taken from every kept state
                 if self.num_timesteps >= total_timesteps or ended.all():
                     break
                 keep_going = self._mpc_step(

@@ -77,7 +77,7 @@ class PreDropStates:
         """After the step: keep the states before each drop, forget ended episodes'.
 
         :param dones: which envs' episodes ended with this step.
-        :param drops: which of them ended by a drop.
+        :param drops: which envs dropped (read only where ``dones``).
         :return: the drops added to the pool.
         """
         added = 0

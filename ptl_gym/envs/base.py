@@ -252,15 +252,20 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         snapshot = (options or {}).get("snapshot")
         if snapshot is not None:
-            return self._restore(snapshot), {}
+            self._check_snapshot(snapshot)  # before anything is overwritten
         mujoco.mj_resetData(self.model, self.data)
-        qpos = self.rest_qpos.copy()
-        if self.reset_noise_scale > 0:
-            qpos = self._perturb_rest(qpos)
-        self.data.qpos[:] = qpos
-        self.data.ctrl[:] = self.act_mid
-        self._step_count = 0
-        self._reset_task()
+        if snapshot is not None:
+            mujoco.mj_setState(self.model, self.data, snapshot.physics, SNAPSHOT_STATE)
+            self._step_count = int(snapshot.step)
+            self._restore_task(snapshot.task_state)
+        else:
+            qpos = self.rest_qpos.copy()
+            if self.reset_noise_scale > 0:
+                qpos = self._perturb_rest(qpos)
+            self.data.qpos[:] = qpos
+            self.data.ctrl[:] = self.act_mid
+            self._step_count = 0
+            self._reset_task()
         mujoco.mj_forward(self.model, self.data)
         obs = self._get_obs()
         self._last_obs = obs
@@ -277,7 +282,7 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         mujoco.mj_getState(self.model, self.data, physics, SNAPSHOT_STATE)
         return HandSnapshot(type(self).__name__, physics, self._step_count, self._task_state())
 
-    def _restore(self, snapshot: Any) -> np.ndarray:
+    def _check_snapshot(self, snapshot: Any) -> None:
         if not isinstance(snapshot, HandSnapshot):
             raise TypeError(f"options['snapshot'] must be a HandSnapshot (from env.snapshot()), "
                             f"got {type(snapshot).__name__}")  # fmt: skip
@@ -290,17 +295,6 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         if not np.all(np.isfinite(snapshot.physics)) or snapshot.step < 0:
             raise ValueError("this snapshot's state is not finite or its step is negative")
-        mujoco.mj_resetData(self.model, self.data)
-        mujoco.mj_setState(self.model, self.data, snapshot.physics, SNAPSHOT_STATE)
-        self._step_count = int(snapshot.step)
-        self._restore_task(snapshot.task_state)
-        mujoco.mj_forward(self.model, self.data)
-        obs = self._get_obs()
-        self._last_obs = obs
-        self._on_reset(obs)
-        if self.render_mode == "human":
-            self.render()
-        return obs
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply one action in [-1, 1]^24 for ``frame_skip`` substeps (Gymnasium's 5-tuple)."""
