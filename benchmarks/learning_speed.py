@@ -186,6 +186,14 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # recovery is among the candidates and the model ranks them badly; one-step weighting
     # of the few transitions it has there did not help, more of them may)
     "pre_drop_restarts_6": {"pre_drop_restarts": 6, "pre_drop_restart_steps": 10},
+    # run under --preset cpu_float32: that row with the restarts' actions noised at the
+    # planner's sigma (0.3) instead of the training noise (0.1): other actions than the
+    # plan from the same states, the contrast the model's ranking there needs
+    "pre_drop_restarts_6_wide": {
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "pre_drop_restart_noise": 0.3,
+    },
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
     # (session 19, one seed)

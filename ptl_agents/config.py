@@ -76,6 +76,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
         "two whole numbers [nearest, farthest] of steps before a drop, 1 <= nearest <= farthest",
     ),
     "pre_drop_restart_steps": (_whole(1), "a whole number >= 1"),
+    "pre_drop_restart_noise": (
+        _optional(lambda v: _number(v) and math.isfinite(v) and v >= 0),
+        "null (the training noise) or a finite number >= 0",
+    ),
     "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
     "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
     "loss_horizon": (_whole(1), "a whole number >= 1"),

@@ -140,6 +140,11 @@ class PTLAgent(OffPolicyAlgorithm):
         restart may start, drawn uniformly ((3, 8): the window where recoveries exist).
     :param pre_drop_restart_steps: steps of a restart rollout at most (it ends earlier
         at a drop or at the episode's step limit).
+    :param pre_drop_restart_noise: the std of the Gaussian noise on the restarts'
+        executed actions (on [-1, 1], clipped), in place of ``action_noise``: the
+        planner's choices plus wider deviations of the size of its candidates' (sigma),
+        so the model sees from those states what actions other than the plan do. None:
+        the restarts explore as the training rollouts do.
     :param symmetry_augmentation: train on each transition and its images under the
         task's ``observation_symmetries`` (Baoding with equal balls: the ball swap,
         which doubles the data; none for the cube or unequal balls).
@@ -250,6 +255,7 @@ class PTLAgent(OffPolicyAlgorithm):
         pre_drop_restarts: int = 0,
         pre_drop_lookback: tuple[int, int] = (3, 8),
         pre_drop_restart_steps: int = 15,
+        pre_drop_restart_noise: float | None = None,
         symmetry_augmentation: bool = True,
         train_noise: float = 0.01,
         loss_horizon: int = 1,
@@ -323,6 +329,15 @@ class PTLAgent(OffPolicyAlgorithm):
             raise ValueError(f"shrink_perturb_mix must be a number in (0, 1], "
                              f"got {shrink_perturb_mix!r}")  # fmt: skip
         lookback = check_lookback(pre_drop_lookback)
+        if pre_drop_restart_noise is not None and (
+            isinstance(pre_drop_restart_noise, bool)
+            or not isinstance(pre_drop_restart_noise, int | float)
+            or not math.isfinite(pre_drop_restart_noise)
+            or pre_drop_restart_noise < 0
+        ):
+            raise ValueError(f"pre_drop_restart_noise must be None (the training noise) or a "
+                             f"finite number >= 0 (the std on the [-1, 1] actions), "
+                             f"got {pre_drop_restart_noise!r}")  # fmt: skip
         if not math.isfinite(train_noise) or train_noise < 0:
             raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
         if (
@@ -405,6 +420,9 @@ class PTLAgent(OffPolicyAlgorithm):
         self.pre_drop_restarts = int(pre_drop_restarts)
         self.pre_drop_lookback = lookback
         self.pre_drop_restart_steps = int(pre_drop_restart_steps)
+        self.pre_drop_restart_noise = (
+            None if pre_drop_restart_noise is None else float(pre_drop_restart_noise)
+        )
         #: Rollouts restarted from pre-drop states so far (``pre_drop_restarts``).
         self.restart_rollouts_done = 0
         self.symmetry_augmentation = bool(symmetry_augmentation)
@@ -435,6 +453,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self._exploration: VelocityExploration | None = None
         self._mpc_state: np.ndarray | None = None
         self._pre_drop_states: PreDropStates | None = None
+        self._restart_noise_rng: np.random.Generator | None = None
         self._iteration_episodes: list[EpisodeMetrics] = []
         self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
         if _init_setup_model:
@@ -466,6 +485,8 @@ class PTLAgent(OffPolicyAlgorithm):
             # a seed of its own: the draws leave every other random stream as it was
             seed = None if self.seed is None else [int(self.seed), 1]
             self._pre_drop_states = PreDropStates(self.n_envs, self.pre_drop_lookback, seed=seed)
+            noise_seed = None if self.seed is None else [int(self.seed), 2]
+            self._restart_noise_rng = np.random.default_rng(noise_seed)
 
     @staticmethod
     def _check_snapshots(env: VecEnv | None) -> None:
@@ -552,6 +573,7 @@ class PTLAgent(OffPolicyAlgorithm):
             # env snapshots, refilled from the next drops: an agent loaded on another env
             # must not restart in this one's states
             "_pre_drop_states",
+            "_restart_noise_rng",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -782,8 +804,11 @@ class PTLAgent(OffPolicyAlgorithm):
             return False
         return self._collect_mpc_rollouts(callback, total_timesteps)
 
-    def _mpc_step(self, callback: BaseCallback, **step_kwargs: Any) -> bool:
-        """Plan for every env as training does (noised), take the step."""
+    def _mpc_step(
+        self, callback: BaseCallback, noise_std: float | None = None, **step_kwargs: Any
+    ) -> bool:
+        """Plan for every env as training does (noised: ``action_noise``, or Gaussian
+        noise of ``noise_std`` in its place), take the step."""
         start = time.perf_counter()
         obs = torch.as_tensor(np.asarray(self._last_obs), device=self.device)
         actions, self._mpc_state = self.policy.plan(
@@ -791,7 +816,12 @@ class PTLAgent(OffPolicyAlgorithm):
         )
         self._timers["plan"] += time.perf_counter() - start
         self._timers["plan_calls"] += 1
-        noised = self._noised(actions.cpu().numpy())
+        planned = actions.cpu().numpy()
+        if noise_std is None:
+            noised = self._noised(planned)
+        else:
+            noise = self._restart_noise_rng.normal(0.0, noise_std, planned.shape)
+            noised = np.clip(planned + noise.astype(planned.dtype), -1.0, 1.0)
         if not self._step_env(noised, callback, record_pre_drop=True, **step_kwargs):
             return False
         self._reset_action_noise(self._last_episode_starts)
@@ -832,7 +862,10 @@ class PTLAgent(OffPolicyAlgorithm):
                 if self.num_timesteps >= total_timesteps or ended.all():
                     break
                 keep_going = self._mpc_step(
-                    callback, truncate=t == length - 1, episode_statistics=False
+                    callback,
+                    noise_std=self.pre_drop_restart_noise,
+                    truncate=t == length - 1,
+                    episode_statistics=False,
                 )
                 if not keep_going:
                     return False
