@@ -121,9 +121,10 @@ def test_restarts_start_where_the_rollouts_were_before_a_drop(monkeypatch):
     assert int(summaries["length"].sum()) == agent.num_timesteps
 
 
-def test_restarting_runs_are_reproducible_and_differ_from_plain_ones():
+@pytest.mark.parametrize("restart_noise", [None, 0.3])
+def test_restarting_runs_are_reproducible_and_differ_from_plain_ones(restart_noise):
     def trained(**kwargs):
-        agent = _restarting_agent(seed=4, **kwargs)
+        agent = _restarting_agent(seed=4, **{"pre_drop_restart_noise": restart_noise, **kwargs})
         agent.learn(total_timesteps=120)
         params = torch.cat([p.detach().flatten() for p in agent.policy.dynamics.parameters()])
         return agent.restart_rollouts_done, params
@@ -136,9 +137,43 @@ def test_restarting_runs_are_reproducible_and_differ_from_plain_ones():
     assert none == 0 and not torch.allclose(plain, first)
 
 
+@pytest.mark.parametrize("restart_noise", [0.0, 0.5])
+def test_the_restarts_act_with_their_own_noise(monkeypatch, restart_noise):
+    agent = _restarting_agent(action_noise=0.2, pre_drop_restart_noise=restart_noise)
+    original_plan = agent.policy.plan
+
+    def zero_plan(obs, state, starts, deterministic=False):
+        actions, state = original_plan(obs, state, starts, deterministic=deterministic)
+        return torch.zeros_like(actions), state
+
+    monkeypatch.setattr(agent.policy, "plan", zero_plan)
+    taken = {"restart": [], "rollout": []}
+    original_step = agent._step_env
+
+    def recording_step(actions, callback, **kwargs):
+        if kwargs.get("record_pre_drop"):  # an MPC step, not a random one
+            kind = "rollout" if kwargs.get("episode_statistics", True) else "restart"
+            taken[kind].append(np.array(actions))
+        return original_step(actions, callback, **kwargs)
+
+    monkeypatch.setattr(agent, "_step_env", recording_step)
+    agent.learn(total_timesteps=250)
+    restart, rollout = (np.concatenate(taken[k]) for k in ("restart", "rollout"))
+    assert len(restart) > 10 and len(rollout) > 10
+    # the plan is zero, so what was taken is the noise alone
+    assert 0.15 < rollout.std() < 0.25
+    if restart_noise == 0:
+        assert np.all(restart == 0)
+    else:  # N(0, 0.5) clipped to [-1, 1] has std 0.46
+        assert 0.4 < restart.std() < 0.52 and np.abs(restart).max() <= 1
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
+        ({"pre_drop_restart_noise": -0.1}, "pre_drop_restart_noise"),
+        ({"pre_drop_restart_noise": float("nan")}, "pre_drop_restart_noise"),
+        ({"pre_drop_restart_noise": True}, "pre_drop_restart_noise"),
         ({"pre_drop_restarts": -1}, "whole numbers"),
         ({"pre_drop_restarts": 1.5}, "whole numbers"),
         ({"pre_drop_restart_steps": 0}, "whole numbers"),
@@ -168,9 +203,22 @@ def test_save_and_load_keep_the_settings_and_not_the_states(tmp_path):
 
 
 def test_a_config_sets_the_restarts_and_refuses_bad_ones():
-    config = resolve("tiny", overrides=["pre_drop_restarts=3", "pre_drop_lookback=[2, 6]"])
+    config = resolve(
+        "tiny",
+        overrides=[
+            "pre_drop_restarts=3",
+            "pre_drop_lookback=[2, 6]",
+            "pre_drop_restart_noise=0.3",
+        ],
+    )
     kwargs = agent_kwargs(config)
     assert kwargs["pre_drop_restarts"] == 3 and list(kwargs["pre_drop_lookback"]) == [2, 6]
-    for bad in ("pre_drop_restarts=-1", "pre_drop_lookback=[5, 2]", "pre_drop_restart_steps=0"):
+    assert kwargs["pre_drop_restart_noise"] == 0.3
+    for bad in (
+        "pre_drop_restarts=-1",
+        "pre_drop_lookback=[5, 2]",
+        "pre_drop_restart_steps=0",
+        "pre_drop_restart_noise=-1",
+    ):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             resolve("tiny", overrides=[bad])
