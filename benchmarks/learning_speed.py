@@ -194,6 +194,15 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "pre_drop_restart_steps": 10,
         "pre_drop_restart_noise": 0.3,
     },
+    # run under --preset cpu_float32: session 40's restarts with the 4-step loss, so the
+    # windows that start in pre-drop states train the open-loop predictions the
+    # planner's ranking there uses (sessions 40-42: one-step data in those states made
+    # the one-step error smaller, not the ranking over the horizon)
+    "pre_drop_restarts_6_loss_horizon_4": {
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "loss_horizon": 4,
+    },
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
     # (session 19, one seed)
