@@ -237,7 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--label", default="agent", help="name of the agents' row")
     evaluate.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE",
                           help="plan with this setting instead of the agent's own: n_samples, "
-                               "risk_aversion, drop_risk_weight, drop_margin (m) or "
+                               "risk_aversion, drop_risk_weight, drop_margin (m), "
+                               "target_lead (rad, or null for the task's targets) or "
                                "planner_kwargs.<name> (e.g. "
                                "planner_kwargs.sigma=0.5), on top of the agent's evaluation "
                                "settings; deterministic_planning=null drops those first (plan "
@@ -491,6 +492,12 @@ def planning_overrides(texts: list[str]) -> dict[str, Any]:
             if not number or not math.isfinite(value) or value < 0:
                 raise _usage_error(f"--plan drop_margin must be a number >= 0 (m), got {text!r}")
             planning["drop_margin"] = float(value)
+        elif path == ["target_lead"]:
+            if value is not None and (not number or not math.isfinite(value) or value < 0):
+                raise _usage_error(
+                    f"--plan target_lead must be a number >= 0 (rad) or null, got {text!r}"
+                )
+            planning["target_lead"] = None if value is None else float(value)
         elif len(path) == 2 and path[0] == "planner_kwargs":
             planning.setdefault("planner_kwargs", {})[path[1]] = value
         elif path == ["deterministic_planning"] and value is None:
@@ -498,7 +505,8 @@ def planning_overrides(texts: list[str]) -> dict[str, Any]:
         else:
             raise _usage_error(
                 f"--plan sets n_samples, risk_aversion, drop_risk_weight, drop_margin, "
-                f"planner_kwargs.<name> or deterministic_planning=null; got {text!r}"
+                f"target_lead, planner_kwargs.<name> or deterministic_planning=null; "
+                f"got {text!r}"
             )
     return planning
 

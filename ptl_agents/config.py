@@ -99,6 +99,10 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "drop_risk_lookahead": (_whole(1), "a whole number >= 1"),
     "drop_risk_classifier": (_optional(lambda v: isinstance(v, bool)), "true, false or null"),
     "drop_margin": (lambda v: _number(v) and v >= 0, "a number >= 0 (metres)"),
+    "target_lead": (
+        _optional(lambda v: _number(v) and math.isfinite(v) and v >= 0),
+        "null (the task's targets) or a finite number >= 0 (rad)",
+    ),
     "deterministic_planning": (
         _optional(lambda v: isinstance(v, dict) and set(v) <= set(PLANNING_KEYS)),
         f"null or a mapping with keys among {list(PLANNING_KEYS)}",

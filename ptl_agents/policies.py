@@ -49,7 +49,20 @@ def _check_n_samples(value: Any) -> None:
 #: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
 PLANNING_KEYS = (
     "n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight", "drop_margin",
+    "target_lead",
 )  # fmt: skip
+
+
+def check_target_lead(value: Any) -> float | None:
+    """``target_lead`` checked: None (the task's targets) or a finite number >= 0 (rad)."""
+    if value is None:
+        return None
+    if not _is_number(value) or not math.isfinite(value) or value < 0:
+        raise ValueError(
+            f"target_lead must be None (the task's own targets) or a finite number >= 0 "
+            f"(rad), got {value!r}"
+        )
+    return float(value)
 
 
 def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
@@ -62,7 +75,9 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
     checked: dict[str, Any] = {}
-    samples, kwargs, risk, drop_risk, margin = (planning.get(k) for k in PLANNING_KEYS)
+    samples, kwargs, risk, drop_risk, margin = (planning.get(k) for k in PLANNING_KEYS[:5])
+    if "target_lead" in planning:  # None is a setting here: the task's own targets
+        checked["target_lead"] = check_target_lead(planning["target_lead"])
     if samples is not None:
         _check_n_samples(samples)
         checked["n_samples"] = int(samples)
@@ -83,15 +98,23 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     return checked
 
 
-def accepts_drop_margin(reward_fn: Any) -> bool:
-    """Whether ``reward_fn`` takes the ``drop_margin`` keyword (the ptl_gym tasks' do)."""
+def accepts_keyword(function: Any, name: str) -> bool:
+    """Whether ``function`` takes the keyword ``name`` (or any keyword)."""
     try:
-        parameters = inspect.signature(reward_fn).parameters.values()
+        parameters = inspect.signature(function).parameters.values()
     except (TypeError, ValueError):  # a callable without a signature
         return False
-    return any(
-        p.name == "drop_margin" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters
-    )
+    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+
+
+def accepts_drop_margin(reward_fn: Any) -> bool:
+    """Whether ``reward_fn`` takes the ``drop_margin`` keyword (the ptl_gym tasks' do)."""
+    return accepts_keyword(reward_fn, "drop_margin")
+
+
+#: ``target_lead``'s "leave it as it is" in :meth:`MPCPolicy.set_planning` and
+#: :meth:`MPCPolicy.predicted_returns`, where None is a setting (the task's targets).
+KEEP = "keep"
 
 
 def _is_unit_box(space: spaces.Box) -> bool:
@@ -158,6 +181,12 @@ class MPCPolicy(BasePolicy):
         a fall than the drop height itself; needs a ``reward_fn`` with a
         ``drop_margin`` keyword, as the ptl_gym tasks'. 0 (default): the task's
         reward as the env computes it.
+    :param target_lead: None (default): score against the task's targets. A number
+        (rad): against targets that start this far ahead of where the balls have
+        turned to and move at the task's pace, so that balls that fell behind go on
+        turning from where they are instead of making up the lost angle (Baoding:
+        :meth:`ptl_gym.tasks.BaodingTask.known_target_states`). Needs a
+        ``state_correction`` with a ``lead`` keyword (the agent's known targets).
     :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
     :param drop_risk_classifier: keep a classifier even at ``drop_risk_weight=0`` (an
         agent trained with one and set to plan without it keeps it, so a later weight
@@ -165,7 +194,7 @@ class MPCPolicy(BasePolicy):
     :param deterministic_planning: settings that replace the ones above when planning
         with ``deterministic=True`` (evaluation and deployment): ``n_samples``,
         ``planner_kwargs`` (merged into ``planner_kwargs``), ``risk_aversion``,
-        ``drop_risk_weight`` and ``drop_margin``. Training rollouts plan with
+        ``drop_risk_weight``, ``drop_margin`` and ``target_lead``. Training rollouts plan with
         ``deterministic=False`` and keep the others, so an agent can explore in training
         and play safe when evaluated.
         ``None``: the same settings.
@@ -197,8 +226,10 @@ class MPCPolicy(BasePolicy):
         drop_risk_classifier: bool | None = None,
         deterministic_planning: dict[str, Any] | None = None,
         drop_margin: float = 0.0,
+        target_lead: float | None = None,
     ) -> None:
         check_precision(precision)
+        target_lead = check_target_lead(target_lead)
         _check_nonnegative("risk_aversion", risk_aversion)
         _check_nonnegative("drop_risk_weight", drop_risk_weight)
         _check_nonnegative("drop_margin", drop_margin)
@@ -235,15 +266,17 @@ class MPCPolicy(BasePolicy):
         self.drop_risk_weight = float(drop_risk_weight)
         self.drop_risk_lookahead = int(drop_risk_lookahead)
         self.drop_margin = float(drop_margin)
+        self.target_lead = target_lead
         #: The learned drop-risk classifier (see ``drop_risk_classifier``), else None.
         self.drop_risk = (
             DropRiskClassifier(observation_space.shape[0], lookahead=drop_risk_lookahead)
             if has_classifier
             else None
         )
-        self._check_supported_planning(
-            {"drop_risk_weight": self.drop_risk_weight, "drop_margin": self.drop_margin}
-        )
+        self._check_supported_planning({
+            "drop_risk_weight": self.drop_risk_weight, "drop_margin": self.drop_margin,
+            "target_lead": self.target_lead,
+        })  # fmt: skip
         #: Set once the classifier has been fitted on data with drops (saved).
         self.register_buffer("drop_risk_fitted", torch.zeros((), dtype=torch.bool))
         self.dynamics = make_dynamics(
@@ -290,6 +323,7 @@ class MPCPolicy(BasePolicy):
             drop_risk_classifier=self.drop_risk is not None,
             deterministic_planning=self.deterministic_planning,
             drop_margin=self.drop_margin,
+            target_lead=self.target_lead,
         )
         return data
 
@@ -310,6 +344,7 @@ class MPCPolicy(BasePolicy):
         deterministic_only: bool = False,
         drop_risk_weight: float | None = None,
         drop_margin: float | None = None,
+        target_lead: float | None | str = KEEP,
     ) -> None:
         """Plan with other settings from now on; the model is unchanged.
 
@@ -323,16 +358,19 @@ class MPCPolicy(BasePolicy):
         :param drop_risk_weight: the learned drop risk's weight (0: plan without it);
             > 0 needs the agent's classifier (trained with ``drop_risk_weight > 0``).
         :param drop_margin: the planner's safety margin (m) on the drop height.
+        :param target_lead: the lead (rad) of the planned targets over the balls, or
+            None for the task's own targets; ``"keep"`` (default) leaves it.
         """
-        given = self._check_supported_planning(check_planning(
-            {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
-             "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight,
-             "drop_margin": drop_margin}
-        ))  # fmt: skip
+        settings = {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
+                    "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight,
+                    "drop_margin": drop_margin}  # fmt: skip
+        if not (isinstance(target_lead, str) and target_lead == KEEP):
+            settings["target_lead"] = target_lead
+        given = self._check_supported_planning(check_planning(settings))
         overlay = {**self.deterministic_planning}
         base_kwargs, base_samples = dict(self.planner_kwargs), self.n_samples
         base_risk, base_drop_risk = self.risk_aversion, self.drop_risk_weight
-        base_margin = self.drop_margin
+        base_margin, base_lead = self.drop_margin, self.target_lead
         if deterministic_only:
             overlay.update({k: v for k, v in given.items() if k != "planner_kwargs"})
             if "planner_kwargs" in given:
@@ -346,7 +384,9 @@ class MPCPolicy(BasePolicy):
             base_risk = given.get("risk_aversion", base_risk)
             base_drop_risk = given.get("drop_risk_weight", base_drop_risk)
             base_margin = given.get("drop_margin", base_margin)
-            for key in ("n_samples", "risk_aversion", "drop_risk_weight", "drop_margin"):
+            base_lead = given.get("target_lead", base_lead)
+            for key in ("n_samples", "risk_aversion", "drop_risk_weight", "drop_margin",
+                        "target_lead"):  # fmt: skip
                 if key in given:
                     overlay.pop(key, None)
             left = {
@@ -369,6 +409,7 @@ class MPCPolicy(BasePolicy):
         self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
         self.risk_aversion, self.deterministic_planning = base_risk, overlay
         self.drop_risk_weight, self.drop_margin = base_drop_risk, base_margin
+        self.target_lead = base_lead
         self._deterministic_planner = deterministic
 
     def _check_supported_planning(self, planning: dict[str, Any]) -> dict[str, Any]:
@@ -383,6 +424,15 @@ class MPCPolicy(BasePolicy):
                 f"drop_margin={planning['drop_margin']} needs a reward_fn with a "
                 "drop_margin keyword (as the ptl_gym tasks' reward_fn), and this one "
                 f"({self.reward_fn!r}) has none; only 0 is allowed"
+            )
+        if planning.get("target_lead") is not None and not (
+            self.state_correction is not None and accepts_keyword(self.state_correction, "lead")
+        ):
+            raise ValueError(
+                f"target_lead={planning['target_lead']} needs the task's known targets "
+                "(a state_correction with a lead keyword, as the Baoding task's "
+                f"known_target_states), and this policy has {self.state_correction!r}; "
+                "only None is allowed"
             )
         return planning
 
@@ -401,6 +451,7 @@ class MPCPolicy(BasePolicy):
             "risk_aversion": overlay.get("risk_aversion", self.risk_aversion),
             "drop_risk_weight": overlay.get("drop_risk_weight", self.drop_risk_weight),
             "drop_margin": overlay.get("drop_margin", self.drop_margin),
+            "target_lead": overlay.get("target_lead", self.target_lead),
         }
 
     def evaluation_planner_kwargs(self) -> dict[str, Any]:
@@ -475,12 +526,15 @@ class MPCPolicy(BasePolicy):
         risk_aversion: float | None = None,
         drop_risk_weight: float | None = None,
         drop_margin: float | None = None,
+        target_lead: float | None | str = KEEP,
     ) -> torch.Tensor:
         """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1].
 
         :param risk_aversion: k of ``mean - k * std``; None: the policy's ``risk_aversion``.
         :param drop_risk_weight: the drop risk's weight; None: the policy's.
         :param drop_margin: the safety margin on the drop height; None: the policy's.
+        :param target_lead: the planned targets' lead (rad) over the balls, None for
+            the task's targets; ``"keep"``: the policy's.
         """
         self.dynamics.compute_dtype = self.compute_dtype
         risk = self.risk_aversion if risk_aversion is None else risk_aversion
@@ -490,9 +544,18 @@ class MPCPolicy(BasePolicy):
             penalty = functools.partial(self._drop_risk_penalty, weight=weight)
         margin = self.drop_margin if drop_margin is None else drop_margin
         reward = functools.partial(self._env_reward, drop_margin=margin)
+        lead = (
+            self.target_lead
+            if isinstance(target_lead, str) and target_lead == KEEP
+            else (check_target_lead(target_lead))
+        )
+        correction = self.state_correction
+        if lead is not None:
+            self._check_supported_planning({"target_lead": lead})
+            correction = functools.partial(correction, lead=lead)
         return rollout_returns(
             self.dynamics, reward, obs, actions, self.ensemble_size,
-            self.termination_penalty, self.state_correction, risk, penalty,
+            self.termination_penalty, correction, risk, penalty,
         )  # fmt: skip
 
     def _drop_risk_penalty(self, states: torch.Tensor, weight: float) -> torch.Tensor:

@@ -58,7 +58,7 @@ from ptl_agents.models import (
     successor_index,
 )
 from ptl_agents.planners import RewardFn
-from ptl_agents.policies import MPCPolicy, check_planning
+from ptl_agents.policies import KEEP, MPCPolicy, check_planning, check_target_lead
 from ptl_agents.precision import check_precision, describe_precision
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
 from ptl_agents.restarts import PreDropStates, check_lookback
@@ -183,11 +183,16 @@ class PTLAgent(OffPolicyAlgorithm):
     :param drop_margin: the planner's safety margin (m): a predicted ball (or cube) this
         far above the task's drop height already counts as dropped; 0: the env's own
         reward (see :class:`~ptl_agents.MPCPolicy`).
+    :param target_lead: None (default): the planner scores against the task's targets.
+        A number (rad): against targets that start this far ahead of where the balls
+        have turned to and move at the task's pace (Baoding with ``known_targets``):
+        balls that fell behind go on turning instead of making up the lost angle.
+        The env's reward, score and rotation are unchanged.
     :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
         plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``,
-        ``drop_risk_weight`` and ``drop_margin``; training rollouts keep the settings
-        above. E.g. the ``cpu`` preset explores with kappa 20 and evaluates risk-averse (see
-        :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
+        ``drop_risk_weight``, ``drop_margin`` and ``target_lead``; training rollouts keep
+        the settings above. E.g. the ``cpu`` preset explores with kappa 20 and evaluates
+        risk-averse (see :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
     :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
     :param action_noise: noise added to the planned actions of the training rollouts
         (SB3's convention: an :class:`~stable_baselines3.common.noise.ActionNoise`, reset
@@ -269,6 +274,7 @@ class PTLAgent(OffPolicyAlgorithm):
         drop_risk_lookahead: int = 5,
         drop_risk_classifier: bool | None = None,
         drop_margin: float = 0.0,
+        target_lead: float | None = None,
         deterministic_planning: dict[str, Any] | None = None,
         exploration_kwargs: dict[str, Any] | None = None,
         action_noise: ActionNoise | float | None = None,
@@ -379,6 +385,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "drop_risk_lookahead": int(drop_risk_lookahead),
             "drop_risk_classifier": drop_risk_classifier,
             "drop_margin": float(drop_margin),
+            "target_lead": check_target_lead(target_lead),
             "deterministic_planning": check_planning(deterministic_planning),
         }
         super().__init__(
@@ -519,6 +526,7 @@ class PTLAgent(OffPolicyAlgorithm):
         deterministic_only: bool = False,
         drop_risk_weight: float | None = None,
         drop_margin: float | None = None,
+        target_lead: float | None | str = KEEP,
     ) -> None:
         """Plan with other settings from now on (e.g. to evaluate a trained model with
         another sigma, or without its learned drop risk); the model is unchanged, and a
@@ -527,12 +535,13 @@ class PTLAgent(OffPolicyAlgorithm):
         See :meth:`MPCPolicy.set_planning`.
         """
         self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only,
-                                 drop_risk_weight, drop_margin)  # fmt: skip
+                                 drop_risk_weight, drop_margin, target_lead)  # fmt: skip
         self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
         self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
         self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
         self.policy_kwargs["drop_risk_weight"] = self.policy.drop_risk_weight
         self.policy_kwargs["drop_margin"] = self.policy.drop_margin
+        self.policy_kwargs["target_lead"] = self.policy.target_lead
         # a weight of 0 keeps the classifier, so the saved agent loads with it
         self.policy_kwargs["drop_risk_classifier"] = self.policy.drop_risk is not None
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
@@ -1338,6 +1347,7 @@ class PTLAgent(OffPolicyAlgorithm):
             "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
             "drop_risk_classifier": pk.get("drop_risk_classifier"),
             "drop_margin": pk.get("drop_margin", 0.0),
+            "target_lead": pk.get("target_lead"),
             "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
             "exploration_kwargs": dict(self.exploration_kwargs),
             "action_noise": self._fresh_action_noise(),

@@ -195,7 +195,7 @@ def test_evaluation_scoring_is_the_deterministic_overlay_over_the_training_setti
                      **TINY)  # fmt: skip
     policy = agent.policy
     assert policy.evaluation_scoring() == {"risk_aversion": 1.0, "drop_risk_weight": 0.2,
-                                           "drop_margin": 0.0}  # fmt: skip
+                                           "drop_margin": 0.0, "target_lead": None}  # fmt: skip
     assert policy.evaluation_planner_kwargs() == {"kappa": 10.0, "sigma": 0.3}
     agent.set_deterministic_planning(None)
     assert policy.evaluation_scoring()["risk_aversion"] == 0.5

@@ -333,15 +333,57 @@ class BaodingTask:
         v0 = v0 + rot[:, :2, 2] * cz
         return np.concatenate([v0, rot[:, :2, 0] * rx, rot[:, :2, 2] * rz], axis=1)
 
-    def known_target_states(self, trajectory: Any) -> Any:
+    def ball_pair_phase(self, obs: Any) -> Any:
+        """Ellipse angle (rad, in [-pi, pi]) of target 1 that the balls' line matches.
+
+        The targets sit half a turn apart, so the palm-frame line from target 1 to
+        target 2 is ``-2 (rx cos a, rz sin a)`` at angle ``a``; the same inversion of
+        the line from ball 1 to ball 2 says where, in target 1's angle, the pair of
+        balls has turned to (balls off the ellipse give the nearest such angle).
+        Equals :meth:`target_phase` when the balls sit on their targets. numpy or
+        torch, any leading shape.
+        """
+        kin = self._kinematics()
+        obs = _float_array(obs)
+        rot, _ = kin.palm_pose(obs[..., WRIST_OBS])
+        line = obs[..., BALL2_POS] - obs[..., BALL1_POS]
+        x = (rot[..., :, 0] * line).sum(-1)  # palm axes are the rotation's columns
+        z = (rot[..., :, 2] * line).sum(-1)
+        rx, rz = self.ellipse_radii
+        return _xp(obs).arctan2(-z / rz, -x / rx)
+
+    def known_target_states(self, trajectory: Any, lead: float | None = None) -> Any:
         """Predicted states with the exact targets written in (for a planner).
 
         ``trajectory`` (H + 1, ..., 40) starts with the real observation; the targets
         of every later state become those of that many steps on, placed with that
         state's (predicted) wrist angles. Writes in place and returns ``trajectory``.
+
+        :param lead: None (default): the task's own targets. A number (rad): the most
+            the targets may start ahead of where the balls have turned to
+            (:meth:`ball_pair_phase`). Targets further ahead, or more than a quarter
+            turn behind the balls (on a cycle: far ahead), start ``lead`` ahead of
+            the balls instead; either way they then move at the task's pace. Balls
+            that fell behind are so asked to go on turning from where they are, not
+            to make up the lost angle (or, past half a turn, to turn back); balls
+            that keep up see the task's targets.
         """
         start = trajectory[0]
-        phase = self.target_phase(start)  # (...)
+        if lead is None:
+            phase = self.target_phase(start)  # (...)
+        elif (
+            isinstance(lead, bool)
+            or not isinstance(lead, (int, float))
+            or not (math.isfinite(lead) and lead >= 0)
+        ):
+            raise ValueError(f"lead must be None or a finite number >= 0 (rad), got {lead!r}")
+        else:
+            balls = self.ball_pair_phase(start)
+            xp = _xp(balls)
+            ahead = self.sign * (self.target_phase(start) - balls)
+            ahead = xp.remainder(ahead + math.pi, 2 * math.pi) - math.pi  # in [-pi, pi)
+            kept = (ahead >= -math.pi / 2) & (ahead <= lead)
+            phase = balls + self.sign * xp.where(kept, ahead, xp.full_like(ahead, lead))
         horizon = trajectory.shape[0] - 1
         steps = _float_array(np.arange(1, horizon + 1), start)
         steps = steps.reshape((horizon,) + (1,) * phase.ndim)
