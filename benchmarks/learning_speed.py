@@ -194,6 +194,15 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "pre_drop_restart_steps": 10,
         "pre_drop_restart_noise": 0.3,
     },
+    # run under --preset cpu_float32: session 42's row, planning in training and in
+    # evaluation toward targets that lead the balls by at most 0.5 rad (session 43: on
+    # session 42's models, evaluation with that lead turned more at the same drops)
+    "pre_drop_restarts_6_wide_lead_05": {
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "pre_drop_restart_noise": 0.3,
+        "target_lead": 0.5,
+    },
     # run under --preset cpu_float32: session 40's restarts with the 4-step loss, so the
     # windows that start in pre-drop states train the open-loop predictions the
     # planner's ranking there uses (sessions 40-42: one-step data in those states made
