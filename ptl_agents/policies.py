@@ -186,7 +186,9 @@ class MPCPolicy(BasePolicy):
         turned to and move at the task's pace, so that balls that fell behind go on
         turning from where they are instead of making up the lost angle (Baoding:
         :meth:`ptl_gym.tasks.BaodingTask.known_target_states`). Needs a
-        ``state_correction`` with a ``lead`` keyword (the agent's known targets).
+        ``state_correction`` with a ``lead`` keyword (the agent's known targets);
+        without a ``state_correction`` (a task without known targets, as the cube) it
+        has no effect, as ``known_targets`` has none there.
     :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
     :param drop_risk_classifier: keep a classifier even at ``drop_risk_weight=0`` (an
         agent trained with one and set to plan without it keeps it, so a later weight
@@ -425,14 +427,15 @@ class MPCPolicy(BasePolicy):
                 "drop_margin keyword (as the ptl_gym tasks' reward_fn), and this one "
                 f"({self.reward_fn!r}) has none; only 0 is allowed"
             )
-        if planning.get("target_lead") is not None and not (
-            self.state_correction is not None and accepts_keyword(self.state_correction, "lead")
+        if (
+            planning.get("target_lead") is not None
+            and self.state_correction is not None
+            and not accepts_keyword(self.state_correction, "lead")
         ):
             raise ValueError(
-                f"target_lead={planning['target_lead']} needs the task's known targets "
-                "(a state_correction with a lead keyword, as the Baoding task's "
-                f"known_target_states), and this policy has {self.state_correction!r}; "
-                "only None is allowed"
+                f"target_lead={planning['target_lead']} needs a state_correction with a "
+                f"lead keyword (as the Baoding task's known_target_states), and "
+                f"{self.state_correction!r} has none; only None is allowed"
             )
         return planning
 
@@ -550,7 +553,7 @@ class MPCPolicy(BasePolicy):
             else (check_target_lead(target_lead))
         )
         correction = self.state_correction
-        if lead is not None:
+        if lead is not None and correction is not None:  # no known targets: nothing to lead
             self._check_supported_planning({"target_lead": lead})
             correction = functools.partial(correction, lead=lead)
         return rollout_returns(

@@ -187,7 +187,8 @@ class PTLAgent(OffPolicyAlgorithm):
         A number (rad): against targets that start this far ahead of where the balls
         have turned to and move at the task's pace (Baoding with ``known_targets``):
         balls that fell behind go on turning instead of making up the lost angle.
-        The env's reward, score and rotation are unchanged.
+        The env's reward, score and rotation are unchanged. Needs ``known_targets``;
+        no effect on a task without known targets (the cube), like ``known_targets``.
     :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
         plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``,
         ``drop_risk_weight``, ``drop_margin`` and ``target_lead``; training rollouts keep
@@ -439,6 +440,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self.pre_drop_weight = float(pre_drop_weight)
         self.normalizer_update = normalizer_update
         self.known_targets = bool(known_targets)
+        self._check_lead_needs_known_targets(target_lead, deterministic_planning)
         #: Index permutations of the observation that map a transition to another valid
         #: one (the task's ``observation_symmetries``), used when ``symmetry_augmentation``.
         self.observation_symmetries: list[np.ndarray] = []
@@ -534,6 +536,7 @@ class PTLAgent(OffPolicyAlgorithm):
 
         See :meth:`MPCPolicy.set_planning`.
         """
+        self._check_lead_needs_known_targets(target_lead)
         self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only,
                                  drop_risk_weight, drop_margin, target_lead)  # fmt: skip
         self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
@@ -546,11 +549,24 @@ class PTLAgent(OffPolicyAlgorithm):
         self.policy_kwargs["drop_risk_classifier"] = self.policy.drop_risk is not None
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
 
+    def _check_lead_needs_known_targets(
+        self, lead: Any, planning: dict[str, Any] | None = None
+    ) -> None:
+        leads = [lead, (planning or {}).get("target_lead")]
+        given = [v for v in leads if v is not None and not (isinstance(v, str) and v == KEEP)]
+        if given and not self.known_targets:
+            raise ValueError(
+                f"target_lead={given[0]} leads the known targets, and this agent has "
+                "known_targets=False (it scores the model's predicted targets); set "
+                "known_targets=True or leave target_lead None"
+            )
+
     def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
         """Replace what ``predict(..., deterministic=True)`` plans with: ``n_samples``,
         ``planner_kwargs`` (merged into the training ones), ``risk_aversion``,
-        ``drop_risk_weight``, ``drop_margin``; None plans
+        ``drop_risk_weight``, ``drop_margin``, ``target_lead``; None plans
         as training does. The model is unchanged; a saved agent keeps it."""
+        self._check_lead_needs_known_targets(None, planning if isinstance(planning, dict) else None)
         self.policy.set_deterministic_planning(planning)
         self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
 

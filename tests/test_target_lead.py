@@ -149,14 +149,32 @@ def test_policy_scores_with_the_lead_and_in_evaluation_only_when_asked(tmp_path)
 
 
 def test_a_lead_needs_the_known_targets_and_a_number_at_least_zero():
-    with pytest.raises(ValueError, match="target_lead=0.3 needs the task's known targets"):
+    with pytest.raises(ValueError, match="target_lead=0.3 leads the known targets"):
         _baoding_agent(known_targets=False, target_lead=0.3)
+    with pytest.raises(ValueError, match="target_lead=0.3 leads the known targets"):
+        _baoding_agent(known_targets=False, deterministic_planning={"target_lead": 0.3})
+    plain = _baoding_agent(known_targets=False)
+    for set_lead in (lambda: plain.set_planning(target_lead=0.3, deterministic_only=True),
+                     lambda: plain.set_deterministic_planning({"target_lead": 0.3})):  # fmt: skip
+        with pytest.raises(ValueError, match="known_targets=False"):
+            set_lead()
+    assert "target_lead" not in plain.policy.deterministic_planning  # unchanged
+    # a correction of the user's own without a lead keyword cannot be led
+    policy = _baoding_agent().policy
+    policy.state_correction = lambda trajectory: trajectory
+    with pytest.raises(ValueError, match="needs a state_correction with a lead keyword"):
+        policy.set_planning(target_lead=0.3)
+    # a task without known targets (here a point mass) has nothing to lead, as
+    # known_targets does nothing there: the lead leaves its returns as they are
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, **TINY)
-    with pytest.raises(ValueError, match="needs the task's known targets"):
-        agent.set_planning(target_lead=0.3, deterministic_only=True)
-    assert "target_lead" not in agent.policy.deterministic_planning  # unchanged
-    agent.set_planning(target_lead=None)  # the task's targets: any task
+    agent = PTLAgent("MPCPolicy", env, seed=0, target_lead=0.3, **TINY)
+    assert agent.policy.state_correction is None
+    obs = torch.zeros(1, agent.policy.obs_dim)
+    actions = torch.rand(1, 4, agent.policy.horizon, agent.policy.action_dim) * 2 - 1
+    torch.testing.assert_close(
+        agent.policy.predicted_returns(obs, actions),
+        agent.policy.predicted_returns(obs, actions, target_lead=None),
+    )
     for bad in (-0.1, float("nan"), math.inf):
         with pytest.raises(ValueError, match="target_lead must be None .* or a finite number"):
             _baoding_agent(target_lead=bad)
