@@ -99,16 +99,28 @@ CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "
 #: held-out episodes: rotation 0.37-0.45 where kappa 10 gave 0.23-0.29, and the
 #: paper's RT in 65-80 % of the episodes, at 0.80-0.90 drop-free against 0.90-1.00, so
 #: the mean reward is lower (a drop costs about -500; docs/results.md, sessions 34-35).
+#: Since session 43 it also restarts six short training rollouts per iteration from the
+#: states before real drops (noise std 0.3 on them), and evaluates toward Baoding
+#: targets that lead the balls by at most 0.5 rad (``target_lead``, chosen on the
+#: benchmark episodes): on the two 120-minute models trained so (session 42) the lead
+#: turned them 0.02-0.17 more at about as many kept episodes, and one of them met the
+#: Baoding bar (rotation >= 0.5 at >= 0.8 drop-free) on both held-out sets. The
+#: restarts alone did not beat the preset (sessions 40 and 42): they are here because
+#: the only models measured with the lead were trained with them.
 CPU_FLOAT32: dict[str, Any] = {
     **CPU,
     "n_samples": 200,
     "precision": "float32",
     "member_batches": "independent",
     "action_noise": 0.1,
+    "pre_drop_restarts": 6,
+    "pre_drop_restart_steps": 10,
+    "pre_drop_restart_noise": 0.3,
     "deterministic_planning": {
         **CPU["deterministic_planning"],
         "n_samples": 700,
         "planner_kwargs": {**CPU["deterministic_planning"]["planner_kwargs"], "kappa": 15.0},
+        "target_lead": 0.5,
     },
 }
 

@@ -188,8 +188,11 @@ def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n()
     assert (lean["member_batches"], lean["action_noise"]) == ("independent", 0.1)
     assert "member_batches" not in cpu or cpu["member_batches"] == "shared"
     assert cpu.get("action_noise") is None
+    assert (lean["pre_drop_restarts"], lean["pre_drop_restart_steps"]) == (6, 10)
+    assert lean["pre_drop_restart_noise"] == 0.3 and cpu.get("pre_drop_restarts", 0) == 0
     changed = {"n_samples", "precision", "deterministic_planning", "preset",
-               "member_batches", "action_noise"}  # fmt: skip
+               "member_batches", "action_noise", "pre_drop_restarts",
+               "pre_drop_restart_steps", "pre_drop_restart_noise"}  # fmt: skip
     assert {k: lean[k] for k in set(lean) - changed} == {k: cpu[k] for k in set(cpu) - changed}
     # deterministic=True plans as the cpu agent does (N=700, risk 1, the noise-free mean)
     # except for the sharper weighting
@@ -202,7 +205,12 @@ def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n()
         lean["deterministic_planning"]["risk_aversion"]
         == cpu["deterministic_planning"]["risk_aversion"]
     )
+    # and toward targets that lead the balls by at most 0.5 rad, in evaluation only
+    assert lean["deterministic_planning"]["target_lead"] == 0.5
+    assert lean.get("target_lead") is None and cpu.get("target_lead") is None
     agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", **{**get_preset("cpu_float32"), "seed": 0})
     assert agent.policy.n_samples == 200
     assert agent.action_noise is not None and agent.member_batches == "independent"
+    assert agent.policy.target_lead is None
+    assert agent.policy.evaluation_scoring()["target_lead"] == 0.5
     assert get_preset("cpu")["deterministic_planning"].get("n_samples") is None
