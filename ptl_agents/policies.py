@@ -75,7 +75,10 @@ def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
     checked: dict[str, Any] = {}
-    samples, kwargs, risk, drop_risk, margin = (planning.get(k) for k in PLANNING_KEYS[:5])
+    samples, kwargs, risk, drop_risk, margin = (
+        planning.get(k)
+        for k in ("n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight", "drop_margin")
+    )
     if "target_lead" in planning:  # None is a setting here: the task's own targets
         checked["target_lead"] = check_target_lead(planning["target_lead"])
     if samples is not None:
@@ -547,11 +550,8 @@ class MPCPolicy(BasePolicy):
             penalty = functools.partial(self._drop_risk_penalty, weight=weight)
         margin = self.drop_margin if drop_margin is None else drop_margin
         reward = functools.partial(self._env_reward, drop_margin=margin)
-        lead = (
-            self.target_lead
-            if isinstance(target_lead, str) and target_lead == KEEP
-            else (check_target_lead(target_lead))
-        )
+        keep = isinstance(target_lead, str) and target_lead == KEEP
+        lead = self.target_lead if keep else check_target_lead(target_lead)
         correction = self.state_correction
         if lead is not None and correction is not None:  # no known targets: nothing to lead
             self._check_supported_planning({"target_lead": lead})
