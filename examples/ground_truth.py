@@ -11,7 +11,8 @@ prints it in the results-table format beside the hold-pose row. It is slow: abou
 ``--preset cpu`` plans with that preset's training planner settings (N, H, kappa,
 sigma, beta), so the oracle is measured as the agents plan; add
 ``--evaluation-planner`` for the settings they are evaluated with
-(``deterministic_planning``). With ``--output FILE.jsonl``
+(``deterministic_planning``, its ``target_lead`` included; ``--target-lead L``
+sets one, ``null`` none). With ``--output FILE.jsonl``
 each finished episode is appended to the file, and a rerun with the same settings
 goes on from the first missing episode (the same episodes as one uninterrupted
 run), so a long calibration survives being stopped. Two cores can share one:
@@ -61,6 +62,7 @@ from ptl_agents.evaluation import (
 from ptl_agents.ground_truth import RANKING_MEASURES, GroundTruthPolicy, mean_ranking
 from ptl_agents.metrics import EpisodeMetrics
 from ptl_agents.planners import MPPIPlanner
+from ptl_agents.policies import check_target_lead
 from ptl_agents.presets import evaluation_planner
 
 #: The MPPI keywords ``--plan`` may set (see :class:`ptl_agents.planners.MPPIPlanner`).
@@ -88,6 +90,16 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     n_samples = args.n_samples or preset.get("n_samples", 200)
     horizon = args.horizon or preset.get("horizon", 7)
     settings = {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
+    lead = preset.get("target_lead")  # the training planner's, or the evaluation one's
+    if args.evaluation_planner:
+        lead = (preset.get("deterministic_planning") or {}).get("target_lead", lead)
+    if getattr(args, "target_lead", None) is not None:
+        lead = yaml.safe_load(args.target_lead)  # a number, or null for the task's targets
+    if lead is not None:  # absent without a lead, so the files of such oracles keep their header
+        try:
+            settings["target_lead"] = check_target_lead(lead)
+        except ValueError as error:
+            raise SystemExit(f"--target-lead: {error}") from None
     return_noise = float(getattr(args, "return_noise", 0.0))
     if return_noise:  # absent at 0, so the files of exact oracles keep their header
         settings["return_noise"] = return_noise
@@ -174,6 +186,10 @@ def main() -> None:
         metavar="RHO",
         help="step-to-step correlation of the bias's direction (1: fixed all episode)",
     )
+    parser.add_argument("--target-lead", default=None, metavar="L",
+                        help="score against targets at most L rad ahead of the balls, as the "
+                             "agents' target_lead (null: the task's; default: none, or the "
+                             "preset's with --evaluation-planner)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation env")
     parser.add_argument("--threads", type=int, default=None, help="simulation threads")
     parser.add_argument("--output", type=pathlib.Path, default=None,
@@ -269,6 +285,8 @@ def print_table(
     mppi = header["planner_kwargs"]
     # every MPPI keyword, so a --plan option (a mix of noise scales) shows in the header
     planning = " ".join(f"{k}={v}" for k, v in mppi.items())
+    if header.get("target_lead") is not None:
+        planning += f", target_lead={header['target_lead']}"
     print(f"{header['env']}, episodes {first}-{first + len(episodes) - 1}, MPPI "
           f"N={header['n_samples']} H={header['horizon']} {planning}")  # fmt: skip
     print(format_table([oracle, aggregate_rows([hold], hold["label"])]))

@@ -18,6 +18,7 @@ independent luck: alike for candidates that deviate alike, and, by
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from ptl_agents.planners import make_planner, mppi_weights, rollout_returns, split_reward
-from ptl_agents.policies import warm_start_means
+from ptl_agents.policies import check_target_lead, warm_start_means
 
 
 def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -228,6 +229,7 @@ class GroundTruthPolicy:
         return_noise: float = 0.0,
         return_noise_bias: float = 0.0,
         return_noise_memory: float = 1.0,
+        target_lead: float | None = None,
     ) -> None:
         if not math.isfinite(return_noise) or return_noise < 0:
             raise ValueError(f"return_noise must be a finite number >= 0, got {return_noise}")
@@ -251,6 +253,13 @@ class GroundTruthPolicy:
         self.planner = make_planner(planner, self.action_dim, self.horizon, int(n_samples), seed,
                                     **(planner_kwargs or {}))  # fmt: skip
         self.reward_fn = task.reward_fn
+        self.target_lead = check_target_lead(target_lead)
+        lead_targets = getattr(task, "known_target_states", None)
+        #: what is written into the simulated states before scoring: the led targets
+        self.state_correction = (
+            functools.partial(lead_targets, lead=self.target_lead)
+            if self.target_lead is not None and lead_targets is not None else None
+        )  # fmt: skip
         self.termination_penalty = (
             getattr(task, "drop_penalty", None) if termination_penalty is None
             else termination_penalty
@@ -272,7 +281,7 @@ class GroundTruthPolicy:
         or with ``return_noise`` added."""
         if self.return_noise == 0:
             return rollout_returns(self.dynamics, self.reward_fn, obs, actions, 1,
-                                   self.termination_penalty)  # fmt: skip
+                                   self.termination_penalty, self.state_correction)  # fmt: skip
         returns, drops = self.returns_and_drops(obs, actions)
         episode = int(getattr(self.planner, "deterministic_episode", 0))
         episode_seed = (self.seed * 1_000_003 + episode) * 1_000_003
@@ -318,6 +327,8 @@ class GroundTruthPolicy:
         """Exact returns (1, N) of candidates (1, N, H, A) and whether each drops a ball
         within the horizon (1, N), from one simulation."""
         states = self.dynamics.rollout(obs, actions)  # (H + 1, 1, 1, N, obs)
+        if self.state_correction is not None:
+            states = self.state_correction(states)
         returns = rollout_returns(_Recorded(states), self.reward_fn, obs, actions, 1,
                                   self.termination_penalty)  # fmt: skip
         step_actions = actions.clamp(-1.0, 1.0).permute(2, 0, 1, 3).unsqueeze(1)

@@ -69,6 +69,36 @@ def test_predicted_returns_are_the_rewards_the_env_pays():
     assert returns[0, 1].item() == pytest.approx(total, rel=1e-5)  # float32 reward vs float64
 
 
+def test_a_target_lead_scores_the_simulated_balls_against_the_led_targets():
+    import functools
+
+    from ptl_agents.planners import rollout_returns
+
+    # under small random actions the balls fall behind the targets, which go on
+    env, rng = _advanced_env("PTL-Baoding-Big-v0", steps=16)
+    task = env.unwrapped.task
+    obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float64)[None]
+    ahead = task.sign * (task.target_phase(obs[0]) - task.ball_pair_phase(obs[0]))
+    ahead = torch.remainder(ahead + math.pi, 2 * math.pi) - math.pi
+    assert 0.5 < float(ahead) < math.pi / 2  # past the lead, so the lead moves the targets
+    candidates = torch.as_tensor(rng.uniform(-0.2, 0.2, (1, 4, 3, 24)), dtype=torch.float64)
+    exact = GroundTruthPolicy(env, horizon=3, n_samples=4, n_threads=1)
+    led = GroundTruthPolicy(env, horizon=3, n_samples=4, n_threads=1, target_lead=0.5)
+    expected = rollout_returns(exact.dynamics, task.reward_fn, obs, candidates, 1,
+                               task.drop_penalty,
+                               functools.partial(task.known_target_states, lead=0.5))  # fmt: skip
+    torch.testing.assert_close(led.predicted_returns(obs, candidates), expected)
+    led_returns, _ = led.returns_and_drops(obs, candidates)  # the noisy oracle's path too
+    torch.testing.assert_close(led_returns, expected)
+    # targets nearer the balls score higher than the task's, which are further away
+    assert bool((expected > exact.predicted_returns(obs, candidates)).all())
+    for bad in (-0.1, math.nan, True):
+        with pytest.raises(ValueError, match="target_lead must be None"):
+            GroundTruthPolicy(env, target_lead=bad)
+    cube, _ = _advanced_env("PTL-Cube-Big-v0", steps=1)  # no known targets: no effect
+    assert GroundTruthPolicy(cube, target_lead=0.5).state_correction is None
+
+
 def test_return_noise_degrades_the_ranking_reproducibly():
     env, rng = _advanced_env("PTL-Baoding-Big-v0")
     obs = torch.as_tensor(env.unwrapped._last_obs, dtype=torch.float32)[None]
@@ -278,6 +308,17 @@ def test_ground_truth_example_sets_other_mppi_keywords():
     for bad in (["temperature=3"], ["low_noise_fraction"]):
         with pytest.raises(SystemExit, match="--plan takes NAME=VALUE"):
             example.planner_settings(argparse.Namespace(**base, plan=bad))
+    assert "target_lead" not in example.planner_settings(argparse.Namespace(**base, plan=[]))
+    # the evaluation planner's lead (cpu_float32's), unless --target-lead says otherwise
+    lead_base = {**base, "preset": "cpu_float32", "plan": []}
+    for given, expected in ((None, 0.5), ("0.25", 0.25), ("null", None)):
+        settings = example.planner_settings(argparse.Namespace(**lead_base, target_lead=given))
+        assert settings.get("target_lead") == expected
+    training = {**lead_base, "evaluation_planner": False, "target_lead": None}
+    assert "target_lead" not in example.planner_settings(argparse.Namespace(**training))
+    for bad in ("-1", "abc"):
+        with pytest.raises(SystemExit, match="--target-lead: target_lead must be None"):
+            example.planner_settings(argparse.Namespace(**lead_base, target_lead=bad))
 
 
 def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(

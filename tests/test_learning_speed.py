@@ -286,3 +286,33 @@ def test_evaluation_only_drop_risk_row_trains_a_classifier_it_evaluates_with(
     assert row.get("drop_risk_weight", 0.0) == 0 and row["drop_risk_classifier"] is True
     assert row["deterministic_planning"]["drop_risk_weight"] == 0.2
     assert evaluation_planner(row)["n_samples"] == 700  # the preset's evaluation keys stay
+
+
+def test_the_ground_truth_row_plans_with_the_agents_evaluation_lead(
+    bench: types.ModuleType, tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import argparse
+
+    import gymnasium as gym
+
+    built = {}
+
+    def fake_evaluate(policy, env_id, episodes, reset_noise, *rest, **kwargs):
+        if callable(policy) and not hasattr(policy, "predict"):  # the oracle's builder
+            built["oracle"] = policy(gym.make(env_id))
+        return {"reward": 0.0}
+
+    monkeypatch.setattr(bench, "evaluate", fake_evaluate)
+    args = argparse.Namespace(episodes=1, reset_noise=0.0, ground_truth_episodes=1)
+    for name, expected in (("cpu_float32", 0.5), ("cpu", None)):
+        config = get_preset(name)
+        (tmp_path / name).mkdir()
+        bench.references("PTL-Baoding-Big-v0", tmp_path / name, args, config, 1)
+        assert built.pop("oracle").target_lead == expected
+        cache = json.loads((tmp_path / name / bench.REFERENCE_FILE).read_text())
+        key = cache["ground truth (simulator as model)"]["key"]
+        assert key.get("target_lead") == expected  # absent without one: old caches stay valid
+    trained_with_lead = {**get_preset("cpu"), "target_lead": 0.25}  # training and evaluation
+    (tmp_path / "trained").mkdir()
+    bench.references("PTL-Baoding-Big-v0", tmp_path / "trained", args, trained_with_lead, 1)
+    assert built.pop("oracle").target_lead == 0.25
