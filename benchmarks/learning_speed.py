@@ -523,10 +523,6 @@ def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
         # the agents' evaluation planner (a one-member model has no risk term)
         planner = {"planner": config["planner"], "horizon": config["horizon"],
                    **evaluation_planner(config)}  # fmt: skip
-        overlay = config.get("deterministic_planning") or {}
-        lead = overlay.get("target_lead", config.get("target_lead"))
-        if lead is not None:  # scored as the agents are evaluated; absent keeps old caches
-            planner["target_lead"] = lead
         key = {**common, "episodes": args.ground_truth_episodes, **planner}
 
         def build(env: Any) -> GroundTruthPolicy:

@@ -76,7 +76,8 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     """N, H and the MPPI keywords: the preset's (if given), then the explicit options."""
     preset = dict(PRESETS[args.preset]) if args.preset else {}
     if args.evaluation_planner and preset:  # a one-member model has no risk term
-        preset.update(evaluation_planner(preset))
+        # the evaluation lead replaces the training one, none where it has none
+        preset.update({"target_lead": None, **evaluation_planner(preset)})
     mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **preset.get("planner_kwargs", {})}
     for name in ("kappa", "sigma", "beta"):
         if getattr(args, name) is not None:
@@ -91,8 +92,6 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     horizon = args.horizon or preset.get("horizon", 7)
     settings = {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
     lead = preset.get("target_lead")  # the training planner's, or the evaluation one's
-    if args.evaluation_planner:
-        lead = (preset.get("deterministic_planning") or {}).get("target_lead", lead)
     if getattr(args, "target_lead", None) is not None:
         lead = yaml.safe_load(args.target_lead)  # a number, or null for the task's targets
     if lead is not None:  # absent without a lead, so the files of such oracles keep their header

@@ -168,13 +168,19 @@ TOTAL_TIMESTEPS: dict[str, int] = {
 
 
 def evaluation_planner(settings: dict[str, Any]) -> dict[str, Any]:
-    """``n_samples`` and ``planner_kwargs`` that ``deterministic=True`` plans with, given
-    a preset's or config's keys (its ``deterministic_planning`` merged over them)."""
+    """``n_samples``, ``planner_kwargs`` and, where there is one, ``target_lead`` that
+    ``deterministic=True`` plans with, given a preset's or config's keys (its
+    ``deterministic_planning`` merged over them). ``target_lead`` is absent without a
+    lead, so what is keyed on these settings without one stays as it was."""
     overlay = settings.get("deterministic_planning") or {}
-    return {
+    planner = {
         "n_samples": overlay.get("n_samples", settings["n_samples"]),
         "planner_kwargs": {**settings["planner_kwargs"], **overlay.get("planner_kwargs", {})},
     }
+    lead = overlay.get("target_lead", settings.get("target_lead"))  # None: the task's
+    if lead is not None:
+        planner["target_lead"] = lead
+    return planner
 
 
 def get_preset(name: str) -> dict[str, Any]:

@@ -198,6 +198,15 @@ def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n()
     # except for the sharper weighting
     lean_eval, cpu_eval = evaluation_planner(lean), evaluation_planner(cpu)
     assert lean_eval["n_samples"] == cpu_eval["n_samples"] == 700
+    # the evaluation lead, else the training one; absent without a lead
+    assert lean_eval["target_lead"] == 0.5 and "target_lead" not in cpu_eval
+    assert evaluation_planner({**cpu, "target_lead": 0.25})["target_lead"] == 0.25
+    no_lead = {
+        **lean,
+        "target_lead": 0.25,
+        "deterministic_planning": {**lean["deterministic_planning"], "target_lead": None},
+    }
+    assert "target_lead" not in evaluation_planner(no_lead)  # fmt: skip
     assert (lean_eval["planner_kwargs"]["kappa"], cpu_eval["planner_kwargs"]["kappa"]) == (15, 10)
     unsharpened = {**lean_eval["planner_kwargs"], "kappa": cpu_eval["planner_kwargs"]["kappa"]}
     assert unsharpened == cpu_eval["planner_kwargs"]
