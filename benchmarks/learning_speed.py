@@ -32,7 +32,12 @@ keeps them between sessions): that one reports but cannot train on.
 ``--steps N [--eval-every-steps M]`` budgets each run in env steps instead of minutes:
 a wall-clock budget buys several times fewer steps on a CPU without AMX (float32) than
 with it, so runs measured on different machines compare at equal steps, not at equal
-minutes. Every point records the machine it was measured on (``results.md`` names it).
+minutes. Every point records the machine it was measured on (``results.md`` names it,
+with the CPU's family and model where ``/proc/cpuinfo`` has them). Every point also
+counts the training rollouts that ended since the point before (``train_rollouts``,
+with their ``train_drop_free_fraction``, ``train_rotation_progress`` and
+``train_length_mean``; random and MPC rollouts, not the restarted ones): when the
+evaluation stalls, whether the rollouts it learns from still improve.
 
     python benchmarks/learning_speed.py [--env PTL-Baoding-Big-v0] [--preset cpu]
         [--minutes 30 [--eval-every 10] | --steps N [--eval-every-steps M]]
@@ -242,9 +247,13 @@ TITLES = {
     "drop_free_fraction": "drop-free fraction",
     "rotation_progress": "rotation progress",
 }
+#: The training rollouts (random and MPC, not the restarted ones) that ended between a
+#: point and the one before: are the rollouts it learns from getting better?
+TRAINING_COLUMNS = ("train_rollouts", "train_drop_free_fraction", "train_rotation_progress",
+                    "train_length_mean")  # fmt: skip
 POINT_COLUMNS = ("row", "seed", "target_minutes", "training_minutes", "env_steps",
                  "n_trainings", "eval_seconds", "episodes", *METRICS, "reward_std",
-                 "length_mean", "target_steps", "machine")  # fmt: skip
+                 "length_mean", "target_steps", *TRAINING_COLUMNS, "machine")  # fmt: skip
 POINTS_FILE, REFERENCE_FILE = "points.json", "reference.json"
 _EPS = 1e-9
 
@@ -425,6 +434,15 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
             runs.save_run(agent, path)
         last_steps = state["points"][-1]["env_steps"] if state["points"] else 0
         if agent.num_timesteps > last_steps:  # else nothing new to evaluate
+            totals = agent.training_episode_totals
+            training = totals.since(state.get("training_totals"))
+            state["training_totals"] = totals.as_dict()
+            training_point = {
+                "train_rollouts": int(training["episodes"]),
+                "train_drop_free_fraction": training["drop_free_fraction"],
+                "train_rotation_progress": training["rotation_progress"],
+                "train_length_mean": training["length_mean"],
+            }
             plannings = [(row, None)]
             evaluation = dict(agent.policy.deterministic_planning or {})
             if settings.get("as_trained") and evaluation:
@@ -446,14 +464,17 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                          "env_steps": int(agent.num_timesteps),
                          "n_trainings": agent.n_trainings,
                          "eval_seconds": time.perf_counter() - start,
-                         "episodes": settings["episodes"], **metrics,
+                         "episodes": settings["episodes"], **metrics, **training_point,
                          "machine": machine}  # fmt: skip
                 state["points"].append(point)
                 print(f"{label} seed {config['seed']}: {point['training_minutes']:.2f} min, "
                       f"{point['env_steps']} steps, reward {point['reward']:.1f}, score "
                       f"{point['mean_final_score']:.3f}, drop-free "
                       f"{point['drop_free_fraction']:.2f}, rotation "
-                      f"{point['rotation_progress']:.2f}", flush=True)  # fmt: skip
+                      f"{point['rotation_progress']:.2f}; training rollouts since the last "
+                      f"point {point['train_rollouts']}, drop-free "
+                      f"{point['train_drop_free_fraction']:.2f}, rotation "
+                      f"{point['train_rotation_progress']:.2f}", flush=True)  # fmt: skip
         state[done_key] = target
         _write_json(store, state)
     return state["points"]
@@ -469,13 +490,18 @@ def machine_description(agent: Any) -> str:
     import torch
 
     cpu = platform.processor() or platform.machine()
+    fields: dict[str, str] = {}
     try:
         for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    cpu = fields.get("model name", cpu)
+    if "cpu family" in fields and "model" in fields:
+        # A virtual machine may name only the vendor's line ("AMD EPYC"), and two
+        # generations of it ran the same run at about twice the speed of each other.
+        cpu += f" (family {fields['cpu family']}, model {fields['model']})"
     device = torch.device(agent.device)
     gpu = f"{torch.cuda.get_device_name(device)}, " if device.type == "cuda" else ""
     return f"{gpu}{cpu}, {usable_cores()} usable cores, {agent.precision_description()}"

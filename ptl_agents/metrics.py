@@ -7,6 +7,7 @@ and ``target_rotation`` in ``info``, the rotation progress are reported too.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -98,6 +99,55 @@ class EpisodeTracker:
         self._reward[i], self._length[i], self._dropped[i] = 0.0, 0, False
         self._scores[i].clear()
         return metrics
+
+
+class EpisodeTotals:
+    """Running sums over finished rollouts, cheap to keep for a whole run.
+
+    An agent keeps one over its training rollouts, so a benchmark can say how its
+    training rollouts went between two evaluations (:meth:`since`) without keeping
+    every episode. Plain floats: it pickles with the agent.
+    """
+
+    def __init__(self) -> None:
+        self.episodes = 0
+        self.drops = 0
+        self.length = 0
+        self.reward = 0.0
+        #: Episodes that report a rotation progress, and the sum of their progress.
+        self.rotation_episodes = 0
+        self.rotation_progress = 0.0
+
+    def add(self, episodes: list[EpisodeMetrics]) -> None:
+        """Count these finished rollouts."""
+        for episode in episodes:
+            self.episodes += 1
+            self.drops += int(episode.dropped)
+            self.length += int(episode.length)
+            self.reward += float(episode.total_reward)
+            if math.isfinite(episode.rotation_progress):
+                self.rotation_episodes += 1
+                self.rotation_progress += float(episode.rotation_progress)
+
+    def as_dict(self) -> dict[str, float]:
+        """The sums, as plain numbers (for a JSON file)."""
+        return dict(vars(self))
+
+    def since(self, earlier: dict[str, float] | None = None) -> dict[str, float]:
+        """Means over the rollouts counted after ``earlier`` (an :meth:`as_dict`; None:
+        all): ``episodes``, ``drop_free_fraction``, ``length_mean``,
+        ``total_reward_mean``, ``rotation_progress``; NaN where no rollout counts."""
+        now = self.as_dict()
+        earlier = earlier or {}
+        delta = {key: value - earlier.get(key, 0) for key, value in now.items()}
+        n, turned = delta["episodes"], delta["rotation_episodes"]
+        return {
+            "episodes": float(n),
+            "drop_free_fraction": 1.0 - delta["drops"] / n if n else math.nan,
+            "length_mean": delta["length"] / n if n else math.nan,
+            "total_reward_mean": delta["reward"] / n if n else math.nan,
+            "rotation_progress": delta["rotation_progress"] / turned if turned else math.nan,
+        }
 
 
 def summarize(

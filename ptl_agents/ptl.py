@@ -43,6 +43,7 @@ from ptl_agents.drop_risk import check_lookahead, drop_labels
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import (
     EpisodeMetrics,
+    EpisodeTotals,
     EpisodeTracker,
     first_env_attr,
     success_thresholds,
@@ -464,6 +465,9 @@ class PTLAgent(OffPolicyAlgorithm):
         self._pre_drop_states: PreDropStates | None = None
         self._restart_noise_rng: np.random.Generator | None = None
         self._iteration_episodes: list[EpisodeMetrics] = []
+        #: Sums over every training rollout ended so far (random and MPC, not the partial
+        #: restarted ones): how training went between two evaluations, without the buffer.
+        self.training_episode_totals = EpisodeTotals()
         self._timers = {"collect": 0.0, "plan": 0.0, "plan_calls": 0}
         if _init_setup_model:
             self._setup_model()
@@ -694,6 +698,7 @@ class PTLAgent(OffPolicyAlgorithm):
         ended = self._tracker.update(rewards, dones, infos)
         if episode_statistics:
             self._iteration_episodes.extend(ended)
+            self.training_episode_totals.add(ended)
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self._last_episode_starts = dones
         callback.update_locals(locals())

@@ -258,6 +258,30 @@ def test_metrics_summary_uses_the_papers_success_rates():
     assert "mean_final_score" not in no_score and "rotation_progress" not in no_score
 
 
+def test_episode_totals_give_the_means_of_the_rollouts_since_an_earlier_copy():
+    from ptl_agents.metrics import EpisodeMetrics, EpisodeTotals
+
+    totals = EpisodeTotals()
+    assert np.isnan(totals.since()["drop_free_fraction"])  # nothing counted yet
+    totals.add([EpisodeMetrics(-10.0, -0.01, 100, False, 0.5),
+                EpisodeMetrics(-30.0, -0.05, 40, True, 0.1)])  # fmt: skip
+    earlier = totals.as_dict()
+    assert totals.since() == pytest.approx({
+        "episodes": 2.0, "drop_free_fraction": 0.5, "length_mean": 70.0,
+        "total_reward_mean": -20.0, "rotation_progress": 0.3,
+    })  # fmt: skip
+    # a rollout without a rotation counts for everything but the rotation mean
+    totals.add([EpisodeMetrics(-1.0, float("nan"), 10, True, float("nan")),
+                EpisodeMetrics(-5.0, -0.02, 100, False, 0.9)])  # fmt: skip
+    later = totals.since(earlier)
+    assert later == pytest.approx({
+        "episodes": 2.0, "drop_free_fraction": 0.5, "length_mean": 55.0,
+        "total_reward_mean": -3.0, "rotation_progress": 0.9,
+    })  # fmt: skip
+    assert totals.since()["episodes"] == 4.0
+    assert np.isnan(totals.since(totals.as_dict())["length_mean"])
+
+
 def test_agent_learns_the_point_mass_and_beats_random():
     """The learning test: a few iterations on a cheap env clearly beat the random policy."""
     env = gym.wrappers.TimeLimit(PointMassEnv(), 30)

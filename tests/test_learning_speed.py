@@ -173,6 +173,9 @@ def test_first_seed_runs_the_later_seeds_only(
 
     machine = bench.machine_description(PTLAgent.load(tmp_path / "preset" / "seed2" / "agent.zip"))
     assert "usable cores" in machine and "precision" in machine
+    cpuinfo = pathlib.Path("/proc/cpuinfo")
+    if cpuinfo.exists() and "cpu family" in cpuinfo.read_text():  # x86: the generation too
+        assert "(family " in machine and ", model " in machine
     assert {p["machine"] for p in stored} == {machine}
     assert f"Measured on: {machine}." in (tmp_path / "results.md").read_text()
     # another process's seed in the same folder: the report covers both
@@ -208,6 +211,21 @@ def test_a_budget_in_env_steps(bench: types.ModuleType, tmp_path: pathlib.Path) 
     _, longer = read_csv(tmp_path / "points.csv")
     assert [int(p["env_steps"]) for p in longer] == [350, 700, 1050]
     assert longer[:2] == points
+    # Each point counts the training rollouts that ended since the one before; the
+    # counts survive the checkpoint between segments: together they are the buffer's
+    # trajectories that ended in a drop or the time limit (the tiny preset restarts
+    # none; the rollout that the resume cut short is no finished rollout).
+    run = tmp_path / "preset" / "seed0"
+    arrays = np.load(run / "replay_buffer.npz")
+    last = arrays["traj/start"] + arrays["traj/length"] - 1
+    done = (arrays["array/dones"][last, 0] > 0) | (arrays["array/timeouts"][last, 0] > 0)
+    ended = arrays["array/_traj_complete"] & arrays["array/_traj_valid"] & done
+    assert (arrays["array/_traj_complete"] & ~done).sum() == 1  # the cut one
+    counts = [int(p["train_rollouts"]) for p in longer]
+    assert all(n > 0 for n in counts) and sum(counts) == int(ended.sum())
+    lengths = [float(p["train_length_mean"]) * n for p, n in zip(longer, counts, strict=True)]
+    assert sum(lengths) == pytest.approx(float(arrays["traj/length"][ended].sum()))
+    assert all(0.0 <= float(p["train_drop_free_fraction"]) <= 1.0 for p in longer)
     assert bench.parse_args(["--steps", "50000"]).eval_every_steps == 10_000
     for bad in (["--steps", "0"], ["--steps", "2.5"], ["--steps", "10", "--minutes", "1"],
                 ["--eval-every-steps", "5"]):  # fmt: skip
