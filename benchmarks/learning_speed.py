@@ -208,6 +208,17 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "pre_drop_restart_noise": 0.3,
         "target_lead": 0.5,
     },
+    # run under --preset cpu_float32: the training rollouts score candidates as its
+    # evaluation planner does (risk aversion 1, kappa 15, the noise-free mean, lead
+    # 0.5) at the training N=200 and with the action noise, so the data comes from the
+    # states that evaluation visits (session 43: the lead alone in training took 12-20 %
+    # more env steps, on the same frontier at 80 minutes)
+    "train_as_evaluated": {
+        "risk_aversion": 1.0,
+        "planner_kwargs.kappa": 15.0,
+        "planner_kwargs.include_mean": True,
+        "target_lead": 0.5,
+    },
     # run under --preset cpu_float32: session 40's restarts with the 4-step loss, so the
     # windows that start in pre-drop states train the open-loop predictions the
     # planner's ranking there uses (sessions 40-42: one-step data in those states made
