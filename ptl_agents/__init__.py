@@ -17,11 +17,17 @@ if TYPE_CHECKING:  # for type checkers and editors; at run time the names load o
     from ptl_agents.exploration import VelocityExploration
     from ptl_agents.ground_truth import GroundTruthPolicy, SimulatorDynamics
     from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
-    from ptl_agents.models import EnsembleDynamics, Normalizer, ProgressiveDynamics, make_dynamics
+    from ptl_agents.models import (
+        EnsembleDynamics,
+        Normalizer,
+        ProgressiveDynamics,
+        make_dynamics,
+        pool_ensembles,
+    )
     from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
     from ptl_agents.policies import MPCPolicy
     from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TINY, TOTAL_TIMESTEPS, get_preset
-    from ptl_agents.ptl import PTLAgent
+    from ptl_agents.ptl import PTLAgent, merge_agents
 
 # Public name -> the submodule defining it. They are imported lazily (PEP 562) so that
 # the ``ptl`` command, which lives in this package, starts without importing torch.
@@ -41,6 +47,7 @@ _EXPORTS: dict[str, str] = {
     "Normalizer": "models",
     "ProgressiveDynamics": "models",
     "make_dynamics": "models",
+    "pool_ensembles": "models",
     "EpisodeMetrics": "metrics",
     "evaluate_episodes": "metrics",
     "summarize": "metrics",
@@ -48,6 +55,7 @@ _EXPORTS: dict[str, str] = {
     "SimulatorDynamics": "ground_truth",
     "MPCPolicy": "policies",
     "PTLAgent": "ptl",
+    "merge_agents": "ptl",
     "PriorityTrajectoryReplayBuffer": "buffers",
     "TrajectoryReplayBuffer": "buffers",
     "VelocityExploration": "exploration",
@@ -78,6 +86,8 @@ __all__ = [
     "get_preset",
     "make_dynamics",
     "make_planner",
+    "merge_agents",
+    "pool_ensembles",
     "summarize",
 ]
 

@@ -264,6 +264,16 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--steps", type=int, default=100, help="steps at most (>= 1)")
     render.add_argument("--seed", type=int, default=0, help="seed of the env reset")
 
+    merge = sub.add_parser(
+        "merge", parents=[common],
+        help="one agent planning with the pooled ensembles of several (e.g. seeds trained "
+             "side by side)",
+    )  # fmt: skip
+    merge.add_argument("agents", type=pathlib.Path, nargs="+",
+                       help="two or more agent .zip of one task")  # fmt: skip
+    merge.add_argument("-o", "--output", type=pathlib.Path, required=True,
+                       help="the merged agent's .zip (not one of the inputs)")  # fmt: skip
+
     experiment = sub.add_parser(
         "experiment", parents=[common], help="run one of the paper's tables"
     )
@@ -521,6 +531,24 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"wrote {frames} frames to {args.output}")
 
 
+def cmd_merge(args: argparse.Namespace) -> None:
+    """``ptl merge``: one agent from several, planning with all their members."""
+    from ptl_agents.ptl import check_checkpoint, merge_agents
+
+    if len(args.agents) < 2:
+        raise _usage_error(f"ptl merge needs two or more agents, got {len(args.agents)}")
+    output = args.output if args.output.suffix else args.output.with_suffix(".zip")
+    for path in args.agents:
+        check_checkpoint(path)
+        if path.resolve() == output.resolve():
+            raise _usage_error(f"--output {output} is one of the agents; write elsewhere")
+    merged = merge_agents(args.agents)
+    merged.save(output)
+    members = merged.policy_kwargs["ensemble_size"]
+    print(f"wrote {output}: {members} members from {len(args.agents)} agents, "
+          f"{merged.num_timesteps} env steps in all")  # fmt: skip
+
+
 def cmd_experiment(args: argparse.Namespace) -> None:
     """``ptl experiment``: run one of the paper's tables from a config."""
     from ptl_agents.experiments import run_experiment
@@ -651,6 +679,7 @@ COMMANDS = {
     "transfer": cmd_transfer,
     "evaluate": cmd_evaluate,
     "render": cmd_render,
+    "merge": cmd_merge,
     "experiment": cmd_experiment,
     "demo": cmd_demo,
     "pretrained": cmd_pretrained,

@@ -930,6 +930,72 @@ class ProgressiveDynamics(EnsembleDynamics):
         return h.reshape(self.ensemble_size, *batch, self.obs_dim)
 
 
+@torch.no_grad()
+def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
+    """One ensemble of all the members of ``models``, each computing what it computed.
+
+    The models may have been trained on different data, so each has its own
+    normalizer; the pooled model keeps the first's, and every other model's members
+    get it folded into their first and last layers (the same algebra as
+    :meth:`EnsembleDynamics.refit_normalizer`'s ``"preserve"``), so member ``k`` of the
+    result maps raw ``(s, a)`` to the same next state as the member it came from, up to
+    float rounding. Members of independent runs disagree where their data differ, which
+    is what a planner's risk aversion over the members measures.
+
+    :param models: two or more plain (not progressive) ensembles with the same
+        observation and action sizes, hidden layers and weight initialization.
+    :return: a new model with ``sum(m.ensemble_size for m in models)`` members, in the
+        first model's compute dtype; the inputs are unchanged.
+    """
+    models = list(models)
+    if len(models) < 2:
+        raise ValueError(f"pool_ensembles needs at least two models, got {len(models)}")
+    first = models[0]
+    for k, model in enumerate(models):
+        if type(model) is not EnsembleDynamics:
+            raise ValueError(
+                f"pool_ensembles pools plain ensembles only; model {k} is a "
+                f"{type(model).__name__} (a progressive model's source column is shared "
+                f"by its members and cannot be split among them)"
+            )
+        layout = (model.obs_dim, model.action_dim, model.net_arch, model.weight_init)
+        expected = (first.obs_dim, first.action_dim, first.net_arch, first.weight_init)
+        if layout != expected:
+            raise ValueError(
+                f"model {k} has (obs_dim, action_dim, net_arch, weight_init) = {layout}, "
+                f"model 0 has {expected}: only models of one layout can be pooled"
+            )
+    size = sum(model.ensemble_size for model in models)
+    pooled = EnsembleDynamics(first.obs_dim, first.action_dim, size, first.net_arch,
+                              first.weight_init)  # fmt: skip
+    pooled.normalizer.load_state_dict(first.normalizer.state_dict())
+    pooled.compute_dtype = first.compute_dtype
+    target = pooled.normalizer
+    target_in_mean, target_in_std = target.input_statistics()
+    start = 0
+    for model in models:
+        end = start + model.ensemble_size
+        for pooled_layer, layer in zip(pooled.layers, model.layers, strict=True):
+            pooled_layer.weight[start:end] = layer.weight
+            pooled_layer.bias[start:end] = layer.bias
+        norm = model.normalizer
+        in_mean, in_std = norm.input_statistics()
+        # x_model = (sd_t x_pooled + mu_t - mu_m) / sd_m, folded into the first layer
+        first_layer = pooled.layers[0]
+        shift = ((target_in_mean - in_mean) / in_std) @ model.layers[0].weight  # (E_m, out)
+        first_layer.bias[start:end] += shift.unsqueeze(1)
+        first_layer.weight[start:end] *= (target_in_std / in_std)[None, :, None]
+        # out_pooled = (out_model * d_m + m_m - m_t) / d_t, folded into the last layer
+        scale = norm.delta_std / target.delta_std
+        last = pooled.layers[-1]
+        last.weight[start:end] *= scale
+        last.bias[start:end] = (
+            last.bias[start:end] * scale + (norm.delta_mean - target.delta_mean) / target.delta_std
+        )
+        start = end
+    return pooled
+
+
 def make_dynamics(
     method: str,
     obs_dim: int,

@@ -1523,6 +1523,69 @@ class PTLAgent(OffPolicyAlgorithm):
         return agent
 
 
+def merge_agents(
+    agents: Sequence[PTLAgent | str | pathlib.Path], device: torch.device | str = "auto"
+) -> PTLAgent:
+    """One agent that plans with the pooled ensembles of several trained agents.
+
+    Two runs trained side by side (``ptl train --seeds 2``, one core each) give two
+    ensembles of E members; the merged agent plans with all 2E, each member computing
+    exactly what it computed in its own agent (:func:`~ptl_agents.models.pool_ensembles`),
+    so its risk aversion sees the runs disagree. Planning is about E_total / E times
+    as costly per step. Everything but the model (planner and evaluation settings,
+    task, seed) is the first agent's; its env steps are the sum of the agents' (the
+    data behind the model) and its training time the longest run's (the wall time of
+    runs that trained side by side). The replay buffer is empty, as after any load.
+
+    :param agents: two or more :class:`PTLAgent` (or checkpoint paths) with the same
+        spaces and network layout, plain (not progressive) models and no learned drop
+        risk. The inputs are not changed.
+    :param device: where a loaded agent lives (as :meth:`PTLAgent.load`).
+    :return: a new agent; :meth:`PTLAgent.save` writes it as a usual checkpoint.
+    """
+    from ptl_agents.models import EnsembleDynamics, pool_ensembles
+
+    if isinstance(agents, str | pathlib.Path) or len(agents) < 2:
+        raise ValueError("merge_agents needs a sequence of at least two agents or paths")
+    loaded = [a if isinstance(a, PTLAgent) else PTLAgent.load(a, device=device) for a in agents]
+    names = [a if not isinstance(a, PTLAgent) else f"agent {k}" for k, a in enumerate(agents)]
+    first = loaded[0]
+    for name, agent in zip(names, loaded, strict=True):
+        for space in ("observation_space", "action_space"):
+            ours, theirs = getattr(first, space), getattr(agent, space)
+            if ours.shape != theirs.shape:
+                raise ValueError(
+                    f"{name} has the {space} shape {theirs.shape}, {names[0]} has "
+                    f"{ours.shape}: only agents of one task layout can be merged"
+                )
+        if type(agent.policy.dynamics) is not EnsembleDynamics:
+            raise ValueError(
+                f"{name} has a {agent.policy_kwargs.get('model_method')!r} model "
+                f"({type(agent.policy.dynamics).__name__}); merge_agents pools plain "
+                f"ensembles only (a progressive model's source column is shared by its "
+                f"members)"
+            )
+        if agent.policy.drop_risk is not None:
+            raise ValueError(
+                f"{name} has a learned drop-risk classifier, which merge_agents cannot "
+                f"pool; merge agents trained with drop_risk_weight=0"
+            )
+    # a copy through a checkpoint, so the caller's first agent keeps its model
+    buffer = io.BytesIO()
+    first.save(buffer)
+    buffer.seek(0)
+    merged = PTLAgent.load(buffer, device=first.device)
+    pooled = pool_ensembles([agent.policy.dynamics for agent in loaded])
+    size = pooled.ensemble_size
+    merged.policy.dynamics = pooled.to(merged.device)
+    merged.policy.ensemble_size = merged.ensemble_size = size
+    merged.policy_kwargs["ensemble_size"] = size
+    merged.policy.reset_optimizer(merged.lr_schedule(1.0))
+    merged.num_timesteps = sum(int(agent.num_timesteps) for agent in loaded)
+    merged.training_seconds = max(float(agent.training_seconds) for agent in loaded)
+    return merged
+
+
 @contextlib.contextmanager
 def _atomic_file(path: str | pathlib.Path, suffix: str) -> Iterator[io.BufferedWriter]:
     """A temporary file beside ``path`` that replaces it only once fully written."""
@@ -1602,4 +1665,4 @@ def check_checkpoint(path: str | pathlib.Path | io.BufferedIOBase) -> None:
         )
 
 
-__all__ = ["PTLAgent", "check_checkpoint"]
+__all__ = ["PTLAgent", "check_checkpoint", "merge_agents"]

@@ -84,7 +84,7 @@ def test_cli_reports_config_errors_without_a_traceback(capsys):
 def test_console_script_help_describes_every_command():
     out = subprocess.run([sys.executable, "-m", "ptl_agents.cli", "--help"], capture_output=True,
                          text=True, check=True).stdout  # fmt: skip
-    for command in ("train", "transfer", "evaluate", "render", "experiment", "demo"):
+    for command in ("train", "transfer", "evaluate", "render", "merge", "experiment", "demo"):
         assert command in out
     sub = subprocess.run([sys.executable, "-m", "ptl_agents.cli", "train", "--help"],
                          capture_output=True, text=True, check=True).stdout  # fmt: skip

@@ -1,0 +1,126 @@
+"""Pooling ensembles and merging agents: each member computes what it computed before."""
+
+import numpy as np
+import pytest
+import torch
+
+from ptl_agents import PTLAgent
+from ptl_agents.cli import main
+from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, pool_ensembles
+from ptl_agents.ptl import merge_agents
+
+TINY = dict(
+    horizon=2,
+    n_samples=16,
+    ensemble_size=2,
+    net_arch=[16, 16],
+    batch_size=64,
+    n_epochs=2,
+    n_random_rollouts=2,
+    random_rollout_length=5,
+    rollouts_per_iteration=1,
+    device="cpu",
+)
+
+
+def _fitted(ensemble_size: int, scale: float, seed: int) -> EnsembleDynamics:
+    """A model whose normalizer differs from the others' (another data scale)."""
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    model = EnsembleDynamics(5, 3, ensemble_size, [8, 8])
+    obs = torch.randn(200, 5, generator=generator) * scale + scale
+    actions = torch.rand(200, 3, generator=generator) * 2 - 1
+    next_obs = obs + torch.randn(200, 5, generator=generator) * 0.1 * scale
+    model.normalizer.fit(obs, actions, next_obs)
+    return model
+
+
+def test_pooled_members_predict_what_their_models_predicted():
+    models = [_fitted(2, 1.0, 0), _fitted(3, 4.0, 1)]
+    before = [m.state_dict() for m in models]
+    pooled = pool_ensembles(models)
+    assert pooled.ensemble_size == 5
+    torch.testing.assert_close(pooled.normalizer.obs_std, models[0].normalizer.obs_std)
+    obs, actions = torch.randn(7, 5) * 2, torch.rand(7, 3) * 2.4 - 1.2  # some clipped
+    expected = torch.cat([m(obs, actions) for m in models])
+    torch.testing.assert_close(pooled(obs, actions), expected, rtol=1e-5, atol=1e-5)
+    sequences = torch.rand(2, 4, 3, 3) * 2 - 1
+    planned = torch.cat([m.rollout(obs[:2], sequences) for m in models], dim=1)
+    torch.testing.assert_close(pooled.rollout(obs[:2], sequences), planned, rtol=1e-5,
+                               atol=1e-5)  # fmt: skip
+    for model, state in zip(models, before, strict=True):  # the inputs are untouched
+        for name, value in model.state_dict().items():
+            torch.testing.assert_close(value, state[name])
+
+
+def test_pooling_refuses_what_cannot_be_pooled():
+    with pytest.raises(ValueError, match="at least two"):
+        pool_ensembles([_fitted(2, 1.0, 0)])
+    wider = EnsembleDynamics(5, 3, 2, [8, 9])
+    with pytest.raises(ValueError, match="net_arch"):
+        pool_ensembles([_fitted(2, 1.0, 0), wider])
+    progressive = ProgressiveDynamics(EnsembleDynamics(5, 3, 2, [8, 8]), "ptl")
+    with pytest.raises(ValueError, match="plain ensembles"):
+        pool_ensembles([_fitted(2, 1.0, 0), progressive])
+
+
+@pytest.fixture(scope="module")
+def two_agents(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("merge")
+    paths = []
+    for seed in (0, 1):
+        agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=seed, **TINY)
+        agent.learn(total_timesteps=30 + 10 * seed)
+        agent.save(folder / f"seed{seed}.zip")
+        paths.append(folder / f"seed{seed}.zip")
+    return paths
+
+
+def test_a_merged_agent_plans_with_every_member_and_saves_as_a_checkpoint(two_agents, tmp_path):
+    agents = [PTLAgent.load(p, device="cpu") for p in two_agents]
+    merged = merge_agents(two_agents, device="cpu")
+    assert merged.policy.ensemble_size == merged.policy_kwargs["ensemble_size"] == 4
+    assert merged.num_timesteps == 30 + 40  # the data behind all the members
+    assert merged.policy.deterministic_planning == agents[0].policy.deterministic_planning
+    obs = torch.as_tensor(agents[0].observation_space.sample()[None], dtype=torch.float32)
+    actions = torch.rand(1, 24) * 2 - 1
+    expected = torch.cat([a.policy.dynamics(obs, actions) for a in agents])
+    torch.testing.assert_close(merged.policy.dynamics(obs, actions), expected, rtol=1e-5,
+                               atol=1e-5)  # fmt: skip
+    merged.save(tmp_path / "merged.zip")
+    loaded = PTLAgent.load(tmp_path / "merged.zip", device="cpu")
+    torch.testing.assert_close(loaded.policy.dynamics(obs, actions), expected, rtol=1e-5,
+                               atol=1e-5)  # fmt: skip
+    action, _ = loaded.predict(obs.numpy(), deterministic=True)
+    assert action.shape == (1, 24) and np.isfinite(action).all()
+    # the caller's agent keeps its own model
+    assert agents[0].policy.dynamics.ensemble_size == 2
+    merge_agents(agents)
+    assert agents[0].policy.dynamics.ensemble_size == 2
+
+
+def test_merging_refuses_one_agent_other_tasks_and_drop_risk(two_agents):
+    with pytest.raises(ValueError, match="at least two"):
+        merge_agents([two_agents[0]])
+    cube = PTLAgent("MPCPolicy", "PTL-Cube-Big-v0", seed=0, **TINY)
+    with pytest.raises(ValueError, match="observation_space shape"):
+        merge_agents([two_agents[0], cube])
+    risky = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, drop_risk_weight=0.5, **TINY)
+    with pytest.raises(ValueError, match="drop-risk"):
+        merge_agents([two_agents[0], risky])
+
+
+def test_ptl_merge_writes_the_merged_agent_and_keeps_the_inputs(two_agents, tmp_path, capsys):
+    before = [p.read_bytes() for p in two_agents]
+    out = tmp_path / "merged.zip"
+    assert main(["merge", *map(str, two_agents), "-o", str(out)]) == 0
+    assert "4 members from 2 agents" in capsys.readouterr().out
+    assert PTLAgent.load(out, device="cpu").policy.ensemble_size == 4
+    assert main(["evaluate", str(out), "PTL-Baoding-Big-v0", "--episodes", "1",
+                 "--output", str(tmp_path / "eval")]) == 0  # fmt: skip
+    assert (tmp_path / "eval" / "results.json").exists()
+    # writing over an input is refused, and the input stays as it was
+    assert main(["merge", *map(str, two_agents), "-o", str(two_agents[0])]) == 2
+    assert "is one of the agents" in capsys.readouterr().err
+    assert main(["merge", str(two_agents[0]), "-o", str(out)]) == 2
+    assert [p.read_bytes() for p in two_agents] == before
