@@ -196,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
                             "thread each, into OUTPUT/seed<N> (default 1)")  # fmt: skip
     train.add_argument("--workers", type=int, default=None,
                        help="seeds at once with --seeds (default: one per free core)")  # fmt: skip
+    train.add_argument("--merge", action="store_true",
+                       help="with --seeds N >= 2: also write OUTPUT/merged.zip, one agent that "
+                            "plans with every seed's ensemble members (ptl merge), and "
+                            "evaluate it as a row of its own")  # fmt: skip
     _run_options(train)
     _config_options(train)
 
@@ -372,6 +376,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     _at_least(args, "seeds")
     _at_least(args, "workers")
     _check_trainable(args.env_id)
+    if args.merge and args.seeds < 2:
+        raise _usage_error(f"--merge pools the ensembles of --seeds N >= 2 runs, got --seeds "
+                           f"{args.seeds}")  # fmt: skip
     hint = preset_hint(config)
     if hint:
         print(hint)
@@ -395,6 +402,15 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
     runs = train_seeds(args.env_id, config, output, seeds, workers, overwrite=args.overwrite)
     agents = [pathlib.Path(r["folder"]) / "agent.zip" for r in runs]
     rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained")
+    if args.merge:
+        from ptl_agents.ptl import merge_agents
+
+        merged = output / "merged.zip"
+        merge_agents(agents).save(merged)
+        pooled = evaluate_agents([merged], args.env_id, config["eval_episodes"],
+                                 label=f"merged ({len(agents)} seeds' members)",
+                                 include_hold_pose=False)  # fmt: skip
+        rows = [rows[0], *pooled, *rows[1:]]
     write_results(rows, output, "results")
     _print_table(rows)
     print(f"run folders: {', '.join(r['folder'] for r in runs)}; results.md in {output}")

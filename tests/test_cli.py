@@ -441,6 +441,21 @@ def test_train_seeds_side_by_side(tmp_path):
     assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--seeds", "0"]) == 2
 
 
+def test_train_seeds_and_merge_them_into_one_agent(tmp_path, capsys):
+    out = tmp_path / "merged"
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--seeds", "2", "--merge",
+                 "--output", str(out)]) == 0  # fmt: skip
+    from ptl_agents import PTLAgent
+
+    merged = PTLAgent.load(out / "merged.zip", device="cpu")
+    assert merged.policy.ensemble_size == 2 * TINY["ensemble_size"]
+    labels = [row["label"] for row in json.loads((out / "results.json").read_text())]
+    assert labels == ["trained", "merged (2 seeds' members)", "hold pose (zero action)"]
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--merge", "--output",
+                 str(tmp_path / "one")]) == 2  # fmt: skip
+    assert "--seeds N >= 2" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("native", [False, True])
 def test_train_points_float32_cpus_to_the_cpu_float32_preset(monkeypatch, native):
     from ptl_agents import cli, precision
