@@ -549,13 +549,12 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 def cmd_merge(args: argparse.Namespace) -> None:
     """``ptl merge``: one agent from several, planning with all their members."""
-    from ptl_agents.ptl import check_checkpoint, merge_agents
+    from ptl_agents.ptl import merge_agents
 
     if len(args.agents) < 2:
         raise _usage_error(f"ptl merge needs two or more agents, got {len(args.agents)}")
     output = args.output if args.output.suffix else args.output.with_suffix(".zip")
-    for path in args.agents:
-        check_checkpoint(path)
+    for path in args.agents:  # loading them checks that they are checkpoints
         if path.resolve() == output.resolve():
             raise _usage_error(f"--output {output} is one of the agents; write elsewhere")
     merged = merge_agents(args.agents)

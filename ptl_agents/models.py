@@ -252,6 +252,16 @@ def _roll(
     return states.view(horizon + 1, e, batch, n, obs_dim)
 
 
+#: A normalizer's (input mean, input std, delta mean, delta std).
+_Statistics = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def _statistics(norm: Normalizer) -> _Statistics:
+    """Copies of ``norm``'s statistics, to re-express a model's layers from or to them."""
+    in_mean, in_std = norm.input_statistics()
+    return in_mean, in_std, norm.delta_mean.clone(), norm.delta_std.clone()
+
+
 class EnsembleDynamics(nn.Module):
     """An ensemble of MLPs predicting the normalized state change (PDDM's model).
 
@@ -346,23 +356,28 @@ class EnsembleDynamics(nn.Module):
         fitted = bool((norm.obs_std != 1).any() or (norm.obs_mean != 0).any())
         if update == "freeze" and fitted:
             return
-        old_in_mean, old_in_std = norm.input_statistics()
-        old_delta_mean, old_delta_std = norm.delta_mean.clone(), norm.delta_std.clone()
+        old = _statistics(norm)
         norm.fit(obs, actions, next_obs)
-        if update != "preserve" or not fitted:
-            return
-        new_in_mean, new_in_std = norm.input_statistics()
+        if update == "preserve" and fitted:
+            self._reexpress_(old, _statistics(norm))
+
+    @torch.no_grad()
+    def _reexpress_(self, old: _Statistics, new: _Statistics) -> None:
+        """Rewrite the first and output layers so the model computes the same function
+        of raw inputs once its normalizer's statistics change from ``old`` to ``new``."""
+        old_in_mean, old_in_std, old_delta_mean, old_delta_std = old
+        new_in_mean, new_in_std, new_delta_mean, new_delta_std = new
         # x_old = (s1 x_new + m1 - m0) / s0, so W x_old + b = (W s1/s0) x_new + b + W (m1-m0)/s0
         first = self.layers[0]
         shift = ((new_in_mean - old_in_mean) / old_in_std) @ first.weight  # (E, out)
         first.bias += shift.unsqueeze(1)
         first.weight *= (new_in_std / old_in_std)[None, :, None]
         # out_new = (out_old * d0 + m0 - m1) / d1 for every product adding into the output
-        scale = old_delta_std / norm.delta_std
+        scale = old_delta_std / new_delta_std
         for layer in self._output_layers():
             layer.weight *= scale
         last = self.layers[-1]
-        last.bias.mul_(scale).add_((old_delta_mean - norm.delta_mean) / norm.delta_std)
+        last.bias.mul_(scale).add_((old_delta_mean - new_delta_mean) / new_delta_std)
 
     def _members_input(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         # (E, *batch, in) or (*batch, in) shared by all members -> (E, B, in)
@@ -936,7 +951,7 @@ def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
 
     The models may have been trained on different data, so each has its own
     normalizer; the pooled model keeps the first's, and every other model's members
-    get it folded into their first and last layers (the same algebra as
+    get it folded into their first and last layers (the algebra of
     :meth:`EnsembleDynamics.refit_normalizer`'s ``"preserve"``), so member ``k`` of the
     result maps raw ``(s, a)`` to the same next state as the member it came from, up to
     float rounding. Members of independent runs disagree where their data differ, which
@@ -965,34 +980,21 @@ def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
                 f"model {k} has (obs_dim, action_dim, net_arch, weight_init) = {layout}, "
                 f"model 0 has {expected}: only models of one layout can be pooled"
             )
+    # each model re-expressed in the first's normalizer units, then the members stacked
+    target = _statistics(first.normalizer)
+    renormalized = []
+    for model in models[1:]:
+        clone = copy.deepcopy(model)
+        clone._reexpress_(_statistics(model.normalizer), target)
+        renormalized.append(clone)
     size = sum(model.ensemble_size for model in models)
     pooled = EnsembleDynamics(first.obs_dim, first.action_dim, size, first.net_arch,
                               first.weight_init)  # fmt: skip
     pooled.normalizer.load_state_dict(first.normalizer.state_dict())
     pooled.compute_dtype = first.compute_dtype
-    target = pooled.normalizer
-    target_in_mean, target_in_std = target.input_statistics()
-    start = 0
-    for model in models:
-        end = start + model.ensemble_size
-        for pooled_layer, layer in zip(pooled.layers, model.layers, strict=True):
-            pooled_layer.weight[start:end] = layer.weight
-            pooled_layer.bias[start:end] = layer.bias
-        norm = model.normalizer
-        in_mean, in_std = norm.input_statistics()
-        # x_model = (sd_t x_pooled + mu_t - mu_m) / sd_m, folded into the first layer
-        first_layer = pooled.layers[0]
-        shift = ((target_in_mean - in_mean) / in_std) @ model.layers[0].weight  # (E_m, out)
-        first_layer.bias[start:end] += shift.unsqueeze(1)
-        first_layer.weight[start:end] *= (target_in_std / in_std)[None, :, None]
-        # out_pooled = (out_model * d_m + m_m - m_t) / d_t, folded into the last layer
-        scale = norm.delta_std / target.delta_std
-        last = pooled.layers[-1]
-        last.weight[start:end] *= scale
-        last.bias[start:end] = (
-            last.bias[start:end] * scale + (norm.delta_mean - target.delta_mean) / target.delta_std
-        )
-        start = end
+    for i, layer in enumerate(pooled.layers):
+        layer.weight.copy_(torch.cat([m.layers[i].weight for m in [first, *renormalized]]))
+        layer.bias.copy_(torch.cat([m.layers[i].bias for m in [first, *renormalized]]))
     return pooled
 
 

@@ -1570,12 +1570,13 @@ def merge_agents(
                 f"{name} has a learned drop-risk classifier, which merge_agents cannot "
                 f"pool; merge agents trained with drop_risk_weight=0"
             )
-    # a copy through a checkpoint, so the caller's first agent keeps its model
-    buffer = io.BytesIO()
-    first.save(buffer)
-    buffer.seek(0)
-    merged = PTLAgent.load(buffer, device=first.device)
     pooled = pool_ensembles([agent.policy.dynamics for agent in loaded])
+    merged = first
+    if isinstance(agents[0], PTLAgent):  # a copy, so the caller's agent keeps its model
+        buffer = io.BytesIO()
+        first.save(buffer)
+        buffer.seek(0)
+        merged = PTLAgent.load(buffer, device=first.device)
     size = pooled.ensemble_size
     merged.policy.dynamics = pooled.to(merged.device)
     merged.policy.ensemble_size = merged.ensemble_size = size

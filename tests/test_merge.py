@@ -3,24 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from test_agent import TINY
 
 from ptl_agents import PTLAgent
 from ptl_agents.cli import main
 from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, pool_ensembles
 from ptl_agents.ptl import merge_agents
-
-TINY = dict(
-    horizon=2,
-    n_samples=16,
-    ensemble_size=2,
-    net_arch=[16, 16],
-    batch_size=64,
-    n_epochs=2,
-    n_random_rollouts=2,
-    random_rollout_length=5,
-    rollouts_per_iteration=1,
-    device="cpu",
-)
 
 
 def _fitted(ensemble_size: int, scale: float, seed: int) -> EnsembleDynamics:
