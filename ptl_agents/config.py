@@ -125,13 +125,18 @@ SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
     "seed": (_whole(0), "a whole number >= 0"),
     "eval_episodes": (_whole(1), "a whole number >= 1"),
     "minutes": (_optional(lambda v: _number(v) and v > 0), "a number of minutes > 0 or null"),
+    "snapshot_minutes": (
+        _optional(lambda v: _number(v) and v > 0),
+        "null (no snapshots) or minutes > 0 between kept copies of the agent",
+    ),
 }
-RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes")
+RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes", "snapshot_minutes")
 RUN_DEFAULTS: dict[str, Any] = {
     "total_timesteps": None,
     "seed": 0,
     "eval_episodes": 10,
     "minutes": None,
+    "snapshot_minutes": None,
 }
 
 

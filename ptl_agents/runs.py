@@ -25,10 +25,12 @@ from stable_baselines3.common.logger import configure
 
 from ptl_agents import config as cfg
 from ptl_agents.evaluation import evaluate_agents, write_results
-from ptl_agents.ptl import PTLAgent
+from ptl_agents.ptl import SOURCE_NETWORK_KEYS, PTLAgent
 from ptl_gym.envs.base import usable_cores
 
 AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.npz", "progress.csv"
+#: Where :class:`Snapshots` keeps the copies of a run's agent, beside the checkpoint.
+SNAPSHOT_FOLDER = "snapshots"
 #: Where runs before 2026-12-15 kept their buffer (a pickle; read with a warning).
 LEGACY_BUFFER_FILE = "replay_buffer.pkl"
 CONFIG_FILE = "config.yaml"
@@ -39,7 +41,8 @@ RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_
 #: Keys a continued run may change: how long it runs and how it is evaluated (a resumed
 #: agent takes the new ``deterministic_planning``). Any other difference would describe
 #: an agent other than the checkpoint's.
-CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "deterministic_planning")
+CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "deterministic_planning",
+                    "snapshot_minutes")  # fmt: skip
 
 
 class RunConflict(cfg.ConfigError):
@@ -57,7 +60,13 @@ class WallClockLimit(BaseCallback):
 
     def __init__(self, minutes: float) -> None:
         super().__init__()
-        self.deadline = time.monotonic() + 60.0 * minutes
+        self.seconds = 60.0 * minutes
+        self.deadline = time.monotonic() + self.seconds
+
+    def _on_training_start(self) -> None:
+        # the budget counts the whole run: a resumed run has only what is left of it
+        spent = float(getattr(self.model, "training_seconds", 0.0))
+        self.deadline = time.monotonic() + self.seconds - spent
 
     def _on_step(self) -> bool:
         left = self.deadline - time.monotonic()
@@ -101,6 +110,45 @@ class IterationCheckpoint(BaseCallback):
             self._saved_at = agent.n_trainings
 
 
+class Snapshots(BaseCallback):
+    """Keeps a copy of the agent every ``minutes`` of the run's training time.
+
+    ``folder/snapshots/min<MMM>.zip`` (atomically written, never overwritten) at the
+    first training that ends past each multiple of ``minutes``, counted over the whole
+    run (a resumed run continues the series), so the agents of a curve can be
+    evaluated afterwards, without the evaluation's time in the run's minutes.
+    """
+
+    def __init__(self, folder: pathlib.Path, minutes: float) -> None:
+        super().__init__()
+        if not minutes > 0:
+            raise ValueError(f"snapshot minutes must be > 0, got {minutes}")
+        self.folder = pathlib.Path(folder) / SNAPSHOT_FOLDER
+        self.minutes = float(minutes)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        agent = self.model
+        if agent.n_trainings == 0:
+            return
+        agent.bank_training_time()
+        mark = int(agent.training_seconds // (60.0 * self.minutes)) * self.minutes
+        path = self.folder / f"min{mark:g}.zip"
+        if mark > 0 and not path.exists():
+            self.folder.mkdir(parents=True, exist_ok=True)
+            agent.save(path)
+
+
+def snapshot_files(folder: str | pathlib.Path) -> list[tuple[float, pathlib.Path]]:
+    """``(minutes, path)`` of a run's snapshots, in order of minutes."""
+    found = []
+    for path in (pathlib.Path(folder) / SNAPSHOT_FOLDER).glob("min*.zip"):
+        found.append((float(path.stem[3:]), path))
+    return sorted(found)
+
+
 class StopAfterIterations(BaseCallback):
     """Stops at the first step after the model's ``iterations``-th MPC training.
 
@@ -134,6 +182,8 @@ def _learn(
     iterations: int | None = None,
 ) -> None:
     callbacks: list[BaseCallback] = [IterationCheckpoint(folder)]
+    if config.get("snapshot_minutes"):
+        callbacks.append(Snapshots(folder, config["snapshot_minutes"]))
     if config.get("minutes"):
         callbacks.append(WallClockLimit(config["minutes"]))
     if iterations is not None:
@@ -275,6 +325,10 @@ def transfer_run(
         agent = _resume(folder, env_id, config, log)
     else:
         kwargs = cfg.agent_kwargs(config)
+        if method != "scratch":
+            # the source's networks are reused: their shape is the source's, not the preset's
+            for key in SOURCE_NETWORK_KEYS:
+                kwargs.pop(key, None)
         agent = PTLAgent.transfer(source, env_id, method=method, selection=selection,
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
