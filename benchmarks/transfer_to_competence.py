@@ -46,8 +46,10 @@ EVALUATIONS_FILE = "evaluations.json"
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True, cwd=pathlib.Path(__file__).parent).stdout.strip()  # fmt: skip
+        here = pathlib.Path(__file__).parent
+        done = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True, cwd=here)  # fmt: skip
+        return done.stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -174,8 +176,9 @@ def main(argv: list[str] | None = None) -> None:
     evaluator = sub.choices["evaluate"]
     evaluator.add_argument("--episodes", type=int, default=20)
     evaluator.add_argument("--eval-seed", type=int, default=5000)
-    evaluator.add_argument("--every", type=int, default=0,
-                           help="evaluate only snapshots at multiples of these minutes")  # fmt: skip
+    evaluator.add_argument(
+        "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
+    )
     args = parser.parse_args(argv)
     train(args) if args.step == "train" else evaluate(args)
 
