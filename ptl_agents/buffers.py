@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+from collections.abc import Sequence
 from typing import IO, Any
 
 import numpy as np
@@ -369,6 +370,39 @@ class TrajectoryReplayBuffer(ReplayBuffer):
             subset.insert_trajectory(self.trajectory_steps(tid))
         subset.origin = "target"
         return subset
+
+    @classmethod
+    def concatenate(cls, buffers: Sequence[TrajectoryReplayBuffer]) -> TrajectoryReplayBuffer:
+        """A new plain buffer with every whole trajectory of ``buffers``, in their order.
+
+        The data behind a merged agent (:func:`~ptl_agents.merge_agents`): each run's
+        trajectories keep their rewards, scores and origin tags, so a transfer from the
+        merged agent selects among all of them.
+        """
+        if not buffers:
+            raise ValueError("concatenate needs at least one buffer")
+        first = buffers[0]
+        for other in buffers[1:]:
+            if (other.obs_shape, other.action_dim) != (first.obs_shape, first.action_dim):
+                raise ValueError(
+                    f"cannot concatenate buffers of observation shape {other.obs_shape} and "
+                    f"action size {other.action_dim} with {first.obs_shape} and "
+                    f"{first.action_dim}: they hold different tasks' data"
+                )
+        whole = [[int(t) for t in b.valid_trajectory_ids() if b._traj_complete[t]]
+                 for b in buffers]  # fmt: skip
+        size = sum(int(b._traj["length"][t]) for b, ids in zip(buffers, whole, strict=True)
+                   for t in ids)  # fmt: skip
+        if size == 0:
+            raise ValueError("the buffers hold no whole trajectory to concatenate")
+        joined = TrajectoryReplayBuffer(size, first.observation_space, first.action_space, first.device,
+                     final_steps=first.final_steps)  # fmt: skip
+        for buffer, ids in zip(buffers, whole, strict=True):
+            for tid in ids:
+                joined.origin = buffer._traj["origin"][tid]
+                joined.insert_trajectory(buffer.trajectory_steps(tid))
+        joined.origin = "target"
+        return joined
 
     def valid_trajectory_ids(self) -> np.ndarray:
         """Ids of the trajectories still stored whole, in insertion order."""

@@ -403,10 +403,10 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
     agents = [pathlib.Path(r["folder"]) / "agent.zip" for r in runs]
     rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained")
     if args.merge:
-        from ptl_agents.ptl import merge_agents
+        from ptl_agents.runs import merge_runs
 
         merged = output / "merged.zip"
-        merge_agents(agents).save(merged)
+        merge_runs(agents, merged, log=print)
         pooled = evaluate_agents([merged], args.env_id, config["eval_episodes"],
                                  label=f"merged ({len(agents)} seeds' members)",
                                  include_hold_pose=False)  # fmt: skip
@@ -433,13 +433,13 @@ def cmd_transfer(args: argparse.Namespace) -> None:
     if buffer is not None and not buffer.exists():
         raise FileNotFoundError(f"no source replay buffer at {buffer}")
     if buffer is None and args.selection != "none":
-        from ptl_agents.runs import BUFFER_FILE, buffer_file
+        from ptl_agents.runs import BUFFER_FILE, agent_buffer_file
 
-        beside = buffer_file(args.source.parent)
+        beside = agent_buffer_file(args.source)
         if beside is None:
             raise _usage_error(
-                f"no source replay buffer: pass --source-buffer, put {BUFFER_FILE} beside "
-                f"{args.source}, or use --selection none"
+                f"no source replay buffer: pass --source-buffer, put "
+                f"{args.source.stem}.{BUFFER_FILE} beside {args.source}, or use --selection none"
             )
         buffer = beside
     output = args.output or pathlib.Path(f"outputs/transfer-{args.env_id}-{args.method}")
@@ -548,8 +548,9 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 
 def cmd_merge(args: argparse.Namespace) -> None:
-    """``ptl merge``: one agent from several, planning with all their members."""
-    from ptl_agents.ptl import merge_agents
+    """``ptl merge``: one agent from several, planning with all their members, and the
+    runs' data beside it where each agent has its own."""
+    from ptl_agents.runs import merge_runs
 
     if len(args.agents) < 2:
         raise _usage_error(f"ptl merge needs two or more agents, got {len(args.agents)}")
@@ -557,8 +558,7 @@ def cmd_merge(args: argparse.Namespace) -> None:
     for path in args.agents:  # loading them checks that they are checkpoints
         if path.resolve() == output.resolve():
             raise _usage_error(f"--output {output} is one of the agents; write elsewhere")
-    merged = merge_agents(args.agents)
-    merged.save(output)
+    merged = merge_runs(args.agents, output, log=print)
     members = merged.policy_kwargs["ensemble_size"]
     print(f"wrote {output}: {members} members from {len(args.agents)} agents, "
           f"{merged.num_timesteps} env steps in all")  # fmt: skip

@@ -24,6 +24,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from ptl_agents import config as cfg
+from ptl_agents.buffers import TrajectoryReplayBuffer
 from ptl_agents.evaluation import evaluate_agents, write_results
 from ptl_agents.ptl import SOURCE_NETWORK_KEYS, PTLAgent
 from ptl_gym.envs.base import usable_cores
@@ -419,6 +420,55 @@ def buffer_file(folder: str | pathlib.Path) -> pathlib.Path | None:
         if path.exists():
             return path
     return None
+
+
+def agent_buffer_file(agent_path: str | pathlib.Path) -> pathlib.Path | None:
+    """The replay buffer that goes with an agent's checkpoint: ``<stem>.replay_buffer.npz``
+    beside it (a merged agent's), else, for a run folder's ``agent.zip``, the folder's."""
+    agent_path = pathlib.Path(agent_path)
+    own = agent_path.with_name(f"{agent_path.stem}.{BUFFER_FILE}")
+    if own.exists():
+        return own
+    return buffer_file(agent_path.parent) if agent_path.name == AGENT_FILE else None
+
+
+def merge_runs(
+    agent_paths: Sequence[str | pathlib.Path],
+    output: str | pathlib.Path,
+    log: Callable[[str], None] | None = None,
+) -> PTLAgent:
+    """Merge agents (:func:`~ptl_agents.merge_agents`) into ``output`` and their data into
+    ``<stem>.replay_buffer.npz`` beside it, the data a transfer from it selects from.
+
+    The buffer is written only when every agent has one (:func:`agent_buffer_file`);
+    both files are written atomically, so an existing file is replaced only whole.
+    """
+    from ptl_agents.ptl import merge_agents, read_replay_buffer
+
+    output = pathlib.Path(output)
+    merged = merge_agents([pathlib.Path(p) for p in agent_paths])
+    buffers = [agent_buffer_file(p) for p in agent_paths]
+    joined = None
+    if all(b is not None for b in buffers):
+        space = merged.observation_space, merged.action_space
+        joined = TrajectoryReplayBuffer.concatenate(
+            [read_replay_buffer(b, *space, "cpu") for b in buffers]
+        )
+    elif log is not None:
+        missing = [str(p) for p, b in zip(agent_paths, buffers, strict=True) if b is None]
+        log(f"no replay buffer beside {', '.join(missing)}: the merged agent has no source "
+            f"data for a transfer's selection")  # fmt: skip
+    output.parent.mkdir(parents=True, exist_ok=True)
+    merged.save(output)
+    if joined is not None:
+        target = output.with_name(f"{output.stem}.{BUFFER_FILE}")
+        temporary = target.with_name(f".{target.name}.{os.getpid()}.tmp.npz")
+        joined.save_arrays(temporary, compact=True)
+        os.replace(temporary, target)
+        if log is not None:
+            log(f"wrote {target}: {len(joined.valid_trajectory_ids())} trajectories, "
+                f"{joined.size()} steps from {len(buffers)} runs")  # fmt: skip
+    return merged
 
 
 def _resume(

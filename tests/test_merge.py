@@ -112,3 +112,90 @@ def test_ptl_merge_writes_the_merged_agent_and_keeps_the_inputs(two_agents, tmp_
     assert "is one of the agents" in capsys.readouterr().err
     assert main(["merge", str(two_agents[0]), "-o", str(out)]) == 2
     assert [p.read_bytes() for p in two_agents] == before
+
+
+@pytest.fixture
+def two_runs(tmp_path_factory):
+    """Two run folders (agent.zip and replay_buffer.npz each) of one task."""
+    root = tmp_path_factory.mktemp("runs")
+    paths = []
+    for seed in (0, 1):
+        agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=seed, **TINY)
+        agent.learn(total_timesteps=30 + 10 * seed)
+        (root / f"seed{seed}").mkdir()
+        agent.save(root / f"seed{seed}" / "agent.zip")
+        agent.save_replay_buffer(root / f"seed{seed}" / "replay_buffer.npz")
+        paths.append(root / f"seed{seed}" / "agent.zip")
+    return paths
+
+
+def _trajectories(buffer):
+    """The rewards of each whole trajectory (a run stopped mid-episode has one open)."""
+    return [buffer.trajectory_steps(int(t))["reward"].tolist()
+            for t in buffer.valid_trajectory_ids() if buffer._traj_complete[t]]  # fmt: skip
+
+
+def test_a_merge_of_runs_keeps_every_runs_trajectories_beside_it(two_runs, tmp_path):
+    from ptl_agents.ptl import read_replay_buffer
+    from ptl_agents.runs import agent_buffer_file, merge_runs
+
+    out = tmp_path / "pooled.zip"
+    merged = merge_runs(two_runs, out)
+    beside = agent_buffer_file(out)
+    assert beside == tmp_path / "pooled.replay_buffer.npz"
+    space = merged.observation_space, merged.action_space
+    joined = read_replay_buffer(beside, *space, "cpu")
+    runs = [read_replay_buffer(agent_buffer_file(p), *space, "cpu") for p in two_runs]
+    expected = [r for run in runs for r in _trajectories(run)]
+    assert len(expected) > 2
+    np.testing.assert_allclose(np.concatenate(_trajectories(joined)), np.concatenate(expected),
+                               rtol=1e-3)  # fmt: skip (float16 storage)
+    assert joined.size() == sum(len(r) for r in expected)
+
+
+def test_a_merge_without_every_runs_data_writes_no_buffer(two_agents, tmp_path):
+    from ptl_agents.runs import agent_buffer_file, merge_runs
+
+    lines = []
+    merge_runs(two_agents, tmp_path / "pooled.zip", log=lines.append)
+    assert agent_buffer_file(tmp_path / "pooled.zip") is None
+    assert "no replay buffer beside" in lines[0]
+
+
+@pytest.mark.parametrize("method", ["ptl", "pnn", "pnn_v1", "finetune"])
+def test_every_transfer_method_runs_from_a_merged_source_with_its_data(two_runs, tmp_path,
+                                                                       method):  # fmt: skip
+    from ptl_agents.runs import agent_buffer_file, merge_runs
+
+    out = tmp_path / "pooled.zip"
+    source = merge_runs(two_runs, out)
+    # the preset's shape (2 members) gives way to the source's 4 for a reused network
+    target = PTLAgent.transfer(out, "PTL-Baoding-Small-v0", method=method,
+                               source_replay_buffer=agent_buffer_file(out), seed=0,
+                               **{**TINY, "ensemble_size": 4})  # fmt: skip
+    dynamics = target.policy.dynamics
+    assert target.transfer_config["selected_source_trajectories"] >= 1
+    obs = torch.as_tensor(target.observation_space.sample()[None], dtype=torch.float32)
+    actions = torch.rand(1, 24) * 2 - 1
+    expected = source.policy.dynamics(obs, actions)
+    if method == "finetune":  # the target's members are the source's, member for member
+        torch.testing.assert_close(dynamics(obs, actions), expected)
+    else:  # target member k has source column k (one per pooled member) beside it
+        assert dynamics.source.ensemble_size == dynamics.ensemble_size == 4
+        torch.testing.assert_close(dynamics.source(obs, actions), expected)
+    target.learn(total_timesteps=40)
+    assert target.num_timesteps >= 40
+
+
+def test_ptl_transfer_takes_the_network_shape_from_a_merged_source(two_runs, tmp_path, capsys):
+    from ptl_agents.runs import merge_runs
+
+    out = tmp_path / "pooled.zip"
+    merge_runs(two_runs, out)
+    # the tiny preset says 2 members; the source has 4, and the transfer takes the source's
+    assert main(["transfer", str(out), "PTL-Baoding-Small-v0", "--preset", "tiny",
+                 "--set", "total_timesteps=30", "--set", "eval_episodes=1",
+                 "--output", str(tmp_path / "target")]) == 0  # fmt: skip
+    target = PTLAgent.load(tmp_path / "target" / "agent.zip", device="cpu")
+    assert target.policy.dynamics.ensemble_size == 4
+    assert target.transfer_config["selected_source_trajectories"] >= 1

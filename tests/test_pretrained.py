@@ -152,3 +152,33 @@ def test_the_shipped_baoding_agent_loads_plans_and_is_hash_checked(tmp_path):
     with pytest.raises(ValueError, match=r"baoding-big'.* buffer file .* has changed"):
         pre.pretrained_files("baoding-big", copy)
     assert set(pre.pretrained_files("baoding-big")) == {"agent", "buffer"}  # the original
+
+
+def test_a_changed_byte_in_the_shipped_agent_is_refused(tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(pre.PRETRAINED_DIR, copy)
+    agent = copy / "baoding-big" / "agent.zip"
+    data = bytearray(agent.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    agent.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"baoding-big'.* agent file .* has changed"):
+        pre.pretrained_files("baoding-big", copy)
+
+
+def test_the_shipped_source_is_the_pooled_agent_and_transfers_with_its_data():
+    entry = pre.read_registry()["baoding-big"]
+    assert entry.hyperparameters["ensemble_size"] == 6  # two runs' three members each
+    env = gym.make("PTL-Baoding-Small-v0")
+    target = PTLAgent.transfer("baoding-big", env, method="ptl", seed=0, n_samples=8,
+                               horizon=2, n_random_rollouts=1, random_rollout_length=5,
+                               rollouts_per_iteration=1, n_epochs=1, n_initial_epochs=1,
+                               max_gradient_steps=2)  # fmt: skip
+    assert target.policy.dynamics.source.ensemble_size == target.policy.dynamics.ensemble_size
+    selected = target.transfer_config["selected_source_trajectories"]
+    assert selected == round(0.1 * entry.training["buffer"]["trajectories"])
+    target.learn(total_timesteps=10)
+    obs, _ = env.reset(seed=0)
+    action, _ = target.predict(obs, deterministic=True)
+    assert action.shape == env.action_space.shape and np.isfinite(action).all()
