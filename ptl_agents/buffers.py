@@ -395,8 +395,8 @@ class TrajectoryReplayBuffer(ReplayBuffer):
                    for t in ids)  # fmt: skip
         if size == 0:
             raise ValueError("the buffers hold no whole trajectory to concatenate")
-        joined = TrajectoryReplayBuffer(size, first.observation_space, first.action_space, first.device,
-                     final_steps=first.final_steps)  # fmt: skip
+        joined = TrajectoryReplayBuffer(size, first.observation_space, first.action_space,
+                                        first.device, final_steps=first.final_steps)  # fmt: skip
         for buffer, ids in zip(buffers, whole, strict=True):
             for tid in ids:
                 joined.origin = buffer._traj["origin"][tid]

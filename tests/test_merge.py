@@ -148,8 +148,9 @@ def test_a_merge_of_runs_keeps_every_runs_trajectories_beside_it(two_runs, tmp_p
     runs = [read_replay_buffer(agent_buffer_file(p), *space, "cpu") for p in two_runs]
     expected = [r for run in runs for r in _trajectories(run)]
     assert len(expected) > 2
-    np.testing.assert_allclose(np.concatenate(_trajectories(joined)), np.concatenate(expected),
-                               rtol=1e-3)  # fmt: skip (float16 storage)
+    np.testing.assert_allclose(
+        np.concatenate(_trajectories(joined)), np.concatenate(expected), rtol=1e-3
+    )  # fmt: skip (float16 storage)
     assert joined.size() == sum(len(r) for r in expected)
 
 
