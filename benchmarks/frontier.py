@@ -12,7 +12,7 @@ The question it answers: does a lever move the frontier (more rotation at the sa
 drop-free fraction), or only move a model along it? The issue's bar (rotation >= 0.5
 at drop-free >= 0.8) is shaded, and the hold pose sits at (1.0, 0.0).
 
-    python benchmarks/frontier.py benchmarks/results/s22_... [more folders]
+    python benchmarks/frontier.py benchmarks/results/2026-12-18_baoding_big_... [more folders]
         [--output DIR]
 
 Writes ``frontier.csv`` (one line per point), ``frontier.md`` (the mean over seeds per

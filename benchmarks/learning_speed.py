@@ -84,12 +84,13 @@ TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_sa
 #: ``periodic_refit`` showed (a warm model fits its buffer worse than a fresh one) without
 #: the fresh fits' cost, 21 % of the steps on float32 cores (docs/results.md).
 SHRINK_PERTURB: dict[str, Any] = {"shrink_perturb_every": 10, "shrink_perturb_mix": 0.2}
-#: Half the preset's cap on one training's gradient steps (1,500). Session 18 found more
-#: training of the warm model did nothing for the planner; with N=200 in training the
-#: trainings are the larger share of a float32 step, so the cap buys env steps instead.
+#: Half the preset's cap on one training's gradient steps (1,500). The fixed-data probe
+#: of 2026-12-15 found more training of the warm model did nothing for the planner; with
+#: N=200 in training the trainings are the larger share of a float32 step, so the cap
+#: buys env steps instead.
 HALF_TRAINING: dict[str, Any] = {"max_gradient_steps": 750}
 #: Each ensemble member shuffles the data on its own: the members differ by more than
-#: their initial weights. Session 18's fresh-fit probe (one seed) was safer with it; the
+#: their initial weights. The fresh-fit probe of 2026-12-15 (one seed) was safer with it; the
 #: evaluation planner's risk aversion ranks on the members' disagreement, and the drops
 #: come from plans that leave the data where the members agree and are wrong.
 INDEPENDENT_BATCHES: dict[str, Any] = {"member_batches": "independent"}
@@ -146,7 +147,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # planner's frontier (more rotation at the same drop-free) where more steps did not
     "training_n_200_drop_risk": {**TRAINING_N_200, **DROP_RISK},
     # the other way round: training explores as cpu_float32 does and fits the classifier
-    # on its drops; only evaluation plans with the drop risk (session 26: it stops nothing)
+    # on its drops; only evaluation plans with the drop risk (2026-12-18: it stops nothing)
     "training_n_200_eval_drop_risk": {
         **TRAINING_N_200,
         "drop_risk_classifier": True,
@@ -159,7 +160,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # on cpu_float32: trades half of each training's gradient steps for env steps
     "training_n_200_half_training": {**TRAINING_N_200, **HALF_TRAINING},
     # on cpu_float32: a better model from the same data (more diverse members), where
-    # three sources of more data at a weaker model stayed on the frontier (sessions 22-28)
+    # three sources of more data at a weaker model stayed on the frontier (2026-12-18 to 2026-12-19)
     "training_n_200_independent_batches": {**TRAINING_N_200, **INDEPENDENT_BATCHES},
     # on top of that: executed-action noise, for data around the planner's candidates
     "training_n_200_independent_batches_action_noise": {
@@ -179,15 +180,15 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     },
     # run under --preset cpu_float32: that preset as it is, plus a drop-risk classifier
     # fitted on its buffer and used by no planner in the run, so the same models can be
-    # planned with and without it afterwards (session 36: what stops the action-noise
-    # models at kappa 15 is drops, and session 26's eval-only drop risk had none to stop)
+    # planned with and without it afterwards (2026-12-20: what stops the action-noise
+    # models at kappa 15 is drops, and the eval-only drop risk of 2026-12-18 had none to stop)
     "drop_risk_classifier": {"drop_risk_classifier": True},
     # run under --preset cpu_float32: that row with the transitions within 5 steps of a
-    # real drop weighted 5 times in the model's loss (session 38: the classifier sees the
+    # real drop weighted 5 times in the model's loss (2026-12-22: the classifier sees the
     # drops coming, and the model is least accurate in just those states)
     "pre_drop_weight_5": {"drop_risk_classifier": True, "pre_drop_weight": 5.0},
     # run under --preset cpu_float32: six short rollouts per iteration restarted from the
-    # states 3-8 steps before the training rollouts' real drops (session 39: there a
+    # states 3-8 steps before the training rollouts' real drops (2026-12-22: there a
     # recovery is among the candidates and the model ranks them badly; one-step weighting
     # of the few transitions it has there did not help, more of them may)
     "pre_drop_restarts_6": {"pre_drop_restarts": 6, "pre_drop_restart_steps": 10},
@@ -199,9 +200,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "pre_drop_restart_steps": 10,
         "pre_drop_restart_noise": 0.3,
     },
-    # run under --preset cpu_float32: session 42's row, planning in training and in
-    # evaluation toward targets that lead the balls by at most 0.5 rad (session 43: on
-    # session 42's models, evaluation with that lead turned more at the same drops)
+    # run under --preset cpu_float32: pre_drop_restarts_6_wide, planning in training
+    # and in evaluation toward targets that lead the balls by at most 0.5 rad (2026-12-22:
+    # on that row's models, evaluation with that lead turned more at the same drops)
     "pre_drop_restarts_6_wide_lead_05": {
         "pre_drop_restarts": 6,
         "pre_drop_restart_steps": 10,
@@ -211,7 +212,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # run under --preset cpu_float32: the training rollouts score candidates as its
     # evaluation planner does (risk aversion 1, kappa 15, the noise-free mean, lead
     # 0.5) at the training N=200 and with the action noise, so the data comes from the
-    # states that evaluation visits (session 43: the lead alone in training took 12-20 %
+    # states that evaluation visits (2026-12-22: the lead alone in training took 12-20 %
     # more env steps, on the same frontier at 80 minutes)
     "train_as_evaluated": {
         "risk_aversion": 1.0,
@@ -219,9 +220,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         "planner_kwargs.include_mean": True,
         "target_lead": 0.5,
     },
-    # run under --preset cpu_float32: session 40's restarts with the 4-step loss, so the
+    # run under --preset cpu_float32: pre_drop_restarts_6 with the 4-step loss, so the
     # windows that start in pre-drop states train the open-loop predictions the
-    # planner's ranking there uses (sessions 40-42: one-step data in those states made
+    # planner's ranking there uses (2026-12-22: one-step data in those states made
     # the one-step error smaller, not the ranking over the horizon)
     "pre_drop_restarts_6_loss_horizon_4": {
         "pre_drop_restarts": 6,
@@ -230,7 +231,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     },
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
-    # (session 19, one seed)
+    # (2026-12-15, one seed)
     "independent_batches_action_noise_refit": {
         **INDEPENDENT_BATCHES,
         **ACTION_NOISE,

@@ -13,7 +13,7 @@ hold pose.
 Each row also gets the one-step validation loss (eq. 7 per member, on the buffer's
 held-out trajectories, every tenth: the rows the fits never train on), the fit's
 gradient steps and its wall seconds, so a lower loss can be read against what the
-planner does with it (session 31: lower loss did not mean fewer drops).
+planner does with it (2026-12-19: lower loss did not mean fewer drops).
 
 ``--ranking-states K`` (0: off) adds how well each model ranks the planner's
 candidates, the quantity MPPI acts on: at ``K`` states, every ``--ranking-every``-th

@@ -1,4 +1,4 @@
-"""Throw-away (session 40): how a run's restarted rollouts went, from its replay buffer.
+"""Throw-away (2026-12-22): how a run's restarted rollouts went, from its replay buffer.
 
 A restarted trajectory is told by the phase of its first targets: a reset starts at
 phase 0, a restart at least one step (0.105 rad) later.

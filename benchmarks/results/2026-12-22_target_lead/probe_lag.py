@@ -1,4 +1,4 @@
-"""Session 43's probe: how far the balls' line trails the targets' line, step by step.
+"""Target-lead probe (2026-12-22): how far the balls' line trails the targets' line, step by step.
 
     python probe_lag.py AGENT [--n 4] [--seed 2000] [--lead L] [--kappa K] [--out FILE]
 
