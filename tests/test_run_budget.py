@@ -1,0 +1,42 @@
+"""A run's wall-clock budget and its snapshots count the whole run, across resumes."""
+
+import pytest
+
+from ptl_agents import PTLAgent
+from ptl_agents import config as cfg
+from ptl_agents.runs import AGENT_FILE, Snapshots, snapshot_files, train_run
+
+
+def _config(**run: object) -> dict:
+    config = cfg.resolve("tiny")
+    config.update(total_timesteps=10**6, **run)
+    return config
+
+
+def test_a_resumed_run_gets_only_what_is_left_of_its_minutes(tmp_path):
+    folder = tmp_path / "run"
+    first = train_run("PTL-Baoding-Big-v0", _config(minutes=0.05), folder)
+    assert first.training_seconds >= 3.0  # the budget was spent
+    spent_steps = first.num_timesteps
+    # resumed with the same budget: nothing is left of it (at most the step that stops it)
+    again = train_run("PTL-Baoding-Big-v0", _config(minutes=0.05), folder)
+    assert again.num_timesteps - spent_steps <= 1
+    # a larger budget buys only the difference
+    more = train_run("PTL-Baoding-Big-v0", _config(minutes=0.1), folder)
+    assert 5.0 <= more.training_seconds <= 9.0
+    assert more.num_timesteps > again.num_timesteps
+
+
+def test_snapshots_are_kept_at_each_multiple_of_their_minutes(tmp_path):
+    folder = tmp_path / "run"
+    agent = train_run("PTL-Baoding-Big-v0", _config(minutes=0.1, snapshot_minutes=0.02), folder)
+    found = snapshot_files(folder)
+    minutes = [m for m, _ in found]
+    assert minutes == sorted(set(minutes)) and len(minutes) >= 2
+    assert all(m > 0 and round(m / 0.02, 6).is_integer() for m in minutes)
+    # each snapshot is an agent of the run at that time, the last no later than the end
+    last = PTLAgent.load(found[-1][1], device="cpu")
+    assert last.training_seconds <= agent.training_seconds
+    assert last.num_timesteps <= PTLAgent.load(folder / AGENT_FILE).num_timesteps
+    with pytest.raises(ValueError, match="snapshot minutes must be > 0"):
+        Snapshots(folder, 0)
