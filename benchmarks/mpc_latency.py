@@ -17,7 +17,13 @@ and prints the ratios. Then model training throughput (transitions per second at
 batch 512, Adam) in both precisions. Targets on 2 cores: ``predict`` at most 1.3x
 the floor of its precision; at least 3x faster than the peer.
 
-    python benchmarks/mpc_latency.py [--repeats 30] [--threads 2] [--peer-repeats 3]
+Each row is printed as it is measured. bfloat16 is timed only where the CPU
+multiplies it natively (AMX, AVX512-BF16); elsewhere PyTorch emulates it at about a
+second a predict, so it is skipped and the header says so (``--all-precisions``
+times it anyway). The defaults finish in a few minutes on 2 cores.
+
+    python benchmarks/mpc_latency.py [--repeats 10] [--threads 2] [--peer-repeats 2]
+        [--all-precisions]
 """
 
 from __future__ import annotations
@@ -130,30 +136,39 @@ def training_throughput(model: EnsembleDynamics, dtype: torch.dtype, steps: int)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--peer-repeats", type=int, default=3,
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--peer-repeats", type=int, default=2,
                         help="repeats of the (slow) peer; 0 skips it")  # fmt: skip
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
-    parser.add_argument("--train-steps", type=int, default=200, help="minibatches timed")
+    parser.add_argument("--train-steps", type=int, default=100, help="minibatches timed")
+    parser.add_argument(
+        "--all-precisions",
+        action="store_true",
+        help="also time bfloat16 where the CPU only emulates it (slow)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     task = BaodingTask(drop_heights=(0.0, 0.0))
     obs = np.random.default_rng(0).normal(size=OBS_DIM).astype(np.float32)
     native, why = native_bfloat16("cpu")
+    dtypes = DTYPES if native or args.all_precisions else {"float32": torch.float32}
+    skipped = "" if len(dtypes) == len(DTYPES) else "; bfloat16 skipped (emulated here)"
     print(f"one predict, obs {OBS_DIM}, act {ACT_DIM}, E={E}, 2x{HIDDEN}, N={N}, H={H}, "
           f"{args.threads} torch threads, median of {args.repeats}; bfloat16 native: "
-          f"{native} ({why}); 'auto' gives {describe_precision('auto')}")  # fmt: skip
-    rates = {name: gemm_gflops(dtype) for name, dtype in DTYPES.items()}
-    print("large GEMM (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in rates.items()))
+          f"{native} ({why}); 'auto' gives {describe_precision('auto')}{skipped}",
+          flush=True)  # fmt: skip
+    rates = {name: gemm_gflops(dtype) for name, dtype in dtypes.items()}
+    print("large GEMM (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in rates.items()),
+          flush=True)  # fmt: skip
     print("\n| model | precision | predict ms | floor ms | limit ms | predict / floor | "
-          "predict / limit |\n|---|---|---|---|---|---|---|")  # fmt: skip
+          "predict / limit |\n|---|---|---|---|---|---|---|", flush=True)  # fmt: skip
     predict_ms: dict[tuple[str, str], float] = {}
     policies = {}
     for kind in ("plain", "ptl"):
         policy = make_policy(task, kind)
         policies[kind] = policy
-        for name, dtype in DTYPES.items():
+        for name, dtype in dtypes.items():
             policy.set_precision(name)
             state = [policy.initial_state(1)]
 
@@ -165,33 +180,33 @@ def main() -> None:
             limit = 1000 * step_flops(kind) / (rates[name] * 1e9)
             predict_ms[kind, name] = ms
             print(f"| {kind} | {name} | {ms:.2f} | {floor:.2f} | {limit:.2f} | "
-                  f"{ms / floor:.2f} | {ms / limit:.2f} |")  # fmt: skip
+                  f"{ms / floor:.2f} | {ms / limit:.2f} |", flush=True)  # fmt: skip
     print()
-    for name in DTYPES:
+    for name in dtypes:
         ratio = predict_ms["ptl", name] / predict_ms["plain", name]
         flops = step_flops("ptl") / step_flops("plain")
         print(f"{name}: ptl predict / plain predict = {ratio:.2f} (the ptl step has "
-              f"{flops:.2f}x the plain step's FLOPs)")  # fmt: skip
+              f"{flops:.2f}x the plain step's FLOPs)", flush=True)  # fmt: skip
     if args.peer_repeats > 0:
         try:
             for kind, policy in policies.items():
                 peer = peer_mppi(policy.dynamics, task)
                 obs_t = torch.as_tensor(obs)
                 peer_ms = median_ms(lambda p=peer, o=obs_t: p.command(o), args.peer_repeats, 1)
-                best = min(predict_ms[kind, name] for name in DTYPES)
+                best = min(predict_ms[kind, name] for name in dtypes)
                 print(f"{kind}: pytorch-mppi {peer_ms:.1f} ms; peer / ours (float32) = "
                       f"{peer_ms / predict_ms[kind, 'float32']:.1f}, peer / ours (best) = "
-                      f"{peer_ms / best:.1f} (target >= 3)")  # fmt: skip
+                      f"{peer_ms / best:.1f} (target >= 3)", flush=True)  # fmt: skip
         except ImportError:
             print("pytorch-mppi is not installed (pip install pytorch-mppi): peer skipped")
-    print("\n| model | precision | training transitions/s |\n|---|---|---|")
+    print("\n| model | precision | training transitions/s |\n|---|---|---|", flush=True)
     for kind in ("plain", "ptl"):
-        for name, dtype in DTYPES.items():
+        for name, dtype in dtypes.items():
             model = EnsembleDynamics(OBS_DIM, ACT_DIM, E, (HIDDEN, HIDDEN))
             if kind == "ptl":
                 model = ProgressiveDynamics(model, "ptl")
             rate = training_throughput(model, dtype, args.train_steps)
-            print(f"| {kind} | {name} | {rate:,.0f} |")
+            print(f"| {kind} | {name} | {rate:,.0f} |", flush=True)
 
 
 if __name__ == "__main__":
