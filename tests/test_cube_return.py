@@ -48,3 +48,18 @@ def test_holding_now_beats_dropping_at_once():
 def test_bad_drop_charge_is_refused():
     with pytest.raises(ValueError, match="drop_charge must be one of"):
         gym.make("PTL-Cube-Big-v0", drop_charge="never")
+
+
+@pytest.mark.parametrize("env_id", ["PTL-Cube-Big-v0", "PTL-Baoding-Big-v0"])
+def test_info_says_why_an_episode_ended(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    *_, info = env.step(np.zeros(24, dtype=np.float32))
+    assert info["termination_reason"] is None  # held: the episode goes on
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        _, _, terminated, truncated, info = env.step(rng.uniform(-1, 1, 24).astype(np.float32))
+        if terminated or truncated:
+            break
+    assert terminated and info["termination_reason"] == "drop" and info["is_drop"]

@@ -309,6 +309,9 @@ class HandEnv(gym.Env[np.ndarray, np.ndarray]):
         obs = self._get_obs()
         reward, terminated = self.task.reward_fn(self._last_obs, a, obs)
         info = self._step_info(self._last_obs, obs, bool(terminated))
+        # why an episode ends: a drop terminates it here; the time limit (Gymnasium's
+        # TimeLimit wrapper) truncates it with no reason of the env's
+        info["termination_reason"] = "drop" if terminated else None
         if terminated:
             reward = self._charge_termination(float(reward), info)
         self._last_obs = obs
