@@ -16,7 +16,13 @@ first competent snapshot whose next one is competent too.
         [--first-seed 1] [--minutes 120] [--snapshot-minutes 10] [--preset cpu_float32]
         [--source baoding-big] [--target PTL-Baoding-Small-v0] [--output DIR]
     python benchmarks/transfer_to_competence.py evaluate [--every 30] [--episodes 20]
-        [--eval-seed 5000] [--output DIR]
+        [--eval-seed 5000] [--output DIR] [--extra LABEL=AGENT.zip ...]
+    python benchmarks/transfer_to_competence.py report [--output DIR]
+
+``--extra`` evaluates agents that train nowhere here (the source zero-shot) on the
+same episodes; ``report`` writes ``results.md`` (every snapshot, each row's time to
+competence) and ``curves.png`` (drop-free, rotation and reward against wall minutes
+and target steps, the hold pose and the ground-truth planner as levels).
 
 Both steps resume: a killed run continues from its last checkpoint with what is left
 of its minutes, and finished evaluations are kept in ``evaluations.json``.
@@ -149,15 +155,99 @@ def evaluate(args: argparse.Namespace) -> None:
                   f"{result['drop_free_fraction']:.2f} rotation "
                   f"{result['rotation_progress']:.2f} steps {result['datapoints']:.0f}",
                   flush=True)  # fmt: skip
+    for text in args.extra:
+        label, _, agent = text.partition("=")
+        key = f"{label}/-/0/{args.eval_seed}/{args.episodes}"
+        if key not in done:
+            result = evaluate_agents([agent], args.target, args.episodes, args.eval_seed,
+                                     label=label, include_hold_pose=False)[0]  # fmt: skip
+            result["competent"] = _competent(result, hold)
+            done[key] = result
+            print(f"{key}: reward {result['reward']:.1f} drop-free "
+                  f"{result['drop_free_fraction']:.2f} rotation "
+                  f"{result['rotation_progress']:.2f}", flush=True)  # fmt: skip
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(done, indent=1, default=float))
     os.replace(tmp, path)
 
 
+#: The simulator as the model on PTL-Baoding-Small-v0 (docs/results.md: MPPI N=200,
+#: H=7, PDDM's kappa 20 / sigma 0.9 / beta 0.6, 3 episodes): the ceiling's level.
+GROUND_TRUTH_SMALL = {"reward": -9.0, "drop_free_fraction": 1.0, "rotation_progress": 0.95}
+METRICS = (("drop_free_fraction", "drop-free fraction"), ("rotation_progress", "rotation progress"),
+           ("reward", "mean reward"))  # fmt: skip
+
+
+def report(args: argparse.Namespace) -> None:
+    """``results.md`` and ``curves.png`` from ``evaluations.json``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = json.loads((args.output / EVALUATIONS_FILE).read_text())
+    holds = {k: v for k, v in done.items() if k.startswith("hold pose/")}
+    curves: dict[tuple[str, str], list[tuple[float, dict]]] = {}
+    extras = []
+    for key, row in done.items():
+        if key.startswith("hold pose/"):
+            continue
+        name, seed, minutes, *_ = key.split("/")
+        if seed == "-":
+            extras.append((name, row))
+        else:
+            curves.setdefault((name, seed), []).append((float(minutes), row))
+    lines = ["| row | seed | minutes | target steps | reward | score | drop-free | rotation | "
+             "competent |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for label, row in [*((h["label"], h) for h in holds.values()), *extras]:
+        lines.append(f"| {label} | | 0 | 0 | {row['reward']:.1f} | "
+                     f"{row['mean_final_score']:.3f} | {row['drop_free_fraction']:.2f} | "
+                     f"{row['rotation_progress']:.2f} | {row.get('competent', '')} |")  # fmt: skip
+    summary = [
+        "| row | seed | time to competence (min) | snapshots evaluated |",
+        "|---|---|---|---|",
+    ]
+    for (name, seed), points in sorted(curves.items()):
+        points.sort(key=lambda p: p[0])
+        for minutes, row in points:
+            lines.append(f"| {name} | {seed} | {minutes:g} | {row['datapoints']:.0f} | "
+                         f"{row['reward']:.1f} | {row['mean_final_score']:.3f} | "
+                         f"{row['drop_free_fraction']:.2f} | {row['rotation_progress']:.2f} | "
+                         f"{row['competent']} |")  # fmt: skip
+        reached = time_to_competence([(m, r["competent"]) for m, r in points])
+        summary.append(f"| {name} | {seed} | {'not reached' if reached is None else reached} | "
+                       f"{len(points)} |")  # fmt: skip
+    text = "\n".join(["# Transfer to competence", "", *summary, "", *lines, ""])
+    (args.output / "results.md").write_text(text)
+    print(text)
+    fig, axes = plt.subplots(2, len(METRICS), figsize=(5 * len(METRICS), 7.5), squeeze=False)
+    for (name, seed), points in sorted(curves.items()):
+        for column, (x_key, x_label) in enumerate((("minutes", "wall minutes of the run"),
+                                                   ("steps", "target env steps"))):  # fmt: skip
+            for axis, (metric, title) in zip(axes[column], METRICS, strict=True):
+                xs = [m if x_key == "minutes" else r["datapoints"] for m, r in points]
+                axis.plot(xs, [r[metric] for _, r in points], marker="o",
+                          label=f"{name} {seed}")  # fmt: skip
+                axis.set_xlabel(x_label)
+                axis.set_ylabel(title)
+    for axis_row in axes:
+        for axis, (metric, _) in zip(axis_row, METRICS, strict=True):
+            for hold in holds.values():
+                axis.axhline(hold[metric], color="grey", linestyle="--", label="hold pose")
+            axis.axhline(GROUND_TRUTH_SMALL[metric], color="black", linestyle=":",
+                         label="simulator as the model")  # fmt: skip
+            for label, row in extras:
+                axis.axhline(row[metric], color="tab:purple", linestyle="-.", label=label)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{args.target}: snapshots evaluated on held-out episodes")
+    fig.tight_layout()
+    fig.savefig(args.output / "curves.png", dpi=110)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="step", required=True)
-    for name in ("train", "evaluate"):
+    for name in ("train", "evaluate", "report"):
         step = sub.add_parser(name)
         step.add_argument("--output", type=pathlib.Path,
                           default=pathlib.Path("runs/transfer_to_competence"))  # fmt: skip
@@ -179,8 +269,10 @@ def main(argv: list[str] | None = None) -> None:
     evaluator.add_argument(
         "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
     )
+    evaluator.add_argument("--extra", action="append", default=[], metavar="LABEL=AGENT",
+                           help="also evaluate this agent (e.g. the source zero-shot)")  # fmt: skip
     args = parser.parse_args(argv)
-    train(args) if args.step == "train" else evaluate(args)
+    {"train": train, "evaluate": evaluate, "report": report}[args.step](args)
 
 
 if __name__ == "__main__":
