@@ -28,4 +28,17 @@ nav:
       - Progressive transfer: transfer.md
   - The ptl command: cli.md
   - Running on a cluster: cluster.md
-  - Results: results.md
+  - Results:
+      - Headline results: results.md
+      - Experiments:
+          - Learning levers: experiments/learning-levers.md
+          - Planner settings: experiments/planner-settings.md
+          - Model probes: experiments/model-probes.md
+          - Oracle: experiments/oracle.md
+          - Compute: experiments/compute.md
+          - Cube: experiments/cube.md
+          - Float32 levers: experiments/float32-levers.md
+          - Action noise: experiments/action-noise.md
+          - Drops: experiments/drops.md
+          - Reaching the bar: experiments/reaching-the-bar.md
+          - Transfer: experiments/transfer.md
