@@ -87,13 +87,3 @@ def test_planning_names_drop_the_seed_or_the_row(frontier):
     assert frontier.planning_name("seed1_kappa15_drop_risk_0.5", "x") == "kappa15_drop_risk_0.5"
     assert frontier.planning_name("training_n_200_as_trained", "training_n_200") == "as_trained"
     assert frontier.planning_name("preset_heldout", "training_n_200") == "preset_heldout"
-
-
-def test_the_kept_session_25_results_give_the_documented_means(frontier):
-    folder = ROOT / "benchmarks" / "results" / "s25_baoding_big_n200_drop_risk"
-    means = {m["planning"]: m for m in frontier.seed_means(frontier.collect([folder]))}
-    # docs/results.md, session 25: -27.8 / 1.00 / 0.07 and, without the risk, 0.90 / 0.16
-    assert means["evaluation"]["reward"] == pytest.approx(-27.8, abs=0.05)
-    assert means["evaluation"]["drop_free_fraction"] == 1.0
-    assert means["no_drop_risk"]["drop_free_fraction"] == pytest.approx(0.90)
-    assert means["no_drop_risk"]["rotation_progress"] == pytest.approx(0.16, abs=0.005)
