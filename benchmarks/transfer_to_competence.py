@@ -16,7 +16,7 @@ first competent snapshot whose next one is competent too.
         [--first-seed 1] [--minutes 120] [--snapshot-minutes 10] [--preset cpu_float32]
         [--source baoding-big] [--target PTL-Baoding-Small-v0] [--output DIR]
     python benchmarks/transfer_to_competence.py evaluate [--every 30] [--episodes 20]
-        [--eval-seed 5000] [--output DIR] [--extra LABEL=AGENT.zip ...]
+        [--eval-seed 2000] [--output DIR] [--extra LABEL=AGENT.zip ...]
     python benchmarks/transfer_to_competence.py report [--output DIR]
 
 ``--extra`` evaluates agents that train nowhere here (the source zero-shot) on the
@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> None:
     trainer.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     evaluator = sub.choices["evaluate"]
     evaluator.add_argument("--episodes", type=int, default=20)
-    evaluator.add_argument("--eval-seed", type=int, default=5000)
+    evaluator.add_argument("--eval-seed", type=int, default=2000)
     evaluator.add_argument(
         "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
     )
