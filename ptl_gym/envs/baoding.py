@@ -9,17 +9,15 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ptl_gym.envs.base import COMMAND_RATE_LIMIT, HandEnv, Scene, action_ranges
+from ptl_gym.envs.base import COMMAND_RATE_LIMIT, HandEnv, Scene, settled_scene
 from ptl_gym.hand import (
     DEFAULT_PHYSICS,
     N_HAND_JOINTS,
     PhysicsOptions,
     add_palm_camera,
     compile_scene,
-    drift_while_holding,
     hand_spec,
     set_hand_pose,
-    settle_into_rest,
 )
 from ptl_gym.tasks.baoding import (
     BALL1_POS,
@@ -198,19 +196,12 @@ def baoding_scene(
         adr = model.joint(f"ball{i + 1}_free").qposadr[0]
         data.qpos[adr : adr + 3] = (cx + dx, cy, BALL_DROP_Z)
         data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
-    act_mid = settle_into_rest(model, data, pose, _SETTLE_SECONDS)
-    rest_qpos = data.qpos.copy()
-    for i in (1, 2):
-        adr = model.joint(f"ball{i}_free").qposadr[0]
-        drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
-        if rest_qpos[adr + 2] < MIN_REST_HEIGHT or drift > MAX_REST_DRIFT:
-            raise ValueError(
-                f"ball {i} (radius {radii[i - 1]} m) does not rest in the hand (centre at "
-                f"z={rest_qpos[adr + 2]:.3f} m, moving {drift:.4f} m/s); allowed radii are "
-                f"{BALL_RADIUS_RANGE} m"
-            )
-    upper, lower = action_ranges(model, act_mid, ACTION_RANGE_FRACTION)
-    return Scene(model, rest_qpos, act_mid, upper, lower)
+    balls = [(f"ball {i} (radius {radii[i - 1]} m)", model.joint(f"ball{i}_free").qposadr[0])
+             for i in (1, 2)]  # fmt: skip
+    return settled_scene(model, data, pose, balls, settle_seconds=_SETTLE_SECONDS,
+                         min_rest_height=MIN_REST_HEIGHT, max_rest_drift=MAX_REST_DRIFT,
+                         action_fraction=ACTION_RANGE_FRACTION,
+                         allowed=f"allowed radii are {BALL_RADIUS_RANGE} m")  # fmt: skip
 
 
 class BaodingEnv(HandEnv):

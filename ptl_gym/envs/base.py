@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -17,7 +18,13 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from ptl_gym.hand import DEFAULT_PHYSICS, N_HAND_JOINTS, PhysicsOptions
+from ptl_gym.hand import (
+    DEFAULT_PHYSICS,
+    N_HAND_JOINTS,
+    PhysicsOptions,
+    drift_while_holding,
+    settle_into_rest,
+)
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,37 @@ def action_ranges(
     """Upper/lower reach of a [-1, 1] action around ``act_mid``: ``fraction`` of the range."""
     low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
     return fraction * (high - act_mid), fraction * (act_mid - low)
+
+
+def settled_scene(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    pose: np.ndarray,
+    objects: Sequence[tuple[str, int]],
+    *,
+    settle_seconds: float,
+    min_rest_height: float,
+    max_rest_drift: float,
+    action_fraction: float,
+    allowed: str,
+) -> Scene:
+    """The scene once the hand has settled holding its objects, or a clear refusal.
+
+    Each ``(name, qpos address)`` object must rest in the hand: its centre at least
+    ``min_rest_height`` high and moving less than ``max_rest_drift`` m/s in a further
+    second of holding still; ``allowed`` says which sizes do (for the message).
+    """
+    act_mid = settle_into_rest(model, data, pose, settle_seconds)
+    rest_qpos = data.qpos.copy()
+    for name, adr in objects:
+        drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
+        if rest_qpos[adr + 2] < min_rest_height or drift > max_rest_drift:
+            raise ValueError(
+                f"{name} does not rest in the hand (centre at z={rest_qpos[adr + 2]:.3f} m, "
+                f"moving {drift:.4f} m/s); {allowed}"
+            )
+    upper, lower = action_ranges(model, act_mid, action_fraction)
+    return Scene(model, rest_qpos, act_mid, upper, lower)
 
 
 def usable_cores() -> int:

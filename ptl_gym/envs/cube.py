@@ -8,17 +8,21 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ptl_gym.envs.base import COMMAND_RATE_LIMIT, EPISODE_STEPS, HandEnv, Scene, action_ranges
+from ptl_gym.envs.base import (
+    COMMAND_RATE_LIMIT,
+    EPISODE_STEPS,
+    HandEnv,
+    Scene,
+    settled_scene,
+)
 from ptl_gym.hand import (
     DEFAULT_PHYSICS,
     N_HAND_JOINTS,
     PhysicsOptions,
     add_palm_camera,
     compile_scene,
-    drift_while_holding,
     hand_spec,
     set_hand_pose,
-    settle_into_rest,
 )
 from ptl_gym.tasks.cube import CUBE_GOALS, OBS_DIM, CubeTask
 
@@ -157,17 +161,10 @@ def cube_scene(size: float, physics: PhysicsOptions) -> Scene:
     adr = model.joint("OBJTx").qposadr[0]
     x, y, z = CUBE_SPAWN
     data.qpos[adr : adr + 3] = (x, y, z - (BIG_CUBE_SIZE - size) / 2)
-    act_mid = settle_into_rest(model, data, pose, _SETTLE_SECONDS)
-    rest_qpos = data.qpos.copy()
-    drift = drift_while_holding(model, data, act_mid, np.arange(adr, adr + 3))
-    if rest_qpos[adr + 2] < MIN_REST_HEIGHT or drift > MAX_REST_DRIFT:
-        raise ValueError(
-            f"a cube of edge {size} m does not rest in the hand (centre at "
-            f"z={rest_qpos[adr + 2]:.3f} m, moving {drift:.4f} m/s); allowed edges are "
-            f"{CUBE_SIZE_RANGE} m"
-        )
-    upper, lower = action_ranges(model, act_mid, ACTION_RANGE_FRACTION)
-    return Scene(model, rest_qpos, act_mid, upper, lower)
+    return settled_scene(model, data, pose, [(f"a cube of edge {size} m", adr)],
+                         settle_seconds=_SETTLE_SECONDS, min_rest_height=MIN_REST_HEIGHT,
+                         max_rest_drift=MAX_REST_DRIFT, action_fraction=ACTION_RANGE_FRACTION,
+                         allowed=f"allowed edges are {CUBE_SIZE_RANGE} m")  # fmt: skip
 
 
 class CubeEnv(HandEnv):
