@@ -16,7 +16,7 @@ first competent snapshot whose next one is competent too.
         [--first-seed 1] [--minutes 120] [--snapshot-minutes 10] [--preset cpu_float32]
         [--source baoding-big] [--target PTL-Baoding-Small-v0] [--output DIR]
     python benchmarks/transfer_to_competence.py evaluate [--every 30] [--episodes 20]
-        [--eval-seed 2000] [--output DIR] [--extra LABEL=AGENT.zip ...]
+        [--eval-seed 2000] [--output DIR] [--extra LABEL=AGENT.zip ...] [--rows a,b]
     python benchmarks/transfer_to_competence.py report [--output DIR]
 
 ``--extra`` evaluates agents that train nowhere here (the source zero-shot) on the
@@ -128,7 +128,9 @@ def evaluate(args: argparse.Namespace) -> None:
     from ptl_agents.runs import snapshot_files
 
     torch.set_num_threads(1)
-    path = args.output / EVALUATIONS_FILE
+    # one file per evaluating process, so that two can run side by side (--rows)
+    part = f"-{args.rows.replace(',', '-')}" if args.rows else ""
+    path = args.output / EVALUATIONS_FILE.replace(".json", f"{part}.json")
     done: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
     key = f"hold pose/{args.eval_seed}/{args.episodes}"
     if key not in done:
@@ -137,6 +139,8 @@ def evaluate(args: argparse.Namespace) -> None:
     folders = sorted(p.parent.parent for p in args.output.glob("*/seed*/snapshots/min*.zip"))
     for folder in dict.fromkeys(folders):
         row, seed = folder.parent.name, folder.name
+        if args.rows and row not in args.rows.split(","):
+            continue
         for minutes, snapshot in snapshot_files(folder):
             if args.every and round(minutes) % args.every:
                 continue
@@ -185,7 +189,9 @@ def report(args: argparse.Namespace) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    done = json.loads((args.output / EVALUATIONS_FILE).read_text())
+    done: dict[str, Any] = {}
+    for part in sorted(args.output.glob(EVALUATIONS_FILE.replace(".json", "*.json"))):
+        done.update(json.loads(part.read_text()))
     holds = {k: v for k, v in done.items() if k.startswith("hold pose/")}
     curves: dict[tuple[str, str], list[tuple[float, dict]]] = {}
     extras = []
@@ -265,6 +271,7 @@ def main(argv: list[str] | None = None) -> None:
     trainer.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     evaluator = sub.choices["evaluate"]
     evaluator.add_argument("--episodes", type=int, default=20)
+    evaluator.add_argument("--rows", default="", help="evaluate only these rows' snapshots")
     evaluator.add_argument("--eval-seed", type=int, default=2000)
     evaluator.add_argument(
         "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
