@@ -439,7 +439,8 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
             # A checkpoint written after its segment but before its point is not
             # trained again.
             small = min(1.0 / 60.0, 0.05 * settings["eval_every"])
-            limit = runs.WallClockLimit(left) if left > small else None
+            # WallClockLimit counts the run's whole training time: its budget is the target
+            limit = runs.WallClockLimit(target) if left > small else None
         if limit is not None:
             callbacks = [runs.IterationCheckpoint(path), limit]
             agent.learn(10**12, callback=callbacks, reset_num_timesteps=False)

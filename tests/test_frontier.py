@@ -89,10 +89,11 @@ def test_planning_names_drop_the_seed_or_the_row(frontier):
     assert frontier.planning_name("preset_heldout", "training_n_200") == "preset_heldout"
 
 
-def test_the_kept_session_25_results_give_the_documented_means(frontier):
-    folder = ROOT / "benchmarks" / "results" / "s25_baoding_big_n200_drop_risk"
+def test_the_kept_drop_risk_results_give_the_means_docs_results_reports(frontier):
+    folder = ROOT / "benchmarks" / "results" / "2026-12-18_baoding_big_n200_drop_risk"
     means = {m["planning"]: m for m in frontier.seed_means(frontier.collect([folder]))}
-    # docs/results.md, session 25: -27.8 / 1.00 / 0.07 and, without the risk, 0.90 / 0.16
+    # docs/results.md, "The learned drop risk on top of `cpu_float32`": -27.8 / 1.00 /
+    # 0.07 and, without the risk, 0.90 / 0.16
     assert means["evaluation"]["reward"] == pytest.approx(-27.8, abs=0.05)
     assert means["evaluation"]["drop_free_fraction"] == 1.0
     assert means["no_drop_risk"]["drop_free_fraction"] == pytest.approx(0.90)
