@@ -18,9 +18,10 @@ two ahead, so the planner walks into them. This probe measures the learned drop 
   one-step error (eq. 7, normalized, the members' mean) on the transition into the
   state: a model-side lever such as ``pre_drop_weight`` is read in these two columns.
 - **On evaluation episodes** (``--episodes K``, 0: none): the agent plans with its
-  evaluation planner (and, with ``--plan drop_risk_weight=w``, with the risk), and the
-  classifier scores every real state it meets; per episode, whether and when it
-  dropped, and the first step and the number of steps above the threshold.
+  evaluation planner (and, with ``--plan experimental.evaluation_drop_risk_weight=w``,
+  with the risk), and the classifier scores every real state it meets; per episode,
+  whether and when it dropped, and the first step and the number of steps above the
+  threshold.
 
 - **Was there a recovery?** (``--recovery-states K`` with ``--episodes``, 0: off): each
   evaluation episode that dropped is replayed (the same episode: same start, same
@@ -41,7 +42,8 @@ one for an agent that has one. The agent file is not changed.
 
     python benchmarks/drop_foresight.py AGENT_OR_RUN_FOLDER [--buffer PATH]
         [--fit-steps 20000] [--lookahead 5] [--refit] [--max-steps 8] [--threshold 0.5]
-        [--episodes 0] [--eval-seed 2000] [--plan drop_risk_weight=W]
+        [--episodes 0] [--eval-seed 2000]
+        [--plan experimental.evaluation_drop_risk_weight=W]
         [--recovery-states 0] [--candidates 200]
         [--env PTL-Baoding-Big-v0] [--threads 1] [--output DIR]
 

@@ -9,7 +9,7 @@ and only time inside ``learn()`` counts). The hold pose, and optionally the simu
 as the model (ground truth), are evaluated on the same episodes as references.
 
 Where the preset evaluates with other planner settings than it trains with (the
-``cpu`` preset's ``deterministic_planning``), ``--as-trained`` also evaluates every
+``cpu`` preset's ``evaluation_planner``), ``--as-trained`` also evaluates every
 point with the training settings, as the row ``<row> as trained``: both ends of the
 drop/rotation trade-off from the same models.
 
@@ -27,7 +27,7 @@ checkpoint (a larger ``--minutes`` extends finished runs). ``--first-seed F`` ru
 F..F+N-1, so a later seed of one row can train beside another row's in a second process
 (rows within one process run one after the other); the report covers every seed in
 the folder, including one kept as its ``points.json`` alone (``benchmarks/results/``
-keeps them between sessions): that one reports but cannot train on.
+keeps them): that one reports but cannot train on.
 
 ``--steps N [--eval-every-steps M]`` budgets each run in env steps instead of minutes:
 a wall-clock budget buys several times fewer steps on a CPU without AMX (float32) than
@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import inspect
 import io
 import json
 import math
@@ -75,40 +74,46 @@ from ptl_agents.presets import evaluation_planner
 from ptl_gym.envs.base import EPISODE_STEPS, usable_cores
 
 #: A fresh fit of the whole buffer every 50th training (about every 15 minutes).
-PERIODIC_REFIT: dict[str, Any] = {"refit_every": 50, "refit_epochs": 60}
+PERIODIC_REFIT: dict[str, Any] = {"fitting.refit_every": 50, "fitting.refit_epochs": 60}
 #: Training plans with PDDM's oracle-probe N=200 instead of 700 and evaluates at 700:
 #: on float32-only cores planning is 80 % of a step, so this buys steps per minute.
-TRAINING_N_200: dict[str, Any] = {"n_samples": 200, "deterministic_planning.n_samples": 700}
+TRAINING_N_200: dict[str, Any] = {"planner.n_samples": 200, "evaluation_planner.n_samples": 700}
 #: A partial reset every 10th training (about every 3 minutes): the weights move a fifth
 #: of the way to a fresh initialization and train on as usual. It aims at what
 #: ``periodic_refit`` showed (a warm model fits its buffer worse than a fresh one) without
 #: the fresh fits' cost, 21 % of the steps on float32 cores (docs/results.md).
-SHRINK_PERTURB: dict[str, Any] = {"shrink_perturb_every": 10, "shrink_perturb_mix": 0.2}
+SHRINK_PERTURB: dict[str, Any] = {
+    "experimental.shrink_perturb_every": 10,
+    "experimental.shrink_perturb_mix": 0.2,
+}
 #: Half the preset's cap on one training's gradient steps (1,500). The fixed-data probe
 #: of 2026-12-15 found more training of the warm model did nothing for the planner; with
 #: N=200 in training the trainings are the larger share of a float32 step, so the cap
 #: buys env steps instead.
-HALF_TRAINING: dict[str, Any] = {"max_gradient_steps": 750}
+HALF_TRAINING: dict[str, Any] = {"fitting.max_gradient_steps": 750}
 #: Each ensemble member shuffles the data on its own: the members differ by more than
 #: their initial weights. The fresh-fit probe of 2026-12-15 (one seed) was safer with it; the
 #: evaluation planner's risk aversion ranks on the members' disagreement, and the drops
 #: come from plans that leave the data where the members agree and are wrong.
-INDEPENDENT_BATCHES: dict[str, Any] = {"member_batches": "independent"}
+INDEPENDENT_BATCHES: dict[str, Any] = {"fitting.member_batches": "independent"}
 #: Gaussian noise of std 0.1 on the training rollouts' executed actions (the [-1, 1]
 #: box). The executed action is MPPI's weighted mean, which varies little at a state,
 #: while its candidates deviate by about 0.2 per coordinate (sigma 0.3 filtered at beta
 #: 0.6): the noise puts data where the planner ranks, so the model can learn what an
 #: action changes rather than what the planner usually does there.
-ACTION_NOISE: dict[str, Any] = {"action_noise": 0.1}
+ACTION_NOISE: dict[str, Any] = {"collection.action_noise": 0.1}
 #: Twice that: the candidates' own deviation (about 0.2), the question being how far from
 #: the executed mean the data must reach before the extra drops in training cost more.
-LARGE_ACTION_NOISE: dict[str, Any] = {"action_noise": 0.2}
+LARGE_ACTION_NOISE: dict[str, Any] = {"collection.action_noise": 0.2}
 #: ACTION_NOISE's std as Ornstein-Uhlenbeck noise correlated 0.8 from step to step (about
 #: 5 steps, the planning horizon's scale): it moves the states off the planner's usual
 #: paths, where white noise mostly varies the action at the same states.
-CORRELATED_ACTION_NOISE: dict[str, Any] = {**ACTION_NOISE, "action_noise_correlation": 0.8}
+CORRELATED_ACTION_NOISE: dict[str, Any] = {
+    **ACTION_NOISE,
+    "experimental.action_noise_correlation": 0.8,
+}
 #: The learned drop risk in training and evaluation planning.
-DROP_RISK: dict[str, Any] = {"drop_risk_weight": 0.2}
+DROP_RISK: dict[str, Any] = {"experimental.drop_risk_weight": 0.2}
 
 #: Ablation rows: name -> keywords applied on top of the preset (and ``--set``). Each
 #: row turns one lever off or on relative to the preset.
@@ -116,28 +121,28 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "preset": {},
     # the preset as it was before PDDM's pieces and known targets (2026-12-15)
     "pre_fidelity": {
-        "known_targets": False,
-        "symmetry_augmentation": False,
-        "train_noise": 0.0,
-        "weight_init": "torch",
-        "normalizer_update": "refit",
-        "random_phase_in_steps": False,
+        "planner.known_targets": False,
+        "fitting.symmetry_augmentation": False,
+        "fitting.train_noise": 0.0,
+        "model.weight_init": "torch",
+        "model.normalizer_update": "refit",
+        "experimental.random_phase_in_steps": False,
     },
     # the preset's own sigma since its 20-minute ablation: kept so that runs under this
     # name (docs/results.md) resume and report as they were
-    "sigma_0.3": {"planner_kwargs.sigma": 0.3},
-    "no_known_targets": {"known_targets": False},
-    "no_symmetry": {"symmetry_augmentation": False},
-    "no_train_noise": {"train_noise": 0.0},
-    "torch_init": {"weight_init": "torch"},
-    "refit_normalizer": {"normalizer_update": "refit"},
-    "rollout_random_phase": {"random_phase_in_steps": False},
-    "random_steps_per_iteration": {"random_steps_per_iteration": 30},
-    "risk_averse": {"risk_aversion": 1.0},
-    "colored_noise": {"planner_kwargs.noise_exponent": 2.5},
-    "include_mean": {"planner_kwargs.include_mean": True},
+    "sigma_0.3": {"planner.kwargs.sigma": 0.3},
+    "no_known_targets": {"planner.known_targets": False},
+    "no_symmetry": {"fitting.symmetry_augmentation": False},
+    "no_train_noise": {"fitting.train_noise": 0.0},
+    "torch_init": {"model.weight_init": "torch"},
+    "refit_normalizer": {"model.normalizer_update": "refit"},
+    "rollout_random_phase": {"experimental.random_phase_in_steps": False},
+    "collection.random_steps_per_iteration": {"collection.random_steps_per_iteration": 30},
+    "risk_averse": {"planner.risk_aversion": 1.0},
+    "colored_noise": {"planner.kwargs.noise_exponent": 2.5},
+    "include_mean": {"planner.kwargs.include_mean": True},
     "drop_risk": DROP_RISK,
-    "loss_horizon_4": {"loss_horizon": 4},
+    "loss_horizon_4": {"experimental.loss_horizon": 4},
     "independent_batches": INDEPENDENT_BATCHES,
     "periodic_refit": PERIODIC_REFIT,
     "training_n_200": TRAINING_N_200,
@@ -150,8 +155,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # on its drops; only evaluation plans with the drop risk (2026-12-18: it stops nothing)
     "training_n_200_eval_drop_risk": {
         **TRAINING_N_200,
-        "drop_risk_classifier": True,
-        "deterministic_planning.drop_risk_weight": DROP_RISK["drop_risk_weight"],
+        "experimental.drop_risk_classifier": True,
+        "experimental.evaluation_drop_risk_weight": DROP_RISK["experimental.drop_risk_weight"],
     },
     "shrink_perturb": SHRINK_PERTURB,
     # on cpu_float32: keeps its steps per minute where training_n_200_refit lost a fifth
@@ -182,32 +187,38 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # fitted on its buffer and used by no planner in the run, so the same models can be
     # planned with and without it afterwards (2026-12-20: what stops the action-noise
     # models at kappa 15 is drops, and the eval-only drop risk of 2026-12-18 had none to stop)
-    "drop_risk_classifier": {"drop_risk_classifier": True},
+    "experimental.drop_risk_classifier": {"experimental.drop_risk_classifier": True},
     # run under --preset cpu_float32: that row with the transitions within 5 steps of a
     # real drop weighted 5 times in the model's loss (2026-12-22: the classifier sees the
     # drops coming, and the model is least accurate in just those states)
-    "pre_drop_weight_5": {"drop_risk_classifier": True, "pre_drop_weight": 5.0},
+    "pre_drop_weight_5": {
+        "experimental.drop_risk_classifier": True,
+        "experimental.pre_drop_weight": 5.0,
+    },
     # run under --preset cpu_float32: six short rollouts per iteration restarted from the
     # states 3-8 steps before the training rollouts' real drops (2026-12-22: there a
     # recovery is among the candidates and the model ranks them badly; one-step weighting
     # of the few transitions it has there did not help, more of them may)
-    "pre_drop_restarts_6": {"pre_drop_restarts": 6, "pre_drop_restart_steps": 10},
+    "pre_drop_restarts_6": {
+        "collection.pre_drop_restarts": 6,
+        "collection.pre_drop_restart_steps": 10,
+    },
     # run under --preset cpu_float32: that row with the restarts' actions noised at the
     # planner's sigma (0.3) instead of the training noise (0.1): other actions than the
     # plan from the same states, the contrast the model's ranking there needs
     "pre_drop_restarts_6_wide": {
-        "pre_drop_restarts": 6,
-        "pre_drop_restart_steps": 10,
-        "pre_drop_restart_noise": 0.3,
+        "collection.pre_drop_restarts": 6,
+        "collection.pre_drop_restart_steps": 10,
+        "collection.pre_drop_restart_noise": 0.3,
     },
     # run under --preset cpu_float32: pre_drop_restarts_6_wide, planning in training
     # and in evaluation toward targets that lead the balls by at most 0.5 rad (2026-12-22:
     # on that row's models, evaluation with that lead turned more at the same drops)
     "pre_drop_restarts_6_wide_lead_05": {
-        "pre_drop_restarts": 6,
-        "pre_drop_restart_steps": 10,
-        "pre_drop_restart_noise": 0.3,
-        "target_lead": 0.5,
+        "collection.pre_drop_restarts": 6,
+        "collection.pre_drop_restart_steps": 10,
+        "collection.pre_drop_restart_noise": 0.3,
+        "planner.target_lead": 0.5,
     },
     # run under --preset cpu_float32: the training rollouts score candidates as its
     # evaluation planner does (risk aversion 1, kappa 15, the noise-free mean, lead
@@ -215,19 +226,19 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # states that evaluation visits (2026-12-22: the lead alone in training took 12-20 %
     # more env steps, on the same frontier at 80 minutes)
     "train_as_evaluated": {
-        "risk_aversion": 1.0,
-        "planner_kwargs.kappa": 15.0,
-        "planner_kwargs.include_mean": True,
-        "target_lead": 0.5,
+        "planner.risk_aversion": 1.0,
+        "planner.kwargs.kappa": 15.0,
+        "planner.kwargs.include_mean": True,
+        "planner.target_lead": 0.5,
     },
     # run under --preset cpu_float32: pre_drop_restarts_6 with the 4-step loss, so the
     # windows that start in pre-drop states train the open-loop predictions the
     # planner's ranking there uses (2026-12-22: one-step data in those states made
     # the one-step error smaller, not the ranking over the horizon)
     "pre_drop_restarts_6_loss_horizon_4": {
-        "pre_drop_restarts": 6,
-        "pre_drop_restart_steps": 10,
-        "loss_horizon": 4,
+        "collection.pre_drop_restarts": 6,
+        "collection.pre_drop_restart_steps": 10,
+        "experimental.loss_horizon": 4,
     },
     # on bfloat16 cores (the `cpu` preset, N=700 in training): cpu_float32's training
     # levers and its evaluation kappa, with the fresh fits that turned most on AMX
@@ -236,16 +247,16 @@ ABLATIONS: dict[str, dict[str, Any]] = {
         **INDEPENDENT_BATCHES,
         **ACTION_NOISE,
         **PERIODIC_REFIT,
-        "deterministic_planning.planner_kwargs.kappa": 15.0,
+        "evaluation_planner.kwargs.kappa": 15.0,
     },
-    # every row is evaluated with the preset's deterministic_planning; this one as trained
-    "evaluate_as_trained": {"deterministic_planning": None},
+    # every row is evaluated with the preset's evaluation_planner; this one as trained
+    "evaluate_as_trained": {"evaluation_planner": None},
     # risk-averse scoring with iCEM's colored noise and the noise-free mean: the best
     # planner combination on the 120-minute sigma-0.3 models (docs/results.md)
     "robust_planning": {
-        "risk_aversion": 1.0,
-        "planner_kwargs.noise_exponent": 2.5,
-        "planner_kwargs.include_mean": True,
+        "planner.risk_aversion": 1.0,
+        "planner.kwargs.noise_exponent": 2.5,
+        "planner.kwargs.include_mean": True,
     },
 }
 
@@ -272,23 +283,16 @@ _EPS = 1e-9
 
 # --- configuration ---------------------------------------------------------------------
 def _apply(config: dict[str, Any], overrides: dict[str, Any]) -> None:
-    """Set ``key`` (or ``planner_kwargs.name``) -> value, as ``--set`` does."""
+    """Set each dotted path (``planner.kwargs.sigma``) -> value, as ``--set`` does."""
     for key, value in overrides.items():
-        cfg._set(config, key.split("."), copy.deepcopy(value))
+        cfg.set_path(config, key.split("."), copy.deepcopy(value))
 
 
-def check_config(config: dict[str, Any]) -> None:
-    """The config's schema keys through :func:`ptl_agents.config.validate`; others must
-    be :class:`~ptl_agents.PTLAgent` keywords (new levers may predate their schema entry).
-    """
-    from ptl_agents.ptl import PTLAgent
-
-    known = {k: v for k, v in config.items() if k in cfg.SCHEMA}
-    cfg.validate(known)
-    keywords = set(inspect.signature(PTLAgent.__init__).parameters)
-    unknown = sorted(set(config) - set(cfg.SCHEMA) - {"preset"} - keywords)
-    if unknown:
-        raise cfg.ConfigError(f"{unknown} are neither config keys nor PTLAgent keywords")
+def check_config(config: dict[str, Any]) -> dict[str, Any]:
+    """The config checked by :func:`ptl_agents.config.validate` (every setting through
+    its group's dataclass), with its groups complete."""
+    cfg.validate(config)
+    return cfg.normalized(config)
 
 
 def row_configs(
@@ -300,13 +304,13 @@ def row_configs(
     """
     base = cfg.resolve(preset)
     for text in overrides:
-        cfg._set(base, *cfg.parse_override(text))
+        cfg.set_path(base, *cfg.parse_override(text))
     configs, errors = {}, []
     for name, keys in rows.items():
         config = copy.deepcopy(base)
-        _apply(config, keys)
         try:
-            check_config(config)
+            _apply(config, keys)
+            config = check_config(config)
         except cfg.ConfigError as err:
             errors.append(f"row {name!r}: {err}")
         configs[name] = config
@@ -355,15 +359,27 @@ def run_identity(config: dict[str, Any], settings: dict[str, Any]) -> dict[str, 
             "config": config}  # fmt: skip
 
 
+def _grouped(settings: dict[str, Any]) -> dict[str, Any]:
+    """A run identity with its config's groups complete (regrouped if flat)."""
+    if not isinstance(settings.get("config"), dict):
+        return settings
+    try:
+        config = cfg.normalized(settings["config"])
+    except cfg.ConfigError:
+        return settings
+    return {**settings, "config": json.loads(json.dumps(config))}
+
+
 def check_folder(path: pathlib.Path, same: dict[str, Any]) -> dict[str, Any] | None:
     """The stored state of a run folder (None if new); raises if it trained otherwise."""
     store = path / POINTS_FILE
     if not store.exists():
         return None
     state = json.loads(store.read_text())
-    # Through JSON, so that tuples and lists compare as the stored file holds them.
+    # Through JSON, so that tuples and lists compare as the stored file holds them; a
+    # run stored before the settings groups (flat keys) compares grouped.
     same = json.loads(json.dumps(same))
-    old, new = state["settings"], same
+    old, new = _grouped(state["settings"]), _grouped(same)
     diff = {k: (old.get(k), new.get(k)) for k in {*old, *new} if old.get(k) != new.get(k)}
     if "config" in diff:
         a, b = diff.pop("config")
@@ -457,19 +473,24 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
                 "train_length_mean": training["length_mean"],
             }
             plannings = [(row, None)]
-            evaluation = dict(agent.policy.deterministic_planning or {})
-            if settings.get("as_trained") and evaluation:
+            drop_terms = ("evaluation_drop_risk_weight", "evaluation_drop_margin")
+            evaluation = (agent.evaluation_planner,
+                          {k: getattr(agent.experimental, k) for k in drop_terms})  # fmt: skip
+            own = agent.policy.evaluation_scoring() != agent.policy.scoring()
+            if settings.get("as_trained") and (evaluation[0] is not None or own):
                 plannings.append((as_trained_row(row), evaluation))
             for label, restore in plannings:
                 start = time.perf_counter()
                 if restore is not None:  # plan as the training rollouts do, then put back
-                    agent.set_deterministic_planning(None)
+                    agent.set_planning(evaluation_planner=None,
+                                       experimental=dict.fromkeys(drop_terms))  # fmt: skip
                 try:
                     metrics = evaluate(agent, env_id, settings["episodes"],
                                        settings["reset_noise"])  # fmt: skip
                 finally:
                     if restore is not None:
-                        agent.set_deterministic_planning(restore)
+                        agent.set_planning(evaluation_planner=restore[0],
+                                           experimental=restore[1])  # fmt: skip
                 point = {"row": label, "seed": config["seed"],
                          "target_minutes": math.nan if in_steps else target,
                          "target_steps": target if in_steps else math.nan,
@@ -560,7 +581,8 @@ def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,
     wanted["hold pose (zero action)"] = (common, HoldPosePolicy(action_dim))
     if args.ground_truth_episodes > 0:
         # the agents' evaluation planner (a one-member model has no risk term)
-        planner = {"planner": config["planner"], "horizon": config["horizon"],
+        training = config["planner"]
+        planner = {"planner": training["kind"], "horizon": training["horizon"],
                    **evaluation_planner(config)}  # fmt: skip
         key = {**common, "episodes": args.ground_truth_episodes, **planner}
 
@@ -847,7 +869,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
     for name, config in configs.items():
-        iteration = config["rollouts_per_iteration"] * EPISODE_STEPS
+        iteration = config["collection"]["rollouts_per_iteration"] * EPISODE_STEPS
         if args.steps is not None and args.eval_every_steps < iteration:
             print(f"warning: --eval-every-steps {args.eval_every_steps} is shorter than one "
                   f"MPC iteration of row {name} ({iteration} steps); every point stops "

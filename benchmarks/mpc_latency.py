@@ -62,9 +62,10 @@ def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
 def make_policy(task: BaodingTask, kind: str) -> MPCPolicy:
     obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
     act_space = spaces.Box(-1, 1, (ACT_DIM,), np.float32)
-    policy = MPCPolicy(obs_space, act_space, lambda _: 1e-3, task.reward_fn, ensemble_size=E,
-                       net_arch=[HIDDEN, HIDDEN], horizon=H, n_samples=N,
-                       planner_kwargs={"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
+    policy = MPCPolicy(obs_space, act_space, lambda _: 1e-3, task.reward_fn,
+                       model={"ensemble_size": E, "net_arch": [HIDDEN, HIDDEN]},
+                       planner={"horizon": H, "n_samples": N,
+                                "kwargs": {"kappa": 20.0, "sigma": 0.9, "beta": 0.6}},
                        termination_penalty=task.drop_penalty, planner_seed=0,
                        model_method="scratch" if kind == "plain" else kind)  # fmt: skip
     policy.set_training_mode(False)

@@ -36,10 +36,11 @@ it beside the noisy oracle's, which is per step). ``--ranking-plan NAME=VALUE`` 
 candidates with other MPPI settings (e.g. ``sigma=0.9``, PDDM's, to compare with the
 noisy oracle of ``examples/ground_truth.py --return-noise``).
 
-``--fit KEY=VALUE`` (repeatable) changes a config key of the fresh fits, as ``ptl
-train``'s overrides do (e.g. ``net_arch=[500,500]``, ``loss_horizon=4``,
-``train_noise=0.01``): a model lever screened at fixed data, by its loss, its
-ranking and its planning, in minutes instead of a 120-minute run.
+``--fit KEY=VALUE`` (repeatable) changes a setting of the fresh fits by its dotted
+path, as ``ptl train``'s overrides do (e.g. ``model.net_arch=[500,500]``,
+``experimental.loss_horizon=4``, ``fitting.train_noise=0.01``): a model lever screened
+at fixed data, by its loss, its ranking and its planning, in minutes instead of a
+120-minute run.
 
     python benchmarks/refit_probe.py RUN_FOLDER [--env PTL-Baoding-Big-v0]
         [--steps 20000] [--members 3,5] [--fit KEY=VALUE ...] [--episodes 20 (0: none)]
@@ -112,7 +113,8 @@ EVAL_COLUMNS = (
 
 
 def run_config(folder: pathlib.Path) -> dict[str, Any]:
-    """The run's resolved config (``config.yaml``), checked by :func:`cfg.validate`."""
+    """The run's resolved config (``config.yaml``; one of before the settings groups is
+    read grouped), checked by :func:`cfg.validate`."""
     path = folder / "config.yaml"
     if not path.exists():
         raise FileNotFoundError(f"{folder} has no config.yaml: not a run folder of "
@@ -120,6 +122,10 @@ def run_config(folder: pathlib.Path) -> dict[str, Any]:
     config = yaml.safe_load(path.read_text()) or {}
     for key in RUN_EXTRAS:
         config.pop(key, None)
+    try:
+        config = cfg.normalized(config)
+    except cfg.ConfigError:
+        pass  # validate says what is wrong with it
     return cfg.validate(config)
 
 
@@ -139,12 +145,12 @@ def validation_loss(agent: PTLAgent) -> float:
 
 def fit_config(folder: pathlib.Path, members: int, overrides: list[str] = ()) -> dict[str, Any]:
     """The run's config with ``members`` members and the ``--fit KEY=VALUE`` overrides
-    (the model's keys, e.g. ``net_arch=[500,500]``), checked by :func:`cfg.validate`."""
+    (dotted paths, e.g. ``model.net_arch=[500,500]``), checked by :func:`cfg.validate`."""
     config = run_config(folder)
-    config["ensemble_size"] = int(members)
+    config["model"] = {**config["model"], "ensemble_size": int(members)}
     for text in overrides:
-        cfg._set(config, *cfg.parse_override(text))
-    return cfg.validate(config)
+        cfg.set_path(config, *cfg.parse_override(text))
+    return cfg.normalized(cfg.validate(config))
 
 
 def fit_name(members: int, overrides: list[str] = ()) -> str:
@@ -324,7 +330,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--members", type=parse_members, default=[3],
                         help="ensemble sizes of the fresh fits, e.g. 3,5")  # fmt: skip
     parser.add_argument("--fit", action="append", default=[], metavar="KEY=VALUE",
-                        help="a config key of the fresh fits, e.g. net_arch=[500,500] "
+                        help="a setting of the fresh fits by its dotted path, e.g. "
+                             "model.net_arch=[500,500] "
                              "(repeatable; the run's own value otherwise)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
@@ -360,7 +367,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     candidate_kwargs = {}
     for item in args.ranking_plan:
         name, _, text = item.partition("=")
-        allowed = cfg.planner_keys(run_config(args.run)["planner"])
+        allowed = cfg.planner_keys(run_config(args.run)["planner"]["kind"])
         if name not in allowed or not text:
             parser.error(f"--ranking-plan takes NAME=VALUE with NAME one of {allowed}, "
                          f"got {item!r}")  # fmt: skip

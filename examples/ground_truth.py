@@ -11,7 +11,7 @@ prints it in the results-table format beside the hold-pose row. It is slow: abou
 ``--preset cpu`` plans with that preset's training planner settings (N, H, kappa,
 sigma, beta), so the oracle is measured as the agents plan; add
 ``--evaluation-planner`` for the settings they are evaluated with
-(``deterministic_planning``, its ``target_lead`` included; ``--target-lead L``
+(``evaluation_planner``, its ``target_lead`` included; ``--target-lead L``
 sets one, ``null`` none). With ``--output FILE.jsonl``
 each finished episode is appended to the file, and a rerun with the same settings
 goes on from the first missing episode (the same episodes as one uninterrupted
@@ -75,10 +75,12 @@ MPPI_KEYWORDS = tuple(
 def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
     """N, H and the MPPI keywords: the preset's (if given), then the explicit options."""
     preset = dict(PRESETS[args.preset]) if args.preset else {}
+    planner = dict(preset.get("planner") or {})
+    planner["planner_kwargs"] = planner.pop("kwargs", {})
     if args.evaluation_planner and preset:  # a one-member model has no risk term
         # the evaluation lead replaces the training one, none where it has none
-        preset.update({"target_lead": None, **evaluation_planner(preset)})
-    mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **preset.get("planner_kwargs", {})}
+        planner.update({"target_lead": None, **evaluation_planner(preset)})
+    mppi = {"kappa": 20.0, "sigma": 0.9, "beta": 0.6, **planner["planner_kwargs"]}
     for name in ("kappa", "sigma", "beta"):
         if getattr(args, name) is not None:
             mppi[name] = getattr(args, name)
@@ -88,10 +90,10 @@ def planner_settings(args: argparse.Namespace) -> dict[str, Any]:
             raise SystemExit(f"--plan takes NAME=VALUE with NAME one of {MPPI_KEYWORDS}, "
                              f"got {item!r}")  # fmt: skip
         mppi[name] = yaml.safe_load(text)
-    n_samples = args.n_samples or preset.get("n_samples", 200)
-    horizon = args.horizon or preset.get("horizon", 7)
+    n_samples = args.n_samples or planner.get("n_samples", 200)
+    horizon = args.horizon or planner.get("horizon", 7)
     settings = {"n_samples": int(n_samples), "horizon": int(horizon), "planner_kwargs": mppi}
-    lead = preset.get("target_lead")  # the training planner's, or the evaluation one's
+    lead = planner.get("target_lead")  # the training planner's, or the evaluation one's
     if getattr(args, "target_lead", None) is not None:
         lead = yaml.safe_load(args.target_lead)  # a number, or null for the task's targets
     if lead is not None:  # absent without a lead, so the files of such oracles keep their header
@@ -154,7 +156,7 @@ def main() -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="plan with this preset's N, H and MPPI settings")  # fmt: skip
     parser.add_argument("--evaluation-planner", action="store_true",
-                        help="with --preset: its evaluation (deterministic_planning) settings, "
+                        help="with --preset: its evaluation (evaluation_planner) settings, "
                              "not its training ones")  # fmt: skip
     parser.add_argument("--n-samples", type=int, default=None, help="default 200 or the preset's")
     parser.add_argument("--horizon", type=int, default=None, help="default 7 or the preset's")

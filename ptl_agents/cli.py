@@ -2,7 +2,8 @@
 
 Hyperparameters come from a named preset (``--preset quick|cpu|paper|tiny``),
 then a YAML file (``--config run.yaml``), then single overrides
-(``--set n_samples=300 --set planner_kwargs.kappa=10``); the resolved
+(``--set planner.n_samples=300 --set planner.kwargs.kappa=10``, every setting by
+its dotted path: see :mod:`ptl_agents.config`); the resolved
 configuration is saved as ``config.yaml`` in every run's output folder.
 
 Only the standard library and the presets are imported at start, so ``ptl --help``
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import pathlib
 import re
 import sys
@@ -58,8 +58,9 @@ def _config_options(parser: argparse.ArgumentParser, default_preset: str = "quic
     )
     group.add_argument("--set", dest="overrides", action="append", default=[],
                        metavar="KEY=VALUE",
-                       help="override one key, e.g. n_samples=300 or planner_kwargs.kappa=10; "
-                            "repeatable")  # fmt: skip
+                       help="override one setting by its dotted path, e.g. "
+                            "planner.n_samples=300, planner.kwargs.kappa=10 or "
+                            "evaluation_planner.kwargs.kappa=15; repeatable")  # fmt: skip
     group.add_argument("--seed", type=int, default=None, help="seed of the run (default 0)")
     group.add_argument("--threads", type=int, default=None,
                        help="torch threads, >= 1 (default: torch's choice)")  # fmt: skip
@@ -240,13 +241,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=int, default=10, help="rollouts per agent (>= 1)")
     evaluate.add_argument("--label", default="agent", help="name of the agents' row")
     evaluate.add_argument("--plan", action="append", default=[], metavar="KEY=VALUE",
-                          help="plan with this setting instead of the agent's own: n_samples, "
-                               "risk_aversion, drop_risk_weight, drop_margin (m), "
-                               "target_lead (rad, or null for the task's targets) or "
-                               "planner_kwargs.<name> (e.g. "
-                               "planner_kwargs.sigma=0.5), on top of the agent's evaluation "
-                               "settings; deterministic_planning=null drops those first (plan "
-                               "as trained); repeatable")  # fmt: skip
+                          help="evaluate with this setting of the evaluation planner instead "
+                               "of the agent's own: n_samples, risk_aversion, target_lead "
+                               "(rad, or null for the task's targets), known_targets or "
+                               "kwargs.<name> (e.g. kwargs.sigma=0.5), on top of the agent's "
+                               "evaluation planner; evaluation_planner=null drops it first "
+                               "(plan as trained); experimental.evaluation_drop_risk_weight "
+                               "or experimental.evaluation_drop_margin (m) set the "
+                               "experimental drop terms; repeatable")  # fmt: skip
     evaluate.add_argument("--eval-seed", type=int, default=None,
                           help="seed of the evaluation episodes (default: the benchmarks' and "
                                "tables' episodes; another seed gives held-out ones)")  # fmt: skip
@@ -493,48 +495,64 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     print(f"written: {output}/{name}.md, {name}.csv, {name}.json")
 
 
-def planning_overrides(texts: list[str]) -> dict[str, Any]:
-    """``--plan KEY=VALUE`` options as :meth:`PTLAgent.set_planning` keywords (the planner
-    checks its own keywords when they are applied)."""
-    from ptl_agents import config as cfg
+#: ``--plan`` keys of before the groups -> what they are now.
+_OLD_PLAN_KEYS = {
+    "planner_kwargs": "kwargs.<name>",
+    "deterministic_planning": "evaluation_planner=null",
+    "drop_risk_weight": "experimental.evaluation_drop_risk_weight",
+    "drop_margin": "experimental.evaluation_drop_margin",
+}
 
-    planning: dict[str, Any] = {}
+
+def planning_overrides(texts: list[str]) -> dict[str, Any]:
+    """``--plan KEY=VALUE`` options as :func:`~ptl_agents.evaluation.apply_planning`
+    takes them: ``as_trained``, an ``evaluation_planner`` overlay and ``experimental``
+    drop terms. The keys are checked here, the values when they are applied (by the
+    settings, against the agent's planner)."""
+    from ptl_agents import config as cfg
+    from ptl_agents.experimental import PLANNING_FIELDS, ExperimentalSettings
+    from ptl_agents.settings import PlannerSettings, SettingsError
+
+    fields = PlannerSettings.field_names()
+    plain_fields = [f for f in fields if f not in ("kind", "horizon", "kwargs")]
+    planning: dict[str, Any] = {"as_trained": False, "evaluation_planner": {},
+                                "experimental": {}}  # fmt: skip
     for text in texts:
         path, value = cfg.parse_override(text)
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if path == ["n_samples"]:
-            if not number or int(value) != value or value < 1:
-                raise _usage_error(f"--plan n_samples must be a whole number >= 1, got {text!r}")
-            planning["n_samples"] = int(value)
-        elif path == ["risk_aversion"]:
-            if not number or not math.isfinite(value) or value < 0:
-                raise _usage_error(f"--plan risk_aversion must be a number >= 0, got {text!r}")
-            planning["risk_aversion"] = float(value)
-        elif path == ["drop_risk_weight"]:
-            if not number or not math.isfinite(value) or value < 0:
-                raise _usage_error(f"--plan drop_risk_weight must be a number >= 0, got {text!r}")
-            planning["drop_risk_weight"] = float(value)
-        elif path == ["drop_margin"]:
-            if not number or not math.isfinite(value) or value < 0:
-                raise _usage_error(f"--plan drop_margin must be a number >= 0 (m), got {text!r}")
-            planning["drop_margin"] = float(value)
-        elif path == ["target_lead"]:
-            if value is not None and (not number or not math.isfinite(value) or value < 0):
-                raise _usage_error(
-                    f"--plan target_lead must be a number >= 0 (rad) or null, got {text!r}"
-                )
-            planning["target_lead"] = None if value is None else float(value)
-        elif len(path) == 2 and path[0] == "planner_kwargs":
-            planning.setdefault("planner_kwargs", {})[path[1]] = value
-        elif path == ["deterministic_planning"] and value is None:
-            planning["deterministic_planning"] = None  # evaluate as the agent trained
+        if path[0] == "evaluation_planner":
+            if len(path) == 1:
+                if value is not None:
+                    raise _usage_error(f"--plan evaluation_planner takes null (plan as trained) "
+                                       f"or its fields, e.g. evaluation_planner.n_samples=1000; "
+                                       f"got {text!r}")  # fmt: skip
+                planning["as_trained"], planning["evaluation_planner"] = True, {}
+                continue
+            path = path[1:]
+        overlay = planning["evaluation_planner"]
+        if path[0] in ("kind", "horizon"):
+            raise _usage_error(f"--plan cannot change the planner's {path[0]}: the agent plans "
+                               f"with its own; got {text!r}")  # fmt: skip
+        if path[0] == "kwargs" and len(path) == 2:
+            overlay["kwargs"] = {**overlay.get("kwargs", {}), path[1]: value}
+        elif len(path) == 1 and path[0] in fields:
+            overlay[path[0]] = value
+        elif path[0] == "experimental" and len(path) == 2 and path[1] in PLANNING_FIELDS:
+            planning["experimental"][path[1]] = value
         else:
+            now = _OLD_PLAN_KEYS.get(path[0])
+            hint = f" ({path[0]} is now {now})" if now else ""
             raise _usage_error(
-                f"--plan sets n_samples, risk_aversion, drop_risk_weight, drop_margin, "
-                f"target_lead, planner_kwargs.<name> or deterministic_planning=null; "
-                f"got {text!r}"
+                f"--plan sets the evaluation planner's {', '.join(plain_fields)} or "
+                f"kwargs.<name>, evaluation_planner=null, or "
+                f"experimental.<{'|'.join(PLANNING_FIELDS)}>; got {text!r}{hint}"
             )
-    return planning
+    try:  # the values the settings can check without the agent (kwargs need its planner)
+        fields_given = {k: v for k, v in planning["evaluation_planner"].items() if k != "kwargs"}
+        PlannerSettings().overlay(fields_given)
+        ExperimentalSettings(drop_risk_classifier=True).overlay(planning["experimental"])
+    except SettingsError as err:
+        raise _usage_error(f"--plan: {err}") from None
+    return {k: v for k, v in planning.items() if v}
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -559,7 +577,7 @@ def cmd_merge(args: argparse.Namespace) -> None:
         if path.resolve() == output.resolve():
             raise _usage_error(f"--output {output} is one of the agents; write elsewhere")
     merged = merge_runs(args.agents, output, log=print)
-    members = merged.policy_kwargs["ensemble_size"]
+    members = merged.model_settings.ensemble_size
     print(f"wrote {output}: {members} members from {len(args.agents)} agents, "
           f"{merged.num_timesteps} env steps in all")  # fmt: skip
 
@@ -673,11 +691,12 @@ def demo_source(config: dict) -> tuple[str | None, str]:
 
     if DEMO_SOURCE not in read_registry():
         return None, f"no shipped {DEMO_SOURCE!r} agent"
-    theirs = pretrained_agent_kwargs(DEMO_SOURCE)
+    theirs = pretrained_agent_kwargs(DEMO_SOURCE).get("model", {})
     for key in SOURCE_NETWORK_KEYS:
-        if json.dumps(config[key]) != json.dumps(theirs[key]):
-            return None, (f"preset {config['preset']}'s {key} {config[key]} differs from the "
-                          f"shipped agent's {theirs[key]}")  # fmt: skip
+        ours = config["model"][key]
+        if json.dumps(ours) != json.dumps(theirs.get(key)):
+            return None, (f"preset {config['preset']}'s model.{key} {ours} differs from the "
+                          f"shipped agent's {theirs.get(key)}")  # fmt: skip
     return DEMO_SOURCE, ""
 
 

@@ -1,14 +1,18 @@
 """Run configuration: a named preset, then a YAML file, then ``key=value`` overrides.
 
-A resolved configuration is a flat dict of :class:`~ptl_agents.PTLAgent` keywords
-plus run settings (``total_timesteps``, ``seed``, ...). Nested planner settings are
-addressed with a dot: ``planner_kwargs.kappa=10``. Unknown keys and bad values
-raise :class:`ConfigError` saying what is allowed.
+A resolved configuration is a dict of :class:`~ptl_agents.PTLAgent` keywords, nested
+as the agent's settings groups are (:mod:`ptl_agents.settings`), plus run settings
+(``total_timesteps``, ``seed``, ...) at the top level. Every field is reached by its
+dotted path: ``planner.n_samples=300``, ``planner.kwargs.kappa=10``,
+``evaluation_planner.kwargs.kappa=15``, ``model.ensemble_size=6``; a mapping given for
+a group updates its fields. The allowed keys, their types and the error messages
+come from the settings' dataclasses, which check every value; unknown keys and bad
+values raise :class:`ConfigError` saying what is allowed, and a flat key of before the
+groups (``n_samples=300``) names its dotted path now.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 import pathlib
 from collections.abc import Callable, Sequence
@@ -16,11 +20,17 @@ from typing import Any
 
 import yaml
 
-from ptl_agents.models import MEMBER_BATCHES, NORMALIZER_UPDATES, WEIGHT_INITS
-from ptl_agents.planners import PLANNERS
-from ptl_agents.policies import PLANNING_KEYS, check_planning
-from ptl_agents.precision import PRECISIONS
 from ptl_agents.presets import PRESETS, TOTAL_TIMESTEPS, get_preset
+from ptl_agents.settings import (
+    TOP_LEVEL_KEYS,
+    AgentSettings,
+    PlannerSettings,
+    Settings,
+    SettingsError,
+    flat_key_error,
+    group_classes,
+    regroup,
+)
 
 
 class ConfigError(ValueError):
@@ -31,104 +41,21 @@ def _whole(minimum: int) -> Callable[[Any], bool]:
     return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= minimum
 
 
-def _optional(check: Callable[[Any], bool]) -> Callable[[Any], bool]:
-    return lambda v: v is None or check(v)
+def _positive_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-#: key -> (check, what is allowed)
-SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "planner": (lambda v: v in PLANNERS, f"one of {sorted(PLANNERS)}"),
-    "horizon": (_whole(1), "a whole number >= 1"),
-    "n_samples": (_whole(1), "a whole number >= 1"),
-    "planner_kwargs": (lambda v: isinstance(v, dict), "a mapping of planner settings"),
-    "ensemble_size": (_whole(1), "a whole number >= 1"),
-    "net_arch": (
-        lambda v: isinstance(v, list) and len(v) > 0 and all(_whole(1)(h) for h in v),
-        "a list of layer widths >= 1",
-    ),
-    "learning_rate": (lambda v: _number(v) and v > 0, "a number > 0"),
-    "batch_size": (_whole(1), "a whole number >= 1"),
-    "n_epochs": (_whole(1), "a whole number >= 1"),
-    "n_initial_epochs": (_optional(_whole(1)), "a whole number >= 1 or null"),
-    "max_gradient_steps": (_optional(_whole(1)), "a whole number >= 1 or null"),
-    "reinitialize_model": (lambda v: isinstance(v, bool), "true or false"),
-    "refit_every": (_whole(0), "a whole number >= 0 (0: never)"),
-    "refit_epochs": (_whole(1), "a whole number >= 1"),
-    "shrink_perturb_every": (_whole(0), "a whole number >= 0 (0: never)"),
-    "shrink_perturb_mix": (lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
-    "n_random_rollouts": (_whole(0), "a whole number >= 0"),
-    "random_rollout_length": (_whole(1), "a whole number >= 1"),
-    "rollouts_per_iteration": (_whole(1), "a whole number >= 1"),
-    "random_phase_in_steps": (lambda v: isinstance(v, bool), "true or false"),
-    "random_steps_per_iteration": (_whole(0), "a whole number >= 0"),
-    "pre_drop_restarts": (_whole(0), "a whole number >= 0 (0: none)"),
-    "pre_drop_lookback": (
-        lambda v: (
-            isinstance(v, list | tuple)
-            and len(v) == 2
-            and all(_whole(1)(k) for k in v)
-            and v[0] <= v[1]
-        ),
-        "two whole numbers [nearest, farthest] of steps before a drop, 1 <= nearest <= farthest",
-    ),
-    "pre_drop_restart_steps": (_whole(1), "a whole number >= 1"),
-    "pre_drop_restart_noise": (
-        _optional(lambda v: _number(v) and math.isfinite(v) and v >= 0),
-        "null (the training noise) or a finite number >= 0",
-    ),
-    "symmetry_augmentation": (lambda v: isinstance(v, bool), "true or false"),
-    "train_noise": (lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
-    "loss_horizon": (_whole(1), "a whole number >= 1"),
-    "member_batches": (lambda v: v in MEMBER_BATCHES, f"one of {list(MEMBER_BATCHES)}"),
-    "pre_drop_weight": (
-        lambda v: _number(v) and math.isfinite(v) and v > 0,
-        "a finite number > 0 (1: every transition weighs the same)",
-    ),
-    "weight_init": (lambda v: v in WEIGHT_INITS, f"one of {list(WEIGHT_INITS)}"),
-    "normalizer_update": (
-        _optional(lambda v: v in NORMALIZER_UPDATES),
-        f"null or one of {list(NORMALIZER_UPDATES)}",
-    ),
-    "known_targets": (lambda v: isinstance(v, bool), "true or false"),
-    "risk_aversion": (lambda v: _number(v) and v >= 0, "a number >= 0"),
-    "drop_risk_weight": (lambda v: _number(v) and v >= 0, "a number >= 0"),
-    "drop_risk_lookahead": (_whole(1), "a whole number >= 1"),
-    "drop_risk_classifier": (_optional(lambda v: isinstance(v, bool)), "true, false or null"),
-    "drop_margin": (lambda v: _number(v) and v >= 0, "a number >= 0 (metres)"),
-    "target_lead": (
-        _optional(lambda v: _number(v) and math.isfinite(v) and v >= 0),
-        "null (the task's targets) or a finite number >= 0 (rad)",
-    ),
-    "deterministic_planning": (
-        _optional(lambda v: isinstance(v, dict) and set(v) <= set(PLANNING_KEYS)),
-        f"null or a mapping with keys among {list(PLANNING_KEYS)}",
-    ),
-    "exploration_kwargs": (lambda v: isinstance(v, dict), "a mapping"),
-    "action_noise": (
-        _optional(lambda v: _number(v) and v >= 0),
-        "null or a number >= 0 (std of Gaussian noise on the training rollouts' actions)",
-    ),
-    "action_noise_correlation": (
-        lambda v: _number(v) and 0 <= v < 1,
-        "a number in [0, 1) (the action noise's step-to-step correlation)",
-    ),
-    "termination_penalty": (_optional(_number), "a number or null"),
-    "buffer_size": (_whole(1), "a whole number >= 1"),
-    "device": (lambda v: isinstance(v, str), "a torch device name"),
-    "precision": (lambda v: v in PRECISIONS, f"one of {list(PRECISIONS)}"),
-    # run settings
-    "total_timesteps": (_optional(_whole(1)), "a whole number >= 1 or null (preset's)"),
+#: The run's own settings (not the agent's): key -> (check, what is allowed).
+RUN_SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "total_timesteps": (lambda v: v is None or _whole(1)(v), "a whole number >= 1 or null"),
     "seed": (_whole(0), "a whole number >= 0"),
     "eval_episodes": (_whole(1), "a whole number >= 1"),
-    "minutes": (_optional(lambda v: _number(v) and v > 0), "a number of minutes > 0 or null"),
+    "minutes": (lambda v: v is None or _positive_number(v), "a number of minutes > 0 or null"),
     "snapshot_minutes": (
-        _optional(lambda v: _number(v) and v > 0),
+        lambda v: v is None or _positive_number(v),
         "null (no snapshots) or minutes > 0 between kept copies of the agent",
     ),
+    "device": (lambda v: isinstance(v, str), "a torch device name"),
 }
 RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes", "snapshot_minutes")
 RUN_DEFAULTS: dict[str, Any] = {
@@ -138,12 +65,15 @@ RUN_DEFAULTS: dict[str, Any] = {
     "minutes": None,
     "snapshot_minutes": None,
 }
+#: The agent's groups, each a mapping of its fields in a config.
+GROUP_KEYS = tuple(group_classes())
+#: Every top-level key of a config.
+TOP_KEYS = (*TOP_LEVEL_KEYS, *GROUP_KEYS, *RUN_SCHEMA)
 
 
-def planner_keys(planner: str) -> list[str]:
-    """The ``planner_kwargs`` a planner accepts."""
-    params = inspect.signature(PLANNERS[planner].__init__).parameters
-    return [p for p in params if p not in ("self", "action_dim", "horizon", "n_samples", "seed")]
+def planner_keys(kind: str) -> list[str]:
+    """The ``planner.kwargs`` a planner kind accepts."""
+    return PlannerSettings.allowed_kwargs(kind)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -158,85 +88,107 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
-def _set(config: dict[str, Any], path: list[str], value: Any) -> None:
-    if path == ["deterministic_planning"] and isinstance(value, dict) and config.get(path[0]):
-        for key, item in value.items():  # its planner_kwargs merge too, as the top level's
-            _set(config, [path[0], key], item)
-    elif len(path) == 1 and isinstance(value, dict) and isinstance(config.get(path[0]), dict):
-        config[path[0]] = {**config[path[0]], **value}  # a mapping updates, not replaces
-    elif len(path) == 1:
-        config[path[0]] = value
-    elif len(path) == 2 and path[0] in ("planner_kwargs", "exploration_kwargs"):
-        config.setdefault(path[0], {})
-        config[path[0]] = {**config[path[0]], path[1]: value}
-    elif path[0] == "deterministic_planning" and len(path) in (2, 3):
-        overlay = dict(config.get("deterministic_planning") or {})
-        if len(path) == 3 and path[1] != "planner_kwargs":
-            raise ConfigError(
-                f"unknown key {'.'.join(path)!r}: only "
-                f"deterministic_planning.planner_kwargs.<name> nests further"
-            )
-        if len(path) == 3:
-            overlay["planner_kwargs"] = {**overlay.get("planner_kwargs", {}), path[2]: value}
-        elif path[1] == "planner_kwargs" and isinstance(value, dict):
-            overlay["planner_kwargs"] = {**overlay.get("planner_kwargs", {}), **value}
+def _unknown_top(key: str) -> ConfigError:
+    moved = flat_key_error(key)
+    if moved is not None:
+        return ConfigError(f"unknown key {key!r}: {moved}")
+    return ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(TOP_KEYS)} (a group's "
+                       f"fields by their dotted path, e.g. planner.n_samples)")  # fmt: skip
+
+
+def _group_field(group: str, name: str) -> None:
+    """Refuse a field that ``group`` does not have, naming the ones it has."""
+    cls = group_classes()[group]
+    if name not in cls.field_names():
+        moved = flat_key_error(name)
+        hint = f" ({moved})" if moved and not moved.startswith(f"{name} is now {group}.") else ""
+        raise ConfigError(f"unknown key {group}.{name}{hint}; {group} has: "
+                          f"{', '.join(cls.field_names())}")  # fmt: skip
+
+
+def set_path(config: dict[str, Any], path: Sequence[str], value: Any) -> None:
+    """Set ``value`` at the dotted ``path`` of ``config``: a top-level key, a group's
+    field, or a key of a mapping field (``planner.kwargs.kappa``). A mapping given for a
+    group (or a mapping field) updates it key by key; ``evaluation_planner=null`` plans
+    evaluation as training does."""
+    path = list(path)
+    head = path[0]
+    if head not in TOP_KEYS:
+        raise _unknown_top(head)
+    if head not in GROUP_KEYS:
+        if len(path) > 1:
+            raise ConfigError(f"unknown key {'.'.join(path)!r}: {head} has no fields")
+        config[head] = value
+        return
+    if len(path) == 1:
+        if value is None and head == "evaluation_planner":
+            config[head] = None
+            return
+        if not isinstance(value, dict):
+            hint = ""
+            if head == "planner" and isinstance(value, str):
+                hint = f" (the planner's kind is planner.kind={value})"
+            raise ConfigError(f"{head} is a group of settings: give a mapping of its fields "
+                              f"or set one by its dotted path, e.g. {head}.<field>=...{hint}; "
+                              f"got {value!r}")  # fmt: skip
+        for name, item in value.items():
+            set_path(config, [head, name], item)
+        return
+    name = path[1]
+    _group_field(head, name)
+    group = config.get(head)
+    group = {} if group is None else dict(group)
+    if len(path) == 2:
+        if isinstance(value, dict) and isinstance(group.get(name), dict):
+            group[name] = {**group[name], **value}  # a mapping updates, not replaces
         else:
-            overlay[path[1]] = value
-        config["deterministic_planning"] = overlay
+            group[name] = value
+    elif len(path) == 3 and isinstance(getattr(group_classes()[head](), name), dict):
+        group[name] = {**(group.get(name) or {}), path[2]: value}
     else:
-        raise ConfigError(
-            f"unknown key {'.'.join(path)!r}: only planner_kwargs.<name>, "
-            f"exploration_kwargs.<name> and deterministic_planning.<key> may be nested"
-        )
+        raise ConfigError(f"unknown key {'.'.join(path)!r}: only a mapping field (such as "
+                          f"planner.kwargs.<name>) nests below a group's field")  # fmt: skip
+    config[head] = group
+
+
+def agent_settings(config: dict[str, Any]) -> AgentSettings:
+    """The checked :class:`AgentSettings` of a config's agent keys."""
+    given = {k: config[k] for k in (*TOP_LEVEL_KEYS, *GROUP_KEYS) if k in config}
+    try:
+        return AgentSettings.from_dict(given)
+    except SettingsError as err:
+        raise ConfigError(f"bad value for {err.key or 'the settings'}: {err}") from None
 
 
 def validate(config: dict[str, Any]) -> dict[str, Any]:
-    """Check every key and value; returns the config."""
-    unknown = sorted(set(config) - set(SCHEMA))
-    if unknown:
-        raise ConfigError(f"unknown keys {unknown}; allowed keys: {sorted(SCHEMA)}")
-    for key, value in config.items():
-        check, allowed = SCHEMA[key]
-        if not check(value):
-            raise ConfigError(f"bad value for {key}: {value!r} (allowed: {allowed})")
-    for key in ("refit_every", "shrink_perturb_every"):
-        if config.get(key) and config.get("reinitialize_model"):
-            raise ConfigError(f"{key} > 0 needs reinitialize_model: false (a model "
-                              "re-initialized at every training is always fresh)")  # fmt: skip
-    if config.get("action_noise_correlation") and not config.get("action_noise"):
-        raise ConfigError("action_noise_correlation > 0 needs action_noise > 0 (the std of "
-                          "the correlated noise)")  # fmt: skip
-    allowed_planner = planner_keys(config["planner"])
-    bad = sorted(set(config.get("planner_kwargs", {})) - set(allowed_planner))
-    if bad:
-        raise ConfigError(
-            f"unknown planner_kwargs {bad} for planner {config['planner']!r}; "
-            f"allowed: {allowed_planner}"
-        )
-    overlay = config.get("deterministic_planning") or {}
-    try:
-        check_planning(overlay)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"bad deterministic_planning: {err}") from err
-    classifier = config.get("drop_risk_classifier")
-    if classifier is None:
-        classifier = config.get("drop_risk_weight", 0) > 0
-    for where, weight in (("drop_risk_weight", config.get("drop_risk_weight", 0)),
-                          ("deterministic_planning.drop_risk_weight",
-                           overlay.get("drop_risk_weight", 0))):  # fmt: skip
-        if weight > 0 and not classifier:
-            raise ConfigError(f"{where}={weight} needs a drop-risk classifier, and "
-                              "drop_risk_classifier is false")  # fmt: skip
-    bad = sorted(set(overlay.get("planner_kwargs") or {}) - set(allowed_planner))
-    if bad:
-        raise ConfigError(
-            f"unknown deterministic_planning.planner_kwargs {bad} for planner "
-            f"{config['planner']!r}; allowed: {allowed_planner}"
-        )
-    bad = sorted(set(config.get("exploration_kwargs", {})) - {"vel_min", "vel_max", "hold"})
-    if bad:
-        raise ConfigError(f"unknown exploration_kwargs {bad}; allowed: hold, vel_max, vel_min")
+    """Check every key and value (the agent's through its settings); returns the config."""
+    for key in config:
+        if key not in TOP_KEYS and key != "preset":
+            raise _unknown_top(key)
+    for key, (check, allowed) in RUN_SCHEMA.items():
+        if key in config and not check(config[key]):
+            raise ConfigError(f"bad value for {key}: {config[key]!r} (allowed: {allowed})")
+    agent_settings(config)
     return config
+
+
+def normalized(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` with every group complete (the defaults filled in), values as plain
+    YAML; ``evaluation_planner`` stays the overlay it was given as. A flat config of
+    before the groups (a saved ``config.yaml``) is regrouped first; keys that are not
+    settings (``command``, ``env``, ...) pass through."""
+    config = regroup(config)
+    settings = agent_settings(config)
+    out = dict(config)
+    for name in GROUP_KEYS:
+        if name != "evaluation_planner":
+            out[name] = getattr(settings, name).to_dict()
+    overlay = config.get("evaluation_planner")
+    out["evaluation_planner"] = None if not overlay else dict(overlay)
+    for name in TOP_LEVEL_KEYS:
+        value = getattr(settings, name)
+        out[name] = value if not isinstance(value, Settings) else value.to_dict()
+    return out
 
 
 def resolve(
@@ -248,7 +200,7 @@ def resolve(
     """The preset, updated by the YAML file's keys, then by each ``key=value``.
 
     The preset is ``preset`` if given, else the file's ``preset:`` key, else
-    ``default_preset``.
+    ``default_preset``. A key of the file may be a group's mapping or a dotted path.
     """
     from_file: dict[str, Any] = {}
     if config_file is not None:
@@ -263,16 +215,16 @@ def resolve(
     preset = preset or default_preset
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    config = {"preset": preset, **get_preset(preset), "device": "auto", **RUN_DEFAULTS}
+    config = {**get_preset(preset), "device": "auto", **RUN_DEFAULTS}
     for key, value in from_file.items():
-        _set(config, key.split("."), value)
+        set_path(config, str(key).split("."), value)
     for text in overrides:
-        _set(config, *parse_override(text))
-    name = config.pop("preset")
+        set_path(config, *parse_override(text))
     validate(config)
+    config = normalized(config)
     if config["total_timesteps"] is None:
-        config["total_timesteps"] = TOTAL_TIMESTEPS[name]
-    return {"preset": name, **config}
+        config["total_timesteps"] = TOTAL_TIMESTEPS[preset]
+    return {"preset": preset, **config}
 
 
 def agent_kwargs(config: dict[str, Any]) -> dict[str, Any]:

@@ -142,10 +142,8 @@ def evaluate_agents(
     :param label: name of the agents' row.
     :param include_hold_pose: add the zero-action reference row.
     :param reset_noise: the evaluation envs' ``reset_noise_scale``.
-    :param planning: plan with these settings instead of the agents' own
-        (:meth:`~ptl_agents.PTLAgent.set_planning` keywords, and
-        ``deterministic_planning``, which replaces the agents' evaluation settings
-        first, None: plan as trained; agent objects passed in keep them afterwards).
+    :param planning: evaluate with these settings instead of the agents' own (see
+        :func:`apply_planning`; agent objects passed in keep them afterwards).
     :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
     """
     from ptl_agents.ptl import PTLAgent
@@ -163,15 +161,20 @@ def evaluate_agents(
 
 
 def apply_planning(agent: Any, planning: dict[str, Any] | None) -> None:
-    """Plan with ``planning`` from now on (``ptl evaluate --plan``'s settings, as
-    :func:`ptl_agents.cli.planning_overrides` gives them): ``deterministic_planning``
-    replaces the agent's evaluation settings first, the rest go to ``set_planning``."""
+    """Evaluate with ``planning`` from now on (``ptl evaluate --plan``'s settings, as
+    :func:`ptl_agents.cli.planning_overrides` gives them): ``as_trained`` drops the
+    agent's evaluation planner first (plan as training does), then
+    ``evaluation_planner`` (fields of :class:`~ptl_agents.settings.PlannerSettings`)
+    overlays it and ``experimental`` sets its drop terms (see
+    :meth:`~ptl_agents.PTLAgent.set_planning`)."""
     if not planning:
         return
-    planning = dict(planning)
-    if "deterministic_planning" in planning:
-        agent.set_deterministic_planning(planning.pop("deterministic_planning"))
-    agent.set_planning(**planning)
+    if planning.get("as_trained"):
+        agent.set_planning(evaluation_planner=None)
+    if planning.get("evaluation_planner"):
+        agent.set_planning(evaluation_planner=dict(planning["evaluation_planner"]))
+    if planning.get("experimental"):
+        agent.set_planning(experimental=dict(planning["experimental"]))
 
 
 def hold_pose_row(

@@ -190,8 +190,24 @@ def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:
 
 def _budget(config: dict[str, Any], iterations: int) -> int:
     # An upper bound: random rollouts plus full-length 100-step MPC rollouts.
-    random_steps = config["n_random_rollouts"] * config["random_rollout_length"]
-    return random_steps + iterations * config["rollouts_per_iteration"] * 100
+    collection = config["collection"]
+    random_steps = collection["n_random_rollouts"] * collection["random_rollout_length"]
+    return random_steps + iterations * collection["rollouts_per_iteration"] * 100
+
+
+def _evaluation_overlay(result: dict[str, Any]) -> dict[str, Any] | None:
+    """The evaluation planner's overlay a finished cell recorded (its flat
+    ``deterministic_planning`` before the settings groups), or None."""
+    if "evaluation_planner" in result:
+        return result["evaluation_planner"] or None
+    from ptl_agents.settings import regroup
+
+    flat = result.get("deterministic_planning") or None
+    return (
+        None
+        if flat is None
+        else regroup({"deterministic_planning": flat}).get("evaluation_planner")
+    )
 
 
 def _write_json(path: pathlib.Path, data: Any) -> None:
@@ -244,12 +260,13 @@ def run_cell(
                 f"{finished[1]} evaluation episodes; this run asks for {source_label} with "
                 f"{config['eval_episodes']}: use another output folder"
             )
-        # cells finished before evaluation planning existed were evaluated without it
-        evaluated_with = result.get("deterministic_planning") or None
-        if evaluated_with != (config.get("deterministic_planning") or None):
+        # cells finished before evaluation planning existed were evaluated without it;
+        # cells of before the settings groups recorded the flat overlay
+        evaluated_with = _evaluation_overlay(result)
+        if evaluated_with != (config.get("evaluation_planner") or None):
             raise ValueError(
-                f"cell {folder} was evaluated with deterministic_planning={evaluated_with}; "
-                f"this run evaluates with {config.get('deterministic_planning') or None}: use "
+                f"cell {folder} was evaluated with evaluation_planner={evaluated_with}; "
+                f"this run evaluates with {config.get('evaluation_planner') or None}: use "
                 f"another output folder"
             )
     else:
@@ -263,10 +280,10 @@ def run_cell(
         if row.method == "finetune":
             # fine-tuning keeps the source's weights: the paper preset's re-initialization
             # (and periodic fresh fits) are for the other rows' own models
-            for key, off in (("reinitialize_model", False), ("refit_every", 0),
-                             ("shrink_perturb_every", 0)):  # fmt: skip
-                if run_config.get(key):
-                    run_config[key] = off
+            from ptl_agents.settings import TRANSFER_RESETS
+
+            for group, changes in TRANSFER_RESETS.items():
+                run_config[group] = {**run_config.get(group, {}), **changes}
         if source is not None and is_pretrained_name(source):
             agent_file, buffer = source, None  # the shipped buffer comes with the name
         else:
@@ -283,7 +300,7 @@ def run_cell(
             **rows[0],
             "hold_pose": rows[1],
             "source": source_label,
-            "deterministic_planning": config.get("deterministic_planning") or None,
+            "evaluation_planner": config.get("evaluation_planner") or None,
         }
         _write_json(folder / DONE_FILE, result)
     # a shared cell is labelled by the table that reads it

@@ -9,15 +9,17 @@ change of batch size starts every row afresh.
 The planner works in [-1, 1]. For a ``Box`` action space with other bounds the
 policy sets ``squash_output`` and maps actions with SB3's ``unscale_action``;
 ``reward_fn`` always sees actions in the env's own units.
+
+Its settings are the agent's groups (:mod:`ptl_agents.settings`): the model's, the
+planner's, the evaluation planner's and the experimental drop terms, given as the
+settings objects or their dicts; the policy checks only what needs its task (a
+``reward_fn`` with a ``drop_margin`` keyword, known targets that take a lead).
 """
 
 from __future__ import annotations
 
 import functools
 import inspect
-import math
-import numbers
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -27,78 +29,17 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
 from ptl_agents.drop_risk import DropRiskClassifier, check_lookahead
+from ptl_agents.experimental import ExperimentalSettings
 from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout_returns
 from ptl_agents.precision import check_precision, resolve_precision
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-
-
-def _check_nonnegative(name: str, value: Any) -> None:
-    if not _is_number(value) or not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-
-
-def _check_n_samples(value: Any) -> None:
-    if not _is_number(value) or int(value) != value or value < 1:
-        raise ValueError(f"n_samples must be a whole number >= 1, got {value!r}")
-
-
-#: The settings :meth:`MPCPolicy.set_planning` changes, and ``deterministic_planning`` may hold.
-PLANNING_KEYS = (
-    "n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight", "drop_margin",
-    "target_lead",
-)  # fmt: skip
+from ptl_agents.settings import ModelSettings, PlannerSettings, evaluation_settings, number
 
 
 def check_target_lead(value: Any) -> float | None:
     """``target_lead`` checked: None (the task's targets) or a finite number >= 0 (rad)."""
-    if value is None:
-        return None
-    if not _is_number(value) or not math.isfinite(value) or value < 0:
-        raise ValueError(
-            f"target_lead must be None (the task's own targets) or a finite number >= 0 "
-            f"(rad), got {value!r}"
-        )
-    return float(value)
-
-
-def check_planning(planning: dict[str, Any] | None) -> dict[str, Any]:
-    """A checked copy of planning settings (keys of :data:`PLANNING_KEYS`); ``{}`` for None."""
-    if planning is None:
-        return {}
-    if not isinstance(planning, dict):
-        raise TypeError(f"planning settings must be a dict, got {planning!r}")
-    unknown = sorted(set(planning) - set(PLANNING_KEYS))
-    if unknown:
-        raise ValueError(f"planning settings take {PLANNING_KEYS}; got unknown keys {unknown}")
-    checked: dict[str, Any] = {}
-    samples, kwargs, risk, drop_risk, margin = (
-        planning.get(k)
-        for k in ("n_samples", "planner_kwargs", "risk_aversion", "drop_risk_weight", "drop_margin")
-    )
-    if "target_lead" in planning:  # None is a setting here: the task's own targets
-        checked["target_lead"] = check_target_lead(planning["target_lead"])
-    if samples is not None:
-        _check_n_samples(samples)
-        checked["n_samples"] = int(samples)
-    if risk is not None:
-        _check_nonnegative("risk_aversion", risk)
-        checked["risk_aversion"] = float(risk)
-    if drop_risk is not None:
-        _check_nonnegative("drop_risk_weight", drop_risk)
-        checked["drop_risk_weight"] = float(drop_risk)
-    if margin is not None:
-        _check_nonnegative("drop_margin", margin)
-        checked["drop_margin"] = float(margin)
-    if kwargs is not None:
-        if not isinstance(kwargs, dict):
-            raise TypeError(f"planner_kwargs must be a dict, got {kwargs!r}")
-        if kwargs:
-            checked["planner_kwargs"] = dict(kwargs)
-    return checked
+    return number("target_lead", value, low=0.0, optional=True,
+                  what=" (rad; None: the task's own targets)")  # fmt: skip
 
 
 def accepts_keyword(function: Any, name: str) -> bool:
@@ -115,8 +56,8 @@ def accepts_drop_margin(reward_fn: Any) -> bool:
     return accepts_keyword(reward_fn, "drop_margin")
 
 
-#: ``target_lead``'s "leave it as it is" in :meth:`MPCPolicy.set_planning` and
-#: :meth:`MPCPolicy.predicted_returns`, where None is a setting (the task's targets).
+#: ``target_lead``'s "leave it as it is" in :meth:`MPCPolicy.predicted_returns`, where
+#: None is a setting (the task's targets).
 KEEP = "keep"
 
 
@@ -152,13 +93,15 @@ class MPCPolicy(BasePolicy):
     :param lr_schedule: learning rate schedule of the model's optimizer (SB3).
     :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward``
         or ``(reward, terminated)``, on torch tensors of any leading shape.
-    :param ensemble_size: ensemble members E.
-    :param net_arch: hidden layer sizes of each member.
-    :param planner: ``"mppi"``, ``"cem"`` or ``"random"``.
-    :param horizon: planning horizon H.
-    :param n_samples: candidate sequences N per env and step.
-    :param planner_kwargs: extra planner parameters (MPPI: ``kappa``, ``sigma``, ``beta``;
-        CEM: ``n_elites``, ``n_iterations``, ``sigma``, ``alpha``).
+    :param model: the ensemble (:class:`~ptl_agents.settings.ModelSettings` or its dict).
+    :param planner: what training rollouts (``deterministic=False``) plan with
+        (:class:`~ptl_agents.settings.PlannerSettings` or its dict).
+    :param evaluation_planner: what ``deterministic=True`` (evaluation, deployment)
+        plans with: a ``PlannerSettings``, a dict overlaying ``planner``'s fields, or
+        None (the same as training), so an agent can explore in training and play
+        safe when evaluated.
+    :param experimental: the experimental drop terms (the learned drop risk, the drop
+        margin), :class:`~ptl_agents.experimental.ExperimentalSettings` or its dict.
     :param termination_penalty: per-step penalty after a predicted termination (PDDM);
         ``None`` repeats the terminating step's reward.
     :param planner_seed: seed of the planner's generator.
@@ -170,39 +113,10 @@ class MPCPolicy(BasePolicy):
     :param precision: ``"float32"``, ``"bfloat16"`` (the model's matmuls in bfloat16;
         states, rewards and weights float32) or ``"auto"`` (bfloat16 where the hardware
         has native bfloat16 matmuls); see :mod:`ptl_agents.precision`.
-    :param weight_init: the model's initialization, ``"torch"`` or ``"xavier"`` (PDDM).
     :param state_correction: exact quantities written into predicted states before
-        scoring (see :func:`~ptl_agents.planners.rollout_returns`); the agent sets the
-        task's known targets here.
-    :param risk_aversion: scores candidates by ``mean - k * std`` of the members' returns.
-    :param drop_risk_weight: w > 0 adds ``-w * termination_penalty * p(drop soon)`` for
-        every predicted state, p from a classifier learned on the buffer's real drops
-        (:mod:`ptl_agents.drop_risk`); 0 (default) has no classifier.
-    :param drop_margin: the planner's safety margin (m): a predicted object this far
-        above the task's drop height already counts as dropped (the penalty, and the
-        termination penalty after it). Gives the planner about a step more warning of
-        a fall than the drop height itself; needs a ``reward_fn`` with a
-        ``drop_margin`` keyword, as the ptl_gym tasks'. 0 (default): the task's
-        reward as the env computes it.
-    :param target_lead: None (default): score against the task's targets. A number
-        (rad): against targets that start this far ahead of where the balls have
-        turned to and move at the task's pace, so that balls that fell behind go on
-        turning from where they are instead of making up the lost angle (Baoding:
-        :meth:`ptl_gym.tasks.BaodingTask.known_target_states`). Needs a
-        ``state_correction`` with a ``lead`` keyword (the agent's known targets);
-        without a ``state_correction`` (a task without known targets, as the cube) it
-        has no effect, as ``known_targets`` has none there.
-    :param drop_risk_lookahead: steps ahead within which a drop counts as "soon".
-    :param drop_risk_classifier: keep a classifier even at ``drop_risk_weight=0`` (an
-        agent trained with one and set to plan without it keeps it, so a later weight
-        > 0 uses it again); None: a classifier iff ``drop_risk_weight > 0``.
-    :param deterministic_planning: settings that replace the ones above when planning
-        with ``deterministic=True`` (evaluation and deployment): ``n_samples``,
-        ``planner_kwargs`` (merged into ``planner_kwargs``), ``risk_aversion``,
-        ``drop_risk_weight``, ``drop_margin`` and ``target_lead``. Training rollouts plan with
-        ``deterministic=False`` and keep the others, so an agent can explore in training
-        and play safe when evaluated.
-        ``None``: the same settings.
+        scoring where a planner has ``known_targets`` (see
+        :func:`~ptl_agents.planners.rollout_returns`); the agent sets the task's known
+        targets here. A planner's ``target_lead`` needs one with a ``lead`` keyword.
     """
 
     def __init__(
@@ -211,36 +125,23 @@ class MPCPolicy(BasePolicy):
         action_space: spaces.Space,
         lr_schedule: Schedule,
         reward_fn: RewardFn,
-        ensemble_size: int = 3,
-        net_arch: Sequence[int] = (250, 250),
-        planner: str = "mppi",
-        horizon: int = 7,
-        n_samples: int = 700,
-        planner_kwargs: dict[str, Any] | None = None,
+        model: ModelSettings | dict[str, Any] | None = None,
+        planner: PlannerSettings | dict[str, Any] | None = None,
+        evaluation_planner: PlannerSettings | dict[str, Any] | None = None,
+        experimental: ExperimentalSettings | dict[str, Any] | None = None,
         termination_penalty: float | None = None,
         planner_seed: int | None = None,
         model_method: str = "scratch",
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         precision: str = "float32",
-        weight_init: str = "torch",
         state_correction: StateCorrection | None = None,
-        risk_aversion: float = 0.0,
-        drop_risk_weight: float = 0.0,
-        drop_risk_lookahead: int = 5,
-        drop_risk_classifier: bool | None = None,
-        deterministic_planning: dict[str, Any] | None = None,
-        drop_margin: float = 0.0,
-        target_lead: float | None = None,
     ) -> None:
         check_precision(precision)
-        target_lead = check_target_lead(target_lead)
-        _check_nonnegative("risk_aversion", risk_aversion)
-        _check_nonnegative("drop_risk_weight", drop_risk_weight)
-        _check_nonnegative("drop_margin", drop_margin)
-        has_classifier = (
-            drop_risk_weight > 0 if drop_risk_classifier is None else bool(drop_risk_classifier)
-        )
+        model = ModelSettings.coerce(model)
+        planner = PlannerSettings.coerce(planner)
+        evaluation = evaluation_settings(evaluation_planner, planner)
+        experimental = ExperimentalSettings.coerce(experimental)
         if state_correction is not None and not callable(state_correction):
             raise TypeError(f"state_correction must be callable, got {state_correction!r}")
         for name, space in (("observation", observation_space), ("action", action_space)):
@@ -257,46 +158,36 @@ class MPCPolicy(BasePolicy):
             squash_output=not _is_unit_box(action_space),
         )
         self.reward_fn = reward_fn
-        self.ensemble_size, self.net_arch = int(ensemble_size), [int(h) for h in net_arch]
-        self.planner_name, self.horizon, self.n_samples = planner, int(horizon), int(n_samples)
-        self.planner_kwargs = dict(planner_kwargs or {})
+        self.model_settings = model
         self.termination_penalty = termination_penalty
         self.planner_seed = planner_seed
         self.obs_dim, self.action_dim = observation_space.shape[0], action_space.shape[0]
         self.model_method = model_method
         self.precision = precision
-        self.weight_init = weight_init
         self.state_correction = state_correction
-        self.risk_aversion = float(risk_aversion)
-        self.drop_risk_weight = float(drop_risk_weight)
-        self.drop_risk_lookahead = int(drop_risk_lookahead)
-        self.drop_margin = float(drop_margin)
-        self.target_lead = target_lead
-        #: The learned drop-risk classifier (see ``drop_risk_classifier``), else None.
+        #: The learned drop-risk classifier (``experimental.drop_risk_classifier``), else None.
         self.drop_risk = (
-            DropRiskClassifier(observation_space.shape[0], lookahead=drop_risk_lookahead)
-            if has_classifier
+            DropRiskClassifier(self.obs_dim, lookahead=experimental.drop_risk_lookahead)
+            if experimental.has_drop_risk_classifier
             else None
         )
-        self._check_supported_planning({
-            "drop_risk_weight": self.drop_risk_weight, "drop_margin": self.drop_margin,
-            "target_lead": self.target_lead,
-        })  # fmt: skip
         #: Set once the classifier has been fitted on data with drops (saved).
         self.register_buffer("drop_risk_fitted", torch.zeros((), dtype=torch.bool))
         self.dynamics = make_dynamics(
-            model_method, self.obs_dim, self.action_dim, self.ensemble_size, self.net_arch,
-            weight_init,
+            model_method, self.obs_dim, self.action_dim, model.ensemble_size,
+            list(model.net_arch), model.weight_init,
         )  # fmt: skip
+        self.planner_settings = planner
+        self.evaluation_planner: PlannerSettings | None = None
+        self.experimental = experimental
         self.planner = make_planner(
-            planner, self.action_dim, self.horizon, self.n_samples, planner_seed,
-            **self.planner_kwargs,
+            planner.kind, self.action_dim, planner.horizon, planner.n_samples, planner_seed,
+            **planner.kwargs,
         )  # fmt: skip
-        self.deterministic_planning = self._check_supported_planning(
-            check_planning(deterministic_planning)
-        )
+        self._check_supported(planner, evaluation, experimental)
+        self.evaluation_planner = evaluation
         self._deterministic_planner = self._make_deterministic_planner(
-            self.planner, self.planner_kwargs, self.n_samples, self.deterministic_planning
+            self.planner, planner, evaluation
         )
         low = torch.as_tensor(action_space.low, dtype=torch.float32)
         high = torch.as_tensor(action_space.high, dtype=torch.float32)
@@ -306,31 +197,63 @@ class MPCPolicy(BasePolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
+        evaluation = self.evaluation_planner
         data.update(
             reward_fn=self.reward_fn,
-            ensemble_size=self.ensemble_size,
-            net_arch=self.net_arch,
-            planner=self.planner_name,
-            horizon=self.horizon,
-            n_samples=self.n_samples,
-            planner_kwargs=self.planner_kwargs,
+            model=self.model_settings.to_dict(),
+            planner=self.planner_settings.to_dict(),
+            evaluation_planner=None if evaluation is None else evaluation.to_dict(),
+            experimental=self.experimental.to_dict(),
             termination_penalty=self.termination_penalty,
             planner_seed=self.planner_seed,
             model_method=self.model_method,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             precision=self.precision,
-            weight_init=self.weight_init,
             state_correction=self.state_correction,
-            risk_aversion=self.risk_aversion,
-            drop_risk_weight=self.drop_risk_weight,
-            drop_risk_lookahead=self.drop_risk_lookahead,
-            drop_risk_classifier=self.drop_risk is not None,
-            deterministic_planning=self.deterministic_planning,
-            drop_margin=self.drop_margin,
-            target_lead=self.target_lead,
         )
         return data
+
+    # --- the settings, read-only -------------------------------------------------------
+    @property
+    def ensemble_size(self) -> int:
+        """Members of the ensemble (``model.ensemble_size``)."""
+        return self.model_settings.ensemble_size
+
+    @property
+    def horizon(self) -> int:
+        """The planning horizon H (both planners share it)."""
+        return self.planner_settings.horizon
+
+    @property
+    def planner_name(self) -> str:
+        """The planner's kind (``"mppi"``, ``"cem"``, ``"random"``)."""
+        return self.planner_settings.kind
+
+    @property
+    def n_samples(self) -> int:
+        """Candidates N of the training planner."""
+        return self.planner_settings.n_samples
+
+    @property
+    def risk_aversion(self) -> float:
+        return self.planner_settings.risk_aversion
+
+    @property
+    def target_lead(self) -> float | None:
+        return self.planner_settings.target_lead
+
+    @property
+    def drop_risk_weight(self) -> float:
+        return self.experimental.drop_risk_weight
+
+    @property
+    def drop_margin(self) -> float:
+        return self.experimental.drop_margin
+
+    @property
+    def drop_risk_lookahead(self) -> int:
+        return self.experimental.drop_risk_lookahead
 
     @property
     def compute_dtype(self) -> torch.dtype:
@@ -341,141 +264,121 @@ class MPCPolicy(BasePolicy):
         """Plan and train in another precision from now on (the weights are unchanged)."""
         self.precision = check_precision(precision)
 
+    def set_ensemble_size(self, size: int) -> None:
+        """Record that ``self.dynamics`` now has ``size`` members (a merged ensemble)."""
+        self.model_settings = self.model_settings.overlay({"ensemble_size": size})
+
     def set_planning(
         self,
-        n_samples: int | None = None,
-        planner_kwargs: dict[str, Any] | None = None,
-        risk_aversion: float | None = None,
-        deterministic_only: bool = False,
-        drop_risk_weight: float | None = None,
-        drop_margin: float | None = None,
-        target_lead: float | None | str = KEEP,
+        planner: PlannerSettings,
+        evaluation_planner: PlannerSettings | None,
+        experimental: ExperimentalSettings,
     ) -> None:
-        """Plan with other settings from now on; the model is unchanged.
+        """Plan with these settings from now on; the model is unchanged.
 
-        :param n_samples: candidate sequences N per step.
-        :param planner_kwargs: planner keywords merged into the current ones
-            (MPPI: ``sigma``, ``kappa``, ``beta``, ``noise_exponent``, ``include_mean``).
-        :param risk_aversion: k of ``mean - k * std`` over the members' returns.
-        :param deterministic_only: change only what ``deterministic=True`` plans with
-            (``deterministic_planning``). Otherwise the settings given apply in both
-            modes: they leave ``deterministic_planning``, which keeps its other keys.
-        :param drop_risk_weight: the learned drop risk's weight (0: plan without it);
-            > 0 needs the agent's classifier (trained with ``drop_risk_weight > 0``).
-        :param drop_margin: the planner's safety margin (m) on the drop height.
-        :param target_lead: the lead (rad) of the planned targets over the balls, or
-            None for the task's own targets; ``"keep"`` (default) leaves it.
+        The kind and horizon stay; the new planners are built before anything changes,
+        so settings this policy cannot plan with leave it as it was. The training
+        planner's noise stream goes on where it was.
         """
-        settings = {"n_samples": n_samples, "planner_kwargs": planner_kwargs,
-                    "risk_aversion": risk_aversion, "drop_risk_weight": drop_risk_weight,
-                    "drop_margin": drop_margin}  # fmt: skip
-        if not (isinstance(target_lead, str) and target_lead == KEEP):
-            settings["target_lead"] = target_lead
-        given = self._check_supported_planning(check_planning(settings))
-        overlay = {**self.deterministic_planning}
-        base_kwargs, base_samples = dict(self.planner_kwargs), self.n_samples
-        base_risk, base_drop_risk = self.risk_aversion, self.drop_risk_weight
-        base_margin, base_lead = self.drop_margin, self.target_lead
-        if deterministic_only:
-            overlay.update({k: v for k, v in given.items() if k != "planner_kwargs"})
-            if "planner_kwargs" in given:
-                overlay["planner_kwargs"] = {
-                    **overlay.get("planner_kwargs", {}),
-                    **given["planner_kwargs"],
-                }
-        else:
-            base_kwargs.update(given.get("planner_kwargs", {}))
-            base_samples = given.get("n_samples", base_samples)
-            base_risk = given.get("risk_aversion", base_risk)
-            base_drop_risk = given.get("drop_risk_weight", base_drop_risk)
-            base_margin = given.get("drop_margin", base_margin)
-            base_lead = given.get("target_lead", base_lead)
-            for key in ("n_samples", "risk_aversion", "drop_risk_weight", "drop_margin",
-                        "target_lead"):  # fmt: skip
-                if key in given:
-                    overlay.pop(key, None)
-            left = {
-                k: v for k, v in overlay.pop("planner_kwargs", {}).items()
-                if k not in given.get("planner_kwargs", {})
-            }  # fmt: skip
-            if left:
-                overlay["planner_kwargs"] = left
-        # Both planners are built before anything changes, so bad keywords leave the
-        # policy as it was; the old planner's seed (random when planner_seed is None)
-        # keeps the deterministic noise.
-        planner = make_planner(self.planner_name, self.action_dim, self.horizon, base_samples,
-                               self.planner.seed, **base_kwargs)  # fmt: skip
-        planner.to(self.device)
-        planner.load_state_dict(self.planner.state_dict())  # the noise stream goes on
-        deterministic = self._make_deterministic_planner(
-            planner, base_kwargs, base_samples, overlay
-        )
-        planner.deterministic_episode = self.planner.deterministic_episode
-        self.planner, self.planner_kwargs, self.n_samples = planner, base_kwargs, base_samples
-        self.risk_aversion, self.deterministic_planning = base_risk, overlay
-        self.drop_risk_weight, self.drop_margin = base_drop_risk, base_margin
-        self.target_lead = base_lead
+        planner = PlannerSettings.coerce(planner)
+        evaluation = evaluation_settings(evaluation_planner, planner)
+        experimental = ExperimentalSettings.coerce(experimental)
+        for name in ("kind", "horizon"):
+            if getattr(planner, name) != getattr(self.planner_settings, name):
+                raise ValueError(
+                    f"the planner's {name} ({getattr(self.planner_settings, name)!r}) cannot "
+                    f"change on a built agent, got {getattr(planner, name)!r}"
+                )
+        if experimental.has_drop_risk_classifier != (self.drop_risk is not None):
+            experimental = experimental.overlay(
+                {"drop_risk_classifier": self.drop_risk is not None}
+            )  # the classifier is the model's: it stays as it is (checked here)
+        self._check_supported(planner, evaluation, experimental)
+        built = self.planner
+        if planner.builds_planner != self.planner_settings.builds_planner:
+            # the old planner's seed (random when planner_seed is None) keeps the noise
+            built = make_planner(
+                planner.kind, self.action_dim, planner.horizon, planner.n_samples,
+                self.planner.seed, **planner.kwargs,
+            )  # fmt: skip
+            built.to(self.device)
+            built.load_state_dict(self.planner.state_dict())  # the noise stream goes on
+            built.deterministic_episode = self.planner.deterministic_episode
+        deterministic = self._make_deterministic_planner(built, planner, evaluation)
+        self.planner, self.planner_settings = built, planner
+        self.evaluation_planner, self.experimental = evaluation, experimental
         self._deterministic_planner = deterministic
 
-    def _check_supported_planning(self, planning: dict[str, Any]) -> dict[str, Any]:
-        if planning.get("drop_risk_weight", 0.0) > 0 and self.drop_risk is None:
+    def _check_supported(
+        self,
+        planner: PlannerSettings,
+        evaluation: PlannerSettings | None,
+        experimental: ExperimentalSettings,
+    ) -> None:
+        """What the settings need of this policy's task and classifier."""
+        weights = [experimental.scoring(False)["drop_risk_weight"],
+                   experimental.scoring(True)["drop_risk_weight"]]  # fmt: skip
+        if max(weights) > 0 and self.drop_risk is None:
             raise ValueError(
-                f"drop_risk_weight={planning['drop_risk_weight']} needs a drop-risk "
-                "classifier, and this policy has none (drop_risk_weight=0 at build, or "
+                f"drop_risk_weight={max(weights)} needs a drop-risk classifier, and this "
+                "policy has none (it was built with drop_risk_weight=0 or "
                 "drop_risk_classifier=False); only 0 is allowed"
             )
-        if planning.get("drop_margin", 0.0) > 0 and not accepts_drop_margin(self.reward_fn):
+        margins = [experimental.scoring(False)["drop_margin"],
+                   experimental.scoring(True)["drop_margin"]]  # fmt: skip
+        if max(margins) > 0 and not accepts_drop_margin(self.reward_fn):
             raise ValueError(
-                f"drop_margin={planning['drop_margin']} needs a reward_fn with a "
-                "drop_margin keyword (as the ptl_gym tasks' reward_fn), and this one "
-                f"({self.reward_fn!r}) has none; only 0 is allowed"
+                f"drop_margin={max(margins)} needs a reward_fn with a drop_margin keyword "
+                f"(as the ptl_gym tasks' reward_fn), and this one ({self.reward_fn!r}) has "
+                f"none; only 0 is allowed"
             )
-        if (
-            planning.get("target_lead") is not None
-            and self.state_correction is not None
-            and not accepts_keyword(self.state_correction, "lead")
-        ):
-            raise ValueError(
-                f"target_lead={planning['target_lead']} needs a state_correction with a "
-                f"lead keyword (as the Baoding task's known_target_states), and "
-                f"{self.state_correction!r} has none; only None is allowed"
-            )
-        return planning
+        for settings in (planner, evaluation):
+            lead = None if settings is None else settings.target_lead
+            if (
+                lead is not None
+                and self.state_correction is not None
+                and not accepts_keyword(self.state_correction, "lead")
+            ):
+                raise ValueError(
+                    f"target_lead={lead} needs a state_correction with a lead keyword (as "
+                    f"the Baoding task's known_target_states), and {self.state_correction!r} "
+                    f"has none; only None is allowed"
+                )
 
-    def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
-        """Replace what ``deterministic=True`` plans with (None: the training settings)."""
-        checked = self._check_supported_planning(check_planning(planning))
-        deterministic = self._make_deterministic_planner(
-            self.planner, self.planner_kwargs, self.n_samples, checked
-        )  # built first: bad keywords leave the policy as it was
-        self.deterministic_planning, self._deterministic_planner = checked, deterministic
+    @property
+    def evaluation(self) -> PlannerSettings:
+        """What ``deterministic=True`` plans with (the training planner if no other)."""
+        return self.planner_settings if self.evaluation_planner is None else self.evaluation_planner
 
-    def evaluation_scoring(self) -> dict[str, float]:
-        """The ``predicted_returns`` keywords that ``deterministic=True`` scores with."""
-        overlay = self.deterministic_planning or {}
+    def scoring(self, deterministic: bool = False) -> dict[str, Any]:
+        """The :meth:`predicted_returns` keywords the planner of a mode scores with."""
+        settings = self.evaluation if deterministic else self.planner_settings
         return {
-            "risk_aversion": overlay.get("risk_aversion", self.risk_aversion),
-            "drop_risk_weight": overlay.get("drop_risk_weight", self.drop_risk_weight),
-            "drop_margin": overlay.get("drop_margin", self.drop_margin),
-            "target_lead": overlay.get("target_lead", self.target_lead),
+            "risk_aversion": settings.risk_aversion,
+            **self.experimental.scoring(deterministic),
+            "target_lead": settings.target_lead,
+            "known_targets": settings.known_targets,
         }
+
+    def evaluation_scoring(self) -> dict[str, Any]:
+        """The :meth:`predicted_returns` keywords that ``deterministic=True`` scores with."""
+        return self.scoring(deterministic=True)
 
     def evaluation_planner_kwargs(self) -> dict[str, Any]:
         """The planner keywords that ``deterministic=True`` plans with."""
-        overlay = (self.deterministic_planning or {}).get("planner_kwargs", {})
-        return {**self.planner_kwargs, **overlay}
+        return dict(self.evaluation.kwargs)
 
     def _make_deterministic_planner(
-        self, planner: Any, kwargs: dict[str, Any], n_samples: int, overlay: dict[str, Any]
+        self, built: Any, planner: PlannerSettings, evaluation: PlannerSettings | None
     ) -> list[Any]:
         # In a list, not an attribute: a planner attribute would be a submodule, and its
-        # buffers would change the saved state_dict. Empty: plan with ``planner``.
-        if "n_samples" not in overlay and not overlay.get("planner_kwargs"):
+        # buffers would change the saved state_dict. Empty: plan with the training
+        # planner ``built`` (the evaluation planner only scores otherwise, or is None).
+        if evaluation is None or evaluation.builds_planner == planner.builds_planner:
             return []
         deterministic = make_planner(
-            self.planner_name, self.action_dim, self.horizon,
-            overlay.get("n_samples", n_samples), planner.seed,
-            **{**kwargs, **overlay.get("planner_kwargs", {})},
+            evaluation.kind, self.action_dim, evaluation.horizon, evaluation.n_samples,
+            built.seed, **evaluation.kwargs,
         )  # fmt: skip
         return [deterministic]
 
@@ -506,7 +409,9 @@ class MPCPolicy(BasePolicy):
         lookahead = check_lookahead(self.drop_risk_lookahead if lookahead is None else lookahead)
         classifier = DropRiskClassifier(self.obs_dim, lookahead=lookahead)
         self.drop_risk = classifier.to(self.device)
-        self.drop_risk_lookahead = lookahead
+        self.experimental = self.experimental.overlay(
+            {"drop_risk_classifier": True, "drop_risk_lookahead": lookahead}
+        )
         self.drop_risk_optimizer = torch.optim.Adam(self.drop_risk.parameters(), lr=1e-3)
         self.drop_risk_fitted.fill_(False)
         return self.drop_risk
@@ -533,14 +438,19 @@ class MPCPolicy(BasePolicy):
         drop_risk_weight: float | None = None,
         drop_margin: float | None = None,
         target_lead: float | None | str = KEEP,
+        known_targets: bool | None = None,
     ) -> torch.Tensor:
         """Model-predicted returns (B, N) of candidate sequences (B, N, H, A) in [-1, 1].
 
-        :param risk_aversion: k of ``mean - k * std``; None: the policy's ``risk_aversion``.
-        :param drop_risk_weight: the drop risk's weight; None: the policy's.
-        :param drop_margin: the safety margin on the drop height; None: the policy's.
+        Each scoring keyword defaults to the training planner's (:meth:`scoring`).
+
+        :param risk_aversion: k of ``mean - k * std``.
+        :param drop_risk_weight: the learned drop risk's weight.
+        :param drop_margin: the safety margin on the drop height.
         :param target_lead: the planned targets' lead (rad) over the balls, None for
-            the task's targets; ``"keep"``: the policy's.
+            the task's targets; ``"keep"``: the training planner's.
+        :param known_targets: score against the task's known targets (where the policy
+            has a ``state_correction``).
         """
         self.dynamics.compute_dtype = self.compute_dtype
         risk = self.risk_aversion if risk_aversion is None else risk_aversion
@@ -552,9 +462,12 @@ class MPCPolicy(BasePolicy):
         reward = functools.partial(self._env_reward, drop_margin=margin)
         keep = isinstance(target_lead, str) and target_lead == KEEP
         lead = self.target_lead if keep else check_target_lead(target_lead)
-        correction = self.state_correction
+        known = self.planner_settings.known_targets if known_targets is None else known_targets
+        correction = self.state_correction if known else None
         if lead is not None and correction is not None:  # no known targets: nothing to lead
-            self._check_supported_planning({"target_lead": lead})
+            if not accepts_keyword(correction, "lead"):
+                raise ValueError(f"target_lead={lead} needs a state_correction with a lead "
+                                 f"keyword, and {correction!r} has none")  # fmt: skip
             correction = functools.partial(correction, lead=lead)
         return rollout_returns(
             self.dynamics, reward, obs, actions, self.ensemble_size,
@@ -584,11 +497,11 @@ class MPCPolicy(BasePolicy):
         mean = self._warm_start(state, episode_start, obs.shape[0])
         mean_t = torch.as_tensor(mean, device=self.device)
         planner, evaluate = self.planner, self.predicted_returns
-        if deterministic and self.deterministic_planning:
-            if self._deterministic_planner:
-                planner = self._deterministic_planner[0].to(self.device)
-                planner.deterministic_episode = self.planner.deterministic_episode
+        if deterministic and self.evaluation_scoring() != self.scoring():
             evaluate = functools.partial(self.predicted_returns, **self.evaluation_scoring())
+        if deterministic and self._deterministic_planner:
+            planner = self._deterministic_planner[0].to(self.device)
+            planner.deterministic_episode = self.planner.deterministic_episode
         actions, new_mean = planner.plan(obs, mean_t, evaluate, deterministic=deterministic)
         return actions, new_mean.cpu().numpy()
 

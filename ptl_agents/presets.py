@@ -1,4 +1,10 @@
-"""Named hyperparameter presets: keyword dicts for :class:`~ptl_agents.PTLAgent`.
+"""Named presets: grouped keyword dicts for :class:`~ptl_agents.PTLAgent`.
+
+Each preset is a dict of the agent's keywords: the top-level ones (``learning_rate``,
+``batch_size``, ``precision``, ...) and one dict per settings group (``model``,
+``fitting``, ``planner``, ``evaluation_planner``, ``collection``; see
+:mod:`ptl_agents.settings`), holding the fields the preset sets; the others take
+their defaults. ``evaluation_planner`` overlays ``planner``.
 
 ``PAPER`` is the paper's (and PDDM's) setting, meant for a GPU or a cluster, in
 float32. The others shrink it for 2 CPU cores; ``QUICK`` and ``CPU`` plan and
@@ -11,83 +17,100 @@ train in bfloat16 where the CPU multiplies it natively (``precision="auto"``):
 - ``CPU_FLOAT32``: ``CPU`` for CPUs without native bfloat16: fewer candidates in training.
 - ``TINY``: seconds, for tests and CI.
 
-Use them as ``PTLAgent("MPCPolicy", env, **QUICK, seed=0)`` and pair each with
-its suggested budget from :data:`TOTAL_TIMESTEPS`. Every key can be overridden.
+Use them as ``PTLAgent("MPCPolicy", env, **get_preset("quick"), seed=0)`` (a copy,
+which :func:`with_settings` updates group by group) and pair each with its suggested
+budget from :data:`TOTAL_TIMESTEPS`. This module imports nothing heavy: the ``ptl``
+command reads it at start.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 PAPER: dict[str, Any] = {
-    "planner": "mppi",
-    "horizon": 7,
-    "n_samples": 700,
-    "planner_kwargs": {"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
-    "ensemble_size": 3,
-    "net_arch": [250, 250],
     "learning_rate": 1e-3,
     "batch_size": 512,
-    "n_epochs": 40,
-    "n_random_rollouts": 100,
-    "random_rollout_length": 30,
-    "rollouts_per_iteration": 30,
-    "reinitialize_model": True,
     "precision": "float32",
-    # the paper's PDDM scores the model's predicted targets
-    "known_targets": False,
+    "model": {"ensemble_size": 3, "net_arch": [250, 250]},
+    "fitting": {"n_epochs": 40, "reinitialize_model": True},
+    "planner": {
+        "kind": "mppi",
+        "horizon": 7,
+        "n_samples": 700,
+        "kwargs": {"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
+        # the paper's PDDM scores the model's predicted targets
+        "known_targets": False,
+    },
     # evaluation plans as training does
-    "deterministic_planning": None,
+    "evaluation_planner": None,
+    "collection": {
+        "n_random_rollouts": 100,
+        "random_rollout_length": 30,
+        "rollouts_per_iteration": 30,
+    },  # fmt: skip
 }
 
-QUICK: dict[str, Any] = {
-    **PAPER,
-    # as CPU's (below): the shipped source was trained with it, and the demo plans with it
-    "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
-    "horizon": 5,
-    "n_samples": 200,
-    "n_random_rollouts": 10,
-    "rollouts_per_iteration": 3,
-    "n_initial_epochs": 20,
-    "n_epochs": 10,
-    "reinitialize_model": False,
+
+def with_settings(preset: dict[str, Any], **changes: Any) -> dict[str, Any]:
+    """A copy of ``preset`` with ``changes``: a group's dict updates that group's fields
+    (its ``kwargs`` key by key), anything else replaces the key."""
+    merged = copy.deepcopy(preset)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            group = merged[key]
+            for name, item in value.items():
+                if name in ("kwargs", "exploration_kwargs") and isinstance(item, dict):
+                    group[name] = {**group.get(name, {}), **item}
+                else:
+                    group[name] = item
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+QUICK: dict[str, Any] = with_settings(
+    PAPER,
     # bfloat16 matmuls where the CPU has them natively (AMX, AVX512-BF16), else float32
-    "precision": "auto",
-    "known_targets": True,
-}
+    precision="auto",
+    fitting={"n_initial_epochs": 20, "n_epochs": 10, "reinitialize_model": False},
+    # the kwargs as CPU's (below): the shipped source was trained with them, and the
+    # demo plans with them
+    planner={"horizon": 5, "n_samples": 200, "kwargs": {"sigma": 0.3}, "known_targets": True},
+    collection={"n_random_rollouts": 10, "rollouts_per_iteration": 3},
+)
 
-CPU: dict[str, Any] = {
-    **PAPER,
+CPU: dict[str, Any] = with_settings(
+    PAPER,
+    precision="auto",
+    # Training time grows with the data; the cap keeps an iteration's training near
+    # the time of its rollouts (about 15 s here) late in the run.
+    fitting={
+        "n_initial_epochs": 40,
+        "n_epochs": 20,
+        "max_gradient_steps": 1500,
+        "reinitialize_model": False,
+    },  # fmt: skip
     # PDDM's sigma 0.9 explores further than an early model can foresee: at 20 minutes
     # on Baoding-Big, sigma 0.3 held the balls in 30 % of evaluation episodes against
     # 15 % (2 seeds each; benchmarks/learning_speed.py --ablate, docs/results.md).
-    "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
-    "n_random_rollouts": 30,
-    "rollouts_per_iteration": 6,
-    "n_initial_epochs": 40,
-    "n_epochs": 20,
-    # Training time grows with the data; the cap keeps an iteration's training near
-    # the time of its rollouts (about 15 s here) late in the run.
-    "max_gradient_steps": 1500,
-    "reinitialize_model": False,
-    "precision": "auto",
-    "known_targets": True,
+    planner={"kwargs": {"sigma": 0.3}, "known_targets": True},
     # Evaluation plans safer than training explores: on the two 120-minute Baoding-Big
     # models a lower kappa (an average over more candidates: smaller, surer moves),
     # risk aversion 1 and the noise-free mean kept all 40 episodes (0.55 as trained)
     # and beat the hold pose's reward, at less rotation (docs/results.md).
-    "deterministic_planning": {
-        "risk_aversion": 1.0,
-        "planner_kwargs": {"kappa": 10.0, "include_mean": True},
-    },
-}
+    evaluation_planner={"risk_aversion": 1.0, "kwargs": {"kappa": 10.0, "include_mean": True}},
+    collection={"n_random_rollouts": 30, "rollouts_per_iteration": 6},
+)
 
 #: The ``cpu`` agent for the cube: MPPI sigma 0.15 in training and evaluation. On
 #: Cube-Big (40 minutes, 2 seeds, float32 on 2 AVX2 cores) it dropped the cube in 25 %
 #: of the evaluation episodes against the ``cpu`` preset's 65 %, at the same mean final
 #: score; planning a ``cpu`` model with sigma 0.3 instead of 0.15 drops far more
-#: (docs/results.md, session 21). Untested on Baoding, which keeps ``cpu``.
-CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "sigma": 0.15}}
+#: (docs/results.md, "Cube-Big: a second seed, and a smaller noise scale stops most
+#: drops"; benchmarks/results/2026-12-18_cube_big_sigma015_40min). Untested on Baoding,
+#: which keeps ``cpu``.
+CPU_CUBE: dict[str, Any] = with_settings(CPU, planner={"kwargs": {"sigma": 0.15}})
 
 #: The ``cpu`` agent for CPUs that compute in float32 (no AMX or AVX512-BF16). There
 #: planning is about 80 % of a ``cpu`` step, so training plans with N=200 candidates
@@ -98,52 +121,48 @@ CPU_CUBE: dict[str, Any] = {**CPU, "planner_kwargs": {**CPU["planner_kwargs"], "
 #: steps). Evaluation plans as ``cpu`` does at N=700 but with kappa 15, chosen on
 #: held-out episodes: rotation 0.37-0.45 where kappa 10 gave 0.23-0.29, and the
 #: paper's RT in 65-80 % of the episodes, at 0.80-0.90 drop-free against 0.90-1.00, so
-#: the mean reward is lower (a drop costs about -500; docs/results.md, sessions 34-35).
-#: Since session 43 it also restarts six short training rollouts per iteration from the
+#: the mean reward is lower (a drop costs about -500; docs/results.md, "Exploration
+#: noise on the executed actions" and "The noise's size, and the evaluation kappa
+#: chosen on held-out episodes"; benchmarks/results/2026-12-20_action_noise_size).
+#: Since 2026-12-22 it also restarts six short training rollouts per iteration from the
 #: states before real drops (noise std 0.3 on them), and evaluates toward Baoding
 #: targets that lead the balls by at most 0.5 rad (``target_lead``, chosen on the
-#: benchmark episodes): on the two 120-minute models trained so (session 42) the lead
-#: turned them 0.02-0.17 more at about as many kept episodes, and one of them met the
-#: Baoding bar (rotation >= 0.5 at >= 0.8 drop-free) on both held-out sets. The
-#: restarts alone did not beat the preset (sessions 40 and 42): they are here because
-#: the only models measured with the lead were trained with them.
-CPU_FLOAT32: dict[str, Any] = {
-    **CPU,
-    "n_samples": 200,
-    "precision": "float32",
-    "member_batches": "independent",
-    "action_noise": 0.1,
-    "pre_drop_restarts": 6,
-    "pre_drop_restart_steps": 10,
-    "pre_drop_restart_noise": 0.3,
-    "deterministic_planning": {
-        **CPU["deterministic_planning"],
-        "n_samples": 700,
-        "planner_kwargs": {**CPU["deterministic_planning"]["planner_kwargs"], "kappa": 15.0},
-        "target_lead": 0.5,
-    },
-}
+#: benchmark episodes): on the two 120-minute models trained so the lead turned them
+#: 0.02-0.17 more at about as many kept episodes, and one of them met the Baoding bar
+#: (rotation >= 0.5 at >= 0.8 drop-free) on both held-out sets
+#: (benchmarks/results/2026-12-22_target_lead). The restarts alone did not beat the
+#: preset (benchmarks/results/2026-12-22_pre_drop_restarts and
+#: 2026-12-22_restart_noise): they are here because the only models measured with the
+#: lead were trained with them.
+CPU_FLOAT32: dict[str, Any] = with_settings(
+    CPU,
+    precision="float32",
+    fitting={"member_batches": "independent"},
+    planner={"n_samples": 200},
+    evaluation_planner={"n_samples": 700, "kwargs": {"kappa": 15.0}, "target_lead": 0.5},
+    collection={
+        "action_noise": 0.1,
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "pre_drop_restart_noise": 0.3,
+    },  # fmt: skip
+)
 
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
 #: --preset cpu_transfer`` gives every row the same target iterations and transfers
 #: from the shipped ``baoding-big`` source instead of training one (see
 #: :data:`ptl_agents.experiments.EQUAL_ITERATIONS`).
-CPU_TRANSFER: dict[str, Any] = dict(CPU)
+CPU_TRANSFER: dict[str, Any] = copy.deepcopy(CPU)
 
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.
-TINY: dict[str, Any] = {
-    **PAPER,
-    "horizon": 2,
-    "n_samples": 16,
-    "ensemble_size": 2,
-    "net_arch": [16, 16],
-    "batch_size": 64,
-    "n_epochs": 2,
-    "n_random_rollouts": 2,
-    "random_rollout_length": 5,
-    "rollouts_per_iteration": 1,
-    "reinitialize_model": False,
-}
+TINY: dict[str, Any] = with_settings(
+    PAPER,
+    batch_size=64,
+    model={"ensemble_size": 2, "net_arch": [16, 16]},
+    fitting={"n_epochs": 2, "reinitialize_model": False},
+    planner={"horizon": 2, "n_samples": 16},
+    collection={"n_random_rollouts": 2, "random_rollout_length": 5, "rollouts_per_iteration": 1},
+)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": PAPER,
@@ -170,29 +189,23 @@ TOTAL_TIMESTEPS: dict[str, int] = {
 def evaluation_planner(settings: dict[str, Any]) -> dict[str, Any]:
     """``n_samples``, ``planner_kwargs`` and, where there is one, ``target_lead`` that
     ``deterministic=True`` plans with, given a preset's or config's keys (its
-    ``deterministic_planning`` merged over them). ``target_lead`` is absent without a
-    lead, so what is keyed on these settings without one stays as it was."""
-    overlay = settings.get("deterministic_planning") or {}
-    planner = {
-        "n_samples": overlay.get("n_samples", settings["n_samples"]),
-        "planner_kwargs": {**settings["planner_kwargs"], **overlay.get("planner_kwargs", {})},
+    ``evaluation_planner`` overlaid on its ``planner``), as
+    :class:`~ptl_agents.GroundTruthPolicy` takes them. ``target_lead`` is absent
+    without a lead, so what is keyed on these settings without one stays as it was."""
+    planner = settings.get("planner") or {}
+    overlay = settings.get("evaluation_planner") or {}
+    found = {
+        "n_samples": overlay.get("n_samples", planner.get("n_samples", 700)),
+        "planner_kwargs": {**planner.get("kwargs", {}), **overlay.get("kwargs", {})},
     }
-    lead = overlay.get("target_lead", settings.get("target_lead"))  # None: the task's
+    lead = overlay.get("target_lead", planner.get("target_lead"))  # None: the task's
     if lead is not None:
-        planner["target_lead"] = lead
-    return planner
+        found["target_lead"] = lead
+    return found
 
 
 def get_preset(name: str) -> dict[str, Any]:
     """A copy of a preset's keywords (so callers may edit it)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-    preset = dict(PRESETS[name])
-    preset["planner_kwargs"] = dict(preset["planner_kwargs"])
-    preset["net_arch"] = list(preset["net_arch"])
-    if preset.get("deterministic_planning"):
-        overlay = dict(preset["deterministic_planning"])
-        if "planner_kwargs" in overlay:
-            overlay["planner_kwargs"] = dict(overlay["planner_kwargs"])
-        preset["deterministic_planning"] = overlay
-    return preset
+    return copy.deepcopy(PRESETS[name])

@@ -45,7 +45,8 @@ class PretrainedAgent:
     training: dict[str, Any] = field(default_factory=dict)  # command, minutes, steps, seed
     evaluation: list[dict[str, Any]] = field(default_factory=list)  # rows beside hold pose
     notes: str = ""
-    #: The agent's constructor keywords (network, planner, ...), readable without loading.
+    #: The agent's settings (:meth:`PTLAgent.settings`, grouped; an entry written
+    #: before the groups has the flat keywords of then), readable without loading.
     hyperparameters: dict[str, Any] = field(default_factory=dict)
 
 
@@ -117,14 +118,18 @@ def load_pretrained(
 def pretrained_agent_kwargs(
     name: str, directory: str | pathlib.Path | None = None
 ) -> dict[str, Any]:
-    """The constructor keywords of agent ``name`` (e.g. to check a preset against it)."""
+    """The settings of agent ``name``, grouped as :class:`~ptl_agents.PTLAgent` takes
+    them (e.g. to check a preset against it); a flat entry of before the groups is
+    read through :func:`~ptl_agents.settings.regroup` (its values as recorded)."""
+    from ptl_agents.settings import regroup
+
     registry = read_registry(directory)
     if name not in registry:
         known = ", ".join(sorted(registry)) or "none"
         raise KeyError(f"no pretrained agent {name!r}; registered: {known}")
     if registry[name].hyperparameters:
-        return dict(registry[name].hyperparameters)
-    return load_pretrained(name, directory=directory)._hyperparameters()
+        return regroup(registry[name].hyperparameters)
+    return load_pretrained(name, directory=directory).settings().to_dict()
 
 
 def describe(directory: str | pathlib.Path | None = None) -> str:
@@ -153,13 +158,15 @@ def describe(directory: str | pathlib.Path | None = None) -> str:
     return "\n".join(lines).rstrip()
 
 
-def _as_json(hyperparameters: dict[str, Any]) -> dict[str, Any]:
-    """``hyperparameters`` as plain JSON values; an ``ActionNoise`` object (what a
-    transfer inherits) is recorded by its description."""
-    noise = hyperparameters.get("action_noise")
-    if noise is not None and not isinstance(noise, int | float):
-        hyperparameters = {**hyperparameters, "action_noise": repr(noise)}
-    return json.loads(json.dumps(hyperparameters))
+def _as_json(agent: PTLAgent) -> dict[str, Any]:
+    """The agent's settings as plain JSON values; an ``ActionNoise`` object of its own
+    (not one that ``collection.action_noise`` describes) is recorded by its repr."""
+    settings = agent.settings().to_dict()
+    if callable(settings["learning_rate"]):
+        settings["learning_rate"] = repr(settings["learning_rate"])
+    if agent.action_noise is not None and not agent.collection.action_noise:
+        settings["action_noise"] = repr(agent.action_noise)
+    return json.loads(json.dumps(settings))
 
 
 def register(
@@ -194,9 +201,7 @@ def register(
     from ptl_agents.ptl import PTLAgent, read_replay_buffer
 
     # everything that can fail comes before a shipped file is replaced
-    hyperparameters = _as_json(
-        PTLAgent.load(run_folder / "agent.zip", device="cpu")._hyperparameters()
-    )
+    hyperparameters = _as_json(PTLAgent.load(run_folder / "agent.zip", device="cpu"))
     env = gym.make(env_id)
     buffer = read_replay_buffer(buffer_file(run_folder), env.observation_space,
                                 env.action_space, "cpu")  # fmt: skip

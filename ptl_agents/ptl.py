@@ -1,16 +1,19 @@
 """PTLAgent: PDDM's model-based agent (paper Sec. III-D/E) with the stable-baselines3 interface.
 
 ``learn()`` runs Algorithm 2 of the paper without the transfer parts: first
-``n_random_rollouts`` rollouts of ``random_rollout_length`` steps with PDDM's
-random velocity exploration (stored as truncated), then model training, then
-iterations of ``rollouts_per_iteration`` MPC rollouts, each followed by
-training the model on all the data.
+``collection.n_random_rollouts`` rollouts of ``collection.random_rollout_length``
+steps with PDDM's random velocity exploration (stored as truncated), then model
+training, then iterations of ``collection.rollouts_per_iteration`` MPC rollouts, each
+followed by training the model on all the data. The settings are grouped by concept
+(:mod:`ptl_agents.settings`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
+import inspect
 import io
 import json
 import math
@@ -19,7 +22,7 @@ import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,11 +38,12 @@ from stable_baselines3.common.noise import (
 )
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.drop_risk import check_lookahead, drop_labels
+from ptl_agents.experimental import PLANNING_FIELDS, ExperimentalSettings
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.metrics import (
     EpisodeMetrics,
@@ -49,20 +53,28 @@ from ptl_agents.metrics import (
     success_thresholds,
     summarize,
 )
-from ptl_agents.models import (
-    MEMBER_BATCHES,
-    NORMALIZER_UPDATES,
-    PROGRESSIVE_METHODS,
-    TRANSFER_METHODS,
-    WEIGHT_INITS,
-    fit_dynamics,
-    successor_index,
-)
+from ptl_agents.models import PROGRESSIVE_METHODS, fit_dynamics, successor_index
 from ptl_agents.planners import RewardFn
-from ptl_agents.policies import KEEP, MPCPolicy, check_planning, check_target_lead
+from ptl_agents.policies import KEEP, MPCPolicy
 from ptl_agents.precision import check_precision, describe_precision
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
-from ptl_agents.restarts import PreDropStates, check_lookback
+from ptl_agents.restarts import PreDropStates
+from ptl_agents.settings import (
+    FLAT_KEYS,
+    REMOVED,
+    TOP_LEVEL_KEYS,
+    TRANSFER_RESETS,
+    AgentSettings,
+    CollectionSettings,
+    FittingSettings,
+    ModelSettings,
+    PlannerSettings,
+    Settings,
+    TransferSettings,
+    evaluation_settings,
+    flat_key_error,
+    regroup,
+)
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
@@ -83,146 +95,99 @@ def held_out_rows(trajectory: np.ndarray) -> np.ndarray:
 DROP_RISK_STEPS = 300
 
 
-#: The keywords a transfer that reuses the source's networks (ptl, pnn, pnn_v1,
-#: finetune) must share with the source.
+#: The groups a transfer that reuses the source's networks (ptl, pnn, pnn_v1,
+#: finetune) must share with the source: these fields of ``model``.
 SOURCE_NETWORK_KEYS = ("ensemble_size", "net_arch")
+#: The agent's attributes of the flat settings of before the groups, read from an old
+#: checkpoint (the agent's own copies of the policy's ``planner``, ``horizon``,
+#: ``n_samples`` and ``ensemble_size`` are dropped: the policy's are the settings).
+_FLAT_ATTRIBUTES = (
+    "planner", "horizon", "n_samples", "ensemble_size", "n_epochs", "n_initial_epochs",
+    "max_gradient_steps", "reinitialize_model", "refit_every", "refit_epochs",
+    "shrink_perturb_every", "shrink_perturb_mix", "n_random_rollouts",
+    "random_rollout_length", "rollouts_per_iteration", "random_phase_in_steps",
+    "random_steps_per_iteration", "pre_drop_restarts", "pre_drop_lookback",
+    "pre_drop_restart_steps", "pre_drop_restart_noise", "symmetry_augmentation",
+    "train_noise", "loss_horizon", "member_batches", "pre_drop_weight", "normalizer_update",
+    "known_targets", "exploration_kwargs",
+)  # fmt: skip
+_POLICY_COPIES = ("planner", "horizon", "n_samples", "ensemble_size")
+#: The policy keywords of the flat settings, and MPCPolicy's defaults of then where
+#: they differed from the agent's (a checkpoint without the key was built with it).
+_FLAT_POLICY_KEYS = (
+    "ensemble_size", "net_arch", "planner", "horizon", "n_samples", "planner_kwargs",
+    "weight_init", "risk_aversion", "drop_risk_weight", "drop_risk_lookahead",
+    "drop_risk_classifier", "drop_margin", "target_lead", "deterministic_planning",
+)  # fmt: skip
+_FLAT_POLICY_DEFAULTS = {"weight_init": "torch"}
+#: The agent's attributes that hold its settings; a checkpoint saves them as plain
+#: values under ``grouped_settings`` instead (see :meth:`PTLAgent.save`).
+_SETTINGS_ATTRIBUTES = ("model_settings", "fitting", "planner_settings", "evaluation_planner",
+                        "collection", "experimental", "termination_penalty")  # fmt: skip
+
+
+def _plain_value(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def describe_action_noise(noise: Any) -> tuple[float, float] | None:
+    """``(std, correlation)`` of a noise that ``collection.action_noise`` and
+    ``experimental.action_noise_correlation`` build (zero-mean Gaussian, or the
+    Ornstein-Uhlenbeck process with dt 1), else None (an ActionNoise of one's own)."""
+    if isinstance(noise, VectorizedActionNoise):
+        noise = noise.base_noise
+    if isinstance(noise, OrnsteinUhlenbeckActionNoise):
+        sigma = np.asarray(noise._sigma, dtype=float)
+        if noise._dt != 1.0 or np.any(noise._mu != 0) or sigma.size == 0:
+            return None
+        rho = 1.0 - float(noise._theta)
+        if not 0 < rho < 1 or np.any(sigma != sigma.flat[0]):
+            return None
+        std = float(sigma.flat[0]) / math.sqrt(1.0 - rho**2)
+        return float(f"{std:.12g}"), float(f"{rho:.12g}")
+    if type(noise) is NormalActionNoise:
+        sigma = np.asarray(noise._sigma, dtype=float)
+        if sigma.size and not np.any(noise._mu != 0) and np.all(sigma == sigma.flat[0]):
+            return float(sigma.flat[0]), 0.0
+    return None
 
 
 class PTLAgent(OffPolicyAlgorithm):
     """Model-based RL with an ensemble dynamics model and MPPI (PDDM; PTL paper Alg. 2).
 
+    The settings come in groups (:mod:`ptl_agents.settings`), each its dataclass or a
+    dict of some of its fields (the others take their defaults); :meth:`settings`
+    returns them all, and a transfer keeps them.
+
     :param policy: ``"MPCPolicy"`` or the class.
     :param env: the environment (a Gymnasium env, a VecEnv or an env id).
-    :param planner: ``"mppi"`` (paper), ``"cem"`` or ``"random"``.
-    :param horizon: planning horizon H (paper: 7).
-    :param n_samples: candidate sequences N per step (paper: 700 Baoding, 1000 cube).
-    :param planner_kwargs: MPPI: ``kappa`` (20), ``sigma`` (0.9), ``beta`` (0.6);
-        CEM: ``n_elites``, ``n_iterations``, ``sigma``, ``alpha``.
-    :param ensemble_size: ensemble members E (paper: 3).
-    :param net_arch: hidden layers of each member (paper: [250, 250]).
     :param learning_rate: Adam's learning rate (paper: 1e-3), or an SB3 schedule.
     :param batch_size: model minibatch size (paper: 512).
-    :param n_epochs: training epochs per iteration (paper: 40).
-    :param n_initial_epochs: epochs of the first training (after the random rollouts);
-        ``None`` means ``n_epochs``.
-    :param max_gradient_steps: cap on the gradient steps of one training; ``None``: no cap.
-    :param reinitialize_model: re-initialize the model (and optimizer) before each
-        training, as PDDM does by default; False warm-starts from the last model.
-    :param refit_every: k > 0: with a warm-started model the trainings numbered k, 2k,
-        ... (the first is 0) are fresh fits instead (re-initialized weights, refitted
-        normalizer, new optimizer at the learning-rate schedule's start,
-        ``refit_epochs`` epochs of the whole buffer, no step cap), as
-        :meth:`refit_model` does after a run; 0 never refits. A periodic reset: a
-        warm model fits its buffer worse than a fresh one (docs/results.md).
-    :param refit_epochs: epochs of each periodic fresh fit (``refit_every``).
-    :param shrink_perturb_every: k > 0: before the warm-started trainings numbered k,
-        2k, ... the model's weights move a share ``shrink_perturb_mix`` of the way to
-        a fresh initialization (shrink and perturb, Ash & Adams 2020), then train as
-        usual: a partial reset at no extra gradient steps, where ``refit_every``'s
-        fresh fits cost a full fit each; 0 never does.
-    :param shrink_perturb_mix: share of fresh weights mixed in, in (0, 1] (0.2).
-    :param n_random_rollouts: random-exploration rollouts before the first training (100).
-    :param random_rollout_length: steps of each random rollout (30).
-    :param rollouts_per_iteration: MPC rollouts between two trainings (paper: 30).
-    :param random_phase_in_steps: the random phase lasts ``n_random_rollouts *
-        random_rollout_length`` steps, a dropped rollout restarting (PDDM's sampler);
-        False counts rollouts, so early drops shorten it (the old behaviour).
-    :param random_steps_per_iteration: random-exploration steps added to every
-        iteration before its MPC rollouts (PDDM adds a few; default 0).
-    :param pre_drop_restarts: rollouts added to every iteration (before its MPC
-        rollouts) that start again from a state the training rollouts passed through a
-        few steps before one of their real drops (``env.reset(options={"snapshot":
-        ...})``, see :mod:`ptl_agents.restarts`), and plan from there as training does
-        for at most ``pre_drop_restart_steps`` steps: data on what other actions do where
-        the drops are decided. Needs envs with ``snapshot()`` (the ``ptl_gym`` envs).
-        Their steps count as env steps; their partial episodes stay out of the rollout
-        statistics. 0: none (PDDM).
-    :param pre_drop_lookback: ``(nearest, farthest)`` steps before a drop from which a
-        restart may start, drawn uniformly ((3, 8): the window where recoveries exist).
-    :param pre_drop_restart_steps: steps of a restart rollout at most (it ends earlier
-        at a drop or at the episode's step limit).
-    :param pre_drop_restart_noise: the std of the Gaussian noise on the restarts'
-        executed actions (on [-1, 1], clipped), in place of ``action_noise``: the
-        planner's choices plus wider deviations of the size of its candidates' (sigma),
-        so the model sees from those states what actions other than the plan do. None:
-        the restarts explore as the training rollouts do.
-    :param symmetry_augmentation: train on each transition and its images under the
-        task's ``observation_symmetries`` (Baoding with equal balls: the ball swap,
-        which doubles the data; none for the cube or unequal balls).
-    :param train_noise: Gaussian noise added to each minibatch's observations, actions
-        and state changes, as a fraction of each dimension's std (PDDM: 0.01).
-    :param loss_horizon: steps of the training loss: 1 is eq. 7 (each transition
-        predicted from its true state); H > 1 also rolls the model open-loop from each
-        transition through the next H - 1 of its trajectory and charges every
-        predicted step, so the model is trained on the compounding errors that
-        planning over a horizon meets. A gradient step costs about H times as much.
-    :param member_batches: ``"shared"`` (PDDM: every member trains on the same
-        minibatches, so the members differ only by their initial weights) or
-        ``"independent"`` (each member shuffles the data on its own, PETS-like).
-    :param pre_drop_weight: weight in the model's loss of the transitions that end
-        within ``drop_risk_lookahead`` steps of a real drop (the last one included),
-        against 1 for every other: they are a few percent of the buffer, and the states
-        where the planner most needs the model to rank a recovery (1: all alike, eq. 7).
-    :param weight_init: ``"xavier"`` (PDDM: Glorot-uniform weights, zero biases) or
-        ``"torch"`` (``nn.Linear``'s default).
-    :param normalizer_update: how each training updates the normalizer: ``"refit"``,
-        ``"preserve"`` (refit, and re-express the warm-started weights so the model
-        computes the same function) or ``"freeze"`` (keep the first fit, or the last
-        fresh fit's); ``None``:
-        ``"refit"`` with ``reinitialize_model``, else ``"preserve"``.
-    :param known_targets: score planned states against the targets the task knows
-        exactly (Baoding: from the step and the predicted wrist), not the model's
-        predicted targets; False scores the prediction (the paper's PDDM).
-    :param risk_aversion: k of the planner's ``mean - k * std`` over members' returns
-        (0: the paper's mean).
-    :param drop_risk_weight: w > 0 learns a drop-risk classifier on the buffer's real
-        drops at every training and adds ``-w * termination_penalty * p(drop within
-        drop_risk_lookahead steps)`` per predicted state (see :mod:`ptl_agents.drop_risk`).
-    :param drop_risk_lookahead: steps ahead within which a drop counts (5).
-    :param drop_risk_classifier: keep the classifier at ``drop_risk_weight=0`` (an agent
-        set to plan without its learned drop risk); None: iff ``drop_risk_weight > 0``.
-    :param drop_margin: the planner's safety margin (m): a predicted ball (or cube) this
-        far above the task's drop height already counts as dropped; 0: the env's own
-        reward (see :class:`~ptl_agents.MPCPolicy`).
-    :param target_lead: None (default): the planner scores against the task's targets.
-        A number (rad): against targets that start this far ahead of where the balls
-        have turned to and move at the task's pace (Baoding with ``known_targets``):
-        balls that fell behind go on turning instead of making up the lost angle.
-        The env's reward, score and rotation are unchanged. Needs ``known_targets``;
-        no effect on a task without known targets (the cube), like ``known_targets``.
-    :param deterministic_planning: what ``predict(..., deterministic=True)`` (evaluation)
-        plans with instead: ``n_samples``, ``planner_kwargs`` (merged), ``risk_aversion``,
-        ``drop_risk_weight``, ``drop_margin`` and ``target_lead``; training rollouts keep
-        the settings above. E.g. the ``cpu`` preset explores with kappa 20 and evaluates
-        risk-averse (see :class:`~ptl_agents.MPCPolicy`). None: the same settings in both.
-    :param exploration_kwargs: keywords of :class:`~ptl_agents.VelocityExploration`.
-    :param action_noise: noise added to the planned actions of the training rollouts
-        (SB3's convention: an :class:`~stable_baselines3.common.noise.ActionNoise`, reset
-        at each episode's end), then clipped to the action box; a number s > 0 is
-        Gaussian noise of std s on every coordinate of the [-1, 1] actions. The planner
-        plans from the real states either way; evaluation (``deterministic=True``) and
-        the random phase are never noised. None or 0: none (PDDM).
-    :param action_noise_correlation: with a number ``action_noise`` s, the noise's
-        correlation from one step to the next, rho in [0, 1): an Ornstein-Uhlenbeck
-        (AR(1)) process ``x' = rho x + s sqrt(1 - rho^2) eps`` whose steady std is s,
-        restarted at 0 each episode. 0: white Gaussian noise.
-    :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward`` or
-        ``(reward, terminated)`` on torch tensors. Default: the env's task's, taken once
-        through ``env.get_attr("task")`` (or the env's own ``reward_fn``).
-    :param termination_penalty: planner penalty per step after a predicted termination;
-        default: the task's ``drop_penalty`` if it has one, else the terminating
-        step's reward is repeated.
     :param buffer_size: replay capacity in steps (per env).
+    :param model: :class:`~ptl_agents.settings.ModelSettings`: members, layers, init.
+    :param fitting: :class:`~ptl_agents.settings.FittingSettings`: epochs, step cap,
+        warm start or re-initialization, fresh fits, training noise, minibatches.
+    :param planner: :class:`~ptl_agents.settings.PlannerSettings` of the training
+        rollouts: kind, horizon, candidates, the planner's ``kwargs``, risk aversion,
+        known targets, target lead.
+    :param evaluation_planner: what ``predict(..., deterministic=True)`` plans with: a
+        ``PlannerSettings``, a dict overlaying ``planner``'s fields (e.g. ``{"kwargs":
+        {"kappa": 10.0}, "risk_aversion": 1.0}``), or None (as training).
+    :param collection: :class:`~ptl_agents.settings.CollectionSettings`: random phase,
+        rollouts per iteration, action noise, exploration, pre-drop restarts.
+    :param experimental: :class:`~ptl_agents.experimental.ExperimentalSettings`.
+    :param action_noise: an SB3 ``ActionNoise`` on the training rollouts' actions (reset
+        at each episode's end), in place of ``collection.action_noise``'s Gaussian.
+    :param reward_fn: batched ``reward_fn(obs, action, next_obs)`` returning ``reward``
+        or ``(reward, terminated)`` on torch tensors; default: the env's task's
+        (``env.get_attr("task")``) or the env's own ``reward_fn``.
+    :param termination_penalty: planner penalty per step after a predicted termination;
+        None: the task's ``drop_penalty``, else the terminating step's reward repeated.
     :param replay_buffer_class: a :class:`~ptl_agents.buffers.TrajectoryReplayBuffer`
-        subclass.
-    :param replay_buffer_kwargs: its extra keywords.
-    :param policy_kwargs: extra keywords of the policy.
-    :param precision: ``"float32"`` (default), ``"bfloat16"`` or ``"auto"``: the dtype of
-        the model's matmuls in planning and training (see :mod:`ptl_agents.precision`).
-        ``"auto"`` picks bfloat16 where the hardware multiplies it natively (AMX or
-        AVX512-BF16 CPUs, bf16-capable CUDA devices). States, rewards, returns, the MPPI
-        weights and the saved weights stay float32, so an agent trained in one
-        precision loads and plans in the other (``PTLAgent.load(..., precision=...)``).
+        subclass; ``replay_buffer_kwargs``: its extra keywords.
+    :param policy_kwargs: extra keywords of the policy (``optimizer_kwargs``, ...).
+    :param precision: ``"float32"``, ``"bfloat16"`` or ``"auto"``: the dtype of the
+        model's matmuls (:mod:`ptl_agents.precision`); the saved weights stay float32.
     :param tensorboard_log: TensorBoard log folder (None: no logging).
     :param verbose: 0 quiet, 1 per-iteration tables, 2 debug.
     :param seed: seed of everything random (envs, model init, planner, exploration).
@@ -238,52 +203,19 @@ class PTLAgent(OffPolicyAlgorithm):
         self,
         policy: str | type[MPCPolicy],
         env: GymEnv | str | None,
-        planner: str = "mppi",
-        horizon: int = 7,
-        n_samples: int = 700,
-        planner_kwargs: dict[str, Any] | None = None,
-        ensemble_size: int = 3,
-        net_arch: Sequence[int] = (250, 250),
-        learning_rate: float | Any = 1e-3,
+        *,
+        learning_rate: float | Schedule = 1e-3,
         batch_size: int = 512,
-        n_epochs: int = 40,
-        n_initial_epochs: int | None = None,
-        max_gradient_steps: int | None = None,
-        reinitialize_model: bool = True,
-        refit_every: int = 0,
-        refit_epochs: int = 40,
-        shrink_perturb_every: int = 0,
-        shrink_perturb_mix: float = 0.2,
-        n_random_rollouts: int = 100,
-        random_rollout_length: int = 30,
-        rollouts_per_iteration: int = 30,
-        random_phase_in_steps: bool = True,
-        random_steps_per_iteration: int = 0,
-        pre_drop_restarts: int = 0,
-        pre_drop_lookback: tuple[int, int] = (3, 8),
-        pre_drop_restart_steps: int = 15,
-        pre_drop_restart_noise: float | None = None,
-        symmetry_augmentation: bool = True,
-        train_noise: float = 0.01,
-        loss_horizon: int = 1,
-        member_batches: str = "shared",
-        pre_drop_weight: float = 1.0,
-        weight_init: str = "xavier",
-        normalizer_update: str | None = None,
-        known_targets: bool = True,
-        risk_aversion: float = 0.0,
-        drop_risk_weight: float = 0.0,
-        drop_risk_lookahead: int = 5,
-        drop_risk_classifier: bool | None = None,
-        drop_margin: float = 0.0,
-        target_lead: float | None = None,
-        deterministic_planning: dict[str, Any] | None = None,
-        exploration_kwargs: dict[str, Any] | None = None,
-        action_noise: ActionNoise | float | None = None,
-        action_noise_correlation: float = 0.0,
+        buffer_size: int = 200_000,
+        model: ModelSettings | dict[str, Any] | None = None,
+        fitting: FittingSettings | dict[str, Any] | None = None,
+        planner: PlannerSettings | dict[str, Any] | None = None,
+        evaluation_planner: PlannerSettings | dict[str, Any] | None = None,
+        collection: CollectionSettings | dict[str, Any] | None = None,
+        experimental: ExperimentalSettings | dict[str, Any] | None = None,
+        action_noise: ActionNoise | None = None,
         reward_fn: RewardFn | None = None,
         termination_penalty: float | None = None,
-        buffer_size: int = 200_000,
         replay_buffer_class: type[TrajectoryReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -294,114 +226,39 @@ class PTLAgent(OffPolicyAlgorithm):
         device: torch.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        checks = {
-            "horizon": horizon,
-            "n_samples": n_samples,
-            "ensemble_size": ensemble_size,
-            "batch_size": batch_size,
-            "n_epochs": n_epochs,
-            "random_rollout_length": random_rollout_length,
-            "rollouts_per_iteration": rollouts_per_iteration,
-            "buffer_size": buffer_size,
-            "loss_horizon": loss_horizon,
-            "refit_epochs": refit_epochs,
-            "pre_drop_restart_steps": pre_drop_restart_steps,
-        }
-        # a bool is an int to Python, but True is no count of anything
-        bad = {k: v for k, v in checks.items()
-               if isinstance(v, bool) or int(v) != v or v < 1}  # fmt: skip
-        for name, value in (
-            ("n_random_rollouts", n_random_rollouts),
-            ("random_steps_per_iteration", random_steps_per_iteration),
-            ("refit_every", refit_every),
-            ("shrink_perturb_every", shrink_perturb_every),
-            ("pre_drop_restarts", pre_drop_restarts),
-        ):
-            if isinstance(value, bool) or int(value) != value or value < 0:
-                bad[name] = value
-        if bad:
-            raise ValueError(f"these settings must be whole numbers >= 1 (>= 0 for "
-                             f"n_random_rollouts, random_steps_per_iteration, "
-                             f"refit_every, shrink_perturb_every, pre_drop_restarts): "
-                             f"{bad}")  # fmt: skip
-        for name, every in (("refit_every", refit_every),
-                            ("shrink_perturb_every", shrink_perturb_every)):  # fmt: skip
-            if every and reinitialize_model:
-                raise ValueError(f"{name} > 0 needs reinitialize_model=False: a model "
-                                 "re-initialized at every training is always fresh")  # fmt: skip
-        if (
-            isinstance(shrink_perturb_mix, bool)
-            or not isinstance(shrink_perturb_mix, int | float)
-            or not 0 < shrink_perturb_mix <= 1
-        ):
-            raise ValueError(f"shrink_perturb_mix must be a number in (0, 1], "
-                             f"got {shrink_perturb_mix!r}")  # fmt: skip
-        lookback = check_lookback(pre_drop_lookback)
-        if pre_drop_restart_noise is not None and (
-            isinstance(pre_drop_restart_noise, bool)
-            or not isinstance(pre_drop_restart_noise, int | float)
-            or not math.isfinite(pre_drop_restart_noise)
-            or pre_drop_restart_noise < 0
-        ):
-            raise ValueError(f"pre_drop_restart_noise must be None (the training noise) or a "
-                             f"finite number >= 0 (the std on the [-1, 1] actions), "
-                             f"got {pre_drop_restart_noise!r}")  # fmt: skip
-        if not math.isfinite(train_noise) or train_noise < 0:
-            raise ValueError(f"train_noise must be a finite number >= 0, got {train_noise}")
-        if (
-            isinstance(pre_drop_weight, bool)
-            or not isinstance(pre_drop_weight, int | float)
-            or not math.isfinite(pre_drop_weight)
-            or pre_drop_weight <= 0
-        ):
-            raise ValueError(f"pre_drop_weight must be a finite number > 0 (1: every "
-                             f"transition weighs the same), got {pre_drop_weight!r}")  # fmt: skip
-        if weight_init not in WEIGHT_INITS:
-            raise ValueError(f"weight_init must be one of {WEIGHT_INITS}, got {weight_init!r}")
-        if member_batches not in MEMBER_BATCHES:
-            raise ValueError(f"member_batches must be one of {MEMBER_BATCHES}, "
-                             f"got {member_batches!r}")  # fmt: skip
-        if normalizer_update is not None and normalizer_update not in NORMALIZER_UPDATES:
-            raise ValueError(f"normalizer_update must be None or one of {NORMALIZER_UPDATES}, "
-                             f"got {normalizer_update!r}")  # fmt: skip
-        check_precision(precision)
+        settings = AgentSettings(
+            learning_rate=learning_rate, batch_size=batch_size, buffer_size=buffer_size,
+            precision=precision, termination_penalty=termination_penalty, model=model,
+            fitting=fitting, planner=planner, evaluation_planner=evaluation_planner,
+            collection=collection, experimental=experimental,
+        )  # fmt: skip
+        if action_noise is not None and not isinstance(action_noise, ActionNoise):
+            raise TypeError(
+                f"action_noise must be an ActionNoise or None (a std goes to "
+                f"collection.action_noise), got {type(action_noise).__name__}"
+            )
+        if action_noise is not None and settings.collection.action_noise:
+            raise ValueError("give the action noise once: an ActionNoise as action_noise, or "
+                             "a std as collection.action_noise")  # fmt: skip
         buffer_class = replay_buffer_class or TrajectoryReplayBuffer
         if not issubclass(buffer_class, TrajectoryReplayBuffer):
             raise TypeError(
                 f"replay_buffer_class must subclass TrajectoryReplayBuffer, got {buffer_class}"
             )
-        model_kwargs = {
-            "ensemble_size": int(ensemble_size),
-            "net_arch": [int(h) for h in net_arch],
-            "planner": planner,
-            "horizon": int(horizon),
-            "n_samples": int(n_samples),
-            "planner_kwargs": dict(planner_kwargs or {}),
-            "termination_penalty": termination_penalty,
-            "reward_fn": reward_fn,
-            "planner_seed": seed,
-            "precision": precision,
-            "weight_init": weight_init,
-            "risk_aversion": float(risk_aversion),
-            "drop_risk_weight": float(drop_risk_weight),
-            "drop_risk_lookahead": int(drop_risk_lookahead),
-            "drop_risk_classifier": drop_risk_classifier,
-            "drop_margin": float(drop_margin),
-            "target_lead": check_target_lead(target_lead),
-            "deterministic_planning": check_planning(deterministic_planning),
-        }
+        policy_settings = {"reward_fn": reward_fn, "planner_seed": seed, "precision": precision,
+                           "termination_penalty": termination_penalty}  # fmt: skip
         super().__init__(
             policy,
             env,
-            learning_rate,
-            buffer_size=int(buffer_size),
+            settings.learning_rate,
+            buffer_size=settings.buffer_size,
             learning_starts=0,
-            batch_size=int(batch_size),
+            batch_size=settings.batch_size,
             train_freq=(1, "episode"),
             gradient_steps=-1,
             replay_buffer_class=buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
-            policy_kwargs={**model_kwargs, **(policy_kwargs or {})},
+            policy_kwargs={**policy_settings, **(policy_kwargs or {})},
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
@@ -411,42 +268,13 @@ class PTLAgent(OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Box,),
         )
         self.checkpoint_format = CHECKPOINT_FORMAT
-        self.planner, self.horizon, self.n_samples = planner, int(horizon), int(n_samples)
-        self.ensemble_size = int(ensemble_size)
-        self.n_epochs = int(n_epochs)
-        self.n_initial_epochs = int(n_epochs if n_initial_epochs is None else n_initial_epochs)
-        self.max_gradient_steps = max_gradient_steps
-        self.reinitialize_model = bool(reinitialize_model)
-        self.refit_every = int(refit_every)
-        self.refit_epochs = int(refit_epochs)
-        self.shrink_perturb_every = int(shrink_perturb_every)
-        self.shrink_perturb_mix = float(shrink_perturb_mix)
-        self.n_random_rollouts = int(n_random_rollouts)
-        self.random_rollout_length = int(random_rollout_length)
-        self.rollouts_per_iteration = int(rollouts_per_iteration)
-        self.random_phase_in_steps = bool(random_phase_in_steps)
-        self.random_steps_per_iteration = int(random_steps_per_iteration)
-        self.pre_drop_restarts = int(pre_drop_restarts)
-        self.pre_drop_lookback = lookback
-        self.pre_drop_restart_steps = int(pre_drop_restart_steps)
-        self.pre_drop_restart_noise = (
-            None if pre_drop_restart_noise is None else float(pre_drop_restart_noise)
-        )
-        #: Rollouts restarted from pre-drop states so far (``pre_drop_restarts``).
+        self._use_settings(settings)
+        #: Rollouts restarted from pre-drop states so far (``collection.pre_drop_restarts``).
         self.restart_rollouts_done = 0
-        self.symmetry_augmentation = bool(symmetry_augmentation)
-        self.train_noise = float(train_noise)
-        self.loss_horizon = int(loss_horizon)
-        self.member_batches = member_batches
-        self.pre_drop_weight = float(pre_drop_weight)
-        self.normalizer_update = normalizer_update
-        self.known_targets = bool(known_targets)
-        self._check_lead_needs_known_targets(target_lead, deterministic_planning)
         #: Index permutations of the observation that map a transition to another valid
-        #: one (the task's ``observation_symmetries``), used when ``symmetry_augmentation``.
+        #: one (the task's ``observation_symmetries``), used by ``symmetry_augmentation``.
         self.observation_symmetries: list[np.ndarray] = []
-        self.exploration_kwargs = dict(exploration_kwargs or {})
-        self.action_noise = self._make_action_noise(action_noise, action_noise_correlation)
+        self.action_noise = action_noise if action_noise is not None else self._make_action_noise()
         self.reward_threshold: float | None = None
         self.score_threshold: float | None = None
         self.random_rollouts_done = 0
@@ -457,7 +285,7 @@ class PTLAgent(OffPolicyAlgorithm):
         #: Wall-clock seconds of the last periodic fresh fit (``refit_every``); 0 before
         #: the first. A wall-clock budget uses it to start no fit it cannot finish.
         self.last_fresh_fit_seconds = 0.0
-        #: Set by :meth:`transfer`: method, selection, source, removal schedule.
+        #: Set by :meth:`transfer`: its settings, the source and the selected trajectories.
         self.transfer_config: dict[str, Any] | None = None
         self._train_rng = np.random.default_rng(seed)
         self._exploration: VelocityExploration | None = None
@@ -472,8 +300,67 @@ class PTLAgent(OffPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
+    # --- settings ----------------------------------------------------------------------
+    def settings(self) -> AgentSettings:
+        """Every setting this agent plans and learns with, checked (a transfer keeps them)."""
+        return AgentSettings(
+            learning_rate=self.learning_rate, batch_size=self.batch_size,
+            buffer_size=self.buffer_size, precision=self.precision,
+            termination_penalty=self.termination_penalty, model=self.model_settings,
+            fitting=self.fitting, planner=self.planner_settings,
+            evaluation_planner=self.evaluation_planner, collection=self.collection,
+            experimental=self.experimental,
+        )  # fmt: skip
+
+    def _use_settings(self, settings: AgentSettings) -> None:
+        """Keep ``settings``' groups, and give the policy its share (``policy_kwargs``)."""
+        self.model_settings: ModelSettings = settings.model
+        self.fitting: FittingSettings = settings.fitting
+        self.planner_settings: PlannerSettings = settings.planner
+        self.evaluation_planner: PlannerSettings | None = settings.evaluation_planner
+        self.collection: CollectionSettings = settings.collection
+        self.experimental: ExperimentalSettings = settings.experimental
+        #: The termination penalty given (None: the task's, which the policy plans with).
+        self.termination_penalty: float | None = settings.termination_penalty
+        evaluation = settings.evaluation_planner
+        self.policy_kwargs.update(
+            model=settings.model.to_dict(),
+            planner=settings.planner.to_dict(),
+            evaluation_planner=None if evaluation is None else evaluation.to_dict(),
+            experimental=settings.experimental.to_dict(),
+        )
+
+    def _restore_settings(self) -> None:
+        """A loaded checkpoint's settings: its ``grouped_settings``, or the flat
+        attributes and policy keywords of a checkpoint written before the groups."""
+        saved = self.__dict__.pop("grouped_settings", None)
+        top = {"learning_rate": self.learning_rate, "batch_size": self.batch_size,
+               "buffer_size": self.buffer_size, "precision": self.precision}  # fmt: skip
+        if saved is not None:
+            self._use_settings(AgentSettings.from_dict({**top, **saved}))
+            return
+        pk = self.policy_kwargs
+        if not isinstance(pk.get("planner"), str):
+            return  # built here (the policy's planner is a group's dict), not loaded
+        # a checkpoint of the flat settings: the policy's planner was its kind's name
+        removed = tuple(REMOVED)  # read too: set to another value than theirs, refused
+        flat = {k: self.__dict__.pop(k) for k in (*_FLAT_ATTRIBUTES, *removed)
+                if k in self.__dict__}  # fmt: skip
+        flat_policy = {k: pk.pop(k) for k in (*_FLAT_POLICY_KEYS, *removed) if k in pk}
+        for key in _POLICY_COPIES:
+            flat.pop(key, None)
+        flat_policy = {**_FLAT_POLICY_DEFAULTS, **flat_policy}
+        grouped = regroup({**flat, **flat_policy})
+        described = describe_action_noise(self.action_noise)
+        if described is not None:  # the noise object stays as loaded (its state too)
+            grouped.setdefault("collection", {})["action_noise"] = described[0]
+            grouped.setdefault("experimental", {})["action_noise_correlation"] = described[1]
+        top["termination_penalty"] = pk.get("termination_penalty")
+        self._use_settings(AgentSettings(**top, **grouped))
+
     # --- set-up ------------------------------------------------------------------------
     def _setup_model(self) -> None:
+        self._restore_settings()
         if self.env is not None:
             self._read_task(self.env)
         if self.policy_kwargs.get("reward_fn") is None:
@@ -488,16 +375,17 @@ class PTLAgent(OffPolicyAlgorithm):
             print(f"PTLAgent: {self.precision_description()}")
         if self._exploration is None or self._exploration.n_envs != self.n_envs:
             self._exploration = VelocityExploration(
-                self.action_space.shape[0], self.n_envs, seed=self.seed, **self.exploration_kwargs
-            )
+                self.action_space.shape[0], self.n_envs, seed=self.seed,
+                **self.collection.exploration_kwargs,
+            )  # fmt: skip
         self._tracker = EpisodeTracker(self.n_envs)
         self._pre_drop_states = None
-        self.pre_drop_lookback = check_lookback(self.pre_drop_lookback)  # a list once loaded
-        if self.pre_drop_restarts:
+        if self.collection.pre_drop_restarts:
             self._check_snapshots(self.env)
             # a seed of its own: the draws leave every other random stream as it was
             seed = None if self.seed is None else [int(self.seed), 1]
-            self._pre_drop_states = PreDropStates(self.n_envs, self.pre_drop_lookback, seed=seed)
+            lookback = self.collection.pre_drop_lookback
+            self._pre_drop_states = PreDropStates(self.n_envs, lookback, seed=seed)
             noise_seed = None if self.seed is None else [int(self.seed), 2]
             self._restart_noise_rng = np.random.default_rng(noise_seed)
 
@@ -505,9 +393,9 @@ class PTLAgent(OffPolicyAlgorithm):
     def _check_snapshots(env: VecEnv | None) -> None:
         if env is not None and not env.has_attr("snapshot"):
             raise ValueError(
-                "pre_drop_restarts > 0 restarts rollouts from recorded states, which needs "
-                "envs with a snapshot() method and reset(options={'snapshot': ...}), as the "
-                "ptl_gym envs have; this env has none (use pre_drop_restarts=0)"
+                "collection.pre_drop_restarts > 0 restarts rollouts from recorded states, "
+                "which needs envs with a snapshot() method and reset(options={'snapshot': "
+                "...}), as the ptl_gym envs have; this env has none (use pre_drop_restarts=0)"
             )
 
     @property
@@ -526,56 +414,54 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def set_planning(
         self,
-        n_samples: int | None = None,
-        planner_kwargs: dict[str, Any] | None = None,
-        risk_aversion: float | None = None,
-        deterministic_only: bool = False,
-        drop_risk_weight: float | None = None,
-        drop_margin: float | None = None,
-        target_lead: float | None | str = KEEP,
+        planner: PlannerSettings | dict[str, Any] | None = None,
+        *,
+        evaluation_planner: PlannerSettings | dict[str, Any] | str | None = KEEP,
+        experimental: dict[str, Any] | None = None,
     ) -> None:
         """Plan with other settings from now on (e.g. to evaluate a trained model with
-        another sigma, or without its learned drop risk); the model is unchanged, and a
+        another kappa, or without its learned drop risk); the model is unchanged, and a
         saved agent keeps the new settings.
 
-        See :meth:`MPCPolicy.set_planning`.
+        :param planner: fields of the training planner to change (a dict, or a
+            ``PlannerSettings`` whose differing fields are taken); they apply to the
+            evaluation planner too. The kind and horizon stay.
+        :param evaluation_planner: a dict overlays the evaluation planner (the training
+            planner where there is none); a ``PlannerSettings`` replaces it; None plans
+            evaluation as training does; ``"keep"`` (default) leaves it.
+        :param experimental: the experimental drop terms to change
+            (:data:`~ptl_agents.experimental.PLANNING_FIELDS`).
         """
-        self._check_lead_needs_known_targets(target_lead)
-        self.policy.set_planning(n_samples, planner_kwargs, risk_aversion, deterministic_only,
-                                 drop_risk_weight, drop_margin, target_lead)  # fmt: skip
-        self.policy_kwargs["planner_kwargs"] = dict(self.policy.planner_kwargs)
-        self.policy_kwargs["n_samples"] = self.n_samples = self.policy.n_samples
-        self.policy_kwargs["risk_aversion"] = self.policy.risk_aversion
-        self.policy_kwargs["drop_risk_weight"] = self.policy.drop_risk_weight
-        self.policy_kwargs["drop_margin"] = self.policy.drop_margin
-        self.policy_kwargs["target_lead"] = self.policy.target_lead
-        # a weight of 0 keeps the classifier, so the saved agent loads with it
-        self.policy_kwargs["drop_risk_classifier"] = self.policy.drop_risk is not None
-        self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
+        training, evaluation = self.planner_settings, self.evaluation_planner
+        if planner is not None:
+            changes = (planner.changes_from(training) if isinstance(planner, PlannerSettings)
+                       else dict(planner))  # fmt: skip
+            training = training.overlay(changes)
+            evaluation = None if evaluation is None else evaluation.overlay(changes)
+        if not (isinstance(evaluation_planner, str) and evaluation_planner == KEEP):
+            evaluation = evaluation_settings(evaluation_planner, training, evaluation)
+        drop_terms = self.experimental
+        if experimental:
+            others = sorted(set(experimental) - set(PLANNING_FIELDS))
+            if others:
+                raise ValueError(f"set_planning changes the planning settings of experimental "
+                                 f"({', '.join(PLANNING_FIELDS)}), not {others}")  # fmt: skip
+            drop_terms = drop_terms.overlay(experimental)
+        settings = dataclasses.replace(
+            self.settings(), planner=training, evaluation_planner=evaluation,
+            experimental=drop_terms,
+        )  # fmt: skip
+        if self.env is not None:  # a planner may have been given the known targets
+            self._read_task(self.env, settings)
+            self.policy.state_correction = self.policy_kwargs["state_correction"]
+        self.policy.set_planning(settings.planner, settings.evaluation_planner,
+                                 settings.experimental)  # fmt: skip
+        # the policy keeps its classifier whatever the weights: a saved agent loads with it
+        self._use_settings(dataclasses.replace(settings, experimental=self.policy.experimental))
 
-    def _check_lead_needs_known_targets(
-        self, lead: Any, planning: dict[str, Any] | None = None
-    ) -> None:
-        leads = [lead, (planning or {}).get("target_lead")]
-        given = [v for v in leads if v is not None and not (isinstance(v, str) and v == KEEP)]
-        if given and not self.known_targets:
-            raise ValueError(
-                f"target_lead={given[0]} leads the known targets, and this agent has "
-                "known_targets=False (it scores the model's predicted targets); set "
-                "known_targets=True or leave target_lead None"
-            )
-
-    def set_deterministic_planning(self, planning: dict[str, Any] | None) -> None:
-        """Replace what ``predict(..., deterministic=True)`` plans with: ``n_samples``,
-        ``planner_kwargs`` (merged into the training ones), ``risk_aversion``,
-        ``drop_risk_weight``, ``drop_margin``, ``target_lead``; None plans
-        as training does. The model is unchanged; a saved agent keeps it."""
-        self._check_lead_needs_known_targets(None, planning if isinstance(planning, dict) else None)
-        self.policy.set_deterministic_planning(planning)
-        self.policy_kwargs["deterministic_planning"] = dict(self.policy.deterministic_planning)
-
-    def _read_task(self, env: VecEnv) -> None:
+    def _read_task(self, env: VecEnv, settings: AgentSettings | None = None) -> None:
         """Take the reward function, thresholds and drop penalty from the env, once."""
+        settings = settings or self.settings()
         task = first_env_attr(env, "task")
         if self.policy_kwargs.get("reward_fn") is None:
             owner = task if task is not None and hasattr(task, "reward_fn") else None
@@ -588,13 +474,15 @@ class PTLAgent(OffPolicyAlgorithm):
         self.observation_symmetries = [np.asarray(p) for p in symmetries()] if symmetries else []
         correction = None
         exact = getattr(task, "known_target_states", None)
-        if self.known_targets and exact is not None and task.known_targets_available:
+        known = settings.planner.known_targets or settings.evaluation.known_targets
+        if known and exact is not None and task.known_targets_available:
             correction = exact
         self.policy_kwargs["state_correction"] = correction
 
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
+            *_SETTINGS_ATTRIBUTES,  # saved as plain values, under grouped_settings
             "_iteration_episodes",
             "_mpc_state",
             "_tracker",
@@ -704,40 +592,23 @@ class PTLAgent(OffPolicyAlgorithm):
         callback.update_locals(locals())
         return bool(callback.on_step())
 
-    def _make_action_noise(
-        self, action_noise: ActionNoise | float | None, correlation: float = 0.0
-    ) -> ActionNoise | None:
-        """``action_noise`` as an :class:`ActionNoise` (a number: Gaussian of that std,
-        white or, at ``correlation`` rho > 0, an Ornstein-Uhlenbeck process)."""
-        if (
-            isinstance(correlation, bool)
-            or not isinstance(correlation, int | float)
-            or not 0 <= correlation < 1
-        ):  # also rejects NaN
-            raise ValueError(f"action_noise_correlation must be a number in [0, 1), "
-                             f"got {correlation!r}")  # fmt: skip
-        if correlation and not (isinstance(action_noise, int | float) and action_noise > 0):
-            raise ValueError("action_noise_correlation needs a number action_noise > 0 (the "
-                             f"noise's std), got action_noise={action_noise!r}")  # fmt: skip
-        if action_noise is None or isinstance(action_noise, ActionNoise):
-            return action_noise
-        if isinstance(action_noise, bool) or not isinstance(action_noise, int | float):
-            raise TypeError(f"action_noise must be an ActionNoise, a number >= 0 or None, "
-                            f"got {type(action_noise).__name__}")  # fmt: skip
-        if not math.isfinite(action_noise) or action_noise < 0:
-            raise ValueError(f"action_noise must be a finite number >= 0 (the std on the "
-                             f"[-1, 1] actions), got {action_noise}")  # fmt: skip
-        if action_noise == 0:
+    def _make_action_noise(self) -> ActionNoise | None:
+        """``collection.action_noise`` as an :class:`ActionNoise`: Gaussian of that std,
+        white or, at ``experimental.action_noise_correlation`` rho > 0, an
+        Ornstein-Uhlenbeck process of that steady std; None without a std."""
+        std = self.collection.action_noise
+        correlation = self.experimental.action_noise_correlation
+        if not std:
             return None
         shape = self.action_space.shape
         if correlation:
             # SB3's process with dt = 1 step: x' = (1 - theta) x + sigma eps, so theta is
             # 1 - rho and sigma scales the innovations to a steady std of action_noise
-            innovation = float(action_noise) * math.sqrt(1.0 - correlation**2)
+            innovation = float(std) * math.sqrt(1.0 - correlation**2)
             return OrnsteinUhlenbeckActionNoise(
                 np.zeros(shape), np.full(shape, innovation), theta=1.0 - correlation, dt=1.0
             )
-        return NormalActionNoise(np.zeros(shape), np.full(shape, float(action_noise)))
+        return NormalActionNoise(np.zeros(shape), np.full(shape, float(std)))
 
     def _fresh_action_noise(self) -> ActionNoise | None:
         """A restarted copy of the training noise, for one env: a transfer's target may
@@ -788,9 +659,12 @@ class PTLAgent(OffPolicyAlgorithm):
         """
         if self.n_trainings > 0:  # the phase ends with the first training
             return True
-        if self.random_phase_in_steps:
-            return self.random_steps_done >= self.n_random_rollouts * self.random_rollout_length
-        return self.random_rollouts_done >= self.n_random_rollouts
+        if self.experimental.random_phase_in_steps:
+            return (
+                self.random_steps_done
+                >= self.collection.n_random_rollouts * self.collection.random_rollout_length
+            )
+        return self.random_rollouts_done >= self.collection.n_random_rollouts
 
     def _collect_random_rollouts(
         self, callback: BaseCallback, total_timesteps: int, n_steps: int | None = None
@@ -802,7 +676,7 @@ class PTLAgent(OffPolicyAlgorithm):
         callback.on_rollout_start()
         self._restart_envs()
         starts = np.ones(self.env.num_envs, dtype=bool)
-        length = self.random_rollout_length
+        length = self.collection.random_rollout_length
         if n_steps is not None:
             length = min(length, -(-n_steps // self.env.num_envs))
         for t in range(length):
@@ -824,7 +698,7 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def _collect_iteration(self, callback: BaseCallback, total_timesteps: int) -> bool:
         """An iteration's data: ``random_steps_per_iteration`` random steps, then MPC."""
-        remaining = self.random_steps_per_iteration
+        remaining = self.collection.random_steps_per_iteration
         while remaining > 0 and self.num_timesteps < total_timesteps:
             before = self.num_timesteps
             if not self._collect_random_rollouts(callback, total_timesteps, remaining):
@@ -861,7 +735,10 @@ class PTLAgent(OffPolicyAlgorithm):
         """Step the envs with MPC until ``rollouts_per_iteration`` rollouts have ended."""
         callback.on_rollout_start()
         finished = 0
-        while finished < self.rollouts_per_iteration and self.num_timesteps < total_timesteps:
+        while (
+            finished < self.collection.rollouts_per_iteration
+            and self.num_timesteps < total_timesteps
+        ):
             if not self._mpc_step(callback):
                 return False
             finished += int(self._last_episode_starts.sum())
@@ -878,11 +755,11 @@ class PTLAgent(OffPolicyAlgorithm):
         spec = first_env_attr(self.env, "spec")
         step_limit = getattr(spec, "max_episode_steps", None)
         n_envs = self.env.num_envs
-        for _ in range(-(-self.pre_drop_restarts // n_envs)):
+        for _ in range(-(-self.collection.pre_drop_restarts // n_envs)):
             if self.num_timesteps >= total_timesteps:
                 break
             snapshots = pool.draw(n_envs)
-            length = self.pre_drop_restart_steps
+            length = self.collection.pre_drop_restart_steps
             if step_limit is not None:  # the episode's own limit, which reset() cannot carry
                 length = min(length, *(step_limit - s.step for s in snapshots))
             self.env.set_options([{"snapshot": s} for s in snapshots])
@@ -893,7 +770,7 @@ class PTLAgent(OffPolicyAlgorithm):
                     break
                 keep_going = self._mpc_step(
                     callback,
-                    noise_std=self.pre_drop_restart_noise,
+                    noise_std=self.collection.pre_drop_restart_noise,
                     truncate=t == length - 1,
                     episode_statistics=False,
                 )
@@ -923,7 +800,9 @@ class PTLAgent(OffPolicyAlgorithm):
         """
         if self.next_training_is_fresh_fit:
             start = time.perf_counter()
-            self._fit_model(gradient_steps, batch_size, afresh=True, epochs=self.refit_epochs)
+            self._fit_model(
+                gradient_steps, batch_size, afresh=True, epochs=self.fitting.refit_epochs
+            )
             self.last_fresh_fit_seconds = time.perf_counter() - start
             return
         self._fit_model(gradient_steps, batch_size, afresh=False)
@@ -931,7 +810,7 @@ class PTLAgent(OffPolicyAlgorithm):
     @property
     def next_training_is_fresh_fit(self) -> bool:
         """Whether the next :meth:`train` is a periodic fresh fit (``refit_every``)."""
-        every = self.refit_every
+        every = self.fitting.refit_every
         return bool(every and self.n_trainings and self.n_trainings % every == 0)
 
     def _check_fit_after_learn(self, method: str, gradient_steps: Any, why: str = "") -> None:
@@ -996,7 +875,7 @@ class PTLAgent(OffPolicyAlgorithm):
 
         train_obs, train_act, train_next = self._augmented(*tensors(~held_out))
         successor = None
-        if self.loss_horizon > 1:
+        if self.experimental.loss_horizon > 1:
             # Held-out trajectories leave whole, so every chain stays inside the training
             # rows; each symmetry image of a trajectory is its own trajectory.
             train_rows = ~held_out
@@ -1006,7 +885,9 @@ class PTLAgent(OffPolicyAlgorithm):
             images = [np.where(chain >= 0, chain + k * size, -1) for k in range(copies)]
             successor = torch.as_tensor(np.concatenate(images), device=self.device)
         dynamics = self.policy.dynamics
-        update = self.normalizer_update or ("refit" if self.reinitialize_model else "preserve")
+        update = self.model_settings.normalizer_update or (
+            "refit" if self.fitting.reinitialize_model else "preserve"
+        )
         # fresh weights owe nothing to the old statistics
         dynamics.refit_normalizer(train_obs, train_act, train_next, "refit" if afresh else update)
         first = self.n_trainings == 0
@@ -1022,24 +903,25 @@ class PTLAgent(OffPolicyAlgorithm):
         else:
             if epochs is not None:
                 raise ValueError("only a fresh fit takes its number of epochs")
-            if self.reinitialize_model and not first:
+            if self.fitting.reinitialize_model and not first:
                 dynamics.reset_parameters()
                 self.policy.reset_optimizer(self.lr_schedule(self._current_progress_remaining))
-            every = self.shrink_perturb_every
+            every = self.experimental.shrink_perturb_every
             shrink = bool(every) and not first and self.n_trainings % every == 0
             if shrink:
-                dynamics.shrink_perturb(self.shrink_perturb_mix)
+                dynamics.shrink_perturb(self.experimental.shrink_perturb_mix)
             self.logger.record("train/shrink_perturb", int(shrink))
             self._update_learning_rate(self.policy.optimizer)
-            cap = gradient_steps if gradient_steps is not None else self.max_gradient_steps
-            epochs = self.n_initial_epochs if first else self.n_epochs
+            cap = gradient_steps if gradient_steps is not None else self.fitting.max_gradient_steps
+            epochs = self.fitting.first_epochs if first else self.fitting.n_epochs
         optimizer = self.policy.optimizer
         row_weight = self._pre_drop_weights(data, ~held_out, train_obs.shape[0])
         fit = fit_dynamics(dynamics, optimizer, train_obs, train_act, train_next, epochs,
                            batch_size or self.batch_size, self._train_rng, cap,
                            compute_dtype=self.policy.compute_dtype,
-                           noise_to_signal=self.train_noise, horizon=self.loss_horizon,
-                           successor=successor, member_batches=self.member_batches,
+                           noise_to_signal=self.fitting.train_noise,
+                           horizon=self.experimental.loss_horizon,
+                           successor=successor, member_batches=self.fitting.member_batches,
                            row_weight=row_weight)  # fmt: skip
         size, steps, epochs_done, epoch_losses = train_obs.shape[0], *fit
         self.n_trainings += 1
@@ -1103,8 +985,9 @@ class PTLAgent(OffPolicyAlgorithm):
             # the classifier's initial weights follow the agent's seed, not the global RNG
             torch.manual_seed(0 if self.seed is None else int(self.seed))
             self.policy.add_drop_risk_classifier(lookahead)
-        self.policy_kwargs["drop_risk_classifier"] = True
-        self.policy_kwargs["drop_risk_lookahead"] = self.policy.drop_risk_lookahead
+        # the classifier is saved with the agent from now on
+        self._use_settings(dataclasses.replace(self.settings(),
+                                               experimental=self.policy.experimental))  # fmt: skip
         loss = self._fit_drop_risk(data, ~held_out, int(gradient_steps), batch_size)
         self.logger.dump(self.num_timesteps)
         return loss
@@ -1137,11 +1020,13 @@ class PTLAgent(OffPolicyAlgorithm):
     ) -> torch.Tensor | None:
         """The weights in the model's loss (``pre_drop_weight``) of the ``rows`` training
         rows (the transitions of ``mask`` and their symmetry images), or None."""
-        if self.pre_drop_weight == 1.0:
+        if self.experimental.pre_drop_weight == 1.0:
             return None
-        lookahead = self.policy_kwargs.get("drop_risk_lookahead", 5)
+        lookahead = self.experimental.drop_risk_lookahead
         soon = drop_labels(data["done"], data["trajectory"], lookahead)[mask]
-        weight = torch.as_tensor(1.0 + (self.pre_drop_weight - 1.0) * soon, device=self.device)
+        weight = torch.as_tensor(
+            1.0 + (self.experimental.pre_drop_weight - 1.0) * soon, device=self.device
+        )
         # the symmetry images follow the rows in the same order (see _augmented)
         return weight.repeat(rows // weight.shape[0])
 
@@ -1155,7 +1040,7 @@ class PTLAgent(OffPolicyAlgorithm):
 
     def _with_images(self, states: torch.Tensor) -> tuple[torch.Tensor, int]:
         """States (N, obs) followed by their images under the symmetries, and the copy count."""
-        if not self.symmetry_augmentation or not self.observation_symmetries:
+        if not self.fitting.symmetry_augmentation or not self.observation_symmetries:
             return states, 1
         perms = [torch.as_tensor(p, device=states.device) for p in self.observation_symmetries]
         return torch.cat([states, *(states[:, p] for p in perms)]), len(perms) + 1
@@ -1195,7 +1080,7 @@ class PTLAgent(OffPolicyAlgorithm):
         if calls:
             self.logger.record("time/plan_ms_per_step", 1000 * self._timers["plan"] / calls)
         self.logger.record("rollout/random_rollouts", self.random_rollouts_done)
-        if self.pre_drop_restarts:
+        if self.collection.pre_drop_restarts:
             self.logger.record("rollout/restart_rollouts", self.restart_rollouts_done)
         # cumulative over resumed learn() calls (SB3's time_elapsed restarts with each)
         self.bank_training_time()
@@ -1214,60 +1099,55 @@ class PTLAgent(OffPolicyAlgorithm):
         cls,
         source: str | pathlib.Path | PTLAgent,
         env: GymEnv | str,
+        transfer: TransferSettings | dict[str, Any] | None = None,
         *,
-        method: str = "ptl",
-        selection: str = "priority",
         source_replay_buffer: str | pathlib.Path | TrajectoryReplayBuffer | None = None,
-        sample_ratio: float = 0.1,
-        source_removal_fraction: float = 0.05,
-        priority_formula: str = "paper",
-        lambda1: float = 0.4,
-        rho: float = 0.1,
         **agent_kwargs: Any,
     ) -> PTLAgent:
         """A target agent built from a trained source agent; it does not step the env.
 
-        The model is built per ``method`` (see :class:`~ptl_agents.models.ProgressiveDynamics`):
-        ``"ptl"``, ``"pnn"``, ``"pnn_v1"`` (frozen source column plus a new target column),
-        ``"finetune"`` (the source weights, all trained) or ``"scratch"`` (random init).
-        The source's replay buffer goes into the target's
+        The model is built per ``transfer.method`` (see
+        :class:`~ptl_agents.models.ProgressiveDynamics`): ``"ptl"``, ``"pnn"``,
+        ``"pnn_v1"`` (frozen source column plus a new target column), ``"finetune"``
+        (the source weights, all trained) or ``"scratch"`` (random init). The source's
+        replay buffer goes into the target's
         :class:`~ptl_agents.buffers.PriorityTrajectoryReplayBuffer` tagged ``"source"``,
-        and only the trajectories that ``selection`` picks are kept (``"priority"``:
-        Algorithm 1; ``"uniform"``; ``"none"``: no source experience, Table IV's
-        "Scratch"). ``learn()`` then collects random target rollouts and iterates as
-        Algorithm 2; after each MPC iteration the
-        lowest-priority ``source_removal_fraction`` of the selected source trajectories
-        is deleted (so with 0.05 the source data is gone after 20 iterations).
+        and only the trajectories that ``transfer.selection`` picks are kept
+        (``"priority"``: Algorithm 1; ``"uniform"``; ``"none"``: no source experience,
+        Table IV's "Scratch"). ``learn()`` then collects random target rollouts and
+        iterates as Algorithm 2; after each MPC iteration the lowest-priority
+        ``source_removal_fraction`` of the selected source trajectories is deleted (so
+        with 0.05 the source data is gone after 20 iterations).
 
         :param source: a :class:`PTLAgent`, the path of its checkpoint, or the name of a
             shipped pretrained agent (``"baoding-big"``; see :mod:`ptl_agents.pretrained`),
             whose replay buffer is then the default ``source_replay_buffer``.
         :param env: the target env (or its id).
-        :param method: how the target model is built.
-        :param selection: how source trajectories are selected.
+        :param transfer: :class:`~ptl_agents.settings.TransferSettings` (or its dict):
+            method, selection, sample ratio, removal, priorities.
         :param source_replay_buffer: the source's buffer or the path of its file (``.npz``
-            arrays, or a pickle, read with a warning);
-            None uses no source data.
-        :param sample_ratio: share of source trajectories selected (paper: 0.1).
-        :param source_removal_fraction: share of the selected source trajectories
-            removed after each MPC iteration (0 keeps them all).
-        :param priority_formula: ``"paper"`` (eq. 1) or ``"standardized"``.
-        :param lambda1: reward weight of eq. 1 (paper: 0.4).
-        :param rho: probability spread of eq. 3 (paper: 0.1).
-        :param agent_kwargs: other :class:`PTLAgent` keywords; by default the source's
-            hyperparameters are kept (``reinitialize_model`` defaults to False,
-            ``refit_every`` and ``shrink_perturb_every`` to 0; given, they re-initialize
-            the target's own weights, the target column of a progressive model, so
-            ``"finetune"`` refuses them). The target's training rollouts get a restarted
-            copy of the source's ``action_noise``; ``action_noise=0`` turns it off.
+            arrays, or a pickle, read with a warning); None uses no source data.
+        :param agent_kwargs: other :class:`PTLAgent` keywords. Every setting not given
+            is the source's (:meth:`settings`), except :data:`TRANSFER_RESETS`
+            (``fitting.reinitialize_model`` False, ``fitting.refit_every`` and
+            ``experimental.shrink_perturb_every`` 0: given, they re-initialize the
+            target's own weights, so ``"finetune"`` refuses them). A group given as a
+            dict overlays the source's group; as a settings object it replaces it. The
+            target's training rollouts get a restarted copy of the source's action
+            noise; ``collection={"action_noise": 0}`` turns it off (and its correlation).
         """
-        if method not in TRANSFER_METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {TRANSFER_METHODS}")
-        if not 0 < sample_ratio <= 1 or not 0 <= source_removal_fraction <= 1:
-            raise ValueError(
-                f"need 0 < sample_ratio <= 1 and 0 <= source_removal_fraction <= 1, got "
-                f"{sample_ratio} and {source_removal_fraction}"
-            )
+        config = TransferSettings.coerce(transfer)
+        keywords = inspect.signature(cls.__init__).parameters
+        old = sorted(k for k in agent_kwargs if k in FLAT_KEYS and k not in keywords)
+        if old:
+            raise TypeError(f"PTLAgent.transfer got the flat keyword {old[0]!r}: "
+                            f"{flat_key_error(old[0])}")  # fmt: skip
+        for key in ("method", "selection", "sample_ratio", "source_removal_fraction",
+                    "priority_formula", "lambda1", "rho"):  # fmt: skip
+            if key in agent_kwargs:
+                raise TypeError(f"PTLAgent.transfer got {key!r}: it is a field of the "
+                                f"transfer settings now, transfer={{{key!r}: ...}}")  # fmt: skip
+        method, selection = config.method, config.selection
         device = agent_kwargs.get("device", "auto")
         if is_pretrained_name(source):
             files = pretrained_files(source)  # checked against the recorded hashes
@@ -1275,29 +1155,28 @@ class PTLAgent(OffPolicyAlgorithm):
                 source_replay_buffer = files["buffer"]
             source = files["agent"]
         src = source if isinstance(source, PTLAgent) else cls.load(source, device=device)
-        # a re-initialized target model would throw the transferred weights away
-        kwargs = {**src._hyperparameters(), "reinitialize_model": False, "refit_every": 0,
-                  "shrink_perturb_every": 0, **agent_kwargs}  # fmt: skip
+        kwargs = src._transfer_kwargs(agent_kwargs)
         if method in (*PROGRESSIVE_METHODS, "finetune"):
             for key in SOURCE_NETWORK_KEYS:
-                theirs = src.policy_kwargs[key]
-                if list(np.atleast_1d(kwargs[key])) != list(np.atleast_1d(theirs)):
+                theirs = getattr(src.model_settings, key)
+                ours = getattr(kwargs["model"], key)
+                if ours != theirs:
                     raise ValueError(
-                        f"method {method!r} reuses the source's networks, so {key} must be the "
-                        f"source's {theirs}, got {kwargs[key]}"
+                        f"method {method!r} reuses the source's networks, so model.{key} must "
+                        f"be the source's {_plain_value(theirs)}, got {_plain_value(ours)}"
                     )
-        if method == "finetune" and (
-            kwargs["reinitialize_model"] or kwargs["refit_every"] or kwargs["shrink_perturb_every"]
-        ):
-            raise ValueError("method 'finetune' cannot use reinitialize_model=True, "
-                             "refit_every > 0 or shrink_perturb_every > 0: each discards "
-                             "(some of) the source's weights")  # fmt: skip
+        fitting, experimental = kwargs["fitting"], kwargs["experimental"]
+        if method == "finetune" and (fitting.reinitialize_model or fitting.refit_every
+                                     or experimental.shrink_perturb_every):  # fmt: skip
+            raise ValueError("method 'finetune' cannot use fitting.reinitialize_model=True, "
+                             "fitting.refit_every > 0 or experimental.shrink_perturb_every > "
+                             "0: each discards (some of) the source's weights")  # fmt: skip
         policy_kwargs = {**kwargs.pop("policy_kwargs", {}), "model_method": method}
         buffer_kwargs = {
             **kwargs.pop("replay_buffer_kwargs", {}),
-            "lambda1": lambda1,
-            "rho": rho,
-            "priority_formula": priority_formula,
+            "lambda1": config.lambda1,
+            "rho": config.rho,
+            "priority_formula": config.priority_formula,
             "selection": selection,
         }
         agent = cls(
@@ -1317,64 +1196,48 @@ class PTLAgent(OffPolicyAlgorithm):
         agent.policy.reset_optimizer(agent.lr_schedule(1))
         n_selected = 0
         if source_replay_buffer is not None and selection != "none":
-            n_selected = agent._take_source_data(source_replay_buffer, sample_ratio)
+            n_selected = agent._take_source_data(source_replay_buffer, config.sample_ratio)
         agent.transfer_config = {
-            "method": method,
-            "selection": selection,
+            **config.to_dict(),
             "source": str(source) if not isinstance(source, PTLAgent) else "PTLAgent",
-            "sample_ratio": sample_ratio,
-            "source_removal_fraction": source_removal_fraction,
             "selected_source_trajectories": n_selected,
         }
         return agent
 
-    def _hyperparameters(self) -> dict[str, Any]:
-        """The constructor keywords this agent was built with (for a transfer)."""
-        pk = self.policy_kwargs
-        return {
-            "planner": pk["planner"],
-            "horizon": pk["horizon"],
-            "n_samples": pk["n_samples"],
-            "planner_kwargs": dict(pk["planner_kwargs"]),
-            "ensemble_size": pk["ensemble_size"],
-            "net_arch": list(pk["net_arch"]),
-            "learning_rate": self.learning_rate,
-            "batch_size": self.batch_size,
-            "n_epochs": self.n_epochs,
-            "n_initial_epochs": self.n_initial_epochs,
-            "max_gradient_steps": self.max_gradient_steps,
-            "refit_every": self.refit_every,
-            "refit_epochs": self.refit_epochs,
-            "shrink_perturb_every": self.shrink_perturb_every,
-            "shrink_perturb_mix": self.shrink_perturb_mix,
-            "n_random_rollouts": self.n_random_rollouts,
-            "random_rollout_length": self.random_rollout_length,
-            "rollouts_per_iteration": self.rollouts_per_iteration,
-            "random_phase_in_steps": self.random_phase_in_steps,
-            "random_steps_per_iteration": self.random_steps_per_iteration,
-            "pre_drop_restarts": self.pre_drop_restarts,
-            "pre_drop_lookback": self.pre_drop_lookback,
-            "pre_drop_restart_steps": self.pre_drop_restart_steps,
-            "symmetry_augmentation": self.symmetry_augmentation,
-            "train_noise": self.train_noise,
-            "loss_horizon": self.loss_horizon,
-            "member_batches": self.member_batches,
-            "pre_drop_weight": self.pre_drop_weight,
-            "weight_init": pk.get("weight_init", "torch"),
-            "normalizer_update": self.normalizer_update,
-            "known_targets": self.known_targets,
-            "risk_aversion": pk.get("risk_aversion", 0.0),
-            "drop_risk_weight": pk.get("drop_risk_weight", 0.0),
-            "drop_risk_lookahead": pk.get("drop_risk_lookahead", 5),
-            "drop_risk_classifier": pk.get("drop_risk_classifier"),
-            "drop_margin": pk.get("drop_margin", 0.0),
-            "target_lead": pk.get("target_lead"),
-            "deterministic_planning": dict(pk.get("deterministic_planning") or {}) or None,
-            "exploration_kwargs": dict(self.exploration_kwargs),
-            "action_noise": self._fresh_action_noise(),
-            "buffer_size": self.buffer_size,
-            "precision": self.precision,
-        }
+    def _transfer_kwargs(self, given: dict[str, Any]) -> dict[str, Any]:
+        """The keywords of a target built from this agent: its settings, then
+        :data:`TRANSFER_RESETS`, then what the call gives (see :meth:`transfer`)."""
+        kwargs = dict(given)
+        base = self.settings()
+        for name in ("model", "fitting", "planner", "collection", "experimental"):
+            group = getattr(base, name).overlay(TRANSFER_RESETS.get(name))
+            value = kwargs.get(name)
+            if isinstance(value, Settings):
+                group = value
+            elif value is not None:
+                group = group.overlay(value)
+            kwargs[name] = group
+        # the evaluation planner keeps what it changed of the source's planner
+        evaluation = base.evaluation_planner
+        carried = None if evaluation is None else kwargs["planner"].overlay(
+            evaluation.changes_from(base.planner)
+        )  # fmt: skip
+        value = kwargs.get("evaluation_planner", KEEP)
+        if isinstance(value, Mapping):
+            carried = (carried or kwargs["planner"]).overlay(value)
+        elif not (isinstance(value, str) and value == KEEP):
+            carried = value  # None or a PlannerSettings
+        kwargs["evaluation_planner"] = carried
+        for name in TOP_LEVEL_KEYS:
+            kwargs.setdefault(name, getattr(base, name))
+        noise_given = "action_noise" in kwargs or "action_noise" in (given.get("collection") or {})
+        correlation_given = "action_noise_correlation" in (given.get("experimental") or {})
+        if not kwargs["collection"].action_noise and not correlation_given:
+            # noise turned off: its correlation goes with it
+            kwargs["experimental"] = kwargs["experimental"].overlay({"action_noise_correlation": 0})
+        if not noise_given and self.action_noise is not None and not self.collection.action_noise:
+            kwargs["action_noise"] = self._fresh_action_noise()  # an ActionNoise of one's own
+        return kwargs
 
     def _take_source_data(self, source_buffer: Any, sample_ratio: float) -> int:
         """Copy the source trajectories in (tagged "source"), keep the selected ones."""
@@ -1457,11 +1320,23 @@ class PTLAgent(OffPolicyAlgorithm):
         exclude: Any = None,
         include: Any = None,
     ) -> None:
-        """SB3's ``save``, written atomically: a crash mid-write keeps the previous file."""
-        if isinstance(path, io.BufferedIOBase):
-            return super().save(path, exclude=exclude, include=include)
-        with _atomic_file(path, ".zip") as handle:
-            super().save(handle, exclude=exclude, include=include)
+        """SB3's ``save``, written atomically: a crash mid-write keeps the previous file.
+
+        The settings groups are saved as plain values (``grouped_settings`` in the zip's
+        ``data``, readable JSON), not as pickles of the dataclasses.
+        """
+        settings = self.settings().to_dict()
+        kept_by_sb3 = ("learning_rate", "batch_size", "buffer_size", "precision")
+        grouped = {k: v for k, v in settings.items() if k not in kept_by_sb3}
+        self.__dict__["grouped_settings"] = grouped  # read back by _restore_settings
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                return super().save(path, exclude=exclude, include=include)
+            with _atomic_file(path, ".zip") as handle:
+                super().save(handle, exclude=exclude, include=include)
+        finally:
+            self.__dict__.pop("grouped_settings", None)
+        return None
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Save the replay buffer, written atomically.
@@ -1579,8 +1454,8 @@ def merge_agents(
         merged = PTLAgent.load(buffer, device=first.device)
     size = pooled.ensemble_size
     merged.policy.dynamics = pooled.to(merged.device)
-    merged.policy.ensemble_size = merged.ensemble_size = size
-    merged.policy_kwargs["ensemble_size"] = size
+    merged.policy.set_ensemble_size(size)
+    merged._use_settings(dataclasses.replace(merged.settings(), model=merged.policy.model_settings))
     merged.policy.reset_optimizer(merged.lr_schedule(1.0))
     merged.num_timesteps = sum(int(agent.num_timesteps) for agent in loaded)
     merged.training_seconds = max(float(agent.training_seconds) for agent in loaded)

@@ -2,10 +2,11 @@
 
 The drops that cost a Baoding agent its reward are decided 4-6 steps ahead, where a
 recovery is still among the planner's candidates but the model ranks them badly
-(docs/results.md, session 39). Its data has few visits to those states and one
-action sequence from each. :class:`PreDropStates` keeps the env snapshots
-(:meth:`ptl_gym.envs.HandEnv.snapshot`) of the last steps before each real drop, so
-that :class:`~ptl_agents.PTLAgent` (``pre_drop_restarts``) can start short rollouts
+(docs/results.md, "Weighting the pre-drop transitions up in the model's loss"). Its
+data has few visits to those states and one action sequence from each.
+:class:`PreDropStates` keeps the env snapshots (:meth:`ptl_gym.envs.HandEnv.snapshot`)
+of the last steps before each real drop, so that :class:`~ptl_agents.PTLAgent`
+(``collection.pre_drop_restarts``) can start short rollouts
 there again and collect what other actions do from the same states.
 """
 

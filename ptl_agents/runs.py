@@ -39,11 +39,12 @@ CONFIG_FILE = "config.yaml"
 #: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
 RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
              "results.md", "results.csv", "results.json")  # fmt: skip
-#: Keys a continued run may change: how long it runs and how it is evaluated (a resumed
-#: agent takes the new ``deterministic_planning``). Any other difference would describe
-#: an agent other than the checkpoint's.
-CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "deterministic_planning",
-                    "snapshot_minutes")  # fmt: skip
+#: Keys (dotted paths) a continued run may change: how long it runs and how it is
+#: evaluated (a resumed agent takes the new ``evaluation_planner`` and evaluation drop
+#: terms). Any other difference would describe an agent other than the checkpoint's.
+CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "evaluation_planner",
+                    "experimental.evaluation_drop_risk_weight",
+                    "experimental.evaluation_drop_margin", "snapshot_minutes")  # fmt: skip
 
 
 class RunConflict(cfg.ConfigError):
@@ -54,9 +55,10 @@ class WallClockLimit(BaseCallback):
     """Stops ``learn()`` once ``minutes`` of wall-clock time have passed.
 
     It also stops early where the agent's next training is a periodic fresh fit
-    (``refit_every``) that would not end before the deadline, judged by the last fresh
-    fit's length: a fit begun just before the deadline ran several minutes past it
-    (docs/results.md, session 36), and what the budget buys must fit in the budget.
+    (``fitting.refit_every``) that would not end before the deadline, judged by the last
+    fresh fit's length: a fit begun just before the deadline ran several minutes past it
+    (docs/results.md, "`cpu_float32`'s training levers plus fresh fits, on bfloat16
+    cores"), and what the budget buys must fit in the budget.
     """
 
     def __init__(self, minutes: float) -> None:
@@ -217,10 +219,31 @@ def _logger(agent: PTLAgent, folder: pathlib.Path, verbose: bool, resumed: bool 
     agent.set_logger(logger)
 
 
+def _flat_paths(config: dict[str, Any]) -> dict[str, Any]:
+    """A config's keys with each group's fields as dotted paths (``planner.n_samples``);
+    the evaluation planner's overlay stays whole."""
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if key in cfg.GROUP_KEYS and key != "evaluation_planner" and isinstance(value, dict):
+            flat.update({f"{key}.{name}": item for name, item in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
 def config_differences(saved: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """``key: old -> new`` for every key but :data:`CONTINUABLE_KEYS` that differs."""
+    """``key: old -> new`` for every key but :data:`CONTINUABLE_KEYS` that differs; a
+    saved config of before the settings groups is read grouped."""
     # compare like with like: the saved side went through YAML (tuples became lists)
     new = yaml.safe_load(yaml.safe_dump(new, sort_keys=False))
+    sides = []
+    for config in (saved, new):
+        try:
+            config = cfg.normalized(config)
+        except cfg.ConfigError:
+            pass  # compared as it is: whatever differs is listed
+        sides.append(_flat_paths(config))
+    saved, new = sides
     missing = object()
     keys = [k for k in (*saved, *(k for k in new if k not in saved))
             if k not in CONTINUABLE_KEYS]  # fmt: skip
@@ -328,9 +351,9 @@ def transfer_run(
         kwargs = cfg.agent_kwargs(config)
         if method != "scratch":
             # the source's networks are reused: their shape is the source's, not the preset's
-            for key in SOURCE_NETWORK_KEYS:
-                kwargs.pop(key, None)
-        agent = PTLAgent.transfer(source, env_id, method=method, selection=selection,
+            kwargs["model"] = {k: v for k, v in kwargs.get("model", {}).items()
+                               if k not in SOURCE_NETWORK_KEYS}  # fmt: skip
+        agent = PTLAgent.transfer(source, env_id, {"method": method, "selection": selection},
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
     _logger(agent, folder, verbose, resumed)
@@ -478,8 +501,12 @@ def _resume(
     log: Callable[[str], None] | None = None,
 ) -> PTLAgent:
     agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
-    if "deterministic_planning" in config:
-        agent.set_deterministic_planning(config["deterministic_planning"])
+    # the evaluation settings may change between a run and its continuation
+    overlay = config.get("evaluation_planner")
+    evaluation = None if not overlay else agent.planner_settings.overlay(overlay)
+    drop_terms = {k: v for k, v in (config.get("experimental") or {}).items()
+                  if k in ("evaluation_drop_risk_weight", "evaluation_drop_margin")}  # fmt: skip
+    agent.set_planning(evaluation_planner=evaluation, experimental=drop_terms or None)
     buffer = buffer_file(folder)
     if buffer is not None:
         agent.load_replay_buffer(buffer)

@@ -13,24 +13,22 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from ptl_agents import PTLAgent, TrajectoryReplayBuffer, evaluate_episodes, summarize
+from ptl_agents.presets import with_settings
 
 BAODING = "PTL-Baoding-Big-v0"
 TINY = dict(
-    horizon=2,
-    n_samples=16,
-    ensemble_size=2,
-    net_arch=[16, 16],
     batch_size=64,
-    n_epochs=2,
-    n_random_rollouts=2,
-    random_rollout_length=5,
-    rollouts_per_iteration=1,
+    model={"ensemble_size": 2, "net_arch": [16, 16]},
+    fitting={"n_epochs": 2},
+    planner={"horizon": 2, "n_samples": 16},
+    collection={"n_random_rollouts": 2, "random_rollout_length": 5, "rollouts_per_iteration": 1},
     device="cpu",
 )
 
 
 def tiny_agent(env=BAODING, seed=0, **kwargs):
-    return PTLAgent("MPCPolicy", env, seed=seed, **{**TINY, **kwargs})
+    """A tiny agent; a group's dict in ``kwargs`` updates TINY's fields of that group."""
+    return PTLAgent("MPCPolicy", env, seed=seed, **with_settings(TINY, **kwargs))
 
 
 def test_run_baoding_collects_random_then_mpc_rollouts():
@@ -121,7 +119,8 @@ def test_save_load_gives_identical_actions_and_training_state(tmp_path):
         torch.testing.assert_close(loaded.policy.state_dict()[key], value)
     opt_a, opt_b = agent.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
     torch.testing.assert_close(opt_b["state"][0]["exp_avg"], opt_a["state"][0]["exp_avg"])
-    assert loaded.n_trainings == agent.n_trainings and loaded.horizon == 2
+    assert loaded.n_trainings == agent.n_trainings and loaded.planner_settings.horizon == 2
+    assert loaded.settings() == agent.settings()
     assert loaded.policy.n_samples == 16 and loaded.num_timesteps == 30
 
 
@@ -178,7 +177,7 @@ def test_killed_run_resumes_from_checkpoint_without_losing_data(tmp_path):
 def test_tensorboard_shows_the_iteration_metrics(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    agent = tiny_agent(tensorboard_log=str(tmp_path), n_random_rollouts=10)
+    agent = tiny_agent(tensorboard_log=str(tmp_path), collection={"n_random_rollouts": 10})
     agent.learn(total_timesteps=260, tb_log_name="tiny")
     runs = list(tmp_path.glob("tiny_*"))
     assert len(runs) == 1
@@ -233,10 +232,14 @@ def test_works_with_evaluate_policy_and_eval_callback(tmp_path):
 
 
 def test_bad_settings_raise():
-    with pytest.raises(ValueError, match="horizon"):
-        tiny_agent(horizon=0)
-    with pytest.raises(ValueError, match="unknown planner"):
-        tiny_agent(planner="ilqr")
+    with pytest.raises(ValueError, match="planner.horizon must be a whole number >= 1"):
+        tiny_agent(planner={"horizon": 0})
+    with pytest.raises(
+        ValueError, match=r"planner.kind must be one of \['mppi', 'cem', 'random'\]"
+    ):
+        tiny_agent(planner={"kind": "ilqr"})
+    with pytest.raises(TypeError, match="unexpected keyword argument 'n_samples'"):
+        PTLAgent("MPCPolicy", BAODING, n_samples=16)  # the flat keywords are gone
     with pytest.raises(TypeError, match="TrajectoryReplayBuffer"):
         from stable_baselines3.common.buffers import ReplayBuffer
 
@@ -285,10 +288,12 @@ def test_episode_totals_give_the_means_of_the_rollouts_since_an_earlier_copy():
 def test_agent_learns_the_point_mass_and_beats_random():
     """The learning test: a few iterations on a cheap env clearly beat the random policy."""
     env = gym.wrappers.TimeLimit(PointMassEnv(), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, device="cpu", horizon=5, n_samples=200,
-                     ensemble_size=2, net_arch=[64, 64], batch_size=128, n_epochs=30,
-                     n_random_rollouts=10, random_rollout_length=30,
-                     rollouts_per_iteration=2, reward_fn=point_mass_reward)  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0, device="cpu", batch_size=128,
+                     model={"ensemble_size": 2, "net_arch": [64, 64]}, fitting={"n_epochs": 30},
+                     planner={"horizon": 5, "n_samples": 200},
+                     collection={"n_random_rollouts": 10, "random_rollout_length": 30,
+                                 "rollouts_per_iteration": 2},
+                     reward_fn=point_mass_reward)  # fmt: skip
     agent.learn(total_timesteps=10 * 30 + 4 * 2 * 30)
     vec = make_vec_env(lambda: gym.wrappers.TimeLimit(PointMassEnv(), 30), n_envs=1, seed=100)
     learned = summarize(evaluate_episodes(agent, vec, n_episodes=10))

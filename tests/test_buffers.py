@@ -153,9 +153,11 @@ def test_rejects_memory_optimization_and_empty_sampling():
 def _filled_agent_buffer(buffer_class=TrajectoryReplayBuffer):
     from ptl_agents import PTLAgent
 
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, horizon=2, n_samples=8,
-                     ensemble_size=2, net_arch=[8], n_epochs=1, n_random_rollouts=2,
-                     random_rollout_length=5, rollouts_per_iteration=1, buffer_size=2000,
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, buffer_size=2000,
+                     model={"ensemble_size": 2, "net_arch": [8]}, fitting={"n_epochs": 1},
+                     planner={"horizon": 2, "n_samples": 8},
+                     collection={"n_random_rollouts": 2, "random_rollout_length": 5,
+                                 "rollouts_per_iteration": 1},
                      replay_buffer_class=buffer_class)  # fmt: skip
     return agent.learn(total_timesteps=40)
 

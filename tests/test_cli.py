@@ -1,5 +1,6 @@
 """The ptl command and its configuration: every command on the tiny preset, resuming, Ray."""
 
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -12,7 +13,9 @@ import yaml
 
 from ptl_agents import config as cfg
 from ptl_agents.cli import default_evaluate_output, main
+from ptl_agents.experimental import ExperimentalSettings
 from ptl_agents.presets import TINY
+from ptl_agents.settings import group_classes
 
 FAST = ["--preset", "tiny", "--set", "eval_episodes=1"]
 
@@ -20,14 +23,21 @@ FAST = ["--preset", "tiny", "--set", "eval_episodes=1"]
 # --- configuration ---------------------------------------------------------------------
 def test_preset_then_file_then_overrides(tmp_path):
     path = tmp_path / "run.yaml"
-    content = {"preset": "tiny", "horizon": 3, "planner_kwargs": {"kappa": 5}}
+    content = {"preset": "tiny", "planner": {"horizon": 3, "kwargs": {"kappa": 5}},
+               "collection.n_random_rollouts": 3}  # fmt: skip
     path.write_text(yaml.safe_dump(content))
-    resolved = cfg.resolve(None, path, ["horizon=4", "planner_kwargs.sigma=0.5", "net_arch=[8, 8]",
-                                        "max_gradient_steps=null"])  # fmt: skip
-    assert resolved["preset"] == "tiny" and resolved["horizon"] == 4
-    assert resolved["planner_kwargs"] == {**TINY["planner_kwargs"], "kappa": 5, "sigma": 0.5}
-    assert resolved["net_arch"] == [8, 8] and resolved["max_gradient_steps"] is None
-    assert resolved["n_samples"] == TINY["n_samples"]  # untouched keys keep the preset's
+    resolved = cfg.resolve(None, path, ["planner.horizon=4", "planner.kwargs.sigma=0.5",
+                                        "model.net_arch=[8, 8]",
+                                        "fitting.max_gradient_steps=null"])  # fmt: skip
+    assert resolved["preset"] == "tiny" and resolved["planner"]["horizon"] == 4
+    planner = TINY["planner"]
+    assert resolved["planner"]["kwargs"] == {**planner["kwargs"], "kappa": 5, "sigma": 0.5}
+    assert resolved["model"]["net_arch"] == [8, 8]
+    assert resolved["fitting"]["max_gradient_steps"] is None
+    assert resolved["collection"]["n_random_rollouts"] == 3
+    # untouched keys keep the preset's; the groups come complete
+    assert resolved["planner"]["n_samples"] == planner["n_samples"]
+    assert set(resolved["experimental"]) == set(ExperimentalSettings.field_names())
     assert cfg.resolve("quick", path)["preset"] == "quick"  # an explicit preset wins
     assert cfg.resolve()["total_timesteps"] > 0  # the preset's suggested budget
 
@@ -35,32 +45,59 @@ def test_preset_then_file_then_overrides(tmp_path):
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("n_sample=3", "unknown keys \\['n_sample'\\]; allowed keys"),
-        ("horizon=abc", "bad value for horizon: 'abc' \\(allowed: a whole number >= 1\\)"),
-        ("horizon=0", "bad value for horizon"),
-        ("planner=ilqr", "one of \\['cem', 'mppi', 'random'\\]"),
-        ("planner_kwargs.temp=1", "unknown planner_kwargs \\['temp'\\].*allowed: \\['kappa'"),
-        ("net_arch=[0]", "list of layer widths"),
-        ("reinitialize_model=maybe", "true or false"),
-        ("refit_every=-1", "refit_every: -1 \\(allowed: a whole number >= 0"),
-        ("refit_epochs=true", "bad value for refit_epochs"),
-        ("refit_every=5 reinitialize_model=true", "refit_every > 0 needs reinitialize_model"),
-        ("drop_risk_weight=0.2 drop_risk_classifier=false", "drop_risk_weight=0.2 needs a"),
-        (
-            "deterministic_planning.drop_risk_weight=0.2",
-            "deterministic_planning.drop_risk_weight=0.2 needs a drop-risk classifier",
-        ),
-        ("drop_risk_classifier=maybe", "true, false or null"),
-        ("action_noise=-0.1", "action_noise: -0.1 \\(allowed: null or a number >= 0"),
-        ("action_noise_correlation=1", "allowed: a number in \\[0, 1\\)"),
-        ("action_noise_correlation=0.5", "action_noise_correlation > 0 needs action_noise > 0"),
-        ("a.b.c=1", "may be nested"),
-        ("horizon", "key=value"),
+        ("n_sample=3", "unknown key 'n_sample'; allowed keys: learning_rate"),
+        ("n_samples=300", "unknown key 'n_samples': n_samples is now planner.n_samples"),
+        ("planner_kwargs.kappa=5", "planner_kwargs is now planner.kwargs"),
+        ("deterministic_planning=null", "deterministic_planning is now evaluation_planner"),
+        ("planner.n_sample=3", "unknown key planner.n_sample; planner has: kind, horizon"),
+        ("model.n_samples=3", "unknown key model.n_samples \\(n_samples is now planner"),
+        ("planner.horizon=abc", "bad value for planner.horizon: planner.horizon must be a "
+                                "whole number >= 1, got 'abc'"),
+        ("planner.horizon=0", "bad value for planner.horizon"),
+        ("planner.kind=ilqr", "planner.kind must be one of \\['mppi', 'cem', 'random'\\]"),
+        ("planner=ilqr", "planner is a group of settings.*planner.kind=ilqr"),
+        ("planner.kwargs.temp=1", "planner.kwargs has unknown keys \\['temp'\\].*takes: kappa"),
+        ("model.net_arch=[0]", "model.net_arch must be a whole number >= 1, got 0"),
+        ("fitting.reinitialize_model=maybe", "fitting.reinitialize_model must be true or false"),
+        ("fitting.refit_every=-1", "fitting.refit_every must be a whole number >= 0, got -1"),
+        ("fitting.refit_epochs=true", "bad value for fitting.refit_epochs"),
+        ("fitting.refit_every=5 fitting.reinitialize_model=true",
+         "fitting.refit_every > 0 needs reinitialize_model=False"),
+        ("experimental.drop_risk_weight=0.2 experimental.drop_risk_classifier=false",
+         "drop_risk_weight=0.2 needs a drop-risk classifier, and drop_risk_classifier is False"),
+        ("experimental.evaluation_drop_risk_weight=0.2",
+         "evaluation_drop_risk_weight=0.2 needs a drop-risk classifier"),
+        ("experimental.drop_risk_classifier=maybe", "must be true, false or None"),
+        ("collection.action_noise=-0.1", "collection.action_noise must be a finite number >= 0"),
+        ("experimental.action_noise_correlation=1", "must be a number in \\[0, 1\\)"),
+        ("experimental.action_noise_correlation=0.5", "needs a collection.action_noise > 0"),
+        ("planner.kind.x=1", "only a mapping field"),
+        ("seed=-1", "bad value for seed: -1 \\(allowed: a whole number >= 0\\)"),
+        ("seed.x=1", "seed has no fields"),
+        ("a.b.c=1", "unknown key 'a'"),
+        ("planner.horizon", "key=value"),
     ],
-)
+)  # fmt: skip
 def test_bad_keys_and_values_say_what_is_allowed(override, message):
     with pytest.raises(cfg.ConfigError, match=message):
         cfg.resolve("tiny", None, override.split(" "))
+
+
+def test_every_field_of_every_group_is_reached_by_its_dotted_path():
+    """The keys the CLI takes are the settings' own fields: none is left out."""
+    for group, cls in group_classes().items():
+        for field in dataclasses.fields(cls):
+            value = getattr(cls(), field.name)
+            path, keys = f"{group}.{field.name}", [group, field.name]
+            if isinstance(value, dict):  # a mapping field: one of its keys
+                key = {"kwargs": "kappa", "exploration_kwargs": "hold"}[field.name]
+                path, value, keys = f"{path}.{key}", 3, [*keys, key]
+            value = list(value) if isinstance(value, tuple) else value
+            text = f"{path}={json.dumps(value)}"
+            found = cfg.resolve("cpu", None, [text])
+            for key in keys:
+                found = found[key]
+            assert found == value, text
 
 
 def test_unknown_preset_and_bad_file(tmp_path):
@@ -76,7 +113,7 @@ def test_unknown_preset_and_bad_file(tmp_path):
 
 def test_cli_reports_config_errors_without_a_traceback(capsys):
     assert main(["train", "PTL-Baoding-Big-v0", "--preset", "tiny", "--set", "n_sample=3"]) == 2
-    assert "unknown keys ['n_sample']" in capsys.readouterr().err
+    assert "unknown key 'n_sample'" in capsys.readouterr().err
     assert main(["train", "PTL-Nope-v0", "--preset", "tiny"]) == 2
     assert "doesn't exist" in capsys.readouterr().err
 
@@ -104,7 +141,9 @@ def test_train_writes_the_run_folder_and_its_config(trained):
         assert (trained / name).exists(), name
     saved = yaml.safe_load((trained / "config.yaml").read_text())
     assert saved["command"] == "train" and saved["env"] == "PTL-Baoding-Big-v0"
-    assert saved["preset"] == "tiny" and saved["n_samples"] == TINY["n_samples"]
+    assert (
+        saved["preset"] == "tiny" and saved["planner"]["n_samples"] == TINY["planner"]["n_samples"]
+    )
     assert list(trained.glob("events.out.tfevents.*"))
 
 
@@ -212,12 +251,12 @@ def test_evaluate_on_held_out_episodes(trained, tmp_path, capsys):
 def test_evaluations_with_other_plans_keep_each_others_files(trained, tmp_path):
     agent = str(trained / "agent.zip")
     out = tmp_path / "eval"
-    for margin in ("0.02", "0.04"):
+    for kappa in ("5", "7"):
         assert main(["evaluate", agent, "PTL-Baoding-Big-v0", "--episodes", "1", "--plan",
-                     f"drop_margin={margin}", "--output", str(out)]) == 0  # fmt: skip
-    labels = {json.loads((out / f"results-plan-drop_margin={m}.json").read_text())[0]["label"]
-              for m in ("0.02", "0.04")}  # fmt: skip
-    assert labels == {"agent (drop_margin=0.02)", "agent (drop_margin=0.04)"}
+                     f"kwargs.kappa={kappa}", "--output", str(out)]) == 0  # fmt: skip
+    labels = {json.loads((out / f"results-plan-kwargs.kappa={k}.json").read_text())[0]["label"]
+              for k in ("5", "7")}  # fmt: skip
+    assert labels == {"agent (kwargs.kappa=5)", "agent (kwargs.kappa=7)"}
 
 
 def test_a_shipped_agent_is_evaluated_into_outputs_not_into_the_package(trained):
@@ -293,20 +332,21 @@ def test_resume_says_so_refuses_another_config_and_overwrite_starts_afresh(
     # another agent: refused, naming each key with its old and new value; nothing rewritten
     agent_stamp = (run / "agent.zip").stat().st_mtime_ns
     config_text = (run / "config.yaml").read_text()
-    line = _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--set", "n_samples=64",
-                           "--set", "horizon=4", "--output", str(run)],
-                  f"horizon: {TINY['horizon']} -> 4", f"n_samples: {TINY['n_samples']} -> 64",
-                  "--overwrite")  # fmt: skip
+    planner = TINY["planner"]
+    line = _fails(capsys, ["train", "PTL-Baoding-Big-v0", *FAST, "--set", "planner.n_samples=64",
+                           "--set", "planner.horizon=4", "--output", str(run)],
+                  f"planner.horizon: {planner['horizon']} -> 4",
+                  f"planner.n_samples: {planner['n_samples']} -> 64", "--overwrite")  # fmt: skip
     assert "total_timesteps" not in line
     assert (run / "config.yaml").read_text() == config_text
     assert (run / "agent.zip").stat().st_mtime_ns == agent_stamp
     # --overwrite: the run's own files go, the user's stay, config.yaml is the new agent's
     (run / "notes.txt").write_text("mine")
     old_events = set(run.glob("events.out.tfevents.*"))
-    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", "n_samples=64", "--output",
-                 str(run), "--overwrite"]) == 0  # fmt: skip
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", "planner.n_samples=64",
+                 "--output", str(run), "--overwrite"]) == 0  # fmt: skip
     assert "resuming" not in capsys.readouterr().out
-    assert yaml.safe_load((run / "config.yaml").read_text())["n_samples"] == 64
+    assert yaml.safe_load((run / "config.yaml").read_text())["planner"]["n_samples"] == 64
     assert (run / "notes.txt").read_text() == "mine"
     assert not old_events & set(run.glob("events.out.tfevents.*"))
 
@@ -316,15 +356,17 @@ def test_a_resumed_run_takes_new_evaluation_planning(trained, tmp_path):
 
     run = tmp_path / "rs"
     shutil.copytree(trained, run)
-    overlay = "deterministic_planning={risk_aversion: 2.0, planner_kwargs: {kappa: 5.0}}"
-    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", overlay, "--output",
-                 str(run)]) == 0  # fmt: skip
+    overlay = "evaluation_planner={risk_aversion: 2.0, kwargs: {kappa: 5.0}}"
+    margin = "experimental.evaluation_drop_margin=0.01"
+    assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--set", overlay, "--set", margin,
+                 "--output", str(run)]) == 0  # fmt: skip
     agent = PTLAgent.load(run / "agent.zip")
-    assert agent.policy.deterministic_planning == {"risk_aversion": 2.0,
-                                                   "planner_kwargs": {"kappa": 5.0}}  # fmt: skip
+    assert agent.evaluation_planner.changes_from(agent.planner_settings) == {
+        "risk_aversion": 2.0, "kwargs": {"kappa": 5.0}}  # fmt: skip
+    assert agent.experimental.evaluation_drop_margin == 0.01
     assert agent.policy.planner.kappa != 5.0  # training's planner is untouched
-    assert yaml.safe_load((run / "config.yaml").read_text())["deterministic_planning"] == {
-        "risk_aversion": 2.0, "planner_kwargs": {"kappa": 5.0}}  # fmt: skip
+    assert yaml.safe_load((run / "config.yaml").read_text())["evaluation_planner"] == {
+        "risk_aversion": 2.0, "kwargs": {"kappa": 5.0}}  # fmt: skip
 
 
 def test_a_checkpoint_without_its_config_is_not_guessed(trained, tmp_path, capsys):
@@ -339,11 +381,19 @@ def test_a_checkpoint_without_its_config_is_not_guessed(trained, tmp_path, capsy
 def test_config_differences_ignore_only_the_run_length():
     from ptl_agents.runs import config_differences
 
-    saved = {"env": "A", "horizon": 2, "net_arch": [16, 16], "total_timesteps": 10, "minutes": None}
-    same = {"env": "A", "horizon": 2, "net_arch": (16, 16), "total_timesteps": 99, "minutes": 5}
+    saved = {"env": "A", "planner": {"horizon": 2}, "model": {"net_arch": [16, 16]},
+             "total_timesteps": 10, "minutes": None}  # fmt: skip
+    same = {"env": "A", "planner": {"horizon": 2}, "model": {"net_arch": (16, 16)},
+            "total_timesteps": 99, "minutes": 5}  # fmt: skip
     assert config_differences(saved, same) == []
     assert config_differences(saved, {**same, "env": "B", "seed": 1}) == [
         "env: 'A' -> 'B'", "seed: '(unset)' -> 1"]  # fmt: skip
+    other = {**same, "planner": {"horizon": 3}}
+    assert config_differences(saved, other) == ["planner.horizon: 2 -> 3"]
+    # a config.yaml of before the settings groups is read grouped
+    flat = {"env": "A", "horizon": 2, "net_arch": [16, 16], "total_timesteps": 10}
+    assert config_differences(flat, same) == []
+    assert config_differences(flat, other) == ["planner.horizon: 2 -> 3"]
 
 
 # --- the package's face ------------------------------------------------------------------
@@ -448,7 +498,7 @@ def test_train_seeds_and_merge_them_into_one_agent(tmp_path, capsys):
     from ptl_agents import PTLAgent
 
     merged = PTLAgent.load(out / "merged.zip", device="cpu")
-    assert merged.policy.ensemble_size == 2 * TINY["ensemble_size"]
+    assert merged.policy.ensemble_size == 2 * TINY["model"]["ensemble_size"]
     labels = [row["label"] for row in json.loads((out / "results.json").read_text())]
     assert labels == ["trained", "merged (2 seeds' members)", "hold pose (zero action)"]
     assert main(["train", "PTL-Baoding-Big-v0", *FAST, "--merge", "--output",

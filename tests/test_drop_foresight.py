@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_pddm_fidelity import TINY, _DropsAfter
+from test_pddm_fidelity import _DropsAfter, tiny
 from test_refit_probe import load_script
 
 from ptl_agents import PTLAgent
@@ -56,7 +56,7 @@ def test_foresight_table_separates_the_steps_before_a_drop_from_the_safe_states(
 
 def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(termination_penalty=10.0))
     agent.learn(total_timesteps=60)
     agent.save(tmp_path / "agent.zip")
     agent.save_replay_buffer(tmp_path / "replay_buffer.npz")
@@ -72,14 +72,14 @@ def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
     assert [r["steps_before_drop"] for r in results["held_out"]] == [0, 1, "safe"]
     assert results["held_out"][0]["states"] == results["held_out"][1]["states"] > 0
     assert results["held_out"][2]["states"] == 0
-    for bad in (["--threshold", "1.5"], ["--plan", "drop_risk_weight=-1"]):
+    for bad in (["--threshold", "1.5"], ["--plan", "experimental.evaluation_drop_risk_weight=-1"]):
         with pytest.raises(SystemExit):
             probe.main([str(tmp_path), *bad])
 
 
 def test_evaluation_episodes_record_the_risk_of_every_real_state(probe):
     env = gym.make("PTL-Baoding-Big-v0")
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "n_random_rollouts": 6})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(collection={"n_random_rollouts": 6}))
     agent.learn(total_timesteps=30)  # random rollouts: a Baoding ball falls within steps
     agent.fit_drop_risk(20, lookahead=2)
     rows = probe.episode_foresight(agent, "PTL-Baoding-Big-v0", 2, 0, threshold=0.5)
@@ -164,7 +164,7 @@ def test_the_foresight_table_averages_extra_columns_per_group(probe):
 
 def test_replayed_drops_score_the_candidates_of_their_last_states(probe, tmp_path):
     env = gym.make("PTL-Baoding-Big-v0")
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "n_random_rollouts": 6})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(collection={"n_random_rollouts": 6}))
     agent.learn(total_timesteps=30)
     agent.fit_drop_risk(20, lookahead=2)
     episodes = probe.episode_foresight(agent, "PTL-Baoding-Big-v0", 2, 0, threshold=0.5)

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_pddm_fidelity import TINY, _DropsAfter
+from test_pddm_fidelity import TINY, _DropsAfter, tiny
 
 from ptl_agents import PTLAgent
 from ptl_agents.cli import planning_overrides
@@ -51,7 +51,7 @@ def test_cube_margin_counts_a_low_cube_as_dropped():
 
 
 def _baoding_agent(**kwargs) -> PTLAgent:
-    return PTLAgent("MPCPolicy", gym.make("PTL-Baoding-Big-v0"), seed=0, **{**TINY, **kwargs})
+    return PTLAgent("MPCPolicy", gym.make("PTL-Baoding-Big-v0"), seed=0, **tiny(**kwargs))
 
 
 def test_policy_plans_with_the_margin_and_only_in_evaluation_when_asked(tmp_path):
@@ -65,40 +65,45 @@ def test_policy_plans_with_the_margin_and_only_in_evaluation_when_asked(tmp_path
     assert torch.all(everything_drops <= -500.0 * policy.horizon)
     assert torch.all(plain - everything_drops > 500.0)  # at least one more drop penalty
 
-    agent.set_planning(drop_margin=0.04, deterministic_only=True)
-    assert policy.drop_margin == 0.0 and policy.deterministic_planning["drop_margin"] == 0.04
+    agent.set_planning(experimental={"evaluation_drop_margin": 0.04})
+    assert policy.drop_margin == 0.0 and policy.evaluation_scoring()["drop_margin"] == 0.04
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert loaded.policy.drop_margin == 0.0
-    assert loaded.policy.deterministic_planning["drop_margin"] == 0.04
-    # in both modes: the overlay's own margin gives way to the new one
-    loaded.set_planning(drop_margin=0.02)
-    assert loaded.policy.drop_margin == 0.02 and "drop_margin" not in (
-        loaded.policy.deterministic_planning
-    )
+    assert loaded.policy.evaluation_scoring()["drop_margin"] == 0.04
+    # in both modes: the evaluation's own margin gives way to the training one
+    loaded.set_planning(experimental={"drop_margin": 0.02, "evaluation_drop_margin": None})
+    assert loaded.policy.drop_margin == 0.02
+    assert loaded.policy.evaluation_scoring()["drop_margin"] == 0.02
 
 
 def test_margin_needs_a_reward_fn_that_takes_it_and_a_number_at_least_zero():
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
     with pytest.raises(ValueError, match="drop_margin keyword"):
-        PTLAgent("MPCPolicy", env, seed=0, drop_margin=0.02, **TINY)
+        PTLAgent("MPCPolicy", env, seed=0, **tiny(experimental={"drop_margin": 0.02}))
     agent = PTLAgent("MPCPolicy", env, seed=0, **TINY)
     with pytest.raises(ValueError, match="drop_margin keyword"):
-        agent.set_planning(drop_margin=0.02, deterministic_only=True)
-    assert "drop_margin" not in agent.policy.deterministic_planning  # unchanged
-    agent.set_planning(drop_margin=0.0)  # zero plans as before, with any reward_fn
+        agent.set_planning(experimental={"evaluation_drop_margin": 0.02})
+    assert agent.experimental.evaluation_drop_margin is None  # unchanged
+    agent.set_planning(experimental={"drop_margin": 0.0})  # zero plans as before, any reward_fn
     for bad in (-0.01, float("nan")):
         with pytest.raises(ValueError, match="drop_margin must be a finite number >= 0"):
-            _baoding_agent(drop_margin=bad)
+            _baoding_agent(experimental={"drop_margin": bad})
 
 
 def test_margin_from_the_cli_and_the_config():
-    assert planning_overrides(["drop_margin=0.03"]) == {"drop_margin": 0.03}
-    for bad in ("drop_margin=-0.01", "drop_margin=abc"):
-        with pytest.raises(ConfigError, match="--plan drop_margin must be a number"):
-            planning_overrides([bad])
-    assert resolve("tiny", overrides=["drop_margin=0.03"])["drop_margin"] == 0.03
-    with pytest.raises(ConfigError, match="drop_margin"):
-        resolve("tiny", overrides=["drop_margin=-1"])
-    overlay = resolve("tiny", overrides=["deterministic_planning.drop_margin=0.03"])
-    assert overlay["deterministic_planning"]["drop_margin"] == 0.03
+    key = "experimental.evaluation_drop_margin"
+    assert planning_overrides([f"{key}=0.03"]) == {"experimental": {"evaluation_drop_margin": 0.03}}
+    for bad in ("-0.01", "abc"):
+        with pytest.raises(ConfigError, match="drop_margin must be a finite number >= 0"):
+            planning_overrides([f"{key}={bad}"])
+    with pytest.raises(ConfigError, match="drop_margin is now experimental.evaluation_drop_margin"):
+        planning_overrides(["drop_margin=0.03"])  # the flat key of before the groups
+    config = resolve("tiny", overrides=["experimental.drop_margin=0.03"])
+    assert config["experimental"]["drop_margin"] == 0.03
+    with pytest.raises(ConfigError, match="drop_margin must be a finite number >= 0"):
+        resolve("tiny", overrides=["experimental.drop_margin=-1"])
+    config = resolve("tiny", overrides=[f"{key}=0.03"])
+    assert config["experimental"]["evaluation_drop_margin"] == 0.03
+    with pytest.raises(ConfigError, match="drop_margin is now experimental.drop_margin"):
+        resolve("tiny", overrides=["drop_margin=0.03"])

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_pddm_fidelity import TINY, _DropsAfter
+from test_pddm_fidelity import TINY, _DropsAfter, tiny
 
 from ptl_agents import PTLAgent
 from ptl_agents.drop_risk import DropRiskClassifier, drop_labels
@@ -53,10 +53,14 @@ def test_state_penalty_is_added_to_every_predicted_step():
     torch.testing.assert_close(penalised, plain - 2.0 * plain)
 
 
+#: A tiny agent on the dropping point mass with the learned drop risk at weight 0.5.
+RISKY = tiny(termination_penalty=10.0,
+             experimental={"drop_risk_weight": 0.5, "drop_risk_lookahead": 1})  # fmt: skip
+
+
 def test_agent_learns_the_risk_of_its_real_drops_and_plans_with_it(tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_weight=0.5, drop_risk_lookahead=1,
-                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0, **RISKY)
     assert agent.policy.drop_risk is not None and not agent.policy.drop_risk_fitted
     agent.learn(total_timesteps=30)
     assert bool(agent.policy.drop_risk_fitted)
@@ -64,10 +68,8 @@ def test_agent_learns_the_risk_of_its_real_drops_and_plans_with_it(tmp_path):
     actions = torch.zeros(1, 3, 2, 2)
     with_risk = agent.policy.predicted_returns(obs, actions)
     risk = agent.policy.drop_risk(torch.zeros(4))
-    agent.policy.drop_risk_weight = 0.0
-    without = agent.policy.predicted_returns(obs, actions)
+    without = agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.0)
     assert torch.all(with_risk < without) and risk > 0
-    agent.policy.drop_risk_weight = 0.5
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert bool(loaded.policy.drop_risk_fitted)
@@ -78,50 +80,50 @@ def test_agent_learns_the_risk_of_its_real_drops_and_plans_with_it(tmp_path):
 
 def test_planning_without_the_drop_risk_keeps_the_classifier(tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_weight=0.5, drop_risk_lookahead=1,
-                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0, **RISKY)
     agent.learn(total_timesteps=30)
     obs, actions = torch.zeros(1, 4), torch.zeros(1, 3, 2, 2)
     with_risk = agent.policy.predicted_returns(obs, actions)
     without = agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.0)
     assert torch.all(with_risk < without)
     # evaluation only: training keeps its weight, deterministic planning scores without
-    agent.set_planning(drop_risk_weight=0.0, deterministic_only=True)
+    agent.set_planning(experimental={"evaluation_drop_risk_weight": 0.0})
     assert agent.policy.drop_risk_weight == 0.5
-    assert agent.policy.deterministic_planning == {"drop_risk_weight": 0.0}
+    assert agent.policy.evaluation_scoring()["drop_risk_weight"] == 0.0
     # both modes, saved: the loaded agent plans without it and still has the classifier
-    agent.set_planning(drop_risk_weight=0.0)
-    assert agent.policy.drop_risk_weight == 0.0 and agent.policy.deterministic_planning == {}
+    agent.set_planning(experimental={"drop_risk_weight": 0.0, "evaluation_drop_risk_weight": None})
+    assert agent.policy.drop_risk_weight == 0.0
+    assert agent.policy.evaluation_scoring()["drop_risk_weight"] == 0.0
     torch.testing.assert_close(agent.policy.predicted_returns(obs, actions), without)
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert loaded.policy.drop_risk is not None and bool(loaded.policy.drop_risk_fitted)
     torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), without)
     # an agent rebuilt from its keywords (a transfer's target) keeps the classifier too
-    assert loaded._hyperparameters()["drop_risk_classifier"] is True
-    target = PTLAgent.transfer(loaded, env, method="finetune")
+    assert loaded.settings().experimental.drop_risk_classifier is True
+    target = PTLAgent.transfer(loaded, env, {"method": "finetune"})
     assert target.policy.drop_risk is not None and target.policy.drop_risk_weight == 0.0
-    loaded.set_planning(drop_risk_weight=0.5)
+    loaded.set_planning(experimental={"drop_risk_weight": 0.5})
     torch.testing.assert_close(loaded.policy.predicted_returns(obs, actions), with_risk)
     # an agent without a classifier can plan at weight 0 only, and says why
     plain = PTLAgent("MPCPolicy", env, seed=0, **TINY)
-    for change in (
-        lambda: plain.set_planning(drop_risk_weight=0.2),
-        lambda: plain.set_planning(drop_risk_weight=0.2, deterministic_only=True),
-        lambda: plain.set_deterministic_planning({"drop_risk_weight": 0.2}),
-    ):
-        with pytest.raises(ValueError, match="needs a drop-risk classifier"):
-            change()
-    assert plain.policy.drop_risk_weight == 0.0 and plain.policy.deterministic_planning == {}
-    with pytest.raises(ValueError, match="drop_risk_weight must be"):
-        plain.set_planning(drop_risk_weight=-1.0)
+    for name in ("drop_risk_weight", "evaluation_drop_risk_weight"):
+        with pytest.raises(ValueError, match=f"{name}=0.2 needs a drop-risk classifier"):
+            plain.set_planning(experimental={name: 0.2})
+    assert plain.policy.drop_risk_weight == 0.0 and plain.evaluation_planner is None
+    assert plain.policy.evaluation_scoring()["drop_risk_weight"] == 0.0
+    with pytest.raises(ValueError, match="drop_risk_weight must be a finite number >= 0"):
+        plain.set_planning(experimental={"drop_risk_weight": -1.0})
+    with pytest.raises(ValueError, match=r"not \['loss_horizon'\]"):
+        plain.set_planning(experimental={"loss_horizon": 2})  # not a planning setting
 
 
 def test_a_classifier_at_weight_zero_is_fitted_for_evaluation_only():
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, drop_risk_lookahead=1, drop_risk_classifier=True,
-                     deterministic_planning={"drop_risk_weight": 0.5},
-                     **{**TINY, "termination_penalty": 10.0})  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0,
+                     **tiny(termination_penalty=10.0,
+                            experimental={"drop_risk_lookahead": 1, "drop_risk_classifier": True,
+                                          "evaluation_drop_risk_weight": 0.5}))  # fmt: skip
     agent.learn(total_timesteps=30)
     assert bool(agent.policy.drop_risk_fitted) and agent.policy.drop_risk_weight == 0.0
     obs, actions = torch.zeros(1, 4), torch.zeros(1, 3, 2, 2)
@@ -132,7 +134,7 @@ def test_a_classifier_at_weight_zero_is_fitted_for_evaluation_only():
 
 def test_a_trained_agent_gets_a_drop_risk_afterwards_and_its_model_is_untouched(tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(termination_penalty=10.0))
     agent.learn(total_timesteps=30)
     assert agent.policy.drop_risk is None
     agent.save(tmp_path / "agent.zip")
@@ -151,10 +153,12 @@ def test_a_trained_agent_gets_a_drop_risk_afterwards_and_its_model_is_untouched(
     assert 0 < risk < 1
     assert torch.all(agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.5) < without)
 
-    agent.set_planning(drop_risk_weight=0.5, deterministic_only=True)
+    assert agent.experimental.drop_risk_classifier is True  # saved with the agent now
+    agent.set_planning(experimental={"evaluation_drop_risk_weight": 0.5})
     agent.save(tmp_path / "with_risk.zip")
     loaded = PTLAgent.load(tmp_path / "with_risk.zip")
-    assert loaded.policy.deterministic_planning == {"drop_risk_weight": 0.5}
+    assert loaded.experimental.evaluation_drop_risk_weight == 0.5
+    assert loaded.experimental.drop_risk_lookahead == 1
     torch.testing.assert_close(loaded.policy.drop_risk(torch.zeros(4)), risk)
 
     # the same agent and buffer give the same classifier
@@ -166,7 +170,7 @@ def test_a_trained_agent_gets_a_drop_risk_afterwards_and_its_model_is_untouched(
 
 def test_fitting_a_drop_risk_refuses_what_it_cannot_learn_from(tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, "termination_penalty": 10.0})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(termination_penalty=10.0))
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="gradient_steps"):
             agent.fit_drop_risk(bad)
@@ -183,20 +187,21 @@ def test_fitting_a_drop_risk_refuses_what_it_cannot_learn_from(tmp_path):
     safe.learn(total_timesteps=12)
     with pytest.raises(RuntimeError, match="no drop"):
         safe.fit_drop_risk(10)
-    assert safe.policy.drop_risk is None and not safe.policy_kwargs["drop_risk_classifier"]
+    assert safe.policy.drop_risk is None and not safe.experimental.has_drop_risk_classifier
 
 
 def test_evaluation_scoring_is_the_deterministic_overlay_over_the_training_settings():
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, risk_aversion=0.5, drop_risk_classifier=True,
-                     planner_kwargs={"kappa": 20.0, "sigma": 0.3},
-                     deterministic_planning={"risk_aversion": 1.0, "drop_risk_weight": 0.2,
-                                             "planner_kwargs": {"kappa": 10.0}},
-                     **TINY)  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0,
+                     **tiny(planner={"risk_aversion": 0.5, "kwargs": {"kappa": 20.0, "sigma": 0.3}},
+                            evaluation_planner={"risk_aversion": 1.0, "kwargs": {"kappa": 10.0}},
+                            experimental={"drop_risk_classifier": True,
+                                          "evaluation_drop_risk_weight": 0.2}))  # fmt: skip
     policy = agent.policy
     assert policy.evaluation_scoring() == {"risk_aversion": 1.0, "drop_risk_weight": 0.2,
-                                           "drop_margin": 0.0, "target_lead": None}  # fmt: skip
+                                           "drop_margin": 0.0, "target_lead": None,
+                                           "known_targets": True}  # fmt: skip
     assert policy.evaluation_planner_kwargs() == {"kappa": 10.0, "sigma": 0.3}
-    agent.set_deterministic_planning(None)
+    agent.set_planning(evaluation_planner=None)
     assert policy.evaluation_scoring()["risk_aversion"] == 0.5
     assert policy.evaluation_planner_kwargs() == {"kappa": 20.0, "sigma": 0.3}

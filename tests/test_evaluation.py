@@ -9,9 +9,10 @@ from ptl_agents import PTLAgent
 from ptl_agents.evaluation import COLUMNS, HoldPosePolicy, evaluate_agents, write_results
 from ptl_agents.metrics import evaluate_episodes, summarize
 
-TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8, 8], batch_size=32,
-            n_epochs=1, n_random_rollouts=1, random_rollout_length=5,
-            rollouts_per_iteration=1, device="cpu")  # fmt: skip
+TINY = dict(batch_size=32, model={"ensemble_size": 2, "net_arch": [8, 8]},
+            fitting={"n_epochs": 1}, planner={"horizon": 2, "n_samples": 8},
+            collection={"n_random_rollouts": 1, "random_rollout_length": 5,
+                        "rollouts_per_iteration": 1}, device="cpu")  # fmt: skip
 
 
 def test_rows_aggregate_over_seeds_and_include_the_hold_pose(tmp_path):
@@ -134,15 +135,17 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
     before, _ = agent.predict(obs, deterministic=True)
     agent.predict(obs)  # moves the running noise stream on
     old_planner, stream = agent.policy.planner, agent.policy.planner.generator.get_state()
-    with pytest.raises(TypeError, match="bad planner_kwargs"):
-        agent.set_planning(planner_kwargs={"sigmaa": 0.5})
-    with pytest.raises(ValueError, match="n_samples must be a whole number"):
-        agent.set_planning(n_samples=0)
-    with pytest.raises(ValueError, match="risk_aversion must be"):
-        agent.set_planning(risk_aversion=float("nan"))
+    with pytest.raises(ValueError, match=r"planner.kwargs has unknown keys \['sigmaa'\]"):
+        agent.set_planning({"kwargs": {"sigmaa": 0.5}})
+    with pytest.raises(ValueError, match="planner.n_samples must be a whole number"):
+        agent.set_planning({"n_samples": 0})
+    with pytest.raises(ValueError, match="planner.risk_aversion must be a finite number >= 0"):
+        agent.set_planning({"risk_aversion": float("nan")})
+    with pytest.raises(ValueError, match="the planner's horizon .* cannot change"):
+        agent.set_planning({"horizon": 3})
     assert agent.policy.planner is old_planner and agent.policy.risk_aversion == 0.0
     assert torch.equal(old_planner.generator.get_state(), stream)
-    agent.set_planning(n_samples=16, planner_kwargs={"sigma": 0.05}, risk_aversion=1.0)
+    agent.set_planning({"n_samples": 16, "kwargs": {"sigma": 0.05}, "risk_aversion": 1.0})
     assert agent.policy.planner is not old_planner
     assert agent.policy.planner.seed == old_planner.seed  # the deterministic noise is kept
     assert torch.equal(agent.policy.planner.generator.get_state(), stream)  # and the stream
@@ -153,27 +156,34 @@ def test_set_planning_changes_the_plan_not_the_model(tmp_path):
         assert torch.equal(value, weights[key])
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
-    assert loaded.n_samples == 16 and loaded.policy.planner.sigma == 0.05
-    assert loaded.policy.risk_aversion == 1.0
-    assert planning_overrides(["n_samples=64", "planner_kwargs.sigma=0.5"]) == {
-        "n_samples": 64, "planner_kwargs": {"sigma": 0.5}}  # fmt: skip
-    with pytest.raises(ConfigError, match="--plan sets n_samples"):
+    assert loaded.planner_settings.n_samples == 16 and loaded.policy.planner.sigma == 0.05
+    assert loaded.policy.risk_aversion == 1.0 and loaded.settings() == agent.settings()
+    assert planning_overrides(["n_samples=64", "kwargs.sigma=0.5"]) == {
+        "evaluation_planner": {"n_samples": 64, "kwargs": {"sigma": 0.5}}}  # fmt: skip
+    assert planning_overrides(["evaluation_planner.n_samples=64"]) == {
+        "evaluation_planner": {"n_samples": 64}}  # fmt: skip
+    with pytest.raises(ConfigError, match="cannot change the planner's horizon"):
         planning_overrides(["horizon=3"])
-    assert planning_overrides(["drop_risk_weight=0"]) == {"drop_risk_weight": 0.0}
+    with pytest.raises(ConfigError, match="--plan sets the evaluation planner's n_samples"):
+        planning_overrides(["sigma=0.3"])
+    with pytest.raises(ConfigError, match="planner_kwargs is now kwargs.<name>"):
+        planning_overrides(["planner_kwargs.sigma=0.3"])
+    key = "experimental.evaluation_drop_risk_weight"
+    assert planning_overrides([f"{key}=0"]) == {"experimental": {"evaluation_drop_risk_weight": 0}}
     for bad in ("n_samples=abc", "n_samples=true", "n_samples=", "risk_aversion=-1",
-                "drop_risk_weight=-0.1", "drop_risk_weight=nan"):  # fmt: skip
-        with pytest.raises(ConfigError, match=r"--plan \w+ must be a"):
+                f"{key}=-0.1", f"{key}=nan"):  # fmt: skip
+        with pytest.raises(ConfigError, match=r"--plan: .*\w+ must be a"):
             planning_overrides([bad])
 
 
-def test_deterministic_planning_changes_evaluation_not_training(tmp_path):
+def test_the_evaluation_planner_changes_evaluation_not_training(tmp_path):
     import pytest
 
     from ptl_agents.cli import planning_overrides
     from ptl_agents.config import ConfigError, resolve
 
-    overlay = {"n_samples": 16, "planner_kwargs": {"sigma": 0.05}, "risk_aversion": 1.0}
-    safe = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, deterministic_planning=overlay,
+    overlay = {"n_samples": 16, "kwargs": {"sigma": 0.05}, "risk_aversion": 1.0}
+    safe = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, evaluation_planner=overlay,
                     **TINY).learn(total_timesteps=12)  # fmt: skip
     plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
     # training planned with the base settings: the same data and the same model
@@ -184,50 +194,56 @@ def test_deterministic_planning_changes_evaluation_not_training(tmp_path):
     as_trained, _ = plain.predict(obs, deterministic=True)
     evaluated, _ = safe.predict(obs, deterministic=True)
     assert not np.allclose(evaluated, as_trained)
-    plain.set_planning(**overlay)  # the overlay's settings in both modes
+    plain.set_planning(overlay)  # the same fields in both modes
     np.testing.assert_allclose(plain.predict(obs, deterministic=True)[0], evaluated)
     assert safe.policy.planner.sigma == 0.9 and safe.policy.n_samples == 8  # base kept
     safe.save(tmp_path / "safe.zip")
     loaded = PTLAgent.load(tmp_path / "safe.zip")
-    assert loaded.policy.deterministic_planning == overlay
+    assert loaded.evaluation_planner == loaded.planner_settings.overlay(overlay)
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], evaluated)
-    # a setting given for both modes leaves the overlay; deterministic_only edits only it
-    loaded.set_planning(risk_aversion=0.5, planner_kwargs={"kappa": 5.0})
-    assert loaded.policy.deterministic_planning == {"n_samples": 16,
-                                                    "planner_kwargs": {"sigma": 0.05}}  # fmt: skip
+    # fields given for the training planner apply to evaluation too; the evaluation
+    # planner keeps its other differences
+    loaded.set_planning({"risk_aversion": 0.5, "kwargs": {"kappa": 5.0}})
+    assert loaded.evaluation_planner.changes_from(loaded.planner_settings) == {
+        "n_samples": 16, "kwargs": {"sigma": 0.05}}  # fmt: skip
     assert loaded.policy.risk_aversion == 0.5 and loaded.policy.planner.kappa == 5.0
-    loaded.set_planning(planner_kwargs={"sigma": 0.2}, deterministic_only=True)
+    loaded.set_planning(evaluation_planner={"kwargs": {"sigma": 0.2}})
     assert loaded.policy._deterministic_planner[0].sigma == 0.2
     assert loaded.policy.planner.sigma == 0.9
-    assert loaded.policy_kwargs["deterministic_planning"]["planner_kwargs"] == {"sigma": 0.2}
-    before = dict(loaded.policy.deterministic_planning)
-    with pytest.raises(TypeError, match="bad planner_kwargs"):
-        loaded.set_planning(planner_kwargs={"sigmaa": 1.0}, deterministic_only=True)
-    assert loaded.policy.deterministic_planning == before
-    for bad, match in (({"horizon": 3}, "unknown keys"), ({"n_samples": 0}, "n_samples must"),
-                       ({"risk_aversion": -1.0}, "risk_aversion must")):  # fmt: skip
+    assert loaded.policy_kwargs["evaluation_planner"]["kwargs"]["sigma"] == 0.2
+    before = loaded.evaluation_planner
+    with pytest.raises(ValueError, match="evaluation_planner.kwargs has unknown keys"):
+        loaded.set_planning(evaluation_planner={"kwargs": {"sigmaa": 1.0}})
+    assert loaded.evaluation_planner == before
+    for bad, match in (
+        ({"horizon": 3}, "evaluation_planner.horizon must be the training planner's"),
+        ({"n_samples": 0}, "evaluation_planner.n_samples must be a whole number"),
+        ({"risk_aversion": -1.0}, "evaluation_planner.risk_aversion must be a finite number"),
+        ({"sigma": 0.3}, "unknown setting evaluation_planner.sigma"),
+    ):
         with pytest.raises(ValueError, match=match):
-            PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", deterministic_planning=bad, **TINY)
+            PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", evaluation_planner=bad, **TINY)
     # replaced whole: None plans as trained again
-    safe.set_deterministic_planning(None)
+    safe.set_planning(evaluation_planner=None)
     np.testing.assert_allclose(safe.predict(obs, deterministic=True)[0], as_trained)
-    assert safe.policy_kwargs["deterministic_planning"] == {}
-    assert planning_overrides(["deterministic_planning=null"]) == {"deterministic_planning": None}
-    config = resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kappa=7"])
-    assert config["deterministic_planning"]["planner_kwargs"] == {"kappa": 7, "include_mean": True}
+    assert safe.policy_kwargs["evaluation_planner"] is None and safe.evaluation_planner is None
+    assert planning_overrides(["evaluation_planner=null"]) == {"as_trained": True}
+    config = resolve("cpu", overrides=["evaluation_planner.kwargs.kappa=7"])
+    assert config["evaluation_planner"]["kwargs"] == {"kappa": 7, "include_mean": True}
     # a mapping merges into the preset's, one level down too; null clears it
-    config = resolve("cpu", overrides=["deterministic_planning={planner_kwargs: {beta: 0.5}}"])
-    assert config["deterministic_planning"] == {
+    config = resolve("cpu", overrides=["evaluation_planner={kwargs: {beta: 0.5}}"])
+    assert config["evaluation_planner"] == {
         "risk_aversion": 1.0,
-        "planner_kwargs": {"kappa": 10.0, "include_mean": True, "beta": 0.5},
+        "kwargs": {"kappa": 10.0, "include_mean": True, "beta": 0.5},
     }
-    cleared = resolve("cpu", overrides=["deterministic_planning=null"])
-    assert cleared["deterministic_planning"] is None
-    for bad in ("deterministic_planning.planner_kwargs=5",
-                "deterministic_planning.risk_aversion=true"):  # fmt: skip
-        with pytest.raises(ConfigError, match="bad deterministic_planning"):
+    cleared = resolve("cpu", overrides=["evaluation_planner=null"])
+    assert cleared["evaluation_planner"] is None
+    for bad in ("evaluation_planner.kwargs=5", "evaluation_planner.risk_aversion=true"):
+        with pytest.raises(ConfigError, match="bad value for evaluation_planner"):
             resolve("cpu", overrides=[bad])
-    with pytest.raises(ConfigError, match="deterministic_planning.planner_kwargs"):
-        resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kapa=7"])
-    with pytest.raises(ConfigError, match="deterministic_planning"):
-        resolve("cpu", overrides=["deterministic_planning.horizon=3"])
+    with pytest.raises(ConfigError, match=r"evaluation_planner.kwargs has unknown keys \['kapa'\]"):
+        resolve("cpu", overrides=["evaluation_planner.kwargs.kapa=7"])
+    with pytest.raises(ConfigError, match="evaluation_planner.horizon must be the training"):
+        resolve("cpu", overrides=["evaluation_planner.horizon=3"])
+    with pytest.raises(ConfigError, match="deterministic_planning is now evaluation_planner"):
+        resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kappa=7"])

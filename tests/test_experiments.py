@@ -10,7 +10,8 @@ from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
 from ptl_agents import experiments as ex
 from ptl_agents import pretrained as pre
-from ptl_agents.presets import TINY, evaluation_planner, get_preset
+from ptl_agents.presets import TINY, evaluation_planner, get_preset, with_settings
+from ptl_agents.runs import _flat_paths
 
 
 def progress(drop_free, rotation, episodes=6, steps_per_iteration=600, minutes=0.5):
@@ -61,14 +62,13 @@ def test_an_equal_budget_preset_gives_every_row_the_same_iterations():
     iterations = {ex.scaled(row.iterations, "cpu_transfer") for row in table1.rows}
     assert iterations == {ex.EQUAL_ITERATIONS["cpu_transfer"]}
     assert ex.scaled(300, "cpu") == 30 and ex.scaled(50, "cpu") == 5  # the paper's ratio
-    assert cfg.resolve("cpu_transfer")["planner_kwargs"] == cfg.resolve("cpu")["planner_kwargs"]
+    assert cfg.resolve("cpu_transfer")["planner"] == cfg.resolve("cpu")["planner"]
 
 
 @pytest.fixture
 def source_run(tmp_path):
     run = tmp_path / "source_run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu",
-                     **{k: v for k, v in TINY.items() if k != "precision"})  # fmt: skip
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
     agent.learn(total_timesteps=30)
     agent.save(run / "agent.zip")
     agent.save_replay_buffer(run / "replay_buffer.npz")
@@ -125,8 +125,8 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
         ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[5], use_ray=False,
                           source=other, log=lambda _: None)  # fmt: skip
     # nor a cell evaluated with other evaluation planning
-    safer = cfg.resolve("tiny", None, ["eval_episodes=1", "deterministic_planning.risk_aversion=1"])
-    with pytest.raises(ValueError, match="was evaluated with deterministic_planning=None"):
+    safer = cfg.resolve("tiny", None, ["eval_episodes=1", "evaluation_planner.risk_aversion=1"])
+    with pytest.raises(ValueError, match="was evaluated with evaluation_planner=None"):
         ex.run_experiment("table1", safer, out, seeds=1, workers=2, rows=[5], use_ray=False,
                           source=source_run, log=lambda _: None)  # fmt: skip
     assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
@@ -158,68 +158,68 @@ def test_every_row_can_be_given_the_same_iterations(source_run, tmp_path):
 
 
 def test_finetune_rows_keep_the_source_weights_under_a_reinitializing_preset(source_run, tmp_path):
-    config = cfg.resolve("tiny", None, ["eval_episodes=1", "reinitialize_model=true"])
+    config = cfg.resolve("tiny", None, ["eval_episodes=1", "fitting.reinitialize_model=true"])
     out = tmp_path / "reinit"
     ex.run_experiment("table1", config, out, seeds=1, workers=1, rows=[1], use_ray=False,
                       source=source_run, iterations=1, log=lambda _: None)  # fmt: skip
     cells = list((out / "cells").glob("*/finetune-*/seed0"))
     assert len(cells) == 1 and (cells[0] / "cell.json").exists()
     saved = yaml.safe_load((cells[0] / "config.yaml").read_text())
-    assert saved["reinitialize_model"] is False
-    assert yaml.safe_load((out / "config.yaml").read_text())["reinitialize_model"] is True
+    assert saved["fitting"]["reinitialize_model"] is False
+    assert (
+        yaml.safe_load((out / "config.yaml").read_text())["fitting"]["reinitialize_model"] is True
+    )
 
 
 def test_cpu_cube_is_the_cpu_agent_with_narrower_planner_noise() -> None:
-    cube, cpu = cfg.resolve("cpu_cube"), cfg.resolve("cpu")
-    assert cube["planner_kwargs"] == {**cpu["planner_kwargs"], "sigma": 0.15}
-    same = set(cube) - {"planner_kwargs", "preset"}  # a resolved config names its preset
-    assert same == set(cpu) - {"planner_kwargs", "preset"}
+    cube, cpu = (_flat_paths(cfg.resolve(name)) for name in ("cpu_cube", "cpu"))
+    assert cube["planner.kwargs"] == {**cpu["planner.kwargs"], "sigma": 0.15}
+    same = set(cube) - {"planner.kwargs", "preset"}  # a resolved config names its preset
+    assert same == set(cpu) - {"planner.kwargs", "preset"}
     assert {k: cube[k] for k in same} == {k: cpu[k] for k in same}
     # evaluation plans with the same narrow noise (only kappa, the mean and risk change)
-    assert evaluation_planner(cube)["planner_kwargs"]["sigma"] == 0.15
+    assert evaluation_planner(cfg.resolve("cpu_cube"))["planner_kwargs"]["sigma"] == 0.15
     # the shared CPU dict is not changed by it
-    assert get_preset("cpu")["planner_kwargs"]["sigma"] == 0.3
+    assert get_preset("cpu")["planner"]["kwargs"]["sigma"] == 0.3
 
 
 def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n() -> None:
-    lean, cpu = cfg.resolve("cpu_float32"), cfg.resolve("cpu")
-    assert (lean["n_samples"], cpu["n_samples"]) == (200, 700)
+    lean_config, cpu_config = cfg.resolve("cpu_float32"), cfg.resolve("cpu")
+    lean, cpu = _flat_paths(lean_config), _flat_paths(cpu_config)
+    assert (lean["planner.n_samples"], cpu["planner.n_samples"]) == (200, 700)
     assert lean["precision"] == "float32"
-    assert (lean["member_batches"], lean["action_noise"]) == ("independent", 0.1)
-    assert "member_batches" not in cpu or cpu["member_batches"] == "shared"
-    assert cpu.get("action_noise") is None
-    assert (lean["pre_drop_restarts"], lean["pre_drop_restart_steps"]) == (6, 10)
-    assert lean["pre_drop_restart_noise"] == 0.3 and cpu.get("pre_drop_restarts", 0) == 0
-    changed = {"n_samples", "precision", "deterministic_planning", "preset",
-               "member_batches", "action_noise", "pre_drop_restarts",
-               "pre_drop_restart_steps", "pre_drop_restart_noise"}  # fmt: skip
+    assert (lean["fitting.member_batches"], lean["collection.action_noise"]) == ("independent", 0.1)
+    assert cpu["fitting.member_batches"] == "shared" and cpu["collection.action_noise"] is None
+    restarts = ("collection.pre_drop_restarts", "collection.pre_drop_restart_steps")
+    assert tuple(lean[k] for k in restarts) == (6, 10)
+    assert lean["collection.pre_drop_restart_noise"] == 0.3
+    assert cpu["collection.pre_drop_restarts"] == 0
+    changed = {"planner.n_samples", "precision", "evaluation_planner", "preset",
+               "fitting.member_batches", "collection.action_noise", *restarts,
+               "collection.pre_drop_restart_noise"}  # fmt: skip
     assert {k: lean[k] for k in set(lean) - changed} == {k: cpu[k] for k in set(cpu) - changed}
     # deterministic=True plans as the cpu agent does (N=700, risk 1, the noise-free mean)
     # except for the sharper weighting
-    lean_eval, cpu_eval = evaluation_planner(lean), evaluation_planner(cpu)
+    lean_eval, cpu_eval = evaluation_planner(lean_config), evaluation_planner(cpu_config)
     assert lean_eval["n_samples"] == cpu_eval["n_samples"] == 700
     # the evaluation lead, else the training one; absent without a lead
     assert lean_eval["target_lead"] == 0.5 and "target_lead" not in cpu_eval
-    assert evaluation_planner({**cpu, "target_lead": 0.25})["target_lead"] == 0.25
-    no_lead = {
-        **lean,
-        "target_lead": 0.25,
-        "deterministic_planning": {**lean["deterministic_planning"], "target_lead": None},
-    }
-    assert "target_lead" not in evaluation_planner(no_lead)  # fmt: skip
+    led = with_settings(cpu_config, planner={"target_lead": 0.25})
+    assert evaluation_planner(led)["target_lead"] == 0.25
+    no_lead = with_settings(lean_config, planner={"target_lead": 0.25},
+                            evaluation_planner={"target_lead": None})  # fmt: skip
+    assert "target_lead" not in evaluation_planner(no_lead)
     assert (lean_eval["planner_kwargs"]["kappa"], cpu_eval["planner_kwargs"]["kappa"]) == (15, 10)
     unsharpened = {**lean_eval["planner_kwargs"], "kappa": cpu_eval["planner_kwargs"]["kappa"]}
     assert unsharpened == cpu_eval["planner_kwargs"]
-    assert (
-        lean["deterministic_planning"]["risk_aversion"]
-        == cpu["deterministic_planning"]["risk_aversion"]
-    )
+    assert (lean["evaluation_planner"]["risk_aversion"]
+            == cpu["evaluation_planner"]["risk_aversion"])  # fmt: skip
     # and toward targets that lead the balls by at most 0.5 rad, in evaluation only
-    assert lean["deterministic_planning"]["target_lead"] == 0.5
-    assert lean.get("target_lead") is None and cpu.get("target_lead") is None
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", **{**get_preset("cpu_float32"), "seed": 0})
+    assert lean["evaluation_planner"]["target_lead"] == 0.5
+    assert lean["planner.target_lead"] is None and cpu["planner.target_lead"] is None
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **get_preset("cpu_float32"))
     assert agent.policy.n_samples == 200
-    assert agent.action_noise is not None and agent.member_batches == "independent"
+    assert agent.action_noise is not None and agent.fitting.member_batches == "independent"
     assert agent.policy.target_lead is None
     assert agent.policy.evaluation_scoring()["target_lead"] == 0.5
-    assert get_preset("cpu")["deterministic_planning"].get("n_samples") is None
+    assert get_preset("cpu")["evaluation_planner"].get("n_samples") is None

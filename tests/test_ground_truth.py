@@ -93,7 +93,7 @@ def test_a_target_lead_scores_the_simulated_balls_against_the_led_targets():
     # targets nearer the balls score higher than the task's, which are further away
     assert bool((expected > exact.predicted_returns(obs, candidates)).all())
     for bad in (-0.1, math.nan, True):
-        with pytest.raises(ValueError, match="target_lead must be None"):
+        with pytest.raises(ValueError, match="target_lead must be a finite number >= 0 or None"):
             GroundTruthPolicy(env, target_lead=bad)
     cube, _ = _advanced_env("PTL-Cube-Big-v0", steps=1)  # no known targets: no effect
     assert GroundTruthPolicy(cube, target_lead=0.5).state_correction is None
@@ -317,7 +317,9 @@ def test_ground_truth_example_sets_other_mppi_keywords():
     training = {**lead_base, "evaluation_planner": False, "target_lead": None}
     assert "target_lead" not in example.planner_settings(argparse.Namespace(**training))
     for bad in ("-1", "abc"):
-        with pytest.raises(SystemExit, match="--target-lead: target_lead must be None"):
+        with pytest.raises(
+            SystemExit, match="--target-lead: target_lead must be a finite number >= 0"
+        ):
             example.planner_settings(argparse.Namespace(**lead_base, target_lead=bad))
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ptl_agents.presets import evaluation_planner, get_preset
+from ptl_agents.presets import evaluation_planner, get_preset, with_settings
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--episodes", "2", "--seeds", "1", "--workers", "1"]
@@ -97,7 +97,8 @@ def test_curve_table_plot_and_rerun(bench: types.ModuleType, tmp_path: pathlib.P
 
 def test_ablation_rows(bench: types.ModuleType, tmp_path: pathlib.Path,
                        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
-    rows = {"preset": {}, "fewer_samples": {"n_samples": 8}, "bad": {"no_such_keyword": 1}}
+    rows = {"preset": {}, "fewer_samples": {"planner.n_samples": 8},
+            "bad": {"no_such_keyword": 1}}  # fmt: skip
     monkeypatch.setattr(bench, "ABLATIONS", rows)
     base = [*TINY, "--minutes", "0.06", "--eval-every", "0.03", "--output", str(tmp_path)]
     with pytest.raises(SystemExit, match="no_such_keyword"):
@@ -115,9 +116,9 @@ def test_ablation_rows(bench: types.ModuleType, tmp_path: pathlib.Path,
     markdown = (tmp_path / "results.md").read_text()
     assert all(f"| {label} |" in markdown for label in labels)
     config = yaml.safe_load((tmp_path / "fewer_samples" / "seed0" / "config.yaml").read_text())
-    assert config["n_samples"] == 8
+    assert config["planner"]["n_samples"] == 8
     preset = yaml.safe_load((tmp_path / "preset" / "seed0" / "config.yaml").read_text())
-    assert preset["n_samples"] == get_preset("tiny")["n_samples"] != 8
+    assert preset["planner"]["n_samples"] == get_preset("tiny")["planner"]["n_samples"] != 8
     assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
@@ -129,15 +130,16 @@ def test_as_trained_evaluates_each_point_with_the_training_planner_too(
 
     def recording(policy, *args, **kwargs):
         if hasattr(policy, "policy"):  # the agent, not the hold pose reference
-            seen.append(dict(policy.policy.deterministic_planning or {}))
+            evaluation = policy.evaluation_planner
+            seen.append(evaluation and evaluation.changes_from(policy.planner_settings))
         return evaluate(policy, *args, **kwargs)
 
     monkeypatch.setattr(bench, "evaluate", recording)
     args = [*TINY, "--minutes", "0.06", "--eval-every", "0.03", "--output", str(tmp_path),
-            "--set", "deterministic_planning.n_samples=4", "--as-trained"]  # fmt: skip
+            "--set", "evaluation_planner.n_samples=4", "--as-trained"]  # fmt: skip
     table = bench.main(args)
     overlay = {"n_samples": 4}
-    assert seen == [overlay, {}, overlay, {}]  # the evaluation planner, then as trained
+    assert seen == [overlay, None, overlay, None]  # the evaluation planner, then as trained
     _, points = read_csv(tmp_path / "points.csv")
     check_points(points, "preset", 0.06, 0.03)
     check_points(points, "preset as trained", 0.06, 0.03)
@@ -145,13 +147,13 @@ def test_as_trained_evaluates_each_point_with_the_training_planner_too(
               for row in ("preset", "preset as trained")}  # fmt: skip
     assert by_row["preset"] == by_row["preset as trained"]
     assert [r["label"] for r in table][:2] == [
-        "preset (tiny, deterministic_planning.n_samples=4)",
-        "preset (tiny, deterministic_planning.n_samples=4), as trained",
+        "preset (tiny, evaluation_planner.n_samples=4)",
+        "preset (tiny, evaluation_planner.n_samples=4), as trained",
     ]
     from ptl_agents.ptl import PTLAgent
 
     saved = PTLAgent.load(tmp_path / "preset" / "seed0" / "agent.zip")
-    assert saved.policy.deterministic_planning == overlay  # put back after each point
+    assert saved.evaluation_planner.changes_from(saved.planner_settings) == overlay  # put back
     # a run without --as-trained in the same folder is another run
     with pytest.raises(SystemExit, match="as_trained"):
         bench.main(args[:-1])
@@ -265,7 +267,7 @@ def test_every_ablation_row_is_a_valid_config_that_turns_a_lever(
 def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleType) -> None:
     configs = bench.row_configs("cpu", [], bench.ABLATIONS)
     row, preset = configs["training_n_200"], configs["preset"]
-    assert row["n_samples"] == 200
+    assert row["planner"]["n_samples"] == 200
     planner = evaluation_planner(row)
     assert planner["n_samples"] == 700
     # the rest of the preset's evaluation planner is kept
@@ -285,24 +287,27 @@ def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleTy
 def test_combined_row_is_exactly_its_two_levers(
     bench: types.ModuleType, combined_row: str, levers: tuple[str, str]
 ) -> None:
-    configs = bench.row_configs("cpu", [], bench.ABLATIONS)
+    from ptl_agents.runs import _flat_paths
+
+    configs = {k: _flat_paths(v) for k, v in bench.row_configs("cpu", [], bench.ABLATIONS).items()}
     combined, preset = configs[combined_row], configs["preset"]
-    # every key either lever changes takes that lever's value; the rest is the preset's
+    # every setting either lever changes takes that lever's value; the rest is the preset's
     expected = dict(preset)
     for lever in levers:
         changed = {k: v for k, v in configs[lever].items() if v != preset.get(k)}
         assert changed, f"{lever} changes nothing over the preset"
         expected.update(changed)
     assert combined == expected
-    assert combined["n_samples"] == 200
+    assert combined["planner.n_samples"] == 200
 
 
 def test_evaluation_only_drop_risk_row_trains_a_classifier_it_evaluates_with(
     bench: types.ModuleType,
 ) -> None:
     row = bench.row_configs("cpu", [], bench.ABLATIONS)["training_n_200_eval_drop_risk"]
-    assert row.get("drop_risk_weight", 0.0) == 0 and row["drop_risk_classifier"] is True
-    assert row["deterministic_planning"]["drop_risk_weight"] == 0.2
+    experimental = row["experimental"]
+    assert experimental["drop_risk_weight"] == 0 and experimental["drop_risk_classifier"] is True
+    assert experimental["evaluation_drop_risk_weight"] == 0.2
     assert evaluation_planner(row)["n_samples"] == 700  # the preset's evaluation keys stay
 
 
@@ -330,7 +335,8 @@ def test_the_ground_truth_row_plans_with_the_agents_evaluation_lead(
         cache = json.loads((tmp_path / name / bench.REFERENCE_FILE).read_text())
         key = cache["ground truth (simulator as model)"]["key"]
         assert key.get("target_lead") == expected  # absent without one: old caches stay valid
-    trained_with_lead = {**get_preset("cpu"), "target_lead": 0.25}  # training and evaluation
+    # training and evaluation
+    trained_with_lead = with_settings(get_preset("cpu"), planner={"target_lead": 0.25})
     (tmp_path / "trained").mkdir()
     bench.references("PTL-Baoding-Big-v0", tmp_path / "trained", args, trained_with_lead, 1)
     assert built.pop("oracle").target_lead == 0.25

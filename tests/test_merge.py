@@ -8,6 +8,7 @@ from test_agent import TINY
 from ptl_agents import PTLAgent
 from ptl_agents.cli import main
 from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, pool_ensembles
+from ptl_agents.presets import with_settings
 from ptl_agents.ptl import merge_agents
 
 
@@ -67,9 +68,10 @@ def two_agents(tmp_path_factory):
 def test_a_merged_agent_plans_with_every_member_and_saves_as_a_checkpoint(two_agents, tmp_path):
     agents = [PTLAgent.load(p, device="cpu") for p in two_agents]
     merged = merge_agents(two_agents, device="cpu")
-    assert merged.policy.ensemble_size == merged.policy_kwargs["ensemble_size"] == 4
+    assert merged.policy.ensemble_size == merged.model_settings.ensemble_size == 4
+    assert merged.policy_kwargs["model"]["ensemble_size"] == 4
     assert merged.num_timesteps == 30 + 40  # the data behind all the members
-    assert merged.policy.deterministic_planning == agents[0].policy.deterministic_planning
+    assert merged.evaluation_planner == agents[0].evaluation_planner
     obs = torch.as_tensor(agents[0].observation_space.sample()[None], dtype=torch.float32)
     actions = torch.rand(1, 24) * 2 - 1
     expected = torch.cat([a.policy.dynamics(obs, actions) for a in agents])
@@ -93,7 +95,8 @@ def test_merging_refuses_one_agent_other_tasks_and_drop_risk(two_agents):
     cube = PTLAgent("MPCPolicy", "PTL-Cube-Big-v0", seed=0, **TINY)
     with pytest.raises(ValueError, match="observation_space shape"):
         merge_agents([two_agents[0], cube])
-    risky = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, drop_risk_weight=0.5, **TINY)
+    risky = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0,
+                     experimental={"drop_risk_weight": 0.5}, **TINY)  # fmt: skip
     with pytest.raises(ValueError, match="drop-risk"):
         merge_agents([two_agents[0], risky])
 
@@ -171,9 +174,9 @@ def test_every_transfer_method_runs_from_a_merged_source_with_its_data(two_runs,
     out = tmp_path / "pooled.zip"
     source = merge_runs(two_runs, out)
     # the preset's shape (2 members) gives way to the source's 4 for a reused network
-    target = PTLAgent.transfer(out, "PTL-Baoding-Small-v0", method=method,
+    target = PTLAgent.transfer(out, "PTL-Baoding-Small-v0", {"method": method},
                                source_replay_buffer=agent_buffer_file(out), seed=0,
-                               **{**TINY, "ensemble_size": 4})  # fmt: skip
+                               **with_settings(TINY, model={"ensemble_size": 4}))  # fmt: skip
     dynamics = target.policy.dynamics
     assert target.transfer_config["selected_source_trajectories"] >= 1
     obs = torch.as_tensor(target.observation_space.sample()[None], dtype=torch.float32)

@@ -16,6 +16,7 @@ from ptl_agents.models import (
     successor_index,
     transition_windows,
 )
+from ptl_agents.presets import with_settings
 
 OBS, ACT = 5, 2
 
@@ -122,13 +123,15 @@ def test_fit_with_a_horizon_is_seeded_and_differs_from_one_step():
 
 def test_agent_trains_with_a_loss_horizon_and_keeps_it(tmp_path):
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    kwargs = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=8,
-                  n_epochs=2, n_random_rollouts=2, random_rollout_length=5,
-                  rollouts_per_iteration=1, device="cpu", seed=0)  # fmt: skip
+    kwargs = dict(batch_size=8, model={"ensemble_size": 2, "net_arch": [8]},
+                  planner={"horizon": 2, "n_samples": 8},
+                  collection={"n_random_rollouts": 2, "random_rollout_length": 5,
+                              "rollouts_per_iteration": 1}, device="cpu", seed=0)  # fmt: skip
 
     def trained(loss_horizon, member_batches="independent"):
-        agent = PTLAgent("MPCPolicy", env, loss_horizon=loss_horizon,
-                         member_batches=member_batches, **kwargs)  # fmt: skip
+        agent = PTLAgent("MPCPolicy", env, experimental={"loss_horizon": loss_horizon},
+                         fitting={"n_epochs": 2, "member_batches": member_batches},
+                         **kwargs)  # fmt: skip
         agent.learn(total_timesteps=30)
         params = torch.cat([p.detach().ravel() for p in agent.policy.dynamics.parameters()])
         return agent, params
@@ -139,13 +142,13 @@ def test_agent_trains_with_a_loss_horizon_and_keeps_it(tmp_path):
     assert not torch.allclose(trained(4, "shared")[1], params)
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip", env=env)
-    assert (loaded.loss_horizon, loaded.member_batches) == (4, "independent")
-    assert agent._hyperparameters()["loss_horizon"] == 4
-    assert agent._hyperparameters()["member_batches"] == "independent"
-    with pytest.raises(ValueError, match="loss_horizon"):
-        PTLAgent("MPCPolicy", env, loss_horizon=0, **kwargs)
-    with pytest.raises(ValueError, match="member_batches must be one of"):
-        PTLAgent("MPCPolicy", env, member_batches="bagged", **kwargs)
+    assert loaded.experimental.loss_horizon == 4
+    assert loaded.fitting.member_batches == "independent"
+    assert loaded.settings() == agent.settings()
+    with pytest.raises(ValueError, match="experimental.loss_horizon must be a whole number"):
+        PTLAgent("MPCPolicy", env, experimental={"loss_horizon": 0}, **kwargs)
+    with pytest.raises(ValueError, match="fitting.member_batches must be one of"):
+        PTLAgent("MPCPolicy", env, fitting={"member_batches": "bagged"}, **kwargs)
 
 
 def _twin_members(member_batches, horizon=1):
@@ -174,12 +177,18 @@ def test_independent_member_batches_make_equal_members_differ(horizon):
         _twin_members("bootstrap")
 
 
+#: A tiny warm-started agent whose trainings take one gradient step each.
+WARM = dict(batch_size=8, model={"ensemble_size": 2, "net_arch": [8]},
+            fitting={"n_epochs": 1, "reinitialize_model": False, "max_gradient_steps": 1},
+            planner={"horizon": 2, "n_samples": 8},
+            collection={"n_random_rollouts": 2, "random_rollout_length": 5,
+                        "rollouts_per_iteration": 1}, device="cpu")  # fmt: skip
+
+
 def _learned_agent(seed=0):
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
-                     batch_size=8, n_epochs=1, n_random_rollouts=2, random_rollout_length=5,
-                     rollouts_per_iteration=1, reinitialize_model=False, device="cpu",
-                     seed=seed)  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=seed, **with_settings(WARM, fitting={
+        "max_gradient_steps": None}))  # fmt: skip
     return agent.learn(total_timesteps=30)
 
 
@@ -228,12 +237,10 @@ def test_refit_model_trains_a_fresh_model_for_exactly_the_steps_given(tmp_path):
 
 
 def _warm_agent(seed=0, **kwargs):
-    """A tiny warm-started agent whose trainings take one gradient step each."""
+    """A tiny warm-started agent whose trainings take one gradient step each; a group's
+    dict in ``kwargs`` updates that group of :data:`WARM`."""
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    return PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
-                    batch_size=8, n_epochs=1, n_random_rollouts=2, random_rollout_length=5,
-                    rollouts_per_iteration=1, reinitialize_model=False, max_gradient_steps=1,
-                    device="cpu", seed=seed, **kwargs)  # fmt: skip
+    return PTLAgent("MPCPolicy", env, seed=seed, **with_settings(WARM, **kwargs))
 
 
 def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
@@ -259,7 +266,7 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
         agent.learn(total_timesteps=50)
         return agent, resets, list(calls)
 
-    agent, resets, fits = run(refit_every=2, refit_epochs=3)
+    agent, resets, fits = run(fitting={"refit_every": 2, "refit_epochs": 3})
     assert agent.n_trainings == 5
     assert resets == [2, 4]  # trainings 2 and 4 start from fresh weights
     for index, fit in enumerate(fits):
@@ -271,7 +278,7 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
             assert fit["adam_state"] == 0
         elif index > 0:
             assert fit["lr"] < 4e-3 and fit["adam_state"] > 0  # warm: decayed, kept
-    twin, _, _ = run(refit_every=2, refit_epochs=3)
+    twin, _, _ = run(fitting={"refit_every": 2, "refit_epochs": 3})
     torch.testing.assert_close(_weights(twin), _weights(agent))  # seeded
     plain, plain_resets, _ = run()
     assert plain_resets == []
@@ -283,8 +290,8 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
     assert calls[-1]["cap"] == 2 and calls[-1]["epochs"] == 3
     for bad in ({"refit_every": -1}, {"refit_every": 1.5}, {"refit_every": True},
                 {"refit_epochs": 0}, {"refit_epochs": True}):  # fmt: skip
-        with pytest.raises(ValueError, match="whole numbers"):
-            run(**bad)
+        with pytest.raises(ValueError, match=f"fitting.{next(iter(bad))} must be a whole number"):
+            run(fitting=bad)
 
 
 def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkeypatch):
@@ -292,9 +299,10 @@ def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkey
     from ptl_agents import ptl as ptl_module
 
     env = gym.wrappers.TimeLimit(PointMassEnv(), 6)
-    agent = PTLAgent("MPCPolicy", env, horizon=2, n_samples=8, ensemble_size=2, net_arch=[8],
-                     batch_size=8, n_epochs=1, n_random_rollouts=12, random_rollout_length=6,
-                     rollouts_per_iteration=1, loss_horizon=3, device="cpu", seed=0)  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0, **with_settings(
+        WARM, fitting={"reinitialize_model": True, "max_gradient_steps": None},
+        collection={"n_random_rollouts": 12, "random_rollout_length": 6},
+        experimental={"loss_horizon": 3}))  # fmt: skip
     agent.observation_symmetries = [np.array([1, 0, 3, 2])]  # x <-> y mirror
     seen = {}
 
@@ -359,82 +367,80 @@ def test_shrink_perturb_every_kth_warm_training_is_seeded_and_checked(monkeypatc
         agent.learn(total_timesteps=50)
         return agent, mixes
 
-    agent, mixes = run(shrink_perturb_every=2, shrink_perturb_mix=0.3)
+    agent, mixes = run(experimental={"shrink_perturb_every": 2, "shrink_perturb_mix": 0.3})
     assert agent.n_trainings == 5
     assert mixes == [(2, 0.3), (4, 0.3)]  # never the first training
-    twin, _ = run(shrink_perturb_every=2, shrink_perturb_mix=0.3)
+    twin, _ = run(experimental={"shrink_perturb_every": 2, "shrink_perturb_mix": 0.3})
     torch.testing.assert_close(_weights(twin), _weights(agent))  # seeded
     plain, plain_mixes = run()
     assert plain_mixes == []
     assert not torch.allclose(_weights(plain), _weights(agent))
     # with periodic fresh fits, a fresh fit takes its turn and is not shrunk
-    _, both = run(shrink_perturb_every=1, refit_every=2)
+    _, both = run(experimental={"shrink_perturb_every": 1}, fitting={"refit_every": 2})
     assert [k for k, _ in both] == [1, 3]
-    assert agent._hyperparameters()["shrink_perturb_every"] == 2
+    assert agent.settings().experimental.shrink_perturb_every == 2
     for bad in ({"shrink_perturb_every": -1}, {"shrink_perturb_every": True}):
-        with pytest.raises(ValueError, match="whole numbers"):
-            run(**bad)
+        with pytest.raises(ValueError, match="shrink_perturb_every must be a whole number"):
+            run(experimental=bad)
     for bad in (0.0, 1.2, True):
-        with pytest.raises(ValueError, match="shrink_perturb_mix must be a number in"):
-            run(shrink_perturb_mix=bad)
+        with pytest.raises(ValueError, match=r"shrink_perturb_mix must be a number in \(0, 1\]"):
+            run(experimental={"shrink_perturb_mix": bad})
 
 
-@pytest.mark.parametrize("key", ["refit_every", "shrink_perturb_every"])
-def test_a_periodic_reset_needs_a_warm_model_and_stays_with_its_source(key):
-    with pytest.raises(ValueError, match=f"{key} > 0 needs reinitialize_model=False"):
-        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), **{key: 2})
-    source = _warm_agent(**{key: 2})
+@pytest.mark.parametrize("group, key", [("fitting", "refit_every"),
+                                        ("experimental", "shrink_perturb_every")])  # fmt: skip
+def test_a_periodic_reset_needs_a_warm_model_and_stays_with_its_source(group, key):
+    with pytest.raises(ValueError, match=f"{key} > 0 needs .*reinitialize_model=False"):
+        PTLAgent("MPCPolicy", gym.wrappers.TimeLimit(PointMassEnv(), 10), **{group: {key: 2}})
+    source = _warm_agent(**{group: {key: 2}})
     source.learn(total_timesteps=20)
+    finetune = {"method": "finetune", "selection": "none"}
     with pytest.raises(ValueError, match="discards"):
-        PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10), method="finetune",
-                          selection="none", **{key: 2})  # fmt: skip
+        PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10), finetune,
+                          **{group: {key: 2}})  # fmt: skip
     # a transfer does not inherit the source's periodic resets
-    target = PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10),
-                               method="finetune", selection="none")  # fmt: skip
-    assert getattr(target, key) == 0
+    target = PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10), finetune)
+    assert getattr(getattr(target, group), key) == 0
 
 
 def test_a_transfer_inherits_the_action_noise_restarted_and_can_turn_it_off():
     from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
-    source = _warm_agent(action_noise=0.2, action_noise_correlation=0.5)
+    source = _warm_agent(collection={"action_noise": 0.2},
+                         experimental={"action_noise_correlation": 0.5})  # fmt: skip
     source.learn(total_timesteps=20)
     source.action_noise()  # as if mid-episode: the source's process has moved
     assert np.all(source.action_noise.noise_prev != 0)
 
     def transfer(**kwargs):
         return PTLAgent.transfer(source, gym.wrappers.TimeLimit(PointMassEnv(), 10),
-                                 method="finetune", selection="none", **kwargs)  # fmt: skip
+                                 {"method": "finetune", "selection": "none"}, **kwargs)  # fmt: skip
 
     noise = transfer().action_noise
     assert isinstance(noise, OrnsteinUhlenbeckActionNoise) and noise is not source.action_noise
     assert (noise._theta, noise._dt) == (source.action_noise._theta, 1.0)
     np.testing.assert_allclose(noise._sigma, source.action_noise._sigma)
     np.testing.assert_array_equal(noise.noise_prev, 0.0)  # restarted, not the source's state
-    assert transfer(action_noise=0).action_noise is None
-    white = transfer(action_noise=0.3).action_noise
+    assert transfer(collection={"action_noise": 0}).action_noise is None
+    white = transfer(collection={"action_noise": 0.3},
+                     experimental={"action_noise_correlation": 0.0}).action_noise  # fmt: skip
+    assert transfer(collection={"action_noise": 0.3}).experimental.action_noise_correlation == 0.5
     assert not isinstance(white, OrnsteinUhlenbeckActionNoise)
     np.testing.assert_allclose(white._sigma, 0.3)
 
 
 def test_a_wall_clock_budget_starts_no_fresh_fit_it_cannot_finish():
     from point_mass import PointMassEnv
-    from test_pddm_fidelity import TINY
+    from test_pddm_fidelity import tiny
 
     from ptl_agents.runs import StepLimit, WallClockLimit
 
-    agent = PTLAgent(
-        "MPCPolicy",
-        PointMassEnv(),
-        seed=0,
-        refit_every=1,
-        refit_epochs=1,
-        reinitialize_model=False,
-        **TINY,
-    )
+    agent = PTLAgent("MPCPolicy", PointMassEnv(), seed=0,
+                     **tiny(fitting={"refit_every": 1, "refit_epochs": 1,
+                                     "reinitialize_model": False}))  # fmt: skip
     # the random phase and the first (warm) training, then an iteration (30 steps) and
     # its training, the first fresh fit
-    agent.learn(10**6, callback=StepLimit(agent.random_rollout_length * 3 + 31))
+    agent.learn(10**6, callback=StepLimit(agent.collection.random_rollout_length * 3 + 31))
     assert agent.n_trainings == 2
     assert agent.last_fresh_fit_seconds > 0  # the fresh fit ran and was timed
     assert agent.next_training_is_fresh_fit  # refit_every=1: every later one is fresh

@@ -14,6 +14,7 @@ from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from ptl_agents import PTLAgent
 from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
 from ptl_agents.planners import rollout_returns
+from ptl_agents.presets import with_settings
 
 OBS, ACT = 6, 3
 
@@ -109,9 +110,16 @@ class _DropsAfter(PointMassEnv):
         return obs, reward, terminated or self._t >= self.life, truncated, info
 
 
-TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=16,
-            n_epochs=1, n_random_rollouts=3, random_rollout_length=6,
-            rollouts_per_iteration=1, device="cpu", termination_penalty=None)  # fmt: skip
+TINY = dict(batch_size=16, model={"ensemble_size": 2, "net_arch": [8]}, fitting={"n_epochs": 1},
+            planner={"horizon": 2, "n_samples": 8},
+            collection={"n_random_rollouts": 3, "random_rollout_length": 6,
+                        "rollouts_per_iteration": 1},
+            device="cpu", termination_penalty=None)  # fmt: skip
+
+
+def tiny(**changes):
+    """TINY with ``changes`` (a group's dict updates that group's fields)."""
+    return with_settings(TINY, **changes)
 
 
 class _StopAtFirstTraining(BaseCallback):
@@ -123,36 +131,38 @@ class _StopAtFirstTraining(BaseCallback):
 
 def _first_training_step(**kwargs) -> tuple[PTLAgent, int]:
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, **{**TINY, **kwargs})
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(**kwargs))
     agent.learn(total_timesteps=200, callback=_StopAtFirstTraining())
     return agent, agent.num_timesteps
 
 
 def test_random_phase_counts_steps_and_restarts_dropped_rollouts():
-    agent, steps = _first_training_step(random_phase_in_steps=True)
+    agent, steps = _first_training_step(experimental={"random_phase_in_steps": True})
     # 3 x 6 = 18 random steps before the first training, in rollouts of at most 3 steps
     assert agent.random_steps_done == 18
     assert steps == 18 + 1  # the first MPC step, after which the callback stopped
     lengths = agent.replay_buffer.trajectory_summaries()["length"]
     assert lengths[:-1].sum() == 18 and lengths.max() <= 3
     # counting rollouts instead: 3 rollouts that each drop after 3 steps end the phase
-    old, old_steps = _first_training_step(random_phase_in_steps=False)
+    old, old_steps = _first_training_step(experimental={"random_phase_in_steps": False})
     assert old.random_rollouts_done >= 3 and old_steps - 1 < 18
 
 
 def test_random_steps_are_added_to_every_iteration():
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
+    kwargs = tiny(collection={"n_random_rollouts": 1, "random_rollout_length": 4})
     plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(total_timesteps=4 + 10 + 10)
-    mixed = PTLAgent("MPCPolicy", env, seed=0, random_steps_per_iteration=5, **kwargs)
+    mixed_kwargs = with_settings(kwargs, collection={"random_steps_per_iteration": 5})
+    mixed = PTLAgent("MPCPolicy", env, seed=0, **mixed_kwargs)
     mixed.learn(total_timesteps=4 + 15 + 15)
     # plain: 1 random rollout + 2 MPC rollouts; mixed: each iteration is 2 random
     # rollouts (4 + 1 steps) and then one MPC rollout
     assert plain.replay_buffer.trajectory_summaries()["length"].tolist() == [4, 10, 10]
     assert mixed.replay_buffer.trajectory_summaries()["length"].tolist() == [4, 4, 1, 10, 4, 1, 10]
     assert mixed.n_trainings == plain.n_trainings == 3
-    with pytest.raises(ValueError, match="random_steps_per_iteration"):
-        PTLAgent("MPCPolicy", env, random_steps_per_iteration=-1, **kwargs)
+    with pytest.raises(ValueError, match="collection.random_steps_per_iteration must be"):
+        bad = with_settings(kwargs, collection={"random_steps_per_iteration": -1})
+        PTLAgent("MPCPolicy", env, **bad)
 
 
 def test_risk_aversion_scores_mean_minus_k_std_over_members():
@@ -177,8 +187,9 @@ def test_risk_aversion_scores_mean_minus_k_std_over_members():
     torch.testing.assert_close(averse[0], expected)
 
 
-BAODING_TINY = {**TINY, "termination_penalty": None, "n_random_rollouts": 2,
-                "random_rollout_length": 5}  # fmt: skip
+BAODING_TINY = tiny(
+    termination_penalty=None, collection={"n_random_rollouts": 2, "random_rollout_length": 5}
+)
 
 
 def test_baoding_agent_scores_against_known_targets_and_trains_on_the_ball_swap():
@@ -197,8 +208,9 @@ def test_baoding_agent_scores_against_known_targets_and_trains_on_the_ball_swap(
     torch.testing.assert_close(next_obs[n:], t["next_obs"][:, perm])
     torch.testing.assert_close(act[n:], t["action"])
     # the paper's scoring and no augmentation, on request; none for unequal balls
-    plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, known_targets=False,
-                     symmetry_augmentation=False, **BAODING_TINY)  # fmt: skip
+    plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0,
+                     **with_settings(BAODING_TINY, planner={"known_targets": False},
+                                     fitting={"symmetry_augmentation": False}))  # fmt: skip
     assert plain.policy.state_correction is None
     assert plain._augmented(t["obs"], t["action"], t["next_obs"])[0].shape[0] == n
     mixed = PTLAgent("MPCPolicy", "PTL-Baoding-BigSmall-v0", seed=0, **BAODING_TINY)
@@ -211,7 +223,7 @@ def test_known_targets_survive_save_and_load(tmp_path):
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert loaded.policy.state_correction is not None
-    assert loaded.policy.weight_init == "xavier" and loaded.train_noise == 0.01
+    assert loaded.model_settings.weight_init == "xavier" and loaded.fitting.train_noise == 0.01
     obs = agent.env.reset()
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0],
                                agent.predict(obs, deterministic=True)[0], atol=1e-6)  # fmt: skip
@@ -234,7 +246,7 @@ class _CountingNoise(ActionNoise):
 
 def test_action_noise_moves_only_the_training_rollouts_actions():
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
+    kwargs = tiny(collection={"n_random_rollouts": 1, "random_rollout_length": 4})
     plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(total_timesteps=4 + 10)
     noise = _CountingNoise(0.25, 2)
     noised = PTLAgent("MPCPolicy", env, seed=0, action_noise=noise, **kwargs)
@@ -255,27 +267,30 @@ def test_action_noise_moves_only_the_training_rollouts_actions():
 
 def test_action_noise_number_is_seeded_gaussian_and_checked():
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    kwargs = {**TINY, "n_random_rollouts": 1, "random_rollout_length": 4}
-    runs = [PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, **kwargs).learn(4 + 20)
-            for _ in range(2)]  # fmt: skip
+    kwargs = tiny(collection={"n_random_rollouts": 1, "random_rollout_length": 4})
+    noisy = with_settings(kwargs, collection={"action_noise": 0.2})
+    runs = [PTLAgent("MPCPolicy", env, seed=0, **noisy).learn(4 + 20) for _ in range(2)]
     plain = PTLAgent("MPCPolicy", env, seed=0, **kwargs).learn(4 + 20)
     first, second = (run.replay_buffer.transitions()["action"] for run in runs)
     np.testing.assert_array_equal(first, second)
     moved = first[4:] - plain.replay_buffer.transitions()["action"][4:]
     assert np.abs(moved).max() > 0.05  # the noise reached the stored actions
     assert np.abs(first).max() <= 1.0
-    assert PTLAgent("MPCPolicy", env, action_noise=0.0, **kwargs).action_noise is None
-    for bad in (-0.1, float("nan")):
+    silent = PTLAgent("MPCPolicy", env, **with_settings(kwargs, collection={"action_noise": 0.0}))
+    assert silent.action_noise is None and silent.collection.action_noise is None
+    for bad in (-0.1, float("nan"), "0.1"):
         with pytest.raises(ValueError, match="action_noise must be a finite number >= 0"):
-            PTLAgent("MPCPolicy", env, action_noise=bad, **kwargs)
-    with pytest.raises(TypeError, match="action_noise must be an ActionNoise"):
-        PTLAgent("MPCPolicy", env, action_noise="0.1", **kwargs)
+            PTLAgent("MPCPolicy", env, **with_settings(kwargs, collection={"action_noise": bad}))
+    with pytest.raises(TypeError, match="action_noise must be an ActionNoise or None"):
+        PTLAgent("MPCPolicy", env, action_noise=0.1, **kwargs)
+    with pytest.raises(ValueError, match="give the action noise once"):
+        PTLAgent("MPCPolicy", env, action_noise=_CountingNoise(0.1, 2), **noisy)
 
 
 def test_action_noise_correlation_gives_an_ou_process_with_the_given_steady_std():
     env = gym.wrappers.TimeLimit(PointMassEnv(), 10)
-    agent = PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, action_noise_correlation=0.8,
-                     **TINY)  # fmt: skip
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(collection={"action_noise": 0.2},
+                     experimental={"action_noise_correlation": 0.8}))  # fmt: skip
     draws = np.stack([agent.action_noise() for _ in range(20_000)])[100:]  # past the start
     np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.05)
     lag1 = [np.corrcoef(draws[:-1, i], draws[1:, i])[0, 1] for i in range(draws.shape[1])]
@@ -285,24 +300,27 @@ def test_action_noise_correlation_gives_an_ou_process_with_the_given_steady_std(
         agent.action_noise.reset()
         firsts.append(agent.action_noise())
     np.testing.assert_allclose(np.std(firsts), 0.2 * np.sqrt(1 - 0.8**2), rtol=0.1)
-    white = PTLAgent("MPCPolicy", env, seed=0, action_noise=0.2, **TINY).action_noise
+    white = PTLAgent("MPCPolicy", env, seed=0, **tiny(collection={"action_noise": 0.2}))
+    white = white.action_noise
     samples = np.stack([white() for _ in range(5_000)])
     assert abs(np.corrcoef(samples[:-1, 0], samples[1:, 0])[0, 1]) < 0.05
     for bad in (1.0, -0.1, float("nan")):
         with pytest.raises(
-            ValueError, match=r"action_noise_correlation must be a number in \[0, 1\)"
+            ValueError, match=r"experimental.action_noise_correlation must be a number in \[0, 1\)"
         ):
-            PTLAgent("MPCPolicy", env, action_noise=0.2, action_noise_correlation=bad, **TINY)
-    with pytest.raises(ValueError, match="needs a number action_noise > 0"):
-        PTLAgent("MPCPolicy", env, action_noise_correlation=0.5, **TINY)
+            PTLAgent("MPCPolicy", env, **tiny(collection={"action_noise": 0.2},
+                     experimental={"action_noise_correlation": bad}))  # fmt: skip
+    with pytest.raises(ValueError, match="needs a collection.action_noise > 0"):
+        PTLAgent("MPCPolicy", env, **tiny(experimental={"action_noise_correlation": 0.5}))
 
 
 def test_action_noise_is_vectorized_over_envs():
     from stable_baselines3.common.env_util import make_vec_env
 
     vec = make_vec_env(lambda: gym.wrappers.TimeLimit(PointMassEnv(), 10), n_envs=2, seed=0)
-    kwargs = {**TINY, "n_random_rollouts": 2, "random_rollout_length": 4}
-    agent = PTLAgent("MPCPolicy", vec, seed=0, action_noise=0.2, **kwargs)
+    kwargs = tiny(collection={"n_random_rollouts": 2, "random_rollout_length": 4,
+                              "action_noise": 0.2})  # fmt: skip
+    agent = PTLAgent("MPCPolicy", vec, seed=0, **kwargs)
     agent.learn(total_timesteps=8 + 20)
     assert isinstance(agent.action_noise, VectorizedActionNoise)
     assert agent.num_timesteps == 28

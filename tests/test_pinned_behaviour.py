@@ -17,6 +17,9 @@ setting, seed or random stream moves.
   a checkpoint written by that day's code with many non-default settings (see
   :data:`LEGACY_SETTINGS`), loaded, then trained on for 60 steps.
 - ``shipped``: the shipped ``baoding-big`` agent, loaded.
+
+Every preset is also pinned to the flat preset of that day (:data:`FLAT_PAPER`,
+:data:`FLAT_CHANGES`), through the mapping of the flat keywords to the groups.
 """
 
 import pathlib
@@ -27,7 +30,8 @@ import pytest
 import torch
 
 from ptl_agents import PTLAgent
-from ptl_agents.presets import get_preset
+from ptl_agents.presets import PRESETS, get_preset, with_settings
+from ptl_agents.settings import AgentSettings, regroup
 
 BIG = "PTL-Baoding-Big-v0"
 DATA = pathlib.Path(__file__).with_name("data")
@@ -133,6 +137,129 @@ PINNED = {
 }
 
 
+#: The flat presets of 2026-12-23 (before the groups): ``paper`` whole, the others as
+#: their changes to it.
+FLAT_PAPER = {
+    "planner": "mppi",
+    "horizon": 7,
+    "n_samples": 700,
+    "planner_kwargs": {"kappa": 20.0, "sigma": 0.9, "beta": 0.6},
+    "ensemble_size": 3,
+    "net_arch": [250, 250],
+    "learning_rate": 0.001,
+    "batch_size": 512,
+    "n_epochs": 40,
+    "n_random_rollouts": 100,
+    "random_rollout_length": 30,
+    "rollouts_per_iteration": 30,
+    "reinitialize_model": True,
+    "precision": "float32",
+    "known_targets": False,
+    "deterministic_planning": None,
+}
+FLAT_CHANGES = {
+    "quick": {
+        "horizon": 5,
+        "n_samples": 200,
+        "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
+        "n_epochs": 10,
+        "n_random_rollouts": 10,
+        "rollouts_per_iteration": 3,
+        "reinitialize_model": False,
+        "precision": "auto",
+        "known_targets": True,
+        "n_initial_epochs": 20,
+    },
+    "cpu": {
+        "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
+        "n_epochs": 20,
+        "n_random_rollouts": 30,
+        "rollouts_per_iteration": 6,
+        "reinitialize_model": False,
+        "precision": "auto",
+        "known_targets": True,
+        "deterministic_planning": {
+            "risk_aversion": 1.0,
+            "planner_kwargs": {"kappa": 10.0, "include_mean": True},
+        },
+        "n_initial_epochs": 40,
+        "max_gradient_steps": 1500,
+    },
+    "cpu_transfer": {
+        "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
+        "n_epochs": 20,
+        "n_random_rollouts": 30,
+        "rollouts_per_iteration": 6,
+        "reinitialize_model": False,
+        "precision": "auto",
+        "known_targets": True,
+        "deterministic_planning": {
+            "risk_aversion": 1.0,
+            "planner_kwargs": {"kappa": 10.0, "include_mean": True},
+        },
+        "n_initial_epochs": 40,
+        "max_gradient_steps": 1500,
+    },
+    "cpu_cube": {
+        "planner_kwargs": {"kappa": 20.0, "sigma": 0.15, "beta": 0.6},
+        "n_epochs": 20,
+        "n_random_rollouts": 30,
+        "rollouts_per_iteration": 6,
+        "reinitialize_model": False,
+        "precision": "auto",
+        "known_targets": True,
+        "deterministic_planning": {
+            "risk_aversion": 1.0,
+            "planner_kwargs": {"kappa": 10.0, "include_mean": True},
+        },
+        "n_initial_epochs": 40,
+        "max_gradient_steps": 1500,
+    },
+    "cpu_float32": {
+        "n_samples": 200,
+        "planner_kwargs": {"kappa": 20.0, "sigma": 0.3, "beta": 0.6},
+        "n_epochs": 20,
+        "n_random_rollouts": 30,
+        "rollouts_per_iteration": 6,
+        "reinitialize_model": False,
+        "known_targets": True,
+        "deterministic_planning": {
+            "risk_aversion": 1.0,
+            "planner_kwargs": {"kappa": 15.0, "include_mean": True},
+            "n_samples": 700,
+            "target_lead": 0.5,
+        },
+        "n_initial_epochs": 40,
+        "max_gradient_steps": 1500,
+        "member_batches": "independent",
+        "action_noise": 0.1,
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "pre_drop_restart_noise": 0.3,
+    },
+    "tiny": {
+        "horizon": 2,
+        "n_samples": 16,
+        "ensemble_size": 2,
+        "net_arch": [16, 16],
+        "batch_size": 64,
+        "n_epochs": 2,
+        "n_random_rollouts": 2,
+        "random_rollout_length": 5,
+        "rollouts_per_iteration": 1,
+        "reinitialize_model": False,
+    },
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_is_the_flat_preset_of_before_the_groups(name):
+    """Each preset gives the same settings as the flat preset it replaced (2026-12-23),
+    read through the mapping of the flat keywords."""
+    flat = {**FLAT_PAPER, **FLAT_CHANGES.get(name, {})}
+    assert AgentSettings(**regroup(flat)) == AgentSettings(**get_preset(name))
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """One torch thread: the pinned sums were computed so (threads may reorder sums)."""
@@ -184,9 +311,12 @@ def test_the_tiny_preset_computes_the_pinned_run():
 
 
 def test_the_cpu_float32_settings_on_a_tiny_network_compute_the_pinned_run():
-    settings = {**get_preset("cpu_float32"), "ensemble_size": 2, "net_arch": [16, 16],
-                "n_random_rollouts": 2, "random_rollout_length": 10,
-                "rollouts_per_iteration": 1}  # fmt: skip
+    settings = with_settings(
+        get_preset("cpu_float32"),
+        model={"ensemble_size": 2, "net_arch": [16, 16]},
+        collection={"n_random_rollouts": 2, "random_rollout_length": 10,
+                    "rollouts_per_iteration": 1},
+    )  # fmt: skip
     agent = PTLAgent("MPCPolicy", BIG, seed=0, device="cpu", **settings).learn(200)
     assert_pinned(summary(agent), "cpu_float32")
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from point_mass import PointMassEnv, point_mass_reward
-from test_pddm_fidelity import TINY
+from test_pddm_fidelity import tiny
 
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents import PTLAgent
@@ -88,9 +88,9 @@ def test_bad_lookbacks_are_refused(bad):
 
 def _restarting_agent(seed: int = 0, **kwargs) -> PTLAgent:
     env = gym.make(BAODING)
-    settings = dict(pre_drop_restarts=2, pre_drop_lookback=(1, 3), pre_drop_restart_steps=4)
-    agent = PTLAgent("MPCPolicy", env, seed=seed, **{**TINY, **settings, **kwargs})
-    return agent
+    restarts = {"pre_drop_restarts": 2, "pre_drop_lookback": (1, 3), "pre_drop_restart_steps": 4}
+    collection = {**restarts, **kwargs.pop("collection", {})}
+    return PTLAgent("MPCPolicy", env, seed=seed, **tiny(collection=collection, **kwargs))
 
 
 def test_restarts_start_where_the_rollouts_were_before_a_drop(monkeypatch):
@@ -124,7 +124,8 @@ def test_restarts_start_where_the_rollouts_were_before_a_drop(monkeypatch):
 @pytest.mark.parametrize("restart_noise", [None, 0.3])
 def test_restarting_runs_are_reproducible_and_differ_from_plain_ones(restart_noise):
     def trained(**kwargs):
-        agent = _restarting_agent(seed=4, **{"pre_drop_restart_noise": restart_noise, **kwargs})
+        collection = {"pre_drop_restart_noise": restart_noise, **kwargs}
+        agent = _restarting_agent(seed=4, collection=collection)
         agent.learn(total_timesteps=120)
         params = torch.cat([p.detach().flatten() for p in agent.policy.dynamics.parameters()])
         return agent.restart_rollouts_done, params
@@ -139,7 +140,8 @@ def test_restarting_runs_are_reproducible_and_differ_from_plain_ones(restart_noi
 
 @pytest.mark.parametrize("restart_noise", [0.0, 0.5])
 def test_the_restarts_act_with_their_own_noise(monkeypatch, restart_noise):
-    agent = _restarting_agent(action_noise=0.2, pre_drop_restart_noise=restart_noise)
+    agent = _restarting_agent(collection={"action_noise": 0.2,
+                                          "pre_drop_restart_noise": restart_noise})  # fmt: skip
     original_plan = agent.policy.plan
 
     def zero_plan(obs, state, starts, deterministic=False):
@@ -174,21 +176,22 @@ def test_the_restarts_act_with_their_own_noise(monkeypatch, restart_noise):
         ({"pre_drop_restart_noise": -0.1}, "pre_drop_restart_noise"),
         ({"pre_drop_restart_noise": float("nan")}, "pre_drop_restart_noise"),
         ({"pre_drop_restart_noise": True}, "pre_drop_restart_noise"),
-        ({"pre_drop_restarts": -1}, "whole numbers"),
-        ({"pre_drop_restarts": 1.5}, "whole numbers"),
-        ({"pre_drop_restart_steps": 0}, "whole numbers"),
+        ({"pre_drop_restarts": -1}, "pre_drop_restarts must be a whole number >= 0"),
+        ({"pre_drop_restarts": 1.5}, "pre_drop_restarts must be a whole number >= 0"),
+        ({"pre_drop_restart_steps": 0}, "pre_drop_restart_steps must be a whole number >= 1"),
         ({"pre_drop_lookback": (3, 1)}, "pre_drop_lookback"),
     ],
 )
 def test_agent_refuses_bad_restart_settings(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        _restarting_agent(**kwargs)
+    with pytest.raises(ValueError, match=f"collection.{match}"):
+        _restarting_agent(collection=kwargs)
 
 
 def test_restarts_need_an_env_with_snapshots():
     env = gym.wrappers.TimeLimit(PointMassEnv(), 30)
     with pytest.raises(ValueError, match="snapshot"):
-        PTLAgent("MPCPolicy", env, pre_drop_restarts=1, reward_fn=point_mass_reward, **TINY)
+        PTLAgent("MPCPolicy", env, reward_fn=point_mass_reward,
+                 **tiny(collection={"pre_drop_restarts": 1}))  # fmt: skip
 
 
 def test_save_and_load_keep_the_settings_and_not_the_states(tmp_path):
@@ -197,7 +200,7 @@ def test_save_and_load_keep_the_settings_and_not_the_states(tmp_path):
     assert len(agent._pre_drop_states) > 0
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip", env=gym.make(BAODING))
-    assert (loaded.pre_drop_restarts, loaded.pre_drop_lookback) == (2, (1, 3))
+    assert (loaded.collection.pre_drop_restarts, loaded.collection.pre_drop_lookback) == (2, (1, 3))
     assert loaded.restart_rollouts_done == agent.restart_rollouts_done
     assert loaded._pre_drop_states is not None and len(loaded._pre_drop_states) == 0
 
@@ -206,19 +209,21 @@ def test_a_config_sets_the_restarts_and_refuses_bad_ones():
     config = resolve(
         "tiny",
         overrides=[
-            "pre_drop_restarts=3",
-            "pre_drop_lookback=[2, 6]",
-            "pre_drop_restart_noise=0.3",
+            "collection.pre_drop_restarts=3",
+            "collection.pre_drop_lookback=[2, 6]",
+            "collection.pre_drop_restart_noise=0.3",
         ],
     )
-    kwargs = agent_kwargs(config)
-    assert kwargs["pre_drop_restarts"] == 3 and list(kwargs["pre_drop_lookback"]) == [2, 6]
-    assert kwargs["pre_drop_restart_noise"] == 0.3
+    collection = agent_kwargs(config)["collection"]
+    assert collection["pre_drop_restarts"] == 3 and collection["pre_drop_lookback"] == [2, 6]
+    assert collection["pre_drop_restart_noise"] == 0.3
     for bad in (
-        "pre_drop_restarts=-1",
-        "pre_drop_lookback=[5, 2]",
-        "pre_drop_restart_steps=0",
-        "pre_drop_restart_noise=-1",
+        "collection.pre_drop_restarts=-1",
+        "collection.pre_drop_lookback=[5, 2]",
+        "collection.pre_drop_restart_steps=0",
+        "collection.pre_drop_restart_noise=-1",
     ):
-        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+        with pytest.raises(ConfigError, match=f"bad value for {bad.split('=')[0]}"):
             resolve("tiny", overrides=[bad])
+    with pytest.raises(ConfigError, match="pre_drop_restarts is now collection.pre_drop_restarts"):
+        resolve("tiny", overrides=["pre_drop_restarts=3"])

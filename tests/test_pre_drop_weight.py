@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_pddm_fidelity import TINY, _DropsAfter
+from test_pddm_fidelity import _DropsAfter, tiny
 
 from ptl_agents import PTLAgent
 from ptl_agents.config import ConfigError, agent_kwargs, resolve
@@ -116,13 +116,17 @@ def test_weighted_windows_count_their_own_rows_weights():
 def test_agent_refuses_a_bad_pre_drop_weight(bad):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=8), 30)
     with pytest.raises(ValueError, match="pre_drop_weight must be a finite number > 0"):
-        PTLAgent("MPCPolicy", env, pre_drop_weight=bad, **TINY)
+        PTLAgent("MPCPolicy", env, **tiny(experimental={"pre_drop_weight": bad}))
 
 
 def test_agent_weighs_the_steps_before_its_real_drops(tmp_path):
     env = gym.wrappers.TimeLimit(_DropsAfter(life=8), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, pre_drop_weight=5.0, drop_risk_lookahead=3,
-                     **TINY)  # fmt: skip
+    agent = PTLAgent(
+        "MPCPolicy",
+        env,
+        seed=0,
+        **tiny(experimental={"pre_drop_weight": 5.0, "drop_risk_lookahead": 3}),
+    )
     agent.learn(total_timesteps=40)
     data = agent.replay_buffer.transitions()
     mask = np.ones(data["done"].shape[0], dtype=bool)
@@ -133,13 +137,13 @@ def test_agent_weighs_the_steps_before_its_real_drops(tmp_path):
     # one weight per row, repeated for a symmetry image in the same order
     np.testing.assert_array_equal(weight, np.tile(np.where(soon == 1, 5.0, 1.0), 2))
     agent.save(tmp_path / "agent.zip")
-    assert PTLAgent.load(tmp_path / "agent.zip").pre_drop_weight == 5.0
+    assert PTLAgent.load(tmp_path / "agent.zip").experimental.pre_drop_weight == 5.0
 
 
 def test_the_weight_changes_the_model_and_weight_one_is_eq_7():
     def trained(**kwargs):
         env = gym.wrappers.TimeLimit(_DropsAfter(life=8), 30)
-        agent = PTLAgent("MPCPolicy", env, seed=3, **TINY, **kwargs)
+        agent = PTLAgent("MPCPolicy", env, seed=3, **tiny(experimental=kwargs))
         agent.learn(total_timesteps=30)
         return torch.cat([p.detach().flatten() for p in agent.policy.dynamics.parameters()])
 
@@ -149,8 +153,8 @@ def test_the_weight_changes_the_model_and_weight_one_is_eq_7():
 
 
 def test_a_config_sets_the_weight_and_refuses_a_bad_one():
-    config = resolve("tiny", overrides=["pre_drop_weight=5"])
-    assert agent_kwargs(config)["pre_drop_weight"] == 5
+    config = resolve("tiny", overrides=["experimental.pre_drop_weight=5"])
+    assert agent_kwargs(config)["experimental"]["pre_drop_weight"] == 5
     for bad in ("0", "-2", ".nan", "true"):
-        with pytest.raises(ConfigError, match="pre_drop_weight.*a finite number > 0"):
-            resolve("tiny", overrides=[f"pre_drop_weight={bad}"])
+        with pytest.raises(ConfigError, match="pre_drop_weight must be a finite number > 0"):
+            resolve("tiny", overrides=[f"experimental.pre_drop_weight={bad}"])

@@ -93,8 +93,8 @@ def _policy(model, horizon=5, n_samples=200, precision_name="float32"):
     obs_space = spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
     act_space = spaces.Box(-1, 1, (ACT,), np.float32)
     policy = MPCPolicy(obs_space, act_space, lambda _: 1e-3, point_mass_reward,
-                       ensemble_size=3, net_arch=[128, 128], horizon=horizon,
-                       n_samples=n_samples, planner_seed=0,
+                       model={"ensemble_size": 3, "net_arch": [128, 128]},
+                       planner={"horizon": horizon, "n_samples": n_samples}, planner_seed=0,
                        precision=precision_name)  # fmt: skip
     policy.dynamics.load_state_dict(model.state_dict())
     return policy
@@ -152,9 +152,10 @@ def test_bfloat16_training_reaches_float32_loss(data):
     assert relative < 0.10, losses  # within a few percent (both are near the noise floor)
 
 
-TINY = dict(horizon=3, n_samples=32, ensemble_size=2, net_arch=[16, 16], batch_size=32,
-            n_epochs=2, n_random_rollouts=2, random_rollout_length=5, rollouts_per_iteration=1,
-            device="cpu")  # fmt: skip
+TINY = dict(batch_size=32, model={"ensemble_size": 2, "net_arch": [16, 16]},
+            fitting={"n_epochs": 2}, planner={"horizon": 3, "n_samples": 32},
+            collection={"n_random_rollouts": 2, "random_rollout_length": 5,
+                        "rollouts_per_iteration": 1}, device="cpu")  # fmt: skip
 
 
 @pytest.mark.parametrize("trained_in, loaded_in", [("bfloat16", "float32"),

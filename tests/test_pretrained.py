@@ -8,10 +8,13 @@ import pytest
 
 from ptl_agents import PTLAgent
 from ptl_agents import pretrained as pre
+from ptl_agents.presets import with_settings
+from ptl_agents.settings import AgentSettings
 
-TINY = dict(horizon=2, n_samples=8, ensemble_size=2, net_arch=[8], batch_size=16, n_epochs=1,
-            n_random_rollouts=1, random_rollout_length=5, rollouts_per_iteration=1,
-            device="cpu")  # fmt: skip
+TINY = dict(batch_size=16, model={"ensemble_size": 2, "net_arch": [8]}, fitting={"n_epochs": 1},
+            planner={"horizon": 2, "n_samples": 8},
+            collection={"n_random_rollouts": 1, "random_rollout_length": 5,
+                        "rollouts_per_iteration": 1}, device="cpu")  # fmt: skip
 
 
 @pytest.fixture
@@ -42,7 +45,7 @@ def test_a_registered_agent_loads_by_name_and_plans(registry):
 
 
 def test_transfer_by_name_takes_the_shipped_buffer(registry):
-    target = PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", method="ptl", seed=0)
+    target = PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", {"method": "ptl"}, seed=0)
     assert target.transfer_config["selected_source_trajectories"] >= 1
     assert target.replay_buffer.trajectory_summaries()["origin"][0] == "source"
 
@@ -54,7 +57,7 @@ def test_a_changed_or_missing_file_is_refused_with_a_clear_message(registry):
     data[-1] ^= 0xFF
     buffer.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="buffer file .* has changed"):
-        PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", method="ptl")
+        PTLAgent.transfer("tiny-big", "PTL-Baoding-Small-v0", {"method": "ptl"})
     (root / "tiny-big" / "agent.zip").unlink()
     with pytest.raises(FileNotFoundError, match="agent file .* is missing"):
         pre.load_pretrained("tiny-big")
@@ -69,14 +72,17 @@ def test_the_cli_lists_and_transfers_by_name(registry, tmp_path, capsys):
     assert "tiny-big" in capsys.readouterr().out
     out = tmp_path / "t"
     argv = ["transfer", "tiny-big", "PTL-Baoding-Small-v0", "--preset", "tiny", "--set",
-            "eval_episodes=1", "--set", "net_arch=[8]", "--output", str(out)]  # fmt: skip
+            "eval_episodes=1", "--set", "model.net_arch=[8]", "--output", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert (out / "agent.zip").exists()
 
 
-def test_register_records_an_agents_action_noise_by_its_description(tmp_path):
+def test_register_records_the_settings_and_an_own_action_noise_by_its_description(tmp_path):
+    from stable_baselines3.common.noise import NormalActionNoise
+
     run = tmp_path / "run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, action_noise=0.2, **TINY)
+    noise = NormalActionNoise(np.zeros(24), np.linspace(0.1, 0.3, 24))  # not a std's noise
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, action_noise=noise, **TINY)
     agent.learn(total_timesteps=12)
     agent.save(run / "agent.zip")
     agent.save_replay_buffer(run / "replay_buffer.npz")
@@ -84,7 +90,19 @@ def test_register_records_an_agents_action_noise_by_its_description(tmp_path):
                  directory=tmp_path / "shipped")  # fmt: skip
     recorded = pre.read_registry(tmp_path / "shipped")["noisy"].hyperparameters
     assert recorded["action_noise"].startswith("NormalActionNoise(")
-    assert "0.2" in recorded["action_noise"]
+    assert recorded["collection"]["action_noise"] is None
+    assert AgentSettings.from_dict({k: v for k, v in recorded.items() if k != "action_noise"}) == (
+        agent.settings()
+    )  # fmt: skip
+    # a std is a setting like any other
+    plain = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0,
+                     **with_settings(TINY, collection={"action_noise": 0.2}))  # fmt: skip
+    plain.learn(total_timesteps=12)
+    plain.save(run / "agent.zip")
+    pre.register("std", run, "PTL-Baoding-Big-v0", {"command": "test"}, [],
+                 directory=tmp_path / "shipped")  # fmt: skip
+    recorded = pre.read_registry(tmp_path / "shipped")["std"].hyperparameters
+    assert recorded["collection"]["action_noise"] == 0.2 and "action_noise" not in recorded
 
 
 def test_register_can_keep_only_the_latest_trajectories(tmp_path):
@@ -116,13 +134,13 @@ def test_the_demo_transfers_from_the_shipped_agent_when_the_networks_match(
     from ptl_agents import config as cfg
 
     monkeypatch.setattr(cli, "DEMO_SOURCE", "tiny-big")
-    assert cli.demo_source(cfg.resolve("tiny", None, ["net_arch=[8]"])) == ("tiny-big", "")
+    assert cli.demo_source(cfg.resolve("tiny", None, ["model.net_arch=[8]"])) == ("tiny-big", "")
     name, why = cli.demo_source(cfg.resolve("tiny"))
     assert name is None and why == (
-        "preset tiny's net_arch [16, 16] differs from the shipped agent's [8]"
+        "preset tiny's model.net_arch [16, 16] differs from the shipped agent's [8]"
     )
     out = tmp_path / "demo"
-    assert cli.main(["demo", "--preset", "tiny", "--set", "net_arch=[8]", "--eval-episodes",
+    assert cli.main(["demo", "--preset", "tiny", "--set", "model.net_arch=[8]", "--eval-episodes",
                      "1", "--output", str(out)]) == 0  # fmt: skip
     printed = capsys.readouterr().out
     assert "[1/5] the shipped source agent 'tiny-big'" in printed
@@ -138,7 +156,7 @@ def test_the_shipped_baoding_agent_loads_plans_and_is_hash_checked(tmp_path):
     assert "baoding-big" in pre.read_registry()  # shipped with the package
     env = gym.make("PTL-Baoding-Big-v0")
     agent = pre.load_pretrained("baoding-big", env=env)
-    assert agent.policy_kwargs["net_arch"] == [250, 250]
+    assert agent.model_settings.net_arch == (250, 250)
     obs, _ = env.reset(seed=0)
     action, _ = agent.predict(obs, deterministic=True)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
@@ -169,12 +187,21 @@ def test_a_changed_byte_in_the_shipped_agent_is_refused(tmp_path):
 
 def test_the_shipped_source_is_the_pooled_agent_and_transfers_with_its_data():
     entry = pre.read_registry()["baoding-big"]
-    assert entry.hyperparameters["ensemble_size"] == 6  # two runs' three members each
+    assert entry.hyperparameters["ensemble_size"] == 6  # two runs' three members each (flat)
+    assert pre.pretrained_agent_kwargs("baoding-big")["model"]["ensemble_size"] == 6
     env = gym.make("PTL-Baoding-Small-v0")
-    target = PTLAgent.transfer("baoding-big", env, method="ptl", seed=0, n_samples=8,
-                               horizon=2, n_random_rollouts=1, random_rollout_length=5,
-                               rollouts_per_iteration=1, n_epochs=1, n_initial_epochs=1,
-                               max_gradient_steps=2)  # fmt: skip
+    target = PTLAgent.transfer("baoding-big", env, {"method": "ptl"}, seed=0,
+                               planner={"n_samples": 8}, evaluation_planner={"n_samples": 8},
+                               collection={"n_random_rollouts": 1, "random_rollout_length": 5,
+                                           "rollouts_per_iteration": 1},
+                               fitting={"n_epochs": 1, "n_initial_epochs": 1,
+                                        "max_gradient_steps": 2})  # fmt: skip
+    # every setting not given is the shipped agent's
+    shipped = pre.load_pretrained("baoding-big").settings()
+    assert target.model_settings == shipped.model
+    evaluation = shipped.evaluation_planner.changes_from(shipped.planner)
+    del evaluation["n_samples"]  # 8 in both modes now
+    assert target.evaluation_planner.changes_from(target.planner_settings) == evaluation
     assert target.policy.dynamics.source.ensemble_size == target.policy.dynamics.ensemble_size
     selected = target.transfer_config["selected_source_trajectories"]
     assert selected == round(0.1 * entry.training["buffer"]["trajectories"])

@@ -39,8 +39,8 @@ def run_folder(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     output = tmp_path_factory.mktemp("speed")
     bench = load_script("learning_speed")
     bench.main(["--preset", "tiny", "--episodes", "1", "--seeds", "1", "--workers", "1",
-                "--steps", "120", "--eval-every-steps", "120", "--set", "n_random_rollouts=12",
-                "--output", str(output)])  # fmt: skip
+                "--steps", "120", "--eval-every-steps", "120",
+                "--set", "collection.n_random_rollouts=12", "--output", str(output)])  # fmt: skip
     folder = output / "preset" / "seed0"
     assert (folder / "agent.zip").exists() and (folder / "replay_buffer.npz").exists()
     return folder
@@ -101,23 +101,24 @@ def test_fit_overrides(
 ) -> None:  # fmt: skip
     """--fit changes the fresh fits' config; the folder, label and fit.json say how."""
     rows = probe.main([str(run_folder), "--steps", "10", "--members", "2", "--episodes", "0",
-                       "--fit", "net_arch=[7,5]", "--output", str(tmp_path)])  # fmt: skip
-    assert rows[1]["label"] == "fresh fit, 2 members, net_arch=[7,5]"
-    folder = tmp_path / "members2_net_arch-7-5"
+                       "--fit", "model.net_arch=[7,5]", "--output", str(tmp_path)])  # fmt: skip
+    assert rows[1]["label"] == "fresh fit, 2 members, model.net_arch=[7,5]"
+    folder = tmp_path / "members2_model.net_arch-7-5"
     saved = PTLAgent.load(folder / "agent.zip", env=gym.make(ENV_ID))
     assert saved.policy.dynamics.net_arch == [7, 5]
     run_agent = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
     assert run_agent.policy.dynamics.net_arch != [7, 5]  # the override, not the run's value
-    assert "net_arch=[7,5]" in (tmp_path / "results.md").read_text()
+    assert "model.net_arch=[7,5]" in (tmp_path / "results.md").read_text()
     # a saved fit is reused only with the overrides it was fitted with
     fit_file = folder / "fit.json"
     fit_file.write_text(fit_file.read_text().replace("[7,5]", "[9,9]"))
     with pytest.raises(ValueError, match="fitted with --fit"):
         probe.main([str(run_folder), "--members", "2", "--episodes", "0",
-                    "--reuse-fits", str(tmp_path), "--fit", "net_arch=[7,5]",
+                    "--reuse-fits", str(tmp_path), "--fit", "model.net_arch=[7,5]",
                     "--output", str(tmp_path / "again")])  # fmt: skip
-    for bad, message in (("net_arch=[0]", "a list of layer widths >= 1"),
-                         ("no_such_key=1", "unknown keys")):  # fmt: skip
+    for bad, message in (("model.net_arch=[0]", "model.net_arch must be a whole number >= 1"),
+                         ("no_such_key=1", "unknown key 'no_such_key'"),
+                         ("net_arch=[8]", "net_arch is now model.net_arch")):  # fmt: skip
         with pytest.raises(SystemExit):
             probe.main([str(run_folder), "--fit", bad])
         assert message in capsys.readouterr().err

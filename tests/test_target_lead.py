@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_pddm_fidelity import TINY, _DropsAfter
+from test_pddm_fidelity import _DropsAfter, tiny
 
 from ptl_agents import PTLAgent
 from ptl_agents.cli import planning_overrides
@@ -96,7 +96,7 @@ def test_the_lead_is_a_finite_number_at_least_zero():
 
 
 def _baoding_agent(**kwargs) -> PTLAgent:
-    return PTLAgent("MPCPolicy", _env(), seed=0, **{**TINY, **kwargs})
+    return PTLAgent("MPCPolicy", _env(), seed=0, **tiny(**kwargs))
 
 
 def _lagging_state() -> torch.Tensor:
@@ -127,47 +127,47 @@ def test_policy_scores_with_the_lead_and_in_evaluation_only_when_asked(tmp_path)
     assert torch.all((led - plain).abs() > 1e-3)  # the lead reaches the scoring
     torch.testing.assert_close(policy.predicted_returns(obs, actions, target_lead=None), plain)
 
-    agent.set_planning(target_lead=0.3, deterministic_only=True)
+    agent.set_planning(evaluation_planner={"target_lead": 0.3})
     assert policy.target_lead is None and policy.evaluation_scoring()["target_lead"] == 0.3
     agent.save(tmp_path / "agent.zip")
     loaded = PTLAgent.load(tmp_path / "agent.zip")
     assert loaded.policy.target_lead is None
-    assert loaded.policy.deterministic_planning["target_lead"] == 0.3
+    assert loaded.evaluation_planner.target_lead == 0.3
     torch.testing.assert_close(
         loaded.policy.predicted_returns(obs, actions, **loaded.policy.evaluation_scoring()), led
     )
-    # in both modes: the overlay's own lead gives way to the new one
-    loaded.set_planning(target_lead=0.5)
+    # in both modes: the training planner's fields given apply to evaluation too
+    loaded.set_planning({"target_lead": 0.5})
     assert loaded.policy.target_lead == 0.5
-    assert "target_lead" not in loaded.policy.deterministic_planning
+    assert loaded.policy.evaluation_scoring()["target_lead"] == 0.5
     # an agent trained with a lead can evaluate on the task's targets (None is a setting)
-    loaded.set_planning(target_lead=None, deterministic_only=True)
+    loaded.set_planning(evaluation_planner={"target_lead": None})
     assert loaded.policy.target_lead == 0.5
     assert loaded.policy.evaluation_scoring()["target_lead"] is None
-    loaded.set_planning(n_samples=8)  # other settings keep the lead
-    assert loaded.policy.target_lead == 0.5
+    loaded.set_planning({"n_samples": 8})  # other settings keep the leads
+    assert loaded.policy.target_lead == 0.5 and loaded.policy.n_samples == 8
+    assert loaded.policy.evaluation_scoring()["target_lead"] is None
 
 
 def test_a_lead_needs_the_known_targets_and_a_number_at_least_zero():
     with pytest.raises(ValueError, match="target_lead=0.3 leads the known targets"):
-        _baoding_agent(known_targets=False, target_lead=0.3)
-    with pytest.raises(ValueError, match="target_lead=0.3 leads the known targets"):
-        _baoding_agent(known_targets=False, deterministic_planning={"target_lead": 0.3})
-    plain = _baoding_agent(known_targets=False)
-    for set_lead in (lambda: plain.set_planning(target_lead=0.3, deterministic_only=True),
-                     lambda: plain.set_deterministic_planning({"target_lead": 0.3})):  # fmt: skip
-        with pytest.raises(ValueError, match="known_targets=False"):
-            set_lead()
-    assert "target_lead" not in plain.policy.deterministic_planning  # unchanged
+        _baoding_agent(planner={"known_targets": False, "target_lead": 0.3})
+    with pytest.raises(ValueError, match="evaluation_planner.target_lead=0.3 leads the known"):
+        _baoding_agent(planner={"known_targets": False}, evaluation_planner={"target_lead": 0.3})
+    plain = _baoding_agent(planner={"known_targets": False})
+    with pytest.raises(ValueError, match="known_targets is False"):
+        plain.set_planning(evaluation_planner={"target_lead": 0.3})
+    assert plain.evaluation_planner is None  # unchanged
     # a correction of the user's own without a lead keyword cannot be led
     policy = _baoding_agent().policy
     policy.state_correction = lambda trajectory: trajectory
     with pytest.raises(ValueError, match="needs a state_correction with a lead keyword"):
-        policy.set_planning(target_lead=0.3)
+        policy.set_planning(policy.planner_settings.overlay({"target_lead": 0.3}), None,
+                            policy.experimental)  # fmt: skip
     # a task without known targets (here a point mass) has nothing to lead, as
     # known_targets does nothing there: the lead leaves its returns as they are
     env = gym.wrappers.TimeLimit(_DropsAfter(life=3), 30)
-    agent = PTLAgent("MPCPolicy", env, seed=0, target_lead=0.3, **TINY)
+    agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(planner={"target_lead": 0.3}))
     assert agent.policy.state_correction is None
     obs = torch.zeros(1, agent.policy.obs_dim)
     actions = torch.rand(1, 4, agent.policy.horizon, agent.policy.action_dim) * 2 - 1
@@ -176,18 +176,22 @@ def test_a_lead_needs_the_known_targets_and_a_number_at_least_zero():
         agent.policy.predicted_returns(obs, actions, target_lead=None),
     )
     for bad in (-0.1, float("nan"), math.inf):
-        with pytest.raises(ValueError, match="target_lead must be None .* or a finite number"):
-            _baoding_agent(target_lead=bad)
+        with pytest.raises(ValueError, match="target_lead must be a finite number >= 0 or None"):
+            _baoding_agent(planner={"target_lead": bad})
 
 
 def test_lead_from_the_cli_and_the_config():
-    assert planning_overrides(["target_lead=0.5"]) == {"target_lead": 0.5}
-    assert planning_overrides(["target_lead=null"]) == {"target_lead": None}
+    assert planning_overrides(["target_lead=0.5"]) == {"evaluation_planner": {"target_lead": 0.5}}
+    assert planning_overrides(["target_lead=null"]) == {"evaluation_planner": {"target_lead": None}}
     for bad in ("target_lead=-0.1", "target_lead=abc"):
-        with pytest.raises(ConfigError, match="--plan target_lead must be a number"):
+        with pytest.raises(ConfigError, match="target_lead must be a finite number >= 0 or None"):
             planning_overrides([bad])
-    assert resolve("tiny", overrides=["target_lead=0.5"])["target_lead"] == 0.5
-    with pytest.raises(ConfigError, match="target_lead"):
-        resolve("tiny", overrides=["target_lead=-1"])
-    overlay = resolve("tiny", overrides=["deterministic_planning.target_lead=0.5"])
-    assert overlay["deterministic_planning"]["target_lead"] == 0.5
+    config = resolve("tiny", overrides=["planner.known_targets=true", "planner.target_lead=0.5"])
+    assert config["planner"]["target_lead"] == 0.5
+    with pytest.raises(ConfigError, match="planner.target_lead must be a finite number >= 0"):
+        resolve("tiny", overrides=["planner.target_lead=-1"])
+    with pytest.raises(ConfigError, match="target_lead is now planner.target_lead"):
+        resolve("tiny", overrides=["target_lead=0.5"])
+    overlay = resolve("tiny", overrides=["planner.known_targets=true",
+                                         "evaluation_planner.target_lead=0.5"])  # fmt: skip
+    assert overlay["evaluation_planner"]["target_lead"] == 0.5

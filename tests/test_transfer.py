@@ -110,9 +110,10 @@ def test_make_dynamics_builds_every_method():
 
 
 # --- the agent ---------------------------------------------------------------------------
-TINY = dict(horizon=2, n_samples=16, ensemble_size=2, net_arch=[16, 16], batch_size=64,
-            n_epochs=2, n_random_rollouts=2, random_rollout_length=5,
-            rollouts_per_iteration=1, device="cpu")  # fmt: skip
+TINY = dict(batch_size=64, model={"ensemble_size": 2, "net_arch": [16, 16]},
+            fitting={"n_epochs": 2}, planner={"horizon": 2, "n_samples": 16},
+            collection={"n_random_rollouts": 2, "random_rollout_length": 5,
+                        "rollouts_per_iteration": 1}, device="cpu")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -128,9 +129,9 @@ def source_files(tmp_path_factory):
 @pytest.mark.parametrize("method", TRANSFER_METHODS)
 def test_each_method_builds_trains_saves_and_loads(method, source_files, tmp_path):
     source_zip, buffer_pkl, source = source_files
-    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", method=method,
-                               source_replay_buffer=buffer_pkl, sample_ratio=0.5,
-                               seed=1, device="cpu")  # fmt: skip
+    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0",
+                               {"method": method, "sample_ratio": 0.5},
+                               source_replay_buffer=buffer_pkl, seed=1, device="cpu")  # fmt: skip
     assert target.num_timesteps == 0  # transfer does not step the env
     buffer = target.replay_buffer
     assert isinstance(buffer, PriorityTrajectoryReplayBuffer)
@@ -165,8 +166,9 @@ def test_source_data_is_removed_on_schedule_and_logged(source_files, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     source_zip, buffer_pkl, _ = source_files
-    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", source_replay_buffer=buffer_pkl,
-                               sample_ratio=1.0, source_removal_fraction=0.5, seed=0,
+    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0",
+                               {"sample_ratio": 1.0, "source_removal_fraction": 0.5},
+                               source_replay_buffer=buffer_pkl, seed=0,
                                tensorboard_log=str(tmp_path), device="cpu")  # fmt: skip
     selected = target.transfer_config["selected_source_trajectories"]
     assert selected >= 2
@@ -189,22 +191,27 @@ def test_mismatched_spaces_and_bad_settings_are_clear_errors(source_files):
     source_zip, buffer_pkl, _ = source_files
     with pytest.raises(ValueError, match="observation_space"):
         PTLAgent.transfer(source_zip, "PTL-Cube-Small-v0", device="cpu")
-    with pytest.raises(ValueError, match="net_arch"):
-        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", net_arch=[32, 32], device="cpu")
-    with pytest.raises(ValueError, match="unknown method"):
-        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", method="distill")
-    with pytest.raises(ValueError, match="sample_ratio"):
-        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", sample_ratio=0.0)
+    with pytest.raises(ValueError, match=r"so model.net_arch must be the source's \[16, 16\]"):
+        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", model={"net_arch": [32, 32]},
+                          device="cpu")  # fmt: skip
+    with pytest.raises(ValueError, match="transfer.method must be one of"):
+        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", {"method": "distill"})
+    with pytest.raises(ValueError, match=r"transfer.sample_ratio must be a number in \(0, 1\]"):
+        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", {"sample_ratio": 0.0})
+    with pytest.raises(TypeError, match="a field of the transfer settings now"):
+        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", method="ptl")
+    with pytest.raises(TypeError, match=r"'n_samples': n_samples is now planner.n_samples"):
+        PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", n_samples=8)
     # scratch may change the architecture: nothing of the source's networks is reused
-    agent = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", method="scratch",
-                              net_arch=[32, 32], device="cpu")  # fmt: skip
+    agent = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", {"method": "scratch"},
+                              model={"net_arch": [32, 32]}, device="cpu")  # fmt: skip
     assert agent.policy.dynamics.net_arch == [32, 32]
 
 
 def test_the_target_buffer_holds_only_the_selected_source_steps(source_files):
     source_zip, buffer_pkl, source = source_files
-    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", source_replay_buffer=buffer_pkl,
-                               sample_ratio=0.5, seed=3, device="cpu")  # fmt: skip
+    target = PTLAgent.transfer(source_zip, "PTL-Baoding-Small-v0", {"sample_ratio": 0.5},
+                               source_replay_buffer=buffer_pkl, seed=3, device="cpu")  # fmt: skip
     buffer = target.replay_buffer
     summaries = buffer.trajectory_summaries()
     assert (summaries["origin"] == "source").all() and summaries["id"].size >= 1
