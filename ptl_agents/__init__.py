@@ -4,7 +4,10 @@
 
     agent = PTLAgent("MPCPolicy", env, **QUICK, seed=0)
     agent.learn(total_timesteps=TOTAL_TIMESTEPS["quick"])
-    target = PTLAgent.transfer(agent, "PTL-Baoding-Small-v0", method="ptl")
+    target = PTLAgent.transfer(agent, "PTL-Baoding-Small-v0", {"method": "ptl"})
+
+Its settings come in groups (:mod:`ptl_agents.settings`): ``PTLAgent(..., planner=
+{"n_samples": 300})`` or ``planner=PlannerSettings(n_samples=300)``.
 """
 
 from __future__ import annotations
@@ -28,6 +31,14 @@ if TYPE_CHECKING:  # for type checkers and editors; at run time the names load o
     from ptl_agents.policies import MPCPolicy
     from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TINY, TOTAL_TIMESTEPS, get_preset
     from ptl_agents.ptl import PTLAgent, merge_agents
+    from ptl_agents.settings import (
+        AgentSettings,
+        CollectionSettings,
+        FittingSettings,
+        ModelSettings,
+        PlannerSettings,
+        TransferSettings,
+    )
 
 # Public name -> the submodule defining it. They are imported lazily (PEP 562) so that
 # the ``ptl`` command, which lives in this package, starts without importing torch.
@@ -59,9 +70,22 @@ _EXPORTS: dict[str, str] = {
     "PriorityTrajectoryReplayBuffer": "buffers",
     "TrajectoryReplayBuffer": "buffers",
     "VelocityExploration": "exploration",
+    # the settings groups (the experimental one is not exported: ptl_agents.experimental)
+    "AgentSettings": "settings",
+    "CollectionSettings": "settings",
+    "FittingSettings": "settings",
+    "ModelSettings": "settings",
+    "PlannerSettings": "settings",
+    "TransferSettings": "settings",
 }
 
 __all__ = [
+    "AgentSettings",
+    "CollectionSettings",
+    "FittingSettings",
+    "ModelSettings",
+    "PlannerSettings",
+    "TransferSettings",
     "CPU",
     "PAPER",
     "PRESETS",

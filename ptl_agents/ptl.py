@@ -282,7 +282,7 @@ class PTLAgent(OffPolicyAlgorithm):
         self.n_trainings = 0
         #: Wall-clock seconds spent in ``learn()`` so far (the paper's training time).
         self.training_seconds = 0.0
-        #: Wall-clock seconds of the last periodic fresh fit (``refit_every``); 0 before
+        #: Wall-clock seconds of the last periodic fresh fit (``fitting.refit_every``); 0 before
         #: the first. A wall-clock budget uses it to start no fit it cannot finish.
         self.last_fresh_fit_seconds = 0.0
         #: Set by :meth:`transfer`: its settings, the source and the selected trajectories.
@@ -560,7 +560,8 @@ class PTLAgent(OffPolicyAlgorithm):
         :param truncate: end every env's episode with this step (a time limit).
         :param episode_statistics: count the episodes it ends in the rollout statistics
             (False for restarted rollouts, which are partial episodes).
-        :param record_pre_drop: keep the envs' states before drops (``pre_drop_restarts``).
+        :param record_pre_drop: keep the envs' states before drops
+            (``collection.pre_drop_restarts``).
         """
         env_actions = buffer_actions
         if self.policy.squash_output:
@@ -653,9 +654,9 @@ class PTLAgent(OffPolicyAlgorithm):
     def random_phase_done(self) -> bool:
         """Whether the random phase before the first training is over.
 
-        With ``random_phase_in_steps`` it lasts ``n_random_rollouts *
+        With ``experimental.random_phase_in_steps`` it lasts ``n_random_rollouts *
         random_rollout_length`` steps, a rollout that drops early restarting (PDDM's
-        sampler); otherwise ``n_random_rollouts`` rollouts, however short.
+        sampler); otherwise ``collection.n_random_rollouts`` rollouts, however short.
         """
         if self.n_trainings > 0:  # the phase ends with the first training
             return True
@@ -671,7 +672,8 @@ class PTLAgent(OffPolicyAlgorithm):
     ) -> bool:
         """One block of ``n_envs`` random rollouts (an early drop starts a new one).
 
-        :param n_steps: steps of the block in all (default: ``random_rollout_length`` per env).
+        :param n_steps: steps of the block in all (default:
+            ``collection.random_rollout_length`` per env).
         """
         callback.on_rollout_start()
         self._restart_envs()
@@ -711,7 +713,7 @@ class PTLAgent(OffPolicyAlgorithm):
     def _mpc_step(
         self, callback: BaseCallback, noise_std: float | None = None, **step_kwargs: Any
     ) -> bool:
-        """Plan for every env as training does (noised: ``action_noise``, or Gaussian
+        """Plan for every env as training does (noised: ``collection.action_noise``, or Gaussian
         noise of ``noise_std`` in its place), take the step."""
         start = time.perf_counter()
         obs = torch.as_tensor(np.asarray(self._last_obs), device=self.device)
@@ -732,7 +734,8 @@ class PTLAgent(OffPolicyAlgorithm):
         return True
 
     def _collect_mpc_rollouts(self, callback: BaseCallback, total_timesteps: int) -> bool:
-        """Step the envs with MPC until ``rollouts_per_iteration`` rollouts have ended."""
+        """Step the envs with MPC until ``collection.rollouts_per_iteration`` rollouts
+        have ended."""
         callback.on_rollout_start()
         finished = 0
         while (
@@ -746,7 +749,7 @@ class PTLAgent(OffPolicyAlgorithm):
         return True
 
     def _collect_pre_drop_restarts(self, callback: BaseCallback, total_timesteps: int) -> bool:
-        """``pre_drop_restarts`` MPC rollouts from recorded pre-drop states (none before
+        """``collection.pre_drop_restarts`` MPC rollouts from recorded pre-drop states (none before
         the training rollouts have dropped); the envs then start afresh."""
         pool = self._pre_drop_states
         if pool is None or not len(pool):
@@ -787,15 +790,15 @@ class PTLAgent(OffPolicyAlgorithm):
         """Fit the dynamics model on every valid transition of the buffer (eq. 7).
 
         Each epoch shuffles the data once and walks it in minibatches shared by all
-        members (PDDM's scheme; see ``member_batches``), with the one-step or the
-        multi-step loss (``loss_horizon``). Every tenth trajectory is held out for
+        members (PDDM's scheme; see ``fitting.member_batches``), with the one-step or the
+        multi-step loss (``experimental.loss_horizon``). Every tenth trajectory is held out for
         validation (always the one-step loss).
 
-        With ``refit_every = k`` the trainings numbered k, 2k, ... (the first is 0) are
-        fresh fits of ``refit_epochs`` epochs instead, capped only by an explicit
+        With ``fitting.refit_every = k`` the trainings numbered k, 2k, ... (the first is 0) are
+        fresh fits of ``fitting.refit_epochs`` epochs instead, capped only by an explicit
         ``gradient_steps``. :meth:`refit_model` counts as a training too.
 
-        :param gradient_steps: cap on gradient steps (default: ``max_gradient_steps``).
+        :param gradient_steps: cap on gradient steps (default: ``fitting.max_gradient_steps``).
         :param batch_size: minibatch size (default: ``batch_size``).
         """
         if self.next_training_is_fresh_fit:
@@ -809,7 +812,7 @@ class PTLAgent(OffPolicyAlgorithm):
 
     @property
     def next_training_is_fresh_fit(self) -> bool:
-        """Whether the next :meth:`train` is a periodic fresh fit (``refit_every``)."""
+        """Whether the next :meth:`train` is a periodic fresh fit (``fitting.refit_every``)."""
         every = self.fitting.refit_every
         return bool(every and self.n_trainings and self.n_trainings % every == 0)
 
@@ -1018,8 +1021,9 @@ class PTLAgent(OffPolicyAlgorithm):
     def _pre_drop_weights(
         self, data: dict[str, np.ndarray], mask: np.ndarray, rows: int
     ) -> torch.Tensor | None:
-        """The weights in the model's loss (``pre_drop_weight``) of the ``rows`` training
-        rows (the transitions of ``mask`` and their symmetry images), or None."""
+        """The weights in the model's loss (``experimental.pre_drop_weight``) of the
+        ``rows`` training rows (the transitions of ``mask`` and their symmetry images),
+        or None."""
         if self.experimental.pre_drop_weight == 1.0:
             return None
         lookahead = self.experimental.drop_risk_lookahead

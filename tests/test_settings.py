@@ -317,3 +317,14 @@ def test_a_checkpoint_of_the_flat_settings_is_read_into_the_groups(tmp_path):
     assert again.settings() == settings
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0],
                                   agent.predict(obs, deterministic=True)[0])  # fmt: skip
+
+
+def test_the_public_groups_are_exported_and_the_experimental_one_is_not():
+    import ptl_agents
+
+    for name in ("AgentSettings", "ModelSettings", "FittingSettings", "PlannerSettings",
+                 "CollectionSettings", "TransferSettings"):  # fmt: skip
+        assert getattr(ptl_agents, name) is getattr(settings_module, name)
+        assert name in ptl_agents.__all__
+    assert "ExperimentalSettings" not in ptl_agents.__all__
+    assert ptl_agents.experimental.ExperimentalSettings is ExperimentalSettings
