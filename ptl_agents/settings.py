@@ -755,7 +755,7 @@ class AgentSettings(Settings):
         return self.planner if self.evaluation_planner is None else self.evaluation_planner
 
 
-# --- the flat keywords of before 2026-12-24 -------------------------------------------------
+# --- the flat keywords of before 2026-12-23 (before the groups) ----------------------------
 #: Each flat :class:`~ptl_agents.PTLAgent` keyword (and CLI key) of before the groups ->
 #: its dotted path now. :func:`regroup` reads old checkpoints, registry entries and
 #: saved configs through it; the CLI names the new path for an old key.
