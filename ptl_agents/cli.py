@@ -645,11 +645,20 @@ def cmd_demo(args: argparse.Namespace) -> None:
                                   method=method, selection=selection, source_buffer=buffer,
                                   progress_bar=True, overwrite=args.overwrite,
                                   log=print, iterations=iterations)  # fmt: skip
-    print("[4/5] evaluating both beside the hold pose")
+    print("[4/5] evaluating both beside the hold pose, the source zero-shot and the shipped "
+          f"{DEMO_TARGET!r} (if any)")  # fmt: skip
+    from ptl_agents.pretrained import pretrained_files, read_registry
+
     rows = []
     for name, agent in runs.items():
         rows += evaluate_agents([agent], target_env, args.eval_episodes, label=name,
                                 include_hold_pose=name == "scratch")  # fmt: skip
+    shown = {"source zero-shot": pretrained_files(shipped)["agent"] if shipped else source_agent}
+    if DEMO_TARGET in read_registry():
+        shown[f"shipped {DEMO_TARGET}"] = pretrained_files(DEMO_TARGET)["agent"]
+    for label, path in shown.items():
+        rows += evaluate_agents([path], target_env, args.eval_episodes, label=label,
+                                include_hold_pose=False)  # fmt: skip
     origin = f"the shipped agent {shipped!r}" if shipped else f"trained here on {source_env}"
     details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
                f"{config['seed']}; source: {origin}.")  # fmt: skip
@@ -680,23 +689,21 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(DEMO_NOTE)
 
 
-#: The shipped source the demo transfers from when the preset's networks match it.
-DEMO_SOURCE = "baoding-big"
+#: The shipped source the demo transfers from, and the shipped transferred agent it shows.
+DEMO_SOURCE, DEMO_TARGET = "baoding-big", "baoding-small"
 
 
 def demo_source(config: dict) -> tuple[str | None, str]:
-    """The shipped source the demo can use with ``config`` (or None) and, if None, why."""
-    from ptl_agents.pretrained import pretrained_agent_kwargs, read_registry
-    from ptl_agents.ptl import SOURCE_NETWORK_KEYS
+    """The shipped source the demo transfers from (or None) and, if None, why.
 
+    A transfer takes the source's network whatever the preset's (the scratch
+    baseline keeps the preset's), so any registered ``DEMO_SOURCE`` serves.
+    """
+    from ptl_agents.pretrained import read_registry
+
+    del config
     if DEMO_SOURCE not in read_registry():
         return None, f"no shipped {DEMO_SOURCE!r} agent"
-    theirs = pretrained_agent_kwargs(DEMO_SOURCE).get("model", {})
-    for key in SOURCE_NETWORK_KEYS:
-        ours = config["model"][key]
-        if json.dumps(ours) != json.dumps(theirs.get(key)):
-            return None, (f"preset {config['preset']}'s model.{key} {ours} differs from the "
-                          f"shipped agent's {theirs.get(key)}")  # fmt: skip
     return DEMO_SOURCE, ""
 
 

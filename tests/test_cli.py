@@ -163,7 +163,11 @@ def test_transfer_evaluate_render(trained, tmp_path):
     assert (tmp_path / "v.mp4").stat().st_size > 1000
 
 
-def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys):
+def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys, monkeypatch):
+    from ptl_agents import cli
+
+    # without a shipped source the demo trains its own (the shipped one: test_pretrained.py)
+    monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
     printed = capsys.readouterr().out

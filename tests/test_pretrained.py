@@ -127,25 +127,29 @@ def test_register_can_keep_only_the_latest_trajectories(tmp_path):
         assert data["array/observations"].dtype == np.float16
 
 
-def test_the_demo_transfers_from_the_shipped_agent_when_the_networks_match(
+def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     registry, tmp_path, monkeypatch, capsys
 ):
     from ptl_agents import cli
     from ptl_agents import config as cfg
 
     monkeypatch.setattr(cli, "DEMO_SOURCE", "tiny-big")
-    assert cli.demo_source(cfg.resolve("tiny", None, ["model.net_arch=[8]"])) == ("tiny-big", "")
-    name, why = cli.demo_source(cfg.resolve("tiny"))
-    assert name is None and why == (
-        "preset tiny's model.net_arch [16, 16] differs from the shipped agent's [8]"
-    )
+    monkeypatch.setattr(cli, "DEMO_TARGET", "tiny-big")  # a shipped agent to show as well
+    # the preset's network is [16, 16]; the shipped source's [8], which the transfer takes
+    assert cli.demo_source(cfg.resolve("tiny")) == ("tiny-big", "")
     out = tmp_path / "demo"
-    assert cli.main(["demo", "--preset", "tiny", "--set", "model.net_arch=[8]", "--eval-episodes",
-                     "1", "--output", str(out)]) == 0  # fmt: skip
+    assert cli.main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output",
+                     str(out)]) == 0  # fmt: skip
     printed = capsys.readouterr().out
     assert "[1/5] the shipped source agent 'tiny-big'" in printed
     assert not (out / "source").exists()
-    assert "source: the shipped agent 'tiny-big'" in (out / "results.md").read_text()
+    table = (out / "results.md").read_text()
+    assert "source: the shipped agent 'tiny-big'" in table
+    for row in ("| ptl ", "| scratch ", "| source zero-shot ", "| shipped tiny-big "):
+        assert row in table
+    ptl = PTLAgent.load(out / "ptl" / "agent.zip", device="cpu")
+    scratch = PTLAgent.load(out / "scratch" / "agent.zip", device="cpu")
+    assert ptl.policy.dynamics.net_arch == [8] and scratch.policy.dynamics.net_arch == [16, 16]
     monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
     assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
 
