@@ -82,6 +82,7 @@ from ptl_agents.evaluation import (
     evaluate_policy_row,
     hold_pose_row,
 )
+from ptl_agents.fitting import held_out_rows
 from ptl_agents.ground_truth import (
     RANKING_MEASURES,
     GroundTruthPolicy,
@@ -91,7 +92,6 @@ from ptl_agents.ground_truth import (
 )
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
-from ptl_agents.ptl import held_out_rows
 from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
 
 #: Keys a run's ``config.yaml`` holds beside the agent's keywords (``cfg.save``'s extras).

@@ -135,7 +135,7 @@ def main() -> None:
     if args.source_buffer:
         import gymnasium as gym
 
-        from ptl_agents.ptl import read_replay_buffer
+        from ptl_agents.checkpoints import read_replay_buffer
 
         env = gym.make(args.source_env)
         buffer = read_replay_buffer(args.source_buffer, env.observation_space, env.action_space)

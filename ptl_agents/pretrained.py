@@ -198,7 +198,8 @@ def register(
     for role, path in (("agent", run_folder / "agent.zip"), ("buffer", buffer_file(run_folder))):
         if not path.exists():
             raise FileNotFoundError(f"{path} is missing: register needs a run folder's {role}")
-    from ptl_agents.ptl import PTLAgent, read_replay_buffer
+    from ptl_agents.checkpoints import read_replay_buffer
+    from ptl_agents.ptl import PTLAgent
 
     # everything that can fail comes before a shipped file is replaced
     hyperparameters = _as_json(PTLAgent.load(run_folder / "agent.zip", device="cpu"))

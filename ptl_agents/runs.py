@@ -26,7 +26,8 @@ from stable_baselines3.common.logger import configure
 from ptl_agents import config as cfg
 from ptl_agents.buffers import TrajectoryReplayBuffer
 from ptl_agents.evaluation import evaluate_agents, write_results
-from ptl_agents.ptl import SOURCE_NETWORK_KEYS, PTLAgent
+from ptl_agents.ptl import PTLAgent
+from ptl_agents.transfer import SOURCE_NETWORK_KEYS
 from ptl_gym.envs.base import usable_cores
 
 AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.npz", "progress.csv"
@@ -466,7 +467,7 @@ def merge_runs(
     The buffer is written only when every agent has one (:func:`agent_buffer_file`);
     both files are written atomically, so an existing file is replaced only whole.
     """
-    from ptl_agents.ptl import merge_agents, read_replay_buffer
+    from ptl_agents.checkpoints import merge_agents, read_replay_buffer
 
     output = pathlib.Path(output)
     merged = merge_agents([pathlib.Path(p) for p in agent_paths])

@@ -139,7 +139,7 @@ def _trajectories(buffer):
 
 
 def test_a_merge_of_runs_keeps_every_runs_trajectories_beside_it(two_runs, tmp_path):
-    from ptl_agents.ptl import read_replay_buffer
+    from ptl_agents.checkpoints import read_replay_buffer
     from ptl_agents.runs import agent_buffer_file, merge_runs
 
     out = tmp_path / "pooled.zip"

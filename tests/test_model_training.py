@@ -244,7 +244,7 @@ def _warm_agent(seed=0, **kwargs):
 
 
 def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
-    import ptl_agents.ptl as ptl_module
+    import ptl_agents.fitting as ptl_module
 
     calls = []
 
@@ -296,7 +296,7 @@ def test_refit_every_makes_every_kth_training_a_fresh_uncapped_fit(monkeypatch):
 
 def test_agent_chains_stay_inside_each_trajectory_and_each_symmetry_image(monkeypatch):
     """The successors the agent hands to the fit: held-out trajectories and images."""
-    from ptl_agents import ptl as ptl_module
+    from ptl_agents import fitting as ptl_module
 
     env = gym.wrappers.TimeLimit(PointMassEnv(), 6)
     agent = PTLAgent("MPCPolicy", env, seed=0, **with_settings(

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 import ptl_gym  # noqa: F401  (registers the env ids)
-from ptl_agents.ptl import read_replay_buffer
+from ptl_agents.checkpoints import read_replay_buffer
 
 env = gym.make("PTL-Baoding-Big-v0").unwrapped
 task = env.task

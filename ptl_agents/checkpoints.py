@@ -1,0 +1,263 @@
+"""Checkpoints: atomic saves of the agent and its buffer, loads that refuse files of
+another kind, and merged agents (one agent from several runs' ensembles).
+
+A part of :class:`~ptl_agents.PTLAgent` (its mixin); read together with ``ptl.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import pathlib
+import warnings
+import zipfile
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.type_aliases import GymEnv
+
+from ptl_agents.buffers import TrajectoryReplayBuffer
+from ptl_agents.precision import check_precision
+
+if TYPE_CHECKING:
+    from ptl_agents.ptl import PTLAgent
+
+CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
+
+
+class CheckpointIO:
+    """Checkpoints (mixed into :class:`~ptl_agents.PTLAgent`)."""
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """SB3's ``save``, written atomically: a crash mid-write keeps the previous file.
+
+        The settings groups are saved as plain values (``grouped_settings`` in the zip's
+        ``data``, readable JSON), not as pickles of the dataclasses.
+        """
+        settings = self.settings().to_dict()
+        kept_by_sb3 = ("learning_rate", "batch_size", "buffer_size", "precision")
+        grouped = {k: v for k, v in settings.items() if k not in kept_by_sb3}
+        self.__dict__["grouped_settings"] = grouped  # read back by _restore_settings
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                return super().save(path, exclude=exclude, include=include)
+            with _atomic_file(path, ".zip") as handle:
+                super().save(handle, exclude=exclude, include=include)
+        finally:
+            self.__dict__.pop("grouped_settings", None)
+        return None
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Save the replay buffer, written atomically.
+
+        A path ending in ``.npz`` gets plain arrays (:meth:`TrajectoryReplayBuffer.
+        save_arrays`: safe to load, as it holds no pickle); any other path SB3's pickle.
+        """
+        if isinstance(path, io.BufferedIOBase):
+            return super().save_replay_buffer(path)
+        if pathlib.Path(path).suffix == ".npz":
+            with _atomic_file(path, ".npz") as handle:
+                self.replay_buffer.save_arrays(handle)
+            return None
+        with _atomic_file(path, ".pkl") as handle:
+            super().save_replay_buffer(handle)
+        return None
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
+    ) -> None:
+        """Load a replay buffer: ``.npz`` plain arrays (no code runs), or SB3's pickle.
+
+        A pickle runs code when loaded, so it is read with a warning: load only pickles
+        you trust, and re-save them with a ``.npz`` path.
+        """
+        if not isinstance(path, io.BufferedIOBase) and pathlib.Path(path).suffix == ".npz":
+            self.replay_buffer = TrajectoryReplayBuffer.load_arrays(
+                path, self.observation_space, self.action_space, self.device
+            )
+            return
+        _warn_pickle(path)
+        super().load_replay_buffer(path, truncate_last_traj)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: torch.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        precision: str | None = None,
+        **kwargs: Any,
+    ) -> PTLAgent:
+        """SB3's ``load``, after checking that ``path`` is a PTLAgent checkpoint.
+
+        :param precision: plan and train in this precision instead of the saved one.
+        """
+        check_checkpoint(path)
+        if precision is not None:
+            check_precision(precision)
+        agent = super().load(
+            path, env=env, device=device, custom_objects=custom_objects,
+            print_system_info=print_system_info, force_reset=force_reset, **kwargs,
+        )  # fmt: skip
+        if precision is not None:
+            agent.set_precision(precision)
+        return agent
+
+
+def merge_agents(
+    agents: Sequence[PTLAgent | str | pathlib.Path], device: torch.device | str = "auto"
+) -> PTLAgent:
+    """One agent that plans with the pooled ensembles of several trained agents.
+
+    Two runs trained side by side (``ptl train --seeds 2``, one core each) give two
+    ensembles of E members; the merged agent plans with all 2E, each member computing
+    exactly what it computed in its own agent (:func:`~ptl_agents.models.pool_ensembles`),
+    so its risk aversion sees the runs disagree. Planning is about E_total / E times
+    as costly per step. Everything but the model (planner and evaluation settings,
+    task, seed) is the first agent's; its env steps are the sum of the agents' (the
+    data behind the model) and its training time the longest run's (the wall time of
+    runs that trained side by side). The replay buffer is empty, as after any load.
+
+    :param agents: two or more :class:`PTLAgent` (or checkpoint paths) with the same
+        spaces and network layout, plain (not progressive) models and no learned drop
+        risk. The inputs are not changed.
+    :param device: where a loaded agent lives (as :meth:`PTLAgent.load`).
+    :return: a new agent; :meth:`PTLAgent.save` writes it as a usual checkpoint.
+    """
+    from ptl_agents.models import EnsembleDynamics, pool_ensembles
+    from ptl_agents.ptl import PTLAgent  # the agent class mixes this module in
+
+    if isinstance(agents, str | pathlib.Path) or len(agents) < 2:
+        raise ValueError("merge_agents needs a sequence of at least two agents or paths")
+    loaded = [a if isinstance(a, PTLAgent) else PTLAgent.load(a, device=device) for a in agents]
+    names = [a if not isinstance(a, PTLAgent) else f"agent {k}" for k, a in enumerate(agents)]
+    first = loaded[0]
+    for name, agent in zip(names, loaded, strict=True):
+        for space in ("observation_space", "action_space"):
+            ours, theirs = getattr(first, space), getattr(agent, space)
+            if ours.shape != theirs.shape:
+                raise ValueError(
+                    f"{name} has the {space} shape {theirs.shape}, {names[0]} has "
+                    f"{ours.shape}: only agents of one task layout can be merged"
+                )
+        if type(agent.policy.dynamics) is not EnsembleDynamics:
+            raise ValueError(
+                f"{name} has a {agent.policy_kwargs.get('model_method')!r} model "
+                f"({type(agent.policy.dynamics).__name__}); merge_agents pools plain "
+                f"ensembles only (a progressive model's source column is shared by its "
+                f"members)"
+            )
+        if agent.policy.drop_risk is not None:
+            raise ValueError(
+                f"{name} has a learned drop-risk classifier, which merge_agents cannot "
+                f"pool; merge agents trained with drop_risk_weight=0"
+            )
+    pooled = pool_ensembles([agent.policy.dynamics for agent in loaded])
+    merged = first
+    if isinstance(agents[0], PTLAgent):  # a copy, so the caller's agent keeps its model
+        buffer = io.BytesIO()
+        first.save(buffer)
+        buffer.seek(0)
+        merged = PTLAgent.load(buffer, device=first.device)
+    size = pooled.ensemble_size
+    merged.policy.dynamics = pooled.to(merged.device)
+    merged.policy.set_ensemble_size(size)
+    merged._use_settings(dataclasses.replace(merged.settings(), model=merged.policy.model_settings))
+    merged.policy.reset_optimizer(merged.lr_schedule(1.0))
+    merged.num_timesteps = sum(int(agent.num_timesteps) for agent in loaded)
+    merged.training_seconds = max(float(agent.training_seconds) for agent in loaded)
+    return merged
+
+
+@contextlib.contextmanager
+def _atomic_file(path: str | pathlib.Path, suffix: str) -> Iterator[io.BufferedWriter]:
+    """A temporary file beside ``path`` that replaces it only once fully written."""
+    final = pathlib.Path(path)
+    if final.suffix == "":
+        final = final.with_suffix(suffix)  # as SB3 names it
+    final.parent.mkdir(parents=True, exist_ok=True)
+    temporary = final.with_name(f".{final.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, final)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def _warn_pickle(path: Any) -> None:
+    warnings.warn(
+        f"reading the replay buffer {path} from a pickle, which runs code when loaded: "
+        "load only pickles you trust, and re-save buffers with a .npz path "
+        "(PTLAgent.save_replay_buffer('buffer.npz')), which hold plain arrays",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
+def read_replay_buffer(
+    path: str | pathlib.Path | io.BufferedIOBase,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    device: torch.device | str = "auto",
+) -> TrajectoryReplayBuffer:
+    """A replay buffer from a ``.npz`` file (plain arrays) or, with a warning, a pickle."""
+    if not isinstance(path, io.BufferedIOBase) and pathlib.Path(path).suffix == ".npz":
+        return TrajectoryReplayBuffer.load_arrays(path, observation_space, action_space, device)
+    _warn_pickle(path)
+    return load_from_pkl(path)
+
+
+def _check_same_spaces(source: PTLAgent, target: PTLAgent) -> None:
+    for name in ("observation_space", "action_space"):
+        src, tgt = getattr(source, name), getattr(target, name)
+        same = src.shape == tgt.shape and np.array_equal(src.low, tgt.low)
+        if not (same and np.array_equal(src.high, tgt.high)):
+            raise ValueError(
+                f"the source agent's {name} {src} does not match the target env's {tgt}: a "
+                f"transfer needs the same observation and action layout"
+            )
+
+
+def check_checkpoint(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """Raise ``ValueError`` unless ``path`` is a zip written by :meth:`PTLAgent.save`."""
+    if isinstance(path, str | pathlib.Path):
+        path = pathlib.Path(path)
+        if not path.exists() and path.with_suffix(".zip").exists():
+            path = path.with_suffix(".zip")
+        if not path.exists():
+            raise FileNotFoundError(f"no checkpoint at {path}")
+    position = path.tell() if isinstance(path, io.BufferedIOBase) else None
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+    except (zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not a PTLAgent checkpoint (not an SB3 zip: {err})") from err
+    finally:
+        if position is not None:
+            path.seek(position)
+    found = data.get("checkpoint_format")
+    if found != CHECKPOINT_FORMAT:
+        kind = data.get("policy_class", {}).get(":type:", "unknown") if data else "no SB3 data"
+        raise ValueError(
+            f"{path} is not a PTLAgent checkpoint: expected the marker "
+            f"checkpoint_format={CHECKPOINT_FORMAT!r}, found {found!r} (policy: {kind}). "
+            f"Load other SB3 models with their own class."
+        )
