@@ -70,9 +70,8 @@ from ptl_agents.cli import planning_overrides
 from ptl_agents.config import ConfigError
 from ptl_agents.drop_risk import steps_to_drop
 from ptl_agents.evaluation import apply_planning, policy_episodes
-from ptl_agents.fitting import held_out_rows
+from ptl_agents.fitting import held_out_rows, successor_index, transition_windows
 from ptl_agents.ground_truth import GroundTruthPolicy, ranking_quality
-from ptl_agents.models import successor_index, transition_windows
 from ptl_agents.planners import make_planner, mppi_weights, split_reward
 from ptl_agents.policies import warm_start_means
 

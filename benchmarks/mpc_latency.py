@@ -37,9 +37,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, _relu_, fit_dynamics
+from ptl_agents.fitting import fit_dynamics
+from ptl_agents.layers import _relu_
+from ptl_agents.models import EnsembleDynamics
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.precision import describe_precision, native_bfloat16
+from ptl_agents.progressive import ProgressiveDynamics
 from ptl_gym.tasks.baoding import OBS_DIM, BaodingTask
 
 ACT_DIM, E, HIDDEN, N, H = 24, 3, 250, 700, 7

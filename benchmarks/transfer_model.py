@@ -26,12 +26,9 @@ import torch
 
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents.exploration import VelocityExploration
-from ptl_agents.models import (
-    PROGRESSIVE_METHODS,
-    EnsembleDynamics,
-    fit_dynamics,
-    make_dynamics,
-)
+from ptl_agents.fitting import fit_dynamics
+from ptl_agents.models import EnsembleDynamics
+from ptl_agents.progressive import PROGRESSIVE_METHODS, make_dynamics
 
 METHODS = ("scratch", "finetune", "pnn", "pnn_v1", "ptl")
 

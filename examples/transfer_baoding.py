@@ -23,8 +23,8 @@ import torch
 import ptl_gym  # noqa: F401  (registers the env ids)
 from ptl_agents import config
 from ptl_agents.evaluation import format_table
-from ptl_agents.models import TRANSFER_METHODS
 from ptl_agents.presets import PRESETS
+from ptl_agents.progressive import TRANSFER_METHODS
 from ptl_agents.runs import buffer_file, evaluate_run, transfer_run
 
 

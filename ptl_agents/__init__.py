@@ -19,17 +19,13 @@ if TYPE_CHECKING:  # for type checkers and editors; at run time the names load o
     from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
     from ptl_agents.exploration import VelocityExploration
     from ptl_agents.ground_truth import GroundTruthPolicy, SimulatorDynamics
+    from ptl_agents.layers import Normalizer
     from ptl_agents.metrics import EpisodeMetrics, evaluate_episodes, summarize
-    from ptl_agents.models import (
-        EnsembleDynamics,
-        Normalizer,
-        ProgressiveDynamics,
-        make_dynamics,
-        pool_ensembles,
-    )
+    from ptl_agents.models import EnsembleDynamics, pool_ensembles
     from ptl_agents.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
     from ptl_agents.policies import MPCPolicy
     from ptl_agents.presets import CPU, PAPER, PRESETS, QUICK, TINY, TOTAL_TIMESTEPS, get_preset
+    from ptl_agents.progressive import ProgressiveDynamics, make_dynamics
     from ptl_agents.ptl import PTLAgent, merge_agents
     from ptl_agents.settings import (
         AgentSettings,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,7 @@ import torch
 from stable_baselines3.common.logger import Logger
 
 from ptl_agents.drop_risk import check_lookahead, drop_labels
-from ptl_agents.models import fit_dynamics, successor_index
+from ptl_agents.models import MEMBER_BATCHES, EnsembleDynamics
 
 #: Every tenth trajectory (ids 9, 19, ...) is held out to give the validation loss.
 VALIDATION_EVERY = 10
@@ -314,3 +315,183 @@ class ModelFitting:
             n = obs[chunk].shape[0]
             total += dynamics.loss(obs[chunk], actions[chunk], next_obs[chunk]).item() * n
         return total / obs.shape[0] / dynamics.ensemble_size
+
+
+def successor_index(trajectory: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """For each transition the index of the next one in its trajectory, or -1.
+
+    ``trajectory`` and ``step`` (N,) are each transition's trajectory id and its index
+    within that trajectory (as in :meth:`TrajectoryReplayBuffer.transitions`), in any
+    order; a missing step (a gap) also ends the chain.
+    """
+    trajectory, step = np.asarray(trajectory), np.asarray(step)
+    order = np.lexsort((step, trajectory))
+    follows = (trajectory[order][1:] == trajectory[order][:-1]) & (
+        step[order][1:] == step[order][:-1] + 1
+    )
+    successor = np.full(trajectory.shape[0], -1, dtype=np.int64)
+    successor[order[:-1][follows]] = order[1:][follows]
+    return successor
+
+
+def transition_windows(
+    successor: torch.Tensor, start: torch.Tensor, horizon: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows (horizon, B) of the windows that begin at rows ``start``, and their validity.
+
+    Row t of window b is the t-th successor of ``start[b]``; past its trajectory's end
+    the row is 0 and marked invalid.
+    """
+    rows, valid = [start], [torch.ones_like(start, dtype=torch.bool)]
+    for _ in range(horizon - 1):
+        nxt = torch.where(valid[-1], successor[rows[-1]], -1)
+        valid.append(nxt >= 0)
+        rows.append(nxt.clamp(min=0))
+    return torch.stack(rows), torch.stack(valid)
+
+
+def fit_dynamics(
+    model: EnsembleDynamics,
+    optimizer: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    next_obs: torch.Tensor,
+    epochs: int,
+    batch_size: int,
+    rng: np.random.Generator,
+    max_steps: int | None = None,
+    compute_dtype: torch.dtype = torch.float32,
+    noise_to_signal: float = 0.0,
+    horizon: int = 1,
+    successor: torch.Tensor | None = None,
+    member_batches: str = "shared",
+    row_weight: torch.Tensor | None = None,
+) -> tuple[int, int, list[float]]:
+    """PDDM's training loop: per epoch one shuffle, minibatches shared by all members
+    (or each member's own, ``member_batches``).
+
+    ``floor(N / batch_size)`` minibatches per epoch (at least one), eq. 7 summed over
+    members, one optimizer step each; stops early after ``max_steps`` steps. With
+    ``compute_dtype=torch.bfloat16`` the forward and backward matmuls run under
+    bfloat16 autocast; the weights, their gradients and the optimizer stay float32.
+
+    With ``noise_to_signal > 0`` (PDDM: 0.01) every minibatch gets fresh Gaussian noise
+    of that fraction of each dimension's std (the normalizer's) on the observations,
+    the actions and the state changes it is trained to predict.
+
+    With ``horizon > 1`` every minibatch row starts a window of up to ``horizon``
+    consecutive transitions (``successor``: :func:`successor_index`) and the loss is
+    :meth:`EnsembleDynamics.multistep_loss`, which trains the model on its own
+    predictions as planning uses them. The noise then goes on the window's start
+    state, its actions and its true next states.
+
+    With ``member_batches="independent"`` each member shuffles the data on its own
+    each epoch and trains on its own minibatches (same count and size), so the
+    members differ by more than their initial weights.
+
+    ``row_weight`` (N,), positive, weighs each transition's error in the loss (each
+    minibatch's mean becomes a weighted mean; a window's steps carry their own rows'
+    weights); None weighs all alike.
+
+    :return: gradient steps taken, epochs begun, and the last epoch's per-member losses.
+    """
+    if member_batches not in MEMBER_BATCHES:
+        raise ValueError(f"member_batches must be one of {MEMBER_BATCHES}, got {member_batches!r}")
+    if not math.isfinite(noise_to_signal) or noise_to_signal < 0:
+        raise ValueError(f"noise_to_signal must be a finite number >= 0, got {noise_to_signal}")
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be a whole number >= 1, got {horizon}")
+    if horizon > 1 and (successor is None or successor.shape != obs.shape[:1]):
+        raise ValueError(
+            f"horizon {horizon} needs successor, one index per transition ({obs.shape[0]}), "
+            f"got {None if successor is None else tuple(successor.shape)}"
+        )
+    if row_weight is not None and (
+        row_weight.shape != obs.shape[:1]
+        or not bool(torch.isfinite(row_weight).all())
+        or bool((row_weight <= 0).any())
+    ):
+        raise ValueError(f"row_weight must hold one finite weight > 0 per transition "
+                         f"({obs.shape[0]}), got shape {tuple(row_weight.shape)}")  # fmt: skip
+    size = obs.shape[0]
+    norm = model.normalizer
+    noise_gen = torch.Generator(device=obs.device)
+    if noise_to_signal > 0:  # drawn only then, so noise-free training shuffles as before
+        noise_gen.manual_seed(int(rng.integers(2**63 - 1)))
+
+    def noisy(x: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(x.shape, generator=noise_gen, device=x.device, dtype=x.dtype)
+        return x + noise_to_signal * std * noise
+
+    batch = min(batch_size, size)
+    n_batches = max(1, size // batch)
+    model.train(True)
+    autocast = torch.autocast(
+        obs.device.type, dtype=torch.bfloat16, enabled=compute_dtype == torch.bfloat16
+    )
+    steps, epochs_done, epoch_losses = 0, 0, []
+    for _ in range(epochs):
+        if member_batches == "shared":
+            order = torch.as_tensor(rng.permutation(size), device=obs.device)
+        else:
+            rows = np.tile(np.arange(size), (model.ensemble_size, 1))
+            order = torch.as_tensor(rng.permuted(rows, axis=1), device=obs.device)
+        epoch_losses = []
+        epochs_done += 1
+        for b in range(n_batches):
+            idx = order[..., b * batch : (b + 1) * batch]  # (B,) or (E, B)
+            if horizon > 1:
+                with autocast:
+                    loss = _window_loss(model, obs, actions, next_obs, successor, idx,
+                                        horizon, noise_to_signal, noisy, row_weight)  # fmt: skip
+            else:
+                batch_obs, batch_act, batch_next = obs[idx], actions[idx], next_obs[idx]
+                if noise_to_signal > 0:
+                    delta = noisy(batch_next - batch_obs, norm.delta_std)
+                    batch_obs = noisy(batch_obs, norm.obs_std)
+                    batch_act = noisy(batch_act, norm.action_std)
+                    batch_next = batch_obs + delta
+                batch_weight = None if row_weight is None else row_weight[idx]
+                with autocast:
+                    loss = model.loss(batch_obs, batch_act, batch_next, batch_weight)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            epoch_losses.append(loss.item() / model.ensemble_size)
+            steps += 1
+            if max_steps is not None and steps >= max_steps:
+                model.train(False)
+                return steps, epochs_done, epoch_losses
+    model.train(False)
+    return steps, epochs_done, epoch_losses
+
+
+def _window_loss(
+    model: EnsembleDynamics,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    next_obs: torch.Tensor,
+    successor: torch.Tensor,
+    start: torch.Tensor,
+    horizon: int,
+    noise_to_signal: float,
+    noisy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    row_weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The multi-step loss of the windows beginning at rows ``start``.
+
+    The training noise shifts each window as a whole (the start state's noise carries
+    into every true state after it) and perturbs each step's state change, so its
+    first step gets exactly the one-step loss's noise.
+    """
+    rows, valid = transition_windows(successor, start, horizon)
+    start_obs, window_actions, window_next = obs[start], actions[rows], next_obs[rows]
+    if noise_to_signal > 0:
+        norm = model.normalizer
+        true_states = torch.cat([start_obs.unsqueeze(0), window_next])
+        deltas = noisy(true_states[1:] - true_states[:-1], norm.delta_std)
+        start_obs = noisy(start_obs, norm.obs_std)
+        window_next = start_obs + deltas.cumsum(dim=0)
+        window_actions = noisy(window_actions, norm.action_std)
+    window_weight = None if row_weight is None else row_weight[rows]
+    return model.multistep_loss(start_obs, window_actions, window_next, valid, window_weight)

@@ -30,9 +30,9 @@ from stable_baselines3.common.type_aliases import Schedule
 
 from ptl_agents.drop_risk import DropRiskClassifier, check_lookahead
 from ptl_agents.experimental import ExperimentalSettings
-from ptl_agents.models import make_dynamics
 from ptl_agents.planners import RewardFn, StateCorrection, make_planner, rollout_returns
 from ptl_agents.precision import check_precision, resolve_precision
+from ptl_agents.progressive import make_dynamics
 from ptl_agents.settings import ModelSettings, PlannerSettings, evaluation_settings, number
 
 

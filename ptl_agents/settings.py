@@ -270,7 +270,8 @@ class ModelSettings(Settings):
     normalizer_update: str | None = None
 
     def __post_init__(self) -> None:
-        from ptl_agents.models import NORMALIZER_UPDATES, WEIGHT_INITS
+        from ptl_agents.layers import WEIGHT_INITS
+        from ptl_agents.models import NORMALIZER_UPDATES
 
         self._set("ensemble_size", whole("ensemble_size", self.ensemble_size))
         arch = self.net_arch
@@ -602,7 +603,7 @@ class TransferSettings(Settings):
 
     def __post_init__(self) -> None:
         from ptl_agents.buffers import PRIORITY_FORMULAS, SELECTIONS
-        from ptl_agents.models import TRANSFER_METHODS
+        from ptl_agents.progressive import TRANSFER_METHODS
 
         choice("method", self.method, TRANSFER_METHODS)
         choice("selection", self.selection, SELECTIONS)

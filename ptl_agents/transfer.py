@@ -17,9 +17,9 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
 from ptl_agents.checkpoints import _check_same_spaces, read_replay_buffer
-from ptl_agents.models import PROGRESSIVE_METHODS
 from ptl_agents.policies import KEEP
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
+from ptl_agents.progressive import PROGRESSIVE_METHODS
 from ptl_agents.settings import (
     FLAT_KEYS,
     TOP_LEVEL_KEYS,
@@ -57,7 +57,7 @@ class ProgressiveTransfer:
         """A target agent built from a trained source agent; it does not step the env.
 
         The model is built per ``transfer.method`` (see
-        :class:`~ptl_agents.models.ProgressiveDynamics`): ``"ptl"``, ``"pnn"``,
+        :class:`~ptl_agents.progressive.ProgressiveDynamics`): ``"ptl"``, ``"pnn"``,
         ``"pnn_v1"`` (frozen source column plus a new target column), ``"finetune"``
         (the source weights, all trained) or ``"scratch"`` (random init). The source's
         replay buffer goes into the target's

@@ -13,7 +13,7 @@ from test_refit_probe import load_script
 
 from ptl_agents import PTLAgent
 from ptl_agents.drop_risk import drop_labels, steps_to_drop
-from ptl_agents.models import successor_index
+from ptl_agents.fitting import successor_index
 
 
 @pytest.fixture(scope="module")

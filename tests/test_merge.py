@@ -7,8 +7,9 @@ from test_agent import TINY
 
 from ptl_agents import PTLAgent
 from ptl_agents.cli import main
-from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, pool_ensembles
+from ptl_agents.models import EnsembleDynamics, pool_ensembles
 from ptl_agents.presets import with_settings
+from ptl_agents.progressive import ProgressiveDynamics
 from ptl_agents.ptl import merge_agents
 
 

@@ -9,14 +9,10 @@ from point_mass import PointMassEnv
 from stable_baselines3.common.callbacks import BaseCallback
 
 from ptl_agents import PTLAgent
-from ptl_agents.models import (
-    EnsembleDynamics,
-    ProgressiveDynamics,
-    fit_dynamics,
-    successor_index,
-    transition_windows,
-)
+from ptl_agents.fitting import fit_dynamics, successor_index, transition_windows
+from ptl_agents.models import EnsembleDynamics
 from ptl_agents.presets import with_settings
+from ptl_agents.progressive import ProgressiveDynamics
 
 OBS, ACT = 5, 2
 

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from ptl_agents.models import EnsembleDynamics, Normalizer
+from ptl_agents.layers import Normalizer
+from ptl_agents.models import EnsembleDynamics
 
 
 def _data(n=512, obs_dim=6, act_dim=3, seed=0):

@@ -12,9 +12,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 
 from ptl_agents import PTLAgent
-from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
+from ptl_agents.fitting import fit_dynamics
+from ptl_agents.models import EnsembleDynamics
 from ptl_agents.planners import rollout_returns
 from ptl_agents.presets import with_settings
+from ptl_agents.progressive import ProgressiveDynamics
 
 OBS, ACT = 6, 3
 

@@ -9,7 +9,8 @@ from test_pddm_fidelity import _DropsAfter, tiny
 from ptl_agents import PTLAgent
 from ptl_agents.config import ConfigError, agent_kwargs, resolve
 from ptl_agents.drop_risk import drop_labels
-from ptl_agents.models import EnsembleDynamics, fit_dynamics, successor_index
+from ptl_agents.fitting import fit_dynamics, successor_index
+from ptl_agents.models import EnsembleDynamics
 
 OBS, ACT = 3, 2
 

@@ -16,9 +16,11 @@ from gymnasium import spaces
 from point_mass import PointMassEnv, point_mass_reward
 
 from ptl_agents import PTLAgent, precision
-from ptl_agents.models import EnsembleDynamics, ProgressiveDynamics, fit_dynamics
+from ptl_agents.fitting import fit_dynamics
+from ptl_agents.models import EnsembleDynamics
 from ptl_agents.policies import MPCPolicy
 from ptl_agents.presets import CPU, QUICK
+from ptl_agents.progressive import ProgressiveDynamics
 
 OBS, ACT = 4, 2
 

@@ -7,10 +7,10 @@ import torch
 
 from ptl_agents import PTLAgent
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer
-from ptl_agents.models import (
+from ptl_agents.models import EnsembleDynamics
+from ptl_agents.progressive import (
     PROGRESSIVE_METHODS,
     TRANSFER_METHODS,
-    EnsembleDynamics,
     ProgressiveDynamics,
     make_dynamics,
 )
