@@ -130,6 +130,7 @@ def evaluate(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     # one file per evaluating process, so that two can run side by side (--rows)
     part = f"-{args.rows.replace(',', '-')}" if args.rows else ""
+    part += f"-from{args.from_minutes:g}" if args.from_minutes else ""
     path = args.output / EVALUATIONS_FILE.replace(".json", f"{part}.json")
     done: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
     key = f"hold pose/{args.eval_seed}/{args.episodes}"
@@ -142,7 +143,7 @@ def evaluate(args: argparse.Namespace) -> None:
         if args.rows and row not in args.rows.split(","):
             continue
         for minutes, snapshot in snapshot_files(folder):
-            if args.every and round(minutes) % args.every:
+            if (args.every and round(minutes) % args.every) or minutes < args.from_minutes:
                 continue
             key = f"{row}/{seed}/{minutes:g}/{args.eval_seed}/{args.episodes}"
             if key in done:
@@ -272,6 +273,9 @@ def main(argv: list[str] | None = None) -> None:
     evaluator = sub.choices["evaluate"]
     evaluator.add_argument("--episodes", type=int, default=20)
     evaluator.add_argument("--rows", default="", help="evaluate only these rows' snapshots")
+    evaluator.add_argument("--from-minutes", type=float, default=0.0,
+                           help="evaluate only snapshots from these minutes on (a second "
+                                "evaluator beside a first)")  # fmt: skip
     evaluator.add_argument("--eval-seed", type=int, default=2000)
     evaluator.add_argument(
         "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
