@@ -213,3 +213,16 @@ def test_the_shipped_source_is_the_pooled_agent_and_transfers_with_its_data():
     obs, _ = env.reset(seed=0)
     action, _ = target.predict(obs, deterministic=True)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
+
+
+def test_the_shipped_transferred_agent_loads_as_a_progressive_model_and_plans():
+    entry = pre.read_registry()["baoding-small"]
+    assert entry.env_id == "PTL-Baoding-Small-v0"
+    env = gym.make(entry.env_id)
+    agent = pre.load_pretrained("baoding-small", env=env)
+    dynamics = agent.policy.dynamics
+    assert dynamics.source.ensemble_size == dynamics.ensemble_size == 3
+    assert not any(p.requires_grad for p in dynamics.source.parameters())  # frozen column
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert action.shape == env.action_space.shape and np.isfinite(action).all()
