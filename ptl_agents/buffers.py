@@ -356,20 +356,16 @@ class TrajectoryReplayBuffer(ReplayBuffer):
         """
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        ids = [int(t) for t in self.valid_trajectory_ids() if self._traj_complete[t]]
+        ids = self._whole_trajectory_ids()
         lengths = np.array([self._traj["length"][t] for t in ids], dtype=np.int64)
         # newest first: keep the longest suffix of trajectories that fits
         n_kept = int((np.cumsum(lengths[::-1]) <= max_steps).sum())
         if n_kept == 0:
             raise ValueError(f"no whole trajectory fits in {max_steps} steps")
-        kept, size = ids[len(ids) - n_kept :], int(lengths[len(ids) - n_kept :].sum())
-        subset = TrajectoryReplayBuffer(size, self.observation_space, self.action_space,
-                                        self.device, final_steps=self.final_steps)  # fmt: skip
-        for tid in kept:
-            subset.origin = self._traj["origin"][tid]
-            subset.insert_trajectory(self.trajectory_steps(tid))
-        subset.origin = "target"
-        return subset
+        return _copy_of(self, [(self, tid) for tid in ids[len(ids) - n_kept :]])
+
+    def _whole_trajectory_ids(self) -> list[int]:
+        return [int(t) for t in self.valid_trajectory_ids() if self._traj_complete[t]]
 
     @classmethod
     def concatenate(cls, buffers: Sequence[TrajectoryReplayBuffer]) -> TrajectoryReplayBuffer:
@@ -389,20 +385,10 @@ class TrajectoryReplayBuffer(ReplayBuffer):
                     f"action size {other.action_dim} with {first.obs_shape} and "
                     f"{first.action_dim}: they hold different tasks' data"
                 )
-        whole = [[int(t) for t in b.valid_trajectory_ids() if b._traj_complete[t]]
-                 for b in buffers]  # fmt: skip
-        size = sum(int(b._traj["length"][t]) for b, ids in zip(buffers, whole, strict=True)
-                   for t in ids)  # fmt: skip
-        if size == 0:
+        picks = [(b, tid) for b in buffers for tid in b._whole_trajectory_ids()]
+        if not picks:
             raise ValueError("the buffers hold no whole trajectory to concatenate")
-        joined = TrajectoryReplayBuffer(size, first.observation_space, first.action_space,
-                                        first.device, final_steps=first.final_steps)  # fmt: skip
-        for buffer, ids in zip(buffers, whole, strict=True):
-            for tid in ids:
-                joined.origin = buffer._traj["origin"][tid]
-                joined.insert_trajectory(buffer.trajectory_steps(tid))
-        joined.origin = "target"
-        return joined
+        return _copy_of(first, picks)
 
     def valid_trajectory_ids(self) -> np.ndarray:
         """Ids of the trajectories still stored whole, in insertion order."""
@@ -703,3 +689,18 @@ def _zscore(x: np.ndarray) -> np.ndarray:
         if std > 0:
             z[known] = (values - values.mean()) / std
     return z
+
+
+def _copy_of(
+    like: TrajectoryReplayBuffer, picks: Sequence[tuple[TrajectoryReplayBuffer, int]]
+) -> TrajectoryReplayBuffer:
+    """A new plain buffer of ``like``'s spaces holding exactly the ``(buffer, id)``
+    trajectories, in order, each keeping its rewards, scores and origin tag."""
+    size = sum(int(buffer._traj["length"][tid]) for buffer, tid in picks)
+    copy = TrajectoryReplayBuffer(size, like.observation_space, like.action_space, like.device,
+                                  final_steps=like.final_steps)  # fmt: skip
+    for buffer, tid in picks:
+        copy.origin = buffer._traj["origin"][tid]
+        copy.insert_trajectory(buffer.trajectory_steps(tid))
+    copy.origin = "target"
+    return copy

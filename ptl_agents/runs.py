@@ -467,7 +467,7 @@ def merge_runs(
     The buffer is written only when every agent has one (:func:`agent_buffer_file`);
     both files are written atomically, so an existing file is replaced only whole.
     """
-    from ptl_agents.checkpoints import merge_agents, read_replay_buffer
+    from ptl_agents.checkpoints import _atomic_file, merge_agents, read_replay_buffer
 
     output = pathlib.Path(output)
     merged = merge_agents([pathlib.Path(p) for p in agent_paths])
@@ -486,9 +486,8 @@ def merge_runs(
     merged.save(output)
     if joined is not None:
         target = output.with_name(f"{output.stem}.{BUFFER_FILE}")
-        temporary = target.with_name(f".{target.name}.{os.getpid()}.tmp.npz")
-        joined.save_arrays(temporary, compact=True)
-        os.replace(temporary, target)
+        with _atomic_file(target, ".npz") as handle:
+            joined.save_arrays(handle, compact=True)
         if log is not None:
             log(f"wrote {target}: {len(joined.valid_trajectory_ids())} trajectories, "
                 f"{joined.size()} steps from {len(buffers)} runs")  # fmt: skip
