@@ -46,7 +46,6 @@ ROWS: dict[str, tuple[str, str]] = {
     "ptl_uniform": ("ptl", "uniform"),
     "ptl_no_selection": ("ptl", "none"),
 }
-COMPETENT = {"drop_free_fraction": 0.8, "rotation_progress": 0.5}
 EVALUATIONS_FILE = "evaluations.json"
 
 
@@ -107,8 +106,10 @@ def train(args: argparse.Namespace) -> None:
 
 
 def _competent(row: dict[str, Any], hold: dict[str, Any]) -> bool:
-    return (row["drop_free_fraction"] >= COMPETENT["drop_free_fraction"]
-            and row["rotation_progress"] >= COMPETENT["rotation_progress"]
+    from ptl_agents.experiments import COMPETENCE  # the tables' thresholds
+
+    return (row["drop_free_fraction"] >= COMPETENCE["drop_free_fraction"]
+            and row["rotation_progress"] >= COMPETENCE["rotation_progress"]
             and row["reward"] > hold["reward"])  # fmt: skip
 
 
@@ -153,9 +154,7 @@ def evaluate(args: argparse.Namespace) -> None:
                                      include_hold_pose=False)[0]  # fmt: skip
             result["competent"] = _competent(result, hold)
             done[key] = result
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(done, indent=1, default=float))
-            os.replace(tmp, path)  # a killed evaluation keeps what it finished
+            _write(path, done)  # a killed evaluation keeps what it finished
             print(f"{key}: reward {result['reward']:.1f} drop-free "
                   f"{result['drop_free_fraction']:.2f} rotation "
                   f"{result['rotation_progress']:.2f} steps {result['datapoints']:.0f}",
@@ -171,6 +170,10 @@ def evaluate(args: argparse.Namespace) -> None:
             print(f"{key}: reward {result['reward']:.1f} drop-free "
                   f"{result['drop_free_fraction']:.2f} rotation "
                   f"{result['rotation_progress']:.2f}", flush=True)  # fmt: skip
+    _write(path, done)
+
+
+def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(done, indent=1, default=float))
     os.replace(tmp, path)
