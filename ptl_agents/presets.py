@@ -13,8 +13,8 @@ train in bfloat16 where the CPU multiplies it natively (``precision="auto"``):
 - ``QUICK``: a smoke test of the whole pipeline in a couple of minutes; it shows
   that everything runs, not that anything is learned.
 - ``CPU``: about an hour of learning on Baoding on 2 cores.
-- ``CPU_CUBE``: ``CPU`` with narrower planner noise, for the cube tasks.
-- ``CPU_FLOAT32``: ``CPU`` for CPUs without native bfloat16: fewer candidates in training.
+- ``CPU_FLOAT32``: ``CPU`` in float32 with the levers that made the Baoding source competent.
+- ``CPU_CUBE``: ``CPU_FLOAT32`` with narrower planner noise, for the cube tasks.
 - ``TINY``: seconds, for tests and CI.
 
 Use them as ``PTLAgent("MPCPolicy", env, **get_preset("quick"), seed=0)`` (a copy,
@@ -103,14 +103,6 @@ CPU: dict[str, Any] = with_settings(
     collection={"n_random_rollouts": 30, "rollouts_per_iteration": 6},
 )
 
-#: The ``cpu`` agent for the cube: MPPI sigma 0.15 in training and evaluation. On
-#: Cube-Big (40 minutes, 2 seeds, float32 on 2 AVX2 cores) it dropped the cube in 25 %
-#: of the evaluation episodes against the ``cpu`` preset's 65 %, at the same mean final
-#: score; planning a ``cpu`` model with sigma 0.3 instead of 0.15 drops far more
-#: (docs/results.md, "Cube-Big: a second seed, and a smaller noise scale stops most
-#: drops"; benchmarks/results/2026-12-18_cube_big_sigma015_40min). Untested on Baoding,
-#: which keeps ``cpu``.
-CPU_CUBE: dict[str, Any] = with_settings(CPU, planner={"kwargs": {"sigma": 0.15}})
 
 #: The ``cpu`` agent for CPUs that compute in float32 (no AMX or AVX512-BF16). There
 #: planning is about 80 % of a ``cpu`` step, so training plans with N=200 candidates
@@ -146,6 +138,21 @@ CPU_FLOAT32: dict[str, Any] = with_settings(
         "pre_drop_restart_steps": 10,
         "pre_drop_restart_noise": 0.3,
     },  # fmt: skip
+)
+
+#: The ``cpu_float32`` recipe for the cube, with the cube's own planner noise: MPPI
+#: sigma 0.15 in training and evaluation. On Cube-Big (40 minutes, 2 seeds, float32 on
+#: 2 AVX2 cores) sigma 0.15 dropped the cube in 25 % of the evaluation episodes against
+#: sigma 0.3's 65 %, at the same mean final score (docs/experiments/cube.md;
+#: benchmarks/results/2026-12-18_cube_big_sigma015_40min). Since 2026-12-24 it carries
+#: over what made the Baoding-Big source competent (``cpu_float32``: float32, N=200 in
+#: training, independent member batches, action noise 0.1, pre-drop restarts,
+#: evaluation at N=700); the targets' lead is Baoding's and is off. Evaluation keeps
+#: ``cpu``'s kappa 10, chosen on the cube (docs/experiments/cube.md).
+CPU_CUBE: dict[str, Any] = with_settings(
+    CPU_FLOAT32,
+    planner={"kwargs": {"sigma": 0.15}},
+    evaluation_planner={"kwargs": {"kappa": 10.0}, "target_lead": None},
 )
 
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1

@@ -171,16 +171,24 @@ def test_finetune_rows_keep_the_source_weights_under_a_reinitializing_preset(sou
     )
 
 
-def test_cpu_cube_is_the_cpu_agent_with_narrower_planner_noise() -> None:
-    cube, cpu = (_flat_paths(cfg.resolve(name)) for name in ("cpu_cube", "cpu"))
-    assert cube["planner.kwargs"] == {**cpu["planner.kwargs"], "sigma": 0.15}
-    same = set(cube) - {"planner.kwargs", "preset"}  # a resolved config names its preset
-    assert same == set(cpu) - {"planner.kwargs", "preset"}
-    assert {k: cube[k] for k in same} == {k: cpu[k] for k in same}
-    # evaluation plans with the same narrow noise (only kappa, the mean and risk change)
-    assert evaluation_planner(cfg.resolve("cpu_cube"))["planner_kwargs"]["sigma"] == 0.15
-    # the shared CPU dict is not changed by it
+def test_cpu_cube_is_the_float32_recipe_with_narrower_noise_and_no_ball_lead() -> None:
+    cube, lean = (_flat_paths(cfg.resolve(name)) for name in ("cpu_cube", "cpu_float32"))
+    assert cube["planner.kwargs"] == {**lean["planner.kwargs"], "sigma": 0.15}
+    assert cube["evaluation_planner"] == {
+        **lean["evaluation_planner"],
+        "kwargs": {"kappa": 10.0, "include_mean": True},
+        "target_lead": None,  # a lead of the balls
+    }
+    changed = {"planner.kwargs", "evaluation_planner", "preset"}
+    same = set(cube) - changed
+    assert same == set(lean) - changed
+    assert {k: cube[k] for k in same} == {k: lean[k] for k in same}
+    # evaluation plans with the same narrow noise, at N=700
+    plan = evaluation_planner(cfg.resolve("cpu_cube"))
+    assert plan["planner_kwargs"]["sigma"] == 0.15 and plan["n_samples"] == 700
+    # the shared dicts are not changed by it
     assert get_preset("cpu")["planner"]["kwargs"]["sigma"] == 0.3
+    assert get_preset("cpu_float32")["evaluation_planner"]["target_lead"] == 0.5
 
 
 def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n() -> None:

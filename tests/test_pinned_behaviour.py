@@ -200,20 +200,26 @@ FLAT_CHANGES = {
         "n_initial_epochs": 40,
         "max_gradient_steps": 1500,
     },
-    "cpu_cube": {
+    "cpu_cube": {  # the float32 recipe since 2026-12-24
+        "n_samples": 200,
         "planner_kwargs": {"kappa": 20.0, "sigma": 0.15, "beta": 0.6},
         "n_epochs": 20,
         "n_random_rollouts": 30,
         "rollouts_per_iteration": 6,
         "reinitialize_model": False,
-        "precision": "auto",
         "known_targets": True,
         "deterministic_planning": {
             "risk_aversion": 1.0,
             "planner_kwargs": {"kappa": 10.0, "include_mean": True},
+            "n_samples": 700,
         },
         "n_initial_epochs": 40,
         "max_gradient_steps": 1500,
+        "member_batches": "independent",
+        "action_noise": 0.1,
+        "pre_drop_restarts": 6,
+        "pre_drop_restart_steps": 10,
+        "pre_drop_restart_noise": 0.3,
     },
     "cpu_float32": {
         "n_samples": 200,
