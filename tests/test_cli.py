@@ -164,10 +164,10 @@ def test_transfer_evaluate_render(trained, tmp_path):
 
 
 def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys, monkeypatch):
-    from ptl_agents import cli
+    from ptl_agents.cli import demo
 
     # without a shipped source the demo trains its own (the shipped one: test_pretrained.py)
-    monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
+    monkeypatch.setattr(demo, "DEMO_SOURCE", "not-shipped")
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -264,9 +264,9 @@ def test_evaluations_with_other_plans_keep_each_others_files(trained, tmp_path):
 
 
 def test_a_shipped_agent_is_evaluated_into_outputs_not_into_the_package(trained):
-    from ptl_agents import cli
+    import ptl_agents
 
-    shipped = pathlib.Path(cli.__file__).parent / "pretrained" / "baoding-big" / "agent.zip"
+    shipped = pathlib.Path(ptl_agents.__file__).parent / "pretrained" / "baoding-big" / "agent.zip"
     assert default_evaluate_output(shipped) == pathlib.Path("outputs/evaluate/baoding-big")
     assert default_evaluate_output(trained / "agent.zip") == trained
 

@@ -132,9 +132,10 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
 ):
     from ptl_agents import cli
     from ptl_agents import config as cfg
+    from ptl_agents.cli import demo
 
-    monkeypatch.setattr(cli, "DEMO_SOURCE", "tiny-big")
-    monkeypatch.setattr(cli, "DEMO_TARGET", "tiny-big")  # a shipped agent to show as well
+    monkeypatch.setattr(demo, "DEMO_SOURCE", "tiny-big")
+    monkeypatch.setattr(demo, "DEMO_TARGET", "tiny-big")  # a shipped agent to show as well
     # the preset's network is [16, 16]; the shipped source's [8], which the transfer takes
     assert cli.demo_source(cfg.resolve("tiny")) == ("tiny-big", "")
     out = tmp_path / "demo"
@@ -150,7 +151,7 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     ptl = PTLAgent.load(out / "ptl" / "agent.zip", device="cpu")
     scratch = PTLAgent.load(out / "scratch" / "agent.zip", device="cpu")
     assert ptl.policy.dynamics.net_arch == [8] and scratch.policy.dynamics.net_arch == [16, 16]
-    monkeypatch.setattr(cli, "DEMO_SOURCE", "not-shipped")
+    monkeypatch.setattr(demo, "DEMO_SOURCE", "not-shipped")
     assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
 
 
