@@ -14,7 +14,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from ptl_agents.settings import Settings, SettingsError, flag, number, whole
+from ptl_agents.settings_base import Settings
+from ptl_agents.settings_checks import SettingsError, flag, number, whole
 
 #: The fields that are planning settings: :meth:`PTLAgent.set_planning` may change them.
 PLANNING_FIELDS = (
