@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 
 from ptl_agents import config as cfg
-from ptl_agents import runs
+from ptl_agents import run_callbacks, run_folders, runs, side_by_side
 from ptl_agents.evaluation import (
     COLUMNS,
     EVAL_SEED,
@@ -404,10 +404,10 @@ def remaining_targets(path: pathlib.Path, state: dict[str, Any] | None,
         settings["minutes"], settings["eval_every"])  # fmt: skip
     done = (state or {}).get("done_steps" if in_steps else "done_minutes", 0)
     todo = [t for t in targets(*budget) if t > done + _EPS]
-    if todo and state and state["points"] and not (path / runs.AGENT_FILE).exists():
+    if todo and state and state["points"] and not (path / run_folders.AGENT_FILE).exists():
         unit = "env steps" if in_steps else "minutes"
         raise ValueError(f"{path} has points up to {done:g} {unit} but no checkpoint "
-                         f"({runs.AGENT_FILE}) to train on from; keep its budget to report "
+                         f"({run_folders.AGENT_FILE}) to train on from; keep its budget to report "
                          f"it, or remove the folder to start again")  # fmt: skip
     return todo
 
@@ -423,7 +423,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
     from ptl_agents.ptl import PTLAgent
 
-    runs.pin_one_thread()
+    side_by_side.pin_one_thread()
     path = pathlib.Path(folder)
     store = path / POINTS_FILE
     same = run_identity(config, settings)
@@ -437,7 +437,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
     todo = remaining_targets(path, state, settings)
     if not todo:
         return state["points"]
-    if (path / runs.AGENT_FILE).exists():
+    if (path / run_folders.AGENT_FILE).exists():
         agent = runs._resume(path, env_id, config)
     else:
         agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
@@ -447,7 +447,7 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
             target = int(round(target))
             # learn(10**12) with a stop, not learn(left): SB3 would decay a learning
             # rate schedule over each segment instead of over the run.
-            limit = runs.StepLimit(target) if agent.num_timesteps < target else None
+            limit = run_callbacks.StepLimit(target) if agent.num_timesteps < target else None
         else:
             # The limit is what is left to the target, so an overshoot (a training runs
             # to its end past the deadline) is taken from the next segment, not added up.
@@ -456,11 +456,11 @@ def run_seed(env_id: str, config: dict[str, Any], folder: str, settings: dict[st
             # trained again.
             small = min(1.0 / 60.0, 0.05 * settings["eval_every"])
             # WallClockLimit counts the run's whole training time: its budget is the target
-            limit = runs.WallClockLimit(target) if left > small else None
+            limit = run_callbacks.WallClockLimit(target) if left > small else None
         if limit is not None:
-            callbacks = [runs.IterationCheckpoint(path), limit]
+            callbacks = [run_callbacks.IterationCheckpoint(path), limit]
             agent.learn(10**12, callback=callbacks, reset_num_timesteps=False)
-            runs.save_run(agent, path)
+            run_folders.save_run(agent, path)
         last_steps = state["points"][-1]["env_steps"] if state["points"] else 0
         if agent.num_timesteps > last_steps:  # else nothing new to evaluate
             totals = agent.training_episode_totals
@@ -562,7 +562,7 @@ def train_row(env_id: str, row: str, config: dict[str, Any], folder: pathlib.Pat
     if workers == 1 and len(tasks) == 1:
         run_seed(*tasks[0])  # no worker process to start: the main one would only wait
     else:
-        runs.run_side_by_side(run_seed, tasks, workers)
+        side_by_side.run_side_by_side(run_seed, tasks, workers)
 
 
 def references(env_id: str, folder: pathlib.Path, args: argparse.Namespace,

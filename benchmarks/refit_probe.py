@@ -92,7 +92,7 @@ from ptl_agents.ground_truth import (
 )
 from ptl_agents.planners import make_planner
 from ptl_agents.policies import warm_start_means
-from ptl_agents.runs import AGENT_FILE, BUFFER_FILE
+from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE
 
 #: Keys a run's ``config.yaml`` holds beside the agent's keywords (``cfg.save``'s extras).
 RUN_EXTRAS = ("command", "env", "preset")

@@ -63,7 +63,8 @@ def _train_cell(row: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
     import ptl_gym  # noqa: F401  (a fresh worker process registers the env ids)
     from ptl_agents import config as cfg
     from ptl_agents.pretrained import is_pretrained_name, pretrained_files
-    from ptl_agents.runs import pin_one_thread, train_run, transfer_run
+    from ptl_agents.runs import train_run, transfer_run
+    from ptl_agents.side_by_side import pin_one_thread
 
     pin_one_thread()
     config = cfg.resolve(args["preset"], None, args["overrides"])
@@ -85,7 +86,7 @@ def _train_cell(row: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
 
 
 def train(args: argparse.Namespace) -> None:
-    from ptl_agents.runs import run_side_by_side
+    from ptl_agents.side_by_side import run_side_by_side
 
     rows = args.rows.split(",")
     for row in rows:
@@ -106,7 +107,7 @@ def train(args: argparse.Namespace) -> None:
 
 
 def _competent(row: dict[str, Any], hold: dict[str, Any]) -> bool:
-    from ptl_agents.experiments import COMPETENCE  # the tables' thresholds
+    from ptl_agents.competence import COMPETENCE  # the tables' thresholds
 
     return (row["drop_free_fraction"] >= COMPETENCE["drop_free_fraction"]
             and row["rotation_progress"] >= COMPETENCE["rotation_progress"]
@@ -126,7 +127,7 @@ def evaluate(args: argparse.Namespace) -> None:
     import torch
 
     from ptl_agents.evaluation import evaluate_agents, hold_pose_row
-    from ptl_agents.runs import snapshot_files
+    from ptl_agents.run_callbacks import snapshot_files
 
     torch.set_num_threads(1)
     # one file per evaluating process, so that two can run side by side (--rows)

@@ -25,7 +25,8 @@ from ptl_agents import config
 from ptl_agents.evaluation import format_table
 from ptl_agents.presets import PRESETS
 from ptl_agents.progressive import TRANSFER_METHODS
-from ptl_agents.runs import buffer_file, evaluate_run, transfer_run
+from ptl_agents.run_folders import buffer_file
+from ptl_agents.runs import evaluate_run, transfer_run
 
 
 def main() -> None:

@@ -6,310 +6,41 @@ holds its run (see :mod:`ptl_agents.runs`) and, once finished, ``cell.json``;
 finished cells are never re-run, unfinished ones continue from their last
 per-iteration checkpoint. Cells run as Ray tasks when Ray is installed
 (``pip install .[ray]``; a local Ray by default, a cluster with ``address``),
-otherwise in local processes; one torch thread per cell either way.
+otherwise in local processes; one torch thread per cell either way. The finished
+cells are summarized into the table's ``NAME.md``, ``.csv``, ``.json`` and curves.
+
+The tables themselves are :mod:`ptl_agents.tables`, one cell
+:mod:`ptl_agents.cells`, time to competence :mod:`ptl_agents.competence`.
 """
 
 from __future__ import annotations
 
-import json
+import csv
 import os
 import pathlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from ptl_agents import config as cfg
+from ptl_agents.cells import DONE_FILE, cell_folder, run_cell, run_source, source_for, write_json
+from ptl_agents.competence import competence_lines
 from ptl_agents.evaluation import COLUMNS, format_table
-
-#: Iterations of the paper's rows are multiplied by this per preset (at least 1).
-#: The cpu variants scale as cpu does.
-ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "cpu_cube": 0.1, "cpu_float32": 0.1, "quick": 0.02,
-                   "tiny": 0.01}  # fmt: skip
-#: Presets under which every row gets the same MPC iterations, so the same target
-#: budget of steps (the paper gives scratch 6x the transfer rows' iterations).
-EQUAL_ITERATIONS = {"cpu_transfer": 5}
-#: The shipped source agent (:mod:`ptl_agents.pretrained`) a table starts from under
-#: an equal-budget preset, instead of training its own source.
-SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big"}
-#: Time to competence: the training rollouts' drop-free fraction and rotation progress,
-#: episode-weighted over a moving window of MPC iterations, must reach these.
-COMPETENCE = {"drop_free_fraction": 0.8, "rotation_progress": 0.5, "window": 2}
-DONE_FILE = "cell.json"
-PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
-
-
-@dataclass(frozen=True)
-class Row:
-    """One row of a table: how the target model is built and trained, and the paper's numbers."""
-
-    label: str
-    method: str
-    selection: str
-    iterations: int
-    #: The paper's reward, score, SR_reward (%), SR_score (%), hours, datapoints.
-    paper: tuple[str, str, float, float, float, int] | None = None
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """A table: the source task, the target task, the rows."""
-
-    name: str
-    title: str
-    source_env: str
-    target_env: str
-    source_iterations: int
-    rows: tuple[Row, ...] = field(default_factory=tuple)
-
-
-BAODING_BIG, BAODING_SMALL = "PTL-Baoding-Big-v0", "PTL-Baoding-Small-v0"
-EXPERIMENTS: dict[str, Experiment] = {
-    "table1": Experiment("table1", "Baoding: two big balls to two small balls", BAODING_BIG,
-                         BAODING_SMALL, 560, (
-        Row("scratch", "scratch", "none", 300, ("-124.883 ± 65.948", "-0.062 ± 0.002", 76.7, 3.0, 31, 914034)),  # noqa: E501
-        Row("finetune (no source data)", "finetune", "none", 50, ("-142.851 ± 30.345", "-0.064 ± 0.005", 73.3, 7.0, 2.7, 285046)),  # noqa: E501
-        Row("finetune", "finetune", "priority", 50, ("-29.553 ± 5.078", "-0.023 ± 0.001", 95.0, 61.5, 3.5, 177664)),  # noqa: E501
-        Row("pnn", "pnn", "priority", 50, ("-9.800 ± 6.112", "-0.015 ± 0.005", 98.8, 82.0, 4.4, 389001)),  # noqa: E501
-        Row("pnn_v1", "pnn_v1", "priority", 50, ("-15.822 ± 10.152", "-0.013 ± 0.003", 97.6, 86.8, 4.1, 395945)),  # noqa: E501
-        Row("ptl", "ptl", "priority", 50, ("-7.456 ± 2.035", "-0.010 ± 0.001", 99.2, 92.8, 4.7, 189797)),  # noqa: E501
-    )),
-    "table2": Experiment("table2", "Baoding: two big balls to one big and one small ball",
-                         BAODING_BIG, "PTL-Baoding-BigSmall-v0", 560, (
-        Row("scratch", "scratch", "none", 300, ("-117.527", "-0.064", 78.0, 1.0, 10, 747097)),
-        Row("finetune", "finetune", "priority", 100, ("-61.926 ± 41.780", "-0.027 ± 0.006", 88.6, 64.8, 3.1, 735030)),  # noqa: E501
-        Row("ptl", "ptl", "priority", 100, ("-31.160 ± 16.227", "-0.024 ± 0.005", 94.6, 65.8, 3.0, 751592)),  # noqa: E501
-    )),
-    "table3": Experiment("table3", "Cube: big cube to small cube", "PTL-Cube-Big-v0",
-                         "PTL-Cube-Small-v0", 590, (
-        Row("scratch 300", "scratch", "none", 300, ("-315.633 ± 47.151", "-0.390 ± 0.034", 68.6, 69.0, 6.5, 623944)),  # noqa: E501
-        Row("scratch 600", "scratch", "none", 600, ("-290.449 ± 29.549", "-0.317 ± 0.029", 76.2, 76.0, 19.3, 1266063)),  # noqa: E501
-        Row("finetune", "finetune", "priority", 100, ("-327.020 ± 45.184", "-0.388 ± 0.049", 71.6, 69.4, 9, 935888)),  # noqa: E501
-        Row("ptl (no source data)", "ptl", "none", 100, ("-281.960 ± 31.900", "-0.291 ± 0.036", 78.0, 78.0, 19.3, 613799)),  # noqa: E501
-        Row("ptl", "ptl", "priority", 100, ("-273.641 ± 30.018", "-0.301 ± 0.060", 78.2, 77.8, 12.5, 1286745)),  # noqa: E501
-    )),
-    "table4": Experiment("table4", "Selection ablation, Baoding big to small balls",
-                         BAODING_BIG, BAODING_SMALL, 560, (
-        Row("finetune, none", "finetune", "none", 50, ("-142.851 ± 30.345", "-0.064 ± 0.005", 73.3, 7.0, 2.7, 285046)),  # noqa: E501
-        Row("finetune, uniform", "finetune", "uniform", 50, ("-36.260 ± 18.789", "-0.019 ± 0.003", 93.6, 73.8, 3.5, 175366)),  # noqa: E501
-        Row("finetune, priority", "finetune", "priority", 50, ("-29.553 ± 5.078", "-0.023 ± 0.001", 95.0, 61.5, 3.5, 177664)),  # noqa: E501
-        Row("ptl, none", "ptl", "none", 50, ("-17.819 ± 4.456", "-0.019 ± 0.006", 97.25, 73.5, 20.3, 624110)),  # noqa: E501
-        Row("ptl, uniform", "ptl", "uniform", 50, ("-26.043 ± 17.233", "-0.014 ± 0.003", 95.0, 85.0, 4.3, 185982)),  # noqa: E501
-        Row("ptl, priority", "ptl", "priority", 50, ("-7.456 ± 2.035", "-0.010 ± 0.001", 99.2, 92.8, 4.7, 189797)),  # noqa: E501
-    )),
-}  # fmt: skip
-
-
-def scaled(iterations: int, preset: str, every_row: int | None = None) -> int:
-    """A row's iteration count under a preset (``every_row``: the same for all rows)."""
-    if every_row is not None:
-        return every_row
-    if preset in EQUAL_ITERATIONS:
-        return EQUAL_ITERATIONS[preset]
-    return max(1, round(iterations * ITERATION_SCALE.get(preset, 1.0)))
-
-
-def source_for(experiment: Experiment, config: dict[str, Any],
-               source: str | pathlib.Path | None = None) -> str | None:  # fmt: skip
-    """The source a table transfers from: ``source`` (a shipped agent's name or a run
-    folder), else the shipped agent of an equal-budget preset, else None (train one).
-
-    :raises ValueError: the named shipped agent is of another env than the table's source.
-    """
-    from ptl_agents.pretrained import read_registry
-
-    registry = read_registry()
-    if source is None and config["preset"] in EQUAL_ITERATIONS:
-        source = SHIPPED_SOURCES.get(experiment.source_env)
-        if source is not None and source not in registry:
-            raise ValueError(
-                f"preset {config['preset']} transfers from the shipped agent {source!r}, "
-                f"which this installation does not have (registered: "
-                f"{', '.join(sorted(registry)) or 'none'}); pass --source RUN_FOLDER"
-            )
-    if source is None:
-        return None
-    if str(source) in registry:
-        env_id = registry[str(source)].env_id
-        if env_id != experiment.source_env:
-            raise ValueError(
-                f"shipped agent {source!r} was trained on {env_id}; "
-                f"{experiment.name} transfers from {experiment.source_env}"
-            )
-        return str(source)
-    folder = pathlib.Path(source).resolve()  # cells may run in other working directories
-    if not (folder / "agent.zip").exists():
-        known = ", ".join(sorted(registry)) or "none"
-        raise ValueError(f"source {str(source)!r} is neither a shipped agent (registered: "
-                         f"{known}) nor a run folder with agent.zip")  # fmt: skip
-    from ptl_agents.runs import buffer_file
-
-    if not buffer_file(folder).exists():
-        raise ValueError(
-            f"source folder {str(source)!r} has agent.zip but no replay buffer "
-            f"({buffer_file(folder).name}), which the selection rows need"
-        )
-    return str(folder)
-
-
-def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:
-    """Target steps and training minutes until the training rollouts were competent.
-
-    Competent: over the last ``COMPETENCE["window"]`` MPC iterations (the random phase's
-    row is skipped), the episode-weighted drop-free fraction and rotation progress are
-    at least :data:`COMPETENCE`'s. NaN where never reached; ``end_*`` is the budget used.
-    """
-
-    def column(key: str) -> np.ndarray:
-        return progress.get(key, np.full(len(progress.get("time/total_timesteps", [])), np.nan))
-
-    steps, minutes = column("time/total_timesteps"), column("time/training_minutes")
-    result = {"competence_steps": float("nan"), "competence_minutes": float("nan"),
-              "end_steps": float(steps[-1]) if steps.size else float("nan"),
-              "end_minutes": float(minutes[-1]) if minutes.size else float("nan")}  # fmt: skip
-    episodes = np.nan_to_num(column("rollout/episodes"))[1:]
-    drop_free = column("rollout/drop_free_fraction")[1:]
-    rotation = column("rollout/rotation_progress")[1:]
-    width = COMPETENCE["window"]
-    for end in range(width, len(episodes) + 1):
-        window = slice(end - width, end)
-        weights = episodes[window]
-        if weights.sum() <= 0:
-            continue
-        mean_drop_free = np.average(np.nan_to_num(drop_free[window]), weights=weights)
-        mean_rotation = np.average(np.nan_to_num(rotation[window]), weights=weights)
-        # a tolerance: 9.6 / 12 is 0.7999999999999999 in floating point
-        if (mean_drop_free >= COMPETENCE["drop_free_fraction"] - 1e-9
-                and mean_rotation >= COMPETENCE["rotation_progress"] - 1e-9):  # fmt: skip
-            result["competence_steps"] = float(steps[end])
-            result["competence_minutes"] = float(minutes[end])
-            break
-    return result
-
-
-def _budget(config: dict[str, Any], iterations: int) -> int:
-    # An upper bound: random rollouts plus full-length 100-step MPC rollouts.
-    collection = config["collection"]
-    random_steps = collection["n_random_rollouts"] * collection["random_rollout_length"]
-    return random_steps + iterations * collection["rollouts_per_iteration"] * 100
-
-
-def _evaluation_overlay(result: dict[str, Any]) -> dict[str, Any] | None:
-    """The evaluation planner's overlay a finished cell recorded (its flat
-    ``deterministic_planning`` before the settings groups), or None."""
-    if "evaluation_planner" in result:
-        return result["evaluation_planner"] or None
-    from ptl_agents.settings import regroup
-
-    flat = result.get("deterministic_planning") or None
-    return (
-        None
-        if flat is None
-        else regroup({"deterministic_planning": flat}).get("evaluation_planner")
-    )
-
-
-def _write_json(path: pathlib.Path, data: Any) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(data, indent=2))
-    os.replace(temporary, path)
-
-
-def run_source(experiment: Experiment, config: dict[str, Any], folder: pathlib.Path) -> None:
-    """Train the table's shared source agent once (resumable)."""
-    import ptl_gym  # noqa: F401  (registers the env ids)
-    from ptl_agents.runs import train_run
-
-    if (folder / DONE_FILE).exists():
-        return
-    iterations = scaled(experiment.source_iterations, config["preset"])
-    run_config = {**config, "seed": 0, "total_timesteps": _budget(config, iterations)}
-    agent = train_run(experiment.source_env, run_config, folder, iterations=iterations)
-    _write_json(folder / DONE_FILE, {"iterations": agent.n_trainings - 1,
-                                     "timesteps": agent.num_timesteps})  # fmt: skip
-
-
-def run_cell(
-    experiment_name: str,
-    row_index: int,
-    seed: int,
-    config: dict[str, Any],
-    root: str,
-    source: str | None = None,
-    every_row: int | None = None,
-) -> dict[str, Any]:
-    """One (row, seed) cell: transfer, learn the row's iterations, evaluate. Resumable.
-
-    ``source`` is a shipped agent's name or a run folder (see :func:`source_for`);
-    None uses the experiment's own ``source/``. Cells are keyed by method, selection
-    and iterations, so tables that share a row under one folder share its cells.
-    """
-    from ptl_agents.runs import read_progress
-
-    experiment = EXPERIMENTS[experiment_name]
-    row = experiment.rows[row_index]
-    folder = _cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
-    source_label = source or str(pathlib.Path(root) / "source")
-    if (folder / DONE_FILE).exists():
-        result = json.loads((folder / DONE_FILE).read_text())
-        finished = (result.get("source", source_label), result.get("episodes"))
-        if finished != (source_label, config["eval_episodes"]):
-            raise ValueError(
-                f"cell {folder} was finished from source {finished[0]} with "
-                f"{finished[1]} evaluation episodes; this run asks for {source_label} with "
-                f"{config['eval_episodes']}: use another output folder"
-            )
-        # cells finished before evaluation planning existed were evaluated without it;
-        # cells of before the settings groups recorded the flat overlay
-        evaluated_with = _evaluation_overlay(result)
-        if evaluated_with != (config.get("evaluation_planner") or None):
-            raise ValueError(
-                f"cell {folder} was evaluated with evaluation_planner={evaluated_with}; "
-                f"this run evaluates with {config.get('evaluation_planner') or None}: use "
-                f"another output folder"
-            )
-    else:
-        import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
-        from ptl_agents.pretrained import is_pretrained_name
-        from ptl_agents.runs import buffer_file, evaluate_run, pin_one_thread, transfer_run
-
-        pin_one_thread()
-        iterations = scaled(row.iterations, config["preset"], every_row)
-        run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
-        if row.method == "finetune":
-            # fine-tuning keeps the source's weights: the paper preset's re-initialization
-            # (and periodic fresh fits) are for the other rows' own models
-            from ptl_agents.settings import TRANSFER_RESETS
-
-            for group, changes in TRANSFER_RESETS.items():
-                run_config[group] = {**run_config.get(group, {}), **changes}
-        if source is not None and is_pretrained_name(source):
-            agent_file, buffer = source, None  # the shipped buffer comes with the name
-        else:
-            source_folder = pathlib.Path(source or pathlib.Path(root) / "source")
-            agent_file = source_folder / "agent.zip"
-            buffer = buffer_file(source_folder) if row.selection != "none" else None
-        agent = transfer_run(agent_file, experiment.target_env, run_config, folder,
-                             method=row.method, selection=row.selection, source_buffer=buffer,
-                             iterations=iterations)  # fmt: skip
-        rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"],
-                            row.label)  # fmt: skip
-        result = {
-            "seed": seed,
-            **rows[0],
-            "hold_pose": rows[1],
-            "source": source_label,
-            "evaluation_planner": config.get("evaluation_planner") or None,
-        }
-        _write_json(folder / DONE_FILE, result)
-    # a shared cell is labelled by the table that reads it
-    result["row"] = row.label
-    return {**result, **time_to_competence(read_progress(folder))}
+from ptl_agents.run_folders import read_progress
+from ptl_agents.tables import (
+    EQUAL_ITERATIONS,
+    EXPERIMENTS,
+    ITERATION_SCALE,
+    PAPER_COLUMNS,
+    Experiment,
+    Row,
+    scaled,
+)
 
 
 def _run_cells_local(tasks: list[tuple], workers: int, on_done: Callable) -> list[dict]:
-    from ptl_agents.runs import run_side_by_side
+    from ptl_agents.side_by_side import run_side_by_side
 
     return run_side_by_side(run_cell, tasks, workers, on_done)
 
@@ -391,7 +122,7 @@ def run_experiment(
     root.mkdir(parents=True, exist_ok=True)
     cfg.save(config, root, command="experiment", experiment=name, seeds=seeds)
     row_ids = list(range(len(experiment.rows))) if rows is None else list(rows)
-    from ptl_agents.runs import usable_cores
+    from ptl_gym.envs.base import usable_cores
 
     workers = workers or usable_cores()
     address = address or os.environ.get("RAY_ADDRESS")
@@ -465,18 +196,11 @@ def _run_todo(
     return _run_cells_local(todo, workers, on_done)
 
 
-def _cell_folder(root: pathlib.Path, experiment: Experiment, row: Row, seed: int,
-                 preset: str, every_row: int | None = None) -> pathlib.Path:  # fmt: skip
-    # the same target, method, selection and budget is the same cell in any table
-    name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset, every_row)}it"
-    return root / "cells" / experiment.target_env / name / f"seed{seed}"
-
-
 def _task_folder(root: pathlib.Path, task: tuple) -> pathlib.Path:
     name, row_index, seed, config, _, _, every_row = task
     experiment = EXPERIMENTS[name]
     row = experiment.rows[row_index]
-    return _cell_folder(root, experiment, row, seed, config["preset"], every_row)
+    return cell_folder(root, experiment, row, seed, config["preset"], every_row)
 
 
 def summarize_experiment(
@@ -512,57 +236,6 @@ def summarize_experiment(
     return table
 
 
-def _number(value: float, digits: int = 0) -> str:
-    return "n/a" if not np.isfinite(value) else f"{value:,.{digits}f}"
-
-
-def competence_lines(table: list[dict[str, Any]]) -> list[str]:
-    """The time-to-competence table and the sentence comparing PTL with scratch."""
-    threshold = (
-        f"drop-free >= {COMPETENCE['drop_free_fraction']} and rotation progress >= "
-        f"{COMPETENCE['rotation_progress']} in the training rollouts, episode-weighted over "
-        f"a moving window of {COMPETENCE['window']} MPC iterations"
-    )
-    lines = [
-        f"Time to competence ({threshold}); steps and minutes are means over the seeds "
-        "that reached it; the budget is what each row used in all:",
-        "",
-        "| row | seeds competent | target steps | training minutes | budget steps | "
-        "budget minutes | minutes per 1000 steps |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    learned = [e for e in table if "competent_seeds" in e]
-    for e in learned:
-        per_1000 = 1000 * e["end_minutes"] / e["end_steps"] if e["end_steps"] else np.nan
-        lines.append(f"| {e['label']} | {e['competent_seeds']}/{e['seeds']} | "
-                     f"{_number(e['competence_steps'])} | {_number(e['competence_minutes'], 1)} "
-                     f"| {_number(e['end_steps'])} | {_number(e['end_minutes'], 1)} | "
-                     f"{_number(per_1000, 2)} |")  # fmt: skip
-    by_label = {e["label"]: e for e in learned}
-    ptl, scratch = by_label.get("ptl") or by_label.get("ptl, priority"), by_label.get("scratch")
-    lines += ["", _competence_sentence(ptl, scratch)]
-    return lines
-
-
-def _competence_sentence(ptl: dict | None, scratch: dict | None) -> str:
-    if ptl is None or scratch is None:
-        return "(no PTL and scratch rows to compare)"
-    ptl_done, scratch_done = ptl["competent_seeds"] > 0, scratch["competent_seeds"] > 0
-    if ptl_done and scratch_done:
-        steps = scratch["competence_steps"] / ptl["competence_steps"]
-        minutes = scratch["competence_minutes"] / ptl["competence_minutes"]
-        return (f"PTL reached competence with {steps:.1f}x fewer target steps and "
-                f"{minutes:.1f}x less training time than scratch.")  # fmt: skip
-    if ptl_done:
-        return (f"PTL reached competence ({ptl['competent_seeds']}/{ptl['seeds']} seeds, "
-                f"{_number(ptl['competence_steps'])} target steps); scratch did not within "
-                f"its {_number(scratch['end_steps'])} steps, so the ratio is at least "
-                f"{scratch['end_steps'] / ptl['competence_steps']:.1f}x in steps.")  # fmt: skip
-    if scratch_done:
-        return "Scratch reached competence within the budget and PTL did not."
-    return "Neither PTL nor scratch reached competence within the budget."
-
-
 def table_stem(name: str, every_row: int | None = None) -> str:
     """The file stem of a table's outputs: ``table1``, or ``table1-15it`` with
     ``--iterations 15`` (so a longer budget in the same folder keeps the other)."""
@@ -579,8 +252,6 @@ def write_experiment(
 ) -> None:
     """Write ``NAME.md`` (ours, time to competence, then the paper's), ``NAME.csv``,
     ``NAME.json`` and ``NAME_curves.png`` (per table: tables share an output folder)."""
-    import csv
-
     preset = config["preset"]
     if every_row is not None or preset in EQUAL_ITERATIONS:
         budget = (f"every row {scaled(1, preset, every_row)} MPC iterations (the same target "
@@ -601,7 +272,7 @@ def write_experiment(
             lines.append("| " + " | ".join(str(v) for v in cells) + " |")
     stem = table_stem(experiment.name, every_row)
     (root / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    _write_json(root / f"{stem}.json", table)
+    write_json(root / f"{stem}.json", table)
     with open(root / f"{stem}.csv", "w", newline="") as handle:
         fields = [k for k in table[0] if k != "paper"]
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
@@ -619,11 +290,9 @@ def _plot_rows(experiment: Experiment, root: pathlib.Path, preset: str,
                seeds: int | None = None, every_row: int | None = None) -> None:  # fmt: skip
     """Training-rollout curves per row, the mean over its seeds, against target steps
     (top) and training minutes (bottom), as the paper's Fig. 4."""
-    from ptl_agents.runs import read_progress
-
     curves = {}
     for row in experiment.rows:
-        first = _cell_folder(root, experiment, row, 0, preset, every_row)
+        first = cell_folder(root, experiment, row, 0, preset, every_row)
         folders = [first.parent / f"seed{s}" for s in range(seeds or 0)]
         if seeds is None:  # every seed there is
             folders = sorted(first.parent.glob("seed*"))

@@ -158,7 +158,7 @@ CPU_CUBE: dict[str, Any] = with_settings(
 #: The ``cpu`` agent for the transfer tables at CPU scale: ``ptl experiment table1
 #: --preset cpu_transfer`` gives every row the same target iterations and transfers
 #: from the shipped ``baoding-big`` source instead of training one (see
-#: :data:`ptl_agents.experiments.EQUAL_ITERATIONS`).
+#: :data:`ptl_agents.tables.EQUAL_ITERATIONS`).
 CPU_TRANSFER: dict[str, Any] = copy.deepcopy(CPU)
 
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.

@@ -191,7 +191,7 @@ def register(
     import gymnasium as gym
 
     import ptl_gym  # noqa: F401  (registers the env ids)
-    from ptl_agents.runs import buffer_file
+    from ptl_agents.run_folders import buffer_file
 
     root = pathlib.Path(directory or PRETRAINED_DIR)
     run_folder = pathlib.Path(run_folder)

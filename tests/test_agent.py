@@ -333,7 +333,8 @@ def test_saving_is_atomic_and_a_failed_save_keeps_the_old_file(tmp_path, monkeyp
 def test_a_checkpoint_written_during_learn_carries_the_training_time(tmp_path):
     from stable_baselines3.common.logger import configure
 
-    from ptl_agents.runs import IterationCheckpoint, read_progress
+    from ptl_agents.run_callbacks import IterationCheckpoint
+    from ptl_agents.run_folders import read_progress
 
     agent = tiny_agent()
     agent.set_logger(configure(str(tmp_path), ["csv"]))

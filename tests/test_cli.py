@@ -383,7 +383,7 @@ def test_a_checkpoint_without_its_config_is_not_guessed(trained, tmp_path, capsy
 
 
 def test_config_differences_ignore_only_the_run_length():
-    from ptl_agents.runs import config_differences
+    from ptl_agents.run_folders import config_differences
 
     saved = {"env": "A", "planner": {"horizon": 2}, "model": {"net_arch": [16, 16]},
              "total_timesteps": 10, "minutes": None}  # fmt: skip
@@ -467,14 +467,14 @@ def _threads_in_worker(tag: str) -> tuple[str, int, str]:
 
     import torch
 
-    from ptl_agents.runs import pin_one_thread
+    from ptl_agents.side_by_side import pin_one_thread
 
     pin_one_thread()
     return tag, torch.get_num_threads(), os.environ["OMP_NUM_THREADS"]
 
 
 def test_side_by_side_runs_one_thread_each_at_most_one_per_task():
-    from ptl_agents.runs import run_side_by_side
+    from ptl_agents.side_by_side import run_side_by_side
 
     done = []
     results = run_side_by_side(_threads_in_worker, [("a",), ("b",), ("c",)], workers=2,

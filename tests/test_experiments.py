@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 import yaml
 
-from ptl_agents import PTLAgent
+from ptl_agents import PTLAgent, tables
 from ptl_agents import config as cfg
 from ptl_agents import experiments as ex
 from ptl_agents import pretrained as pre
+from ptl_agents.cells import source_for
+from ptl_agents.competence import _competence_sentence, time_to_competence
 from ptl_agents.presets import TINY, evaluation_planner, get_preset, with_settings
-from ptl_agents.runs import _flat_paths
+from ptl_agents.run_folders import _flat_paths
 
 
 def progress(drop_free, rotation, episodes=6, steps_per_iteration=600, minutes=0.5):
@@ -29,39 +31,39 @@ def progress(drop_free, rotation, episodes=6, steps_per_iteration=600, minutes=0
 def test_competence_needs_both_thresholds_over_the_window():
     # the random phase's row never counts, however good it looks
     run = progress([1.0, 1.0, 0.6, 1.0, 1.0, 0.9], [1.0, 0.6, 0.6, 0.6, 0.4, 0.6])
-    result = ex.time_to_competence(run)
+    result = time_to_competence(run)
     # windows of 2 MPC iterations: (1,2) drop-free 0.8 rot 0.6 -> competent at row 2
     assert result["competence_steps"] == 900 + 2 * 600
     assert result["competence_minutes"] == pytest.approx(1.5)
     assert result["end_steps"] == 900 + 5 * 600 and result["end_minutes"] == pytest.approx(3.0)
-    never = ex.time_to_competence(progress([1.0, 1.0, 0.5, 1.0, 0.5], [0.0, 0.9, 0.9, 0.9, 0.9]))
+    never = time_to_competence(progress([1.0, 1.0, 0.5, 1.0, 0.5], [0.0, 0.9, 0.9, 0.9, 0.9]))
     assert np.isnan(never["competence_steps"]) and np.isnan(never["competence_minutes"])
     turning_too_little = progress([1.0, 1.0, 1.0, 1.0], [1.0, 0.6, 0.3, 0.6])
-    assert np.isnan(ex.time_to_competence(turning_too_little)["competence_steps"])
+    assert np.isnan(time_to_competence(turning_too_little)["competence_steps"])
     # the window is episode-weighted: 1 drop-free episode of 1 does not outweigh 0 of 9
     weighted = progress([0.0, 1.0, 0.0], [0.0, 0.9, 0.9])
     weighted["rollout/episodes"] = np.array([30.0, 1.0, 9.0])
-    assert np.isnan(ex.time_to_competence(weighted)["competence_steps"])
+    assert np.isnan(time_to_competence(weighted)["competence_steps"])
 
 
 def test_the_competence_sentence_says_what_was_reached():
     ptl = {"label": "ptl", "seeds": 3, "competent_seeds": 2, "competence_steps": 1500.0,
            "competence_minutes": 2.0, "end_steps": 3900.0, "end_minutes": 6.0}  # fmt: skip
     scratch = {**ptl, "label": "scratch", "competence_steps": 3000.0, "competence_minutes": 3.0}
-    assert ex._competence_sentence(ptl, scratch) == (
+    assert _competence_sentence(ptl, scratch) == (
         "PTL reached competence with 2.0x fewer target steps and 1.5x less training time "
         "than scratch."
     )
     never = {**scratch, "competent_seeds": 0}
-    assert "scratch did not within its 3,900 steps" in ex._competence_sentence(ptl, never)
-    assert ex._competence_sentence({**ptl, "competent_seeds": 0}, never).startswith("Neither")
+    assert "scratch did not within its 3,900 steps" in _competence_sentence(ptl, never)
+    assert _competence_sentence({**ptl, "competent_seeds": 0}, never).startswith("Neither")
 
 
 def test_an_equal_budget_preset_gives_every_row_the_same_iterations():
-    table1 = ex.EXPERIMENTS["table1"]
-    iterations = {ex.scaled(row.iterations, "cpu_transfer") for row in table1.rows}
-    assert iterations == {ex.EQUAL_ITERATIONS["cpu_transfer"]}
-    assert ex.scaled(300, "cpu") == 30 and ex.scaled(50, "cpu") == 5  # the paper's ratio
+    table1 = tables.EXPERIMENTS["table1"]
+    iterations = {tables.scaled(row.iterations, "cpu_transfer") for row in table1.rows}
+    assert iterations == {tables.EQUAL_ITERATIONS["cpu_transfer"]}
+    assert tables.scaled(300, "cpu") == 30 and tables.scaled(50, "cpu") == 5  # the paper's ratio
     assert cfg.resolve("cpu_transfer")["planner"] == cfg.resolve("cpu")["planner"]
 
 
@@ -76,26 +78,26 @@ def source_run(tmp_path):
 
 
 def test_a_source_is_a_shipped_name_or_a_run_folder(source_run, tmp_path, monkeypatch):
-    table1, config = ex.EXPERIMENTS["table1"], cfg.resolve("tiny")
-    assert ex.source_for(table1, config) is None  # train one, as before
-    assert ex.source_for(table1, config, source_run) == str(source_run.resolve())
+    table1, config = tables.EXPERIMENTS["table1"], cfg.resolve("tiny")
+    assert source_for(table1, config) is None  # train one, as before
+    assert source_for(table1, config, source_run) == str(source_run.resolve())
     with pytest.raises(ValueError, match="neither a shipped agent .* nor a run folder"):
-        ex.source_for(table1, config, tmp_path / "nothing")
+        source_for(table1, config, tmp_path / "nothing")
     root = tmp_path / "shipped"
     pre.register("big", source_run, "PTL-Baoding-Big-v0", {}, [], directory=root)
     monkeypatch.setattr(pre, "PRETRAINED_DIR", root)
-    assert ex.source_for(table1, config, "big") == "big"
-    monkeypatch.setitem(ex.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "missing")
+    assert source_for(table1, config, "big") == "big"
+    monkeypatch.setitem(tables.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "missing")
     with pytest.raises(
         ValueError,
         match="shipped agent 'missing', which this installation "
         "does not have .* pass --source RUN_FOLDER",
     ):
-        ex.source_for(table1, cfg.resolve("cpu_transfer"))
-    monkeypatch.setitem(ex.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "big")
-    assert ex.source_for(table1, cfg.resolve("cpu_transfer")) == "big"
+        source_for(table1, cfg.resolve("cpu_transfer"))
+    monkeypatch.setitem(tables.SHIPPED_SOURCES, "PTL-Baoding-Big-v0", "big")
+    assert source_for(table1, cfg.resolve("cpu_transfer")) == "big"
     with pytest.raises(ValueError, match="trained on PTL-Baoding-Big-v0; table3 transfers"):
-        ex.source_for(ex.EXPERIMENTS["table3"], config, "big")
+        source_for(tables.EXPERIMENTS["table3"], config, "big")
 
 
 def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp_path):

@@ -287,7 +287,7 @@ def test_training_n_200_row_plans_cheaper_only_in_training(bench: types.ModuleTy
 def test_combined_row_is_exactly_its_two_levers(
     bench: types.ModuleType, combined_row: str, levers: tuple[str, str]
 ) -> None:
-    from ptl_agents.runs import _flat_paths
+    from ptl_agents.run_folders import _flat_paths
 
     configs = {k: _flat_paths(v) for k, v in bench.row_configs("cpu", [], bench.ABLATIONS).items()}
     combined, preset = configs[combined_row], configs["preset"]

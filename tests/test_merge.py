@@ -141,7 +141,8 @@ def _trajectories(buffer):
 
 def test_a_merge_of_runs_keeps_every_runs_trajectories_beside_it(two_runs, tmp_path):
     from ptl_agents.checkpoints import read_replay_buffer
-    from ptl_agents.runs import agent_buffer_file, merge_runs
+    from ptl_agents.merging import merge_runs
+    from ptl_agents.run_folders import agent_buffer_file
 
     out = tmp_path / "pooled.zip"
     merged = merge_runs(two_runs, out)
@@ -159,7 +160,8 @@ def test_a_merge_of_runs_keeps_every_runs_trajectories_beside_it(two_runs, tmp_p
 
 
 def test_a_merge_without_every_runs_data_writes_no_buffer(two_agents, tmp_path):
-    from ptl_agents.runs import agent_buffer_file, merge_runs
+    from ptl_agents.merging import merge_runs
+    from ptl_agents.run_folders import agent_buffer_file
 
     lines = []
     merge_runs(two_agents, tmp_path / "pooled.zip", log=lines.append)
@@ -170,7 +172,8 @@ def test_a_merge_without_every_runs_data_writes_no_buffer(two_agents, tmp_path):
 @pytest.mark.parametrize("method", ["ptl", "pnn", "pnn_v1", "finetune"])
 def test_every_transfer_method_runs_from_a_merged_source_with_its_data(two_runs, tmp_path,
                                                                        method):  # fmt: skip
-    from ptl_agents.runs import agent_buffer_file, merge_runs
+    from ptl_agents.merging import merge_runs
+    from ptl_agents.run_folders import agent_buffer_file
 
     out = tmp_path / "pooled.zip"
     source = merge_runs(two_runs, out)
@@ -193,7 +196,7 @@ def test_every_transfer_method_runs_from_a_merged_source_with_its_data(two_runs,
 
 
 def test_ptl_transfer_takes_the_network_shape_from_a_merged_source(two_runs, tmp_path, capsys):
-    from ptl_agents.runs import merge_runs
+    from ptl_agents.merging import merge_runs
 
     out = tmp_path / "pooled.zip"
     merge_runs(two_runs, out)

@@ -429,7 +429,7 @@ def test_a_wall_clock_budget_starts_no_fresh_fit_it_cannot_finish():
     from point_mass import PointMassEnv
     from test_pddm_fidelity import tiny
 
-    from ptl_agents.runs import StepLimit, WallClockLimit
+    from ptl_agents.run_callbacks import StepLimit, WallClockLimit
 
     agent = PTLAgent("MPCPolicy", PointMassEnv(), seed=0,
                      **tiny(fitting={"refit_every": 1, "refit_epochs": 1,

@@ -4,7 +4,9 @@ import pytest
 
 from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
-from ptl_agents.runs import AGENT_FILE, Snapshots, snapshot_files, train_run
+from ptl_agents.run_callbacks import Snapshots, snapshot_files
+from ptl_agents.run_folders import AGENT_FILE
+from ptl_agents.runs import train_run
 
 
 def _config(**run: object) -> dict:

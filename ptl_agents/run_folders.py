@@ -1,0 +1,147 @@
+"""A run folder's layout and the rules for continuing the run in it.
+
+The names of the files a run writes (:data:`RUN_FILES`), the keys a continued run may
+change (:data:`CONTINUABLE_KEYS`), the check of a folder's ``config.yaml`` against a new
+configuration (:func:`prepare_folder`, :class:`RunConflict`), and where a run's agent,
+replay buffer and per-iteration metrics are found. The runs themselves are
+:mod:`ptl_agents.runs`.
+"""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import yaml
+
+from ptl_agents import config as cfg
+
+if TYPE_CHECKING:  # only a type here: reading a folder needs no torch
+    from ptl_agents.ptl import PTLAgent
+
+AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.npz", "progress.csv"
+#: Where runs before 2026-12-15 kept their buffer (a pickle; read with a warning).
+LEGACY_BUFFER_FILE = "replay_buffer.pkl"
+CONFIG_FILE = "config.yaml"
+#: The files a run writes into its folder (besides TensorBoard's events.out.tfevents.*),
+#: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
+RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
+             "results.md", "results.csv", "results.json")  # fmt: skip
+#: Keys (dotted paths) a continued run may change: how long it runs and how it is
+#: evaluated (a resumed agent takes the new ``evaluation_planner`` and evaluation drop
+#: terms). Any other difference would describe an agent other than the checkpoint's.
+CONTINUABLE_KEYS = ("total_timesteps", "minutes", "eval_episodes", "evaluation_planner",
+                    "experimental.evaluation_drop_risk_weight",
+                    "experimental.evaluation_drop_margin", "snapshot_minutes")  # fmt: skip
+
+
+class RunConflict(cfg.ConfigError):
+    """A run folder holds a run that the new configuration does not describe."""
+
+
+def save_run(agent: PTLAgent, folder: pathlib.Path) -> None:
+    """The agent and its buffer, each written atomically."""
+    agent.save(folder / AGENT_FILE)
+    agent.save_replay_buffer(folder / BUFFER_FILE)
+
+
+def _flat_paths(config: dict[str, Any]) -> dict[str, Any]:
+    """A config's keys with each group's fields as dotted paths (``planner.n_samples``);
+    the evaluation planner's overlay stays whole."""
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if key in cfg.GROUP_KEYS and key != "evaluation_planner" and isinstance(value, dict):
+            flat.update({f"{key}.{name}": item for name, item in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
+def config_differences(saved: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """``key: old -> new`` for every key but :data:`CONTINUABLE_KEYS` that differs; a
+    saved config of before the settings groups is read grouped."""
+    # compare like with like: the saved side went through YAML (tuples became lists)
+    new = yaml.safe_load(yaml.safe_dump(new, sort_keys=False))
+    sides = []
+    for config in (saved, new):
+        try:
+            config = cfg.normalized(config)
+        except cfg.ConfigError:
+            pass  # compared as it is: whatever differs is listed
+        sides.append(_flat_paths(config))
+    saved, new = sides
+    missing = object()
+    keys = [k for k in (*saved, *(k for k in new if k not in saved))
+            if k not in CONTINUABLE_KEYS]  # fmt: skip
+    return [f"{k}: {saved.get(k, '(unset)')!r} -> {new.get(k, '(unset)')!r}" for k in keys
+            if saved.get(k, missing) != new.get(k, missing)]  # fmt: skip
+
+
+def clear_run(folder: pathlib.Path) -> None:
+    """Remove the files a run writes (:data:`RUN_FILES`, its events), nothing else."""
+    for name in RUN_FILES:
+        (folder / name).unlink(missing_ok=True)
+    for events in folder.glob("events.out.tfevents.*"):
+        events.unlink()
+
+
+def prepare_folder(
+    folder: pathlib.Path, record: dict[str, Any], resume: bool = True, overwrite: bool = False
+) -> bool:
+    """Check ``folder`` against the run ``record`` describes, write its ``config.yaml``.
+
+    Returns True when there is a checkpoint to continue. A checkpoint whose saved
+    config differs from ``record`` in anything but :data:`CONTINUABLE_KEYS` raises
+    :class:`RunConflict` before anything is written, so ``config.yaml`` always
+    describes the agent beside it; ``overwrite`` removes the old run first.
+    """
+    if overwrite:
+        clear_run(folder)
+    continuing = resume and (folder / AGENT_FILE).exists()
+    if continuing:
+        config_path = folder / CONFIG_FILE
+        if not config_path.exists():
+            raise RunConflict(
+                f"{folder}/ holds {AGENT_FILE} but no {CONFIG_FILE} to check the new "
+                f"configuration against; start afresh with --overwrite or use another output"
+            )
+        saved = yaml.safe_load(config_path.read_text()) or {}
+        differences = config_differences(saved, record)
+        if differences:
+            raise RunConflict(
+                f"{folder}/ holds a run with another configuration ({'; '.join(differences)}); "
+                f"start afresh with --overwrite, or use another output folder"
+            )
+    cfg.save(record, folder)
+    return continuing
+
+
+def buffer_file(folder: str | pathlib.Path) -> pathlib.Path | None:
+    """The run folder's replay buffer: ``replay_buffer.npz``, else a legacy pickle, else None."""
+    for name in (BUFFER_FILE, LEGACY_BUFFER_FILE):
+        path = pathlib.Path(folder) / name
+        if path.exists():
+            return path
+    return None
+
+
+def agent_buffer_file(agent_path: str | pathlib.Path) -> pathlib.Path | None:
+    """The replay buffer that goes with an agent's checkpoint: ``<stem>.replay_buffer.npz``
+    beside it (a merged agent's), else, for a run folder's ``agent.zip``, the folder's."""
+    agent_path = pathlib.Path(agent_path)
+    own = agent_path.with_name(f"{agent_path.stem}.{BUFFER_FILE}")
+    if own.exists():
+        return own
+    return buffer_file(agent_path.parent) if agent_path.name == AGENT_FILE else None
+
+
+def read_progress(folder: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """The per-iteration metrics of a run as arrays (NaN where not logged)."""
+    path = pathlib.Path(folder) / PROGRESS_FILE
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    keys = rows[0].keys() if rows else []
+    return {k: np.array([float(r[k]) if r.get(k) not in ("", None) else np.nan for r in rows])
+            for k in keys}  # fmt: skip
