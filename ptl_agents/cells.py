@@ -18,7 +18,7 @@ from typing import Any
 
 from ptl_agents.competence import time_to_competence
 from ptl_agents.pretrained import is_pretrained_name, read_registry
-from ptl_agents.run_folders import buffer_file, read_progress
+from ptl_agents.run_folders import BUFFER_FILE, buffer_file, read_progress
 from ptl_agents.settings import TRANSFER_RESETS, regroup
 from ptl_agents.tables import (
     EQUAL_ITERATIONS,
@@ -64,10 +64,10 @@ def source_for(experiment: Experiment, config: dict[str, Any],
         known = ", ".join(sorted(registry)) or "none"
         raise ValueError(f"source {str(source)!r} is neither a shipped agent (registered: "
                          f"{known}) nor a run folder with agent.zip")  # fmt: skip
-    if not buffer_file(folder).exists():
+    if buffer_file(folder) is None:
         raise ValueError(
             f"source folder {str(source)!r} has agent.zip but no replay buffer "
-            f"({buffer_file(folder).name}), which the selection rows need"
+            f"({BUFFER_FILE}), which the selection rows need"
         )
     return str(folder)
 

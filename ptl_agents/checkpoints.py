@@ -1,5 +1,6 @@
 """Checkpoints: atomic saves of the agent and its buffer, loads that refuse files of
-another kind, and merged agents (one agent from several runs' ensembles).
+another kind, the run state that lets a killed run resume as if never stopped, and
+merged agents (one agent from several runs' ensembles).
 
 A part of :class:`~ptl_agents.PTLAgent` (its mixin); read together with ``ptl.py``.
 """
@@ -12,6 +13,8 @@ import io
 import json
 import os
 import pathlib
+import pickle
+import random
 import warnings
 import zipfile
 from collections.abc import Iterator, Sequence
@@ -30,6 +33,15 @@ if TYPE_CHECKING:
     from ptl_agents.ptl import PTLAgent
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
+RUN_STATE_FORMAT = "ptl_agents.run_state/1"
+
+#: What a checkpoint leaves out (it must load on any env) but the next step of a
+#: running ``learn()`` reads: the envs mid-episode, the rollout's planner warm start,
+#: the episode bookkeeping, the recorded pre-drop states and every random generator.
+_RUN_ATTRIBUTES = ("env", "_last_obs", "_last_episode_starts", "_last_original_obs",
+                   "_mpc_state", "_tracker", "_iteration_episodes", "_pre_drop_states",
+                   "_restart_noise_rng", "action_noise", "ep_info_buffer",
+                   "ep_success_buffer", "_episode_num")  # fmt: skip
 
 
 class CheckpointIO:
@@ -90,6 +102,64 @@ class CheckpointIO:
             return
         _warn_pickle(path)
         super().load_replay_buffer(path, truncate_last_traj)
+
+    def save_run_state(self, path: str | pathlib.Path) -> None:
+        """Save what a checkpoint leaves out of a running ``learn()`` (atomically).
+
+        With it, :meth:`restore_run_state` after a load continues a run killed at this
+        point exactly as the run would have gone on: the same rollouts and the same
+        model from the same seed. It is a pickle of the envs and the generators, for
+        this run on this machine only; load only run states you wrote.
+        """
+        state = {name: getattr(self, name, None) for name in _RUN_ATTRIBUTES}
+        state.update(
+            format=RUN_STATE_FORMAT,
+            stamp=self._run_stamp(),
+            torch_rng=torch.get_rng_state(),
+            numpy_rng=np.random.get_state(),
+            python_rng=random.getstate(),
+        )
+        with _atomic_file(path, ".pkl") as handle:
+            pickle.dump(state, handle, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def restore_run_state(self, path: str | pathlib.Path) -> str | None:
+        """Continue from the run state :meth:`save_run_state` wrote beside this checkpoint.
+
+        Call it after :meth:`load` and :meth:`load_replay_buffer` and before ``learn(...,
+        reset_num_timesteps=False)``.
+
+        :return: None when restored; otherwise why not (no file, another format, or a
+            state saved at another step than the checkpoint and buffer, as after a kill
+            between their writes), and the run continues from fresh env resets.
+        """
+        path = pathlib.Path(path)
+        if not path.exists():
+            return f"no run state {path.name}"
+        try:
+            with open(path, "rb") as handle:
+                state = pickle.load(handle)
+        except Exception as error:  # a state of another version or machine: start afresh
+            return f"the run state {path.name} does not load ({type(error).__name__}: {error})"
+        if not isinstance(state, dict) or state.get("format") != RUN_STATE_FORMAT:
+            return f"{path.name} is not a run state of format {RUN_STATE_FORMAT!r}"
+        if state["stamp"] != self._run_stamp():
+            return (f"the run state {path.name} was saved at {state['stamp']}, the checkpoint "
+                    f"and buffer are at {self._run_stamp()}")  # fmt: skip
+        for name in _RUN_ATTRIBUTES:
+            setattr(self, name, state[name])
+        self.n_envs = self.env.num_envs
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        random.setstate(state["python_rng"])
+        self._continues_run_state = True  # learn() keeps the action noise's state
+        return None
+
+    def _run_stamp(self) -> dict[str, int]:
+        """Where the run is: a run state fits only the checkpoint and buffer of its step."""
+        buffer = self.replay_buffer
+        rows = 0 if buffer is None else int(buffer.buffer_size if buffer.full else buffer.pos)
+        return {"num_timesteps": int(self.num_timesteps), "n_trainings": int(self.n_trainings),
+                "buffer_rows": rows}  # fmt: skip
 
     @classmethod
     def load(  # type: ignore[override]

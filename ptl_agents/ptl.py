@@ -10,6 +10,7 @@ followed by training the model on all the data. The settings are grouped by conc
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -454,6 +455,7 @@ class PTLAgent(  # the concepts' parts, each in its module, then SB3's algorithm
             # must not restart in this one's states
             "_pre_drop_states",
             "_restart_noise_rng",
+            "_continues_run_state",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -479,9 +481,15 @@ class PTLAgent(  # the concepts' parts, each in its module, then SB3's algorithm
         :param progress_bar: show a progress bar (tqdm and rich).
         """
         env_will_reset = reset_num_timesteps or self._last_obs is None
+        # SB3 resets the action noise at every learn(); a restored run state carries on
+        kept_noise = self.action_noise if self.__dict__.pop("_continues_run_state", False) else None
+        if kept_noise is not None:
+            kept_noise = copy.deepcopy(kept_noise)
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        if kept_noise is not None and not reset_num_timesteps:
+            self.action_noise = kept_noise
         if env_will_reset:
             self.replay_buffer.end_open_trajectories()
             self._mpc_state = None

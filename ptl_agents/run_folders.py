@@ -25,10 +25,13 @@ AGENT_FILE, BUFFER_FILE, PROGRESS_FILE = "agent.zip", "replay_buffer.npz", "prog
 #: Where runs before 2026-12-15 kept their buffer (a pickle; read with a warning).
 LEGACY_BUFFER_FILE = "replay_buffer.pkl"
 CONFIG_FILE = "config.yaml"
+#: What the checkpoint leaves out of the running ``learn()`` (envs, generators), so a
+#: killed run resumes as if it had never stopped (:meth:`PTLAgent.save_run_state`).
+RUN_STATE_FILE = "run_state.pkl"
 #: The files a run writes into its folder (besides TensorBoard's events.out.tfevents.*),
 #: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
-RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, PROGRESS_FILE, CONFIG_FILE,
-             "results.md", "results.csv", "results.json")  # fmt: skip
+RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, RUN_STATE_FILE, PROGRESS_FILE,
+             CONFIG_FILE, "results.md", "results.csv", "results.json")  # fmt: skip
 #: Keys (dotted paths) a continued run may change: how long it runs and how it is
 #: evaluated (a resumed agent takes the new ``evaluation_planner`` and evaluation drop
 #: terms). Any other difference would describe an agent other than the checkpoint's.
@@ -42,9 +45,14 @@ class RunConflict(cfg.ConfigError):
 
 
 def save_run(agent: PTLAgent, folder: pathlib.Path) -> None:
-    """The agent and its buffer, each written atomically."""
+    """The agent, its buffer and the run state, each written atomically.
+
+    The run state is written last and stamped with the step: after a kill between two
+    of the writes it does not fit the others, and the run resumes from fresh resets.
+    """
     agent.save(folder / AGENT_FILE)
     agent.save_replay_buffer(folder / BUFFER_FILE)
+    agent.save_run_state(folder / RUN_STATE_FILE)
 
 
 def _flat_paths(config: dict[str, Any]) -> dict[str, Any]:

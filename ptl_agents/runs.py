@@ -37,6 +37,7 @@ from ptl_agents.run_folders import (  # noqa: F401  (re-exported, see below)
     AGENT_FILE,
     BUFFER_FILE,
     PROGRESS_FILE,
+    RUN_STATE_FILE,
     agent_buffer_file,
     buffer_file,
     prepare_folder,
@@ -213,8 +214,11 @@ def _resume(
     buffer = buffer_file(folder)
     if buffer is not None:
         agent.load_replay_buffer(buffer)
+    not_restored = agent.restore_run_state(folder / RUN_STATE_FILE)
     if log is not None:
-        log(f"resuming run in {folder}/ at {agent.num_timesteps:,} steps")
+        how = ("mid-episode, as it stopped" if not_restored is None
+               else f"from fresh env resets: {not_restored}")  # fmt: skip
+        log(f"resuming run in {folder}/ at {agent.num_timesteps:,} steps, {how}")
     return agent
 
 
