@@ -106,14 +106,6 @@ def train(args: argparse.Namespace) -> None:
         print(json.dumps(result))
 
 
-def _competent(row: dict[str, Any], hold: dict[str, Any]) -> bool:
-    from ptl_agents.competence import COMPETENCE  # the tables' thresholds
-
-    return (row["drop_free_fraction"] >= COMPETENCE["drop_free_fraction"]
-            and row["rotation_progress"] >= COMPETENCE["rotation_progress"]
-            and row["reward"] > hold["reward"])  # fmt: skip
-
-
 def time_to_competence(points: list[tuple[float, bool]]) -> float | None:
     """The first snapshot's minutes that is competent while the next one is too."""
     points = sorted(points)
@@ -126,6 +118,7 @@ def time_to_competence(points: list[tuple[float, bool]]) -> float | None:
 def evaluate(args: argparse.Namespace) -> None:
     import torch
 
+    from ptl_agents.competence import is_competent
     from ptl_agents.evaluation import evaluate_agents, hold_pose_row
     from ptl_agents.run_callbacks import snapshot_files
 
@@ -153,7 +146,7 @@ def evaluate(args: argparse.Namespace) -> None:
             result = evaluate_agents([snapshot], args.target, args.episodes, args.eval_seed,
                                      label=f"{row} {seed} {minutes:g} min",
                                      include_hold_pose=False)[0]  # fmt: skip
-            result["competent"] = _competent(result, hold)
+            result["competent"] = is_competent(result, hold, args.target)
             done[key] = result
             _write(path, done)  # a killed evaluation keeps what it finished
             print(f"{key}: reward {result['reward']:.1f} drop-free "
@@ -166,7 +159,7 @@ def evaluate(args: argparse.Namespace) -> None:
         if key not in done:
             result = evaluate_agents([agent], args.target, args.episodes, args.eval_seed,
                                      label=label, include_hold_pose=False)[0]  # fmt: skip
-            result["competent"] = _competent(result, hold)
+            result["competent"] = is_competent(result, hold, args.target)
             done[key] = result
             print(f"{key}: reward {result['reward']:.1f} drop-free "
                   f"{result['drop_free_fraction']:.2f} rotation "

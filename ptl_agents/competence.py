@@ -1,8 +1,10 @@
-"""Time to competence: when a run's training rollouts first met :data:`COMPETENCE`.
+"""Time to competence: when a run's training rollouts first met :data:`COMPETENCE`,
+and whether an agent evaluated on held-out episodes is competent at its task.
 
 :func:`time_to_competence` reads it from a run's per-iteration metrics;
 :func:`competence_lines` writes a table's rows of it and the sentence comparing PTL
-with scratch. The benchmarks judge competence by the same thresholds.
+with scratch. :func:`is_competent` is the bar of an evaluation row
+(:data:`HELD_OUT_COMPETENCE`), which the benchmarks judge snapshots by.
 """
 
 from __future__ import annotations
@@ -14,6 +16,30 @@ import numpy as np
 #: Time to competence: the training rollouts' drop-free fraction and rotation progress,
 #: episode-weighted over a moving window of MPC iterations, must reach these.
 COMPETENCE = {"drop_free_fraction": 0.8, "rotation_progress": 0.5, "window": 2}
+
+#: Competent on held-out episodes, by task: the balls kept and turned half way, or the
+#: cube kept and turned to its goal (final score >= ST) in half the episodes; both with
+#: a mean reward above the hold pose's (see :func:`is_competent`).
+HELD_OUT_COMPETENCE: dict[str, dict[str, float]] = {
+    "baoding": {"drop_free_fraction": COMPETENCE["drop_free_fraction"],
+                "rotation_progress": COMPETENCE["rotation_progress"]},
+    "cube": {"drop_free_fraction": 0.8, "success_rate_score": 0.5},
+}  # fmt: skip
+
+
+def task_of(env_id: str) -> str:
+    """``"baoding"`` or ``"cube"``: the task of a registered env id."""
+    for task in HELD_OUT_COMPETENCE:
+        if task in env_id.lower():
+            return task
+    raise ValueError(f"{env_id!r} is neither a Baoding nor a cube env id")
+
+
+def is_competent(row: dict[str, Any], hold: dict[str, Any], env_id: str) -> bool:
+    """Whether an evaluation row meets its task's :data:`HELD_OUT_COMPETENCE` and beats
+    the hold pose's mean reward (``hold``: the hold pose's row on the same episodes)."""
+    bar = HELD_OUT_COMPETENCE[task_of(env_id)]
+    return all(row[k] >= v for k, v in bar.items()) and row["reward"] > hold["reward"]
 
 
 def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:

@@ -1,0 +1,59 @@
+"""benchmarks/pooled_snapshots.py in seconds: two seeds' snapshots merged, scored, reported."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+from ptl_agents import config as cfg
+from ptl_agents.competence import is_competent, task_of
+from ptl_agents.runs import train_run
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CUBE = "PTL-Cube-Big-v0"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location(
+        "pooled_snapshots", ROOT / "benchmarks" / "pooled_snapshots.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_cube_bar_needs_the_goal_and_the_balls_bar_the_rotation():
+    hold = {"reward": -1000.0}
+    kept_and_turned = {"reward": -500.0, "drop_free_fraction": 0.9, "success_rate_score": 0.5,
+                       "rotation_progress": 0.0}  # fmt: skip
+    assert is_competent(kept_and_turned, hold, CUBE)
+    assert not is_competent({**kept_and_turned, "success_rate_score": 0.45}, hold, CUBE)
+    assert not is_competent({**kept_and_turned, "reward": -1000.0}, hold, CUBE)  # not above
+    assert not is_competent(kept_and_turned, hold, "PTL-Baoding-Big-v0")  # no rotation
+    assert is_competent({**kept_and_turned, "rotation_progress": 0.5}, hold, "PTL-Baoding-Big-v0")
+    with pytest.raises(ValueError, match="neither"):
+        task_of("CartPole-v1")
+
+
+def test_pooled_snapshots_are_merged_scored_and_reported(bench, tmp_path):
+    folder = tmp_path / "run"
+    # snapshots at multiples of 0.6 s of each run's training time, for 3 s
+    overrides = ["total_timesteps=100000", "minutes=0.05", "snapshot_minutes=0.01"]
+    config = cfg.resolve("tiny", None, overrides)
+    for seed in (0, 1):
+        train_run(CUBE, {**config, "seed": seed}, folder / f"seed{seed}")
+    minutes = bench._minutes(folder)
+    assert minutes and all(len(paths) == 2 for paths in minutes.values())
+    first = f"{min(minutes):g}"
+    bench.main(["evaluate", str(folder), "--env", CUBE, "--episodes", "1", "--single"])
+    done = json.loads((folder / "pooled-evaluations-2000-part0of1.json").read_text())
+    assert {f"pooled/{first}/2000/1", f"seed0/{first}/2000/1", "hold pose/2000/1"} <= set(done)
+    assert all(isinstance(row.get("competent", False), bool) for row in done.values())
+    bench.main(["report", str(folder), "--env", CUBE])
+    table = (folder / "pooled-results.md").read_text()
+    assert f"| pooled | 2000 (1) | {first} |" in table and "| hold pose |" in table
+    assert (folder / "pooled-curves.png").stat().st_size > 0
