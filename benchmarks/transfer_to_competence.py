@@ -106,15 +106,6 @@ def train(args: argparse.Namespace) -> None:
         print(json.dumps(result))
 
 
-def time_to_competence(points: list[tuple[float, bool]]) -> float | None:
-    """The first snapshot's minutes that is competent while the next one is too."""
-    points = sorted(points)
-    for (minutes, ok), (_, next_ok) in zip(points, points[1:], strict=False):
-        if ok and next_ok:
-            return minutes
-    return None
-
-
 def evaluate(args: argparse.Namespace) -> None:
     import torch
 
@@ -187,6 +178,8 @@ def report(args: argparse.Namespace) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ptl_agents.competence import lasting_competence
+
     done: dict[str, Any] = {}
     for part in sorted(args.output.glob(EVALUATIONS_FILE.replace(".json", "*.json"))):
         done.update(json.loads(part.read_text()))
@@ -218,7 +211,7 @@ def report(args: argparse.Namespace) -> None:
                          f"{row['reward']:.1f} | {row['mean_final_score']:.3f} | "
                          f"{row['drop_free_fraction']:.2f} | {row['rotation_progress']:.2f} | "
                          f"{row['competent']} |")  # fmt: skip
-        reached = time_to_competence([(m, r["competent"]) for m, r in points])
+        reached = lasting_competence([(m, r["competent"]) for m, r in points])
         summary.append(f"| {name} | {seed} | {'not reached' if reached is None else reached} | "
                        f"{len(points)} |")  # fmt: skip
     text = "\n".join(["# Transfer to competence", "", *summary, "", *lines, ""])

@@ -24,9 +24,11 @@ from ptl_agents.tables import (
     EQUAL_ITERATIONS,
     EXPERIMENTS,
     SHIPPED_SOURCES,
+    WALL_CLOCK_PROTOCOL,
     Experiment,
     Row,
     scaled,
+    wall_clock,
 )
 
 #: A cell's result, written once it is evaluated: its presence marks the cell finished.
@@ -41,7 +43,8 @@ def source_for(experiment: Experiment, config: dict[str, Any],
     :raises ValueError: the named shipped agent is of another env than the table's source.
     """
     registry = read_registry()
-    if source is None and config["preset"] in EQUAL_ITERATIONS:
+    if source is None and (config["preset"] in EQUAL_ITERATIONS
+                           or config["preset"] in WALL_CLOCK_PROTOCOL):  # fmt: skip
         source = SHIPPED_SOURCES.get(experiment.source_env)
         if source is not None and source not in registry:
             raise ValueError(
@@ -157,8 +160,14 @@ def run_cell(
         from ptl_agents.side_by_side import pin_one_thread
 
         pin_one_thread()
-        iterations = scaled(row.iterations, config["preset"], every_row)
-        run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
+        protocol = wall_clock(config)
+        if protocol is None:
+            iterations: int | None = scaled(row.iterations, config["preset"], every_row)
+            run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
+        else:  # the run's minutes end it; its snapshots are scored afterwards
+            iterations = None
+            run_config = {**config, "seed": seed, "minutes": protocol["minutes"],
+                          "snapshot_minutes": protocol["snapshot_minutes"]}  # fmt: skip
         if row.method == "finetune":
             # fine-tuning keeps the source's weights: the paper preset's re-initialization
             # (and periodic fresh fits) are for the other rows' own models
@@ -191,6 +200,9 @@ def run_cell(
 def cell_folder(root: pathlib.Path, experiment: Experiment, row: Row, seed: int,
                 preset: str, every_row: int | None = None) -> pathlib.Path:  # fmt: skip
     """``root/cells/<target>/<method>-<selection>-<N>it/seed<S>``: the same target,
-    method, selection and budget is the same cell in any table."""
-    name = f"{row.method}-{row.selection}-{scaled(row.iterations, preset, every_row)}it"
+    method, selection and budget is the same cell in any table. Under a wall-clock
+    preset the budget part is ``wallclock`` (its minutes may grow on a resume)."""
+    budget = ("wallclock" if preset in WALL_CLOCK_PROTOCOL
+              else f"{scaled(row.iterations, preset, every_row)}it")  # fmt: skip
+    name = f"{row.method}-{row.selection}-{budget}"
     return root / "cells" / experiment.target_env / name / f"seed{seed}"

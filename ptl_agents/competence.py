@@ -9,6 +9,7 @@ with scratch. :func:`is_competent` is the bar of an evaluation row
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,17 @@ def is_competent(row: dict[str, Any], hold: dict[str, Any], env_id: str) -> bool
     the hold pose's mean reward (``hold``: the hold pose's row on the same episodes)."""
     bar = HELD_OUT_COMPETENCE[task_of(env_id)]
     return all(row[k] >= v for k, v in bar.items()) and row["reward"] > hold["reward"]
+
+
+def lasting_competence(points: Sequence[tuple[float, bool]]) -> float | None:
+    """The minutes of the first snapshot that is competent while the next one is too
+    (``points``: ``(minutes, competent)``), or None: a run competent only at its last
+    snapshot, or only now and then, has not shown it lasts."""
+    ordered = sorted(points)
+    for (minutes, competent), (_, next_competent) in zip(ordered, ordered[1:], strict=False):
+        if competent and next_competent:
+            return minutes
+    return None
 
 
 def time_to_competence(progress: dict[str, np.ndarray]) -> dict[str, float]:

@@ -36,6 +36,7 @@ from ptl_agents.tables import (
     Experiment,
     Row,
     scaled,
+    wall_clock,
 )
 
 
@@ -166,7 +167,51 @@ def run_experiment(
     results = [run_cell(*t) for t in tasks]
     table = summarize_experiment(experiment, results, row_ids)
     write_experiment(experiment, table, root, config, seeds, iterations)
+    protocol = wall_clock(config)
+    if protocol is not None:
+        log(f"scoring the snapshots on {protocol['episodes']} held-out episodes "
+            f"(evaluation seed {protocol['eval_seed']})")  # fmt: skip
+        write_time_to_competence(experiment, root, config, tasks, row_ids, workers)
     return table
+
+
+def write_time_to_competence(
+    experiment: Experiment,
+    root: pathlib.Path,
+    config: dict[str, Any],
+    tasks: list[tuple],
+    row_ids: list[int],
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """A wall-clock table's snapshots scored on held-out episodes (resumable), and
+    ``NAME-competence.md/.json`` and ``NAME-competence.png``: each row's time to
+    competence and every point (:mod:`ptl_agents.snapshot_evaluation`)."""
+    from ptl_agents.snapshot_evaluation import (
+        competence_report,
+        competence_summary,
+        evaluate_cells,
+        plot_points,
+    )
+
+    protocol = wall_clock(config)
+    cells, labels = [], []
+    for task in tasks:
+        row = experiment.rows[task[1]]
+        if row.label not in labels:
+            labels.append(row.label)
+        cells.append((row.label, task[2], _task_folder(root, task)))
+    evaluated = evaluate_cells(cells, experiment.target_env, protocol["episodes"],
+                               protocol["eval_seed"], workers)  # fmt: skip
+    summary = competence_summary(evaluated, [experiment.rows[i].label for i in row_ids])
+    title = (f"{experiment.name}: {experiment.title}; preset {config['preset']}, up to "
+             f"{protocol['minutes']:g} wall minutes a run")  # fmt: skip
+    text = competence_report(title, experiment.target_env, evaluated, summary,
+                             protocol["episodes"], protocol["eval_seed"])  # fmt: skip
+    stem = f"{experiment.name}-competence"
+    (root / f"{stem}.md").write_text(text)
+    write_json(root / f"{stem}.json", {"summary": summary, **evaluated})
+    plot_points(evaluated, experiment.target_env, root / f"{stem}.png")
+    return summary
 
 
 def _progress_bar(total: int):

@@ -161,6 +161,13 @@ CPU_CUBE: dict[str, Any] = with_settings(
 #: :data:`ptl_agents.tables.EQUAL_ITERATIONS`).
 CPU_TRANSFER: dict[str, Any] = copy.deepcopy(CPU)
 
+#: The ``cpu_float32`` agent for the transfer tables to competence: ``ptl experiment
+#: table1 --preset cpu_competence`` trains every row for 120 wall minutes from the
+#: shipped ``baoding-big`` (trained with ``cpu_float32``), keeps a snapshot every 10
+#: minutes and scores the snapshots afterwards on 20 held-out episodes (see
+#: :data:`ptl_agents.tables.WALL_CLOCK_PROTOCOL`).
+CPU_COMPETENCE: dict[str, Any] = copy.deepcopy(CPU_FLOAT32)
+
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.
 TINY: dict[str, Any] = with_settings(
     PAPER,
@@ -176,6 +183,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": QUICK,
     "cpu": CPU,
     "cpu_transfer": CPU_TRANSFER,
+    "cpu_competence": CPU_COMPETENCE,
     "cpu_cube": CPU_CUBE,
     "cpu_float32": CPU_FLOAT32,
     "tiny": TINY,
@@ -186,6 +194,8 @@ TOTAL_TIMESTEPS: dict[str, int] = {
     "quick": 10 * 30 + 15 * 3 * 100,
     "cpu": 30 * 30 + 150 * 6 * 100,
     "cpu_transfer": 30 * 30 + 5 * 6 * 100,
+    # an upper bound: the protocol's wall-clock minutes end the run
+    "cpu_competence": 10**8,
     "cpu_cube": 30 * 30 + 150 * 6 * 100,
     "cpu_float32": 30 * 30 + 150 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,

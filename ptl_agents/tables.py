@@ -14,13 +14,21 @@ from dataclasses import dataclass, field
 
 #: Iterations of the paper's rows are multiplied by this per preset (at least 1).
 #: The cpu variants scale as cpu does.
-ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "cpu_cube": 0.1, "cpu_float32": 0.1, "quick": 0.02,
-                   "tiny": 0.01}  # fmt: skip
+ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "cpu_cube": 0.1, "cpu_float32": 0.1,
+                   "cpu_competence": 0.1, "quick": 0.02, "tiny": 0.01}  # fmt: skip
 #: Presets under which every row gets the same MPC iterations, so the same target
 #: budget of steps (the paper gives scratch 6x the transfer rows' iterations).
 EQUAL_ITERATIONS = {"cpu_transfer": 5}
+#: Presets under which every row trains for wall minutes instead of iterations, keeps a
+#: snapshot every ``snapshot_minutes`` and is judged afterwards by its snapshots on
+#: ``episodes`` held-out episodes (``eval_seed``): time to competence, the paper's
+#: headline. A config's own ``minutes`` or ``snapshot_minutes`` replace these.
+WALL_CLOCK_PROTOCOL = {
+    "cpu_competence": {"minutes": 120.0, "snapshot_minutes": 10.0, "episodes": 20,
+                       "eval_seed": 2000},
+}  # fmt: skip
 #: The shipped source agent (:mod:`ptl_agents.pretrained`) a table starts from under
-#: an equal-budget preset, instead of training its own source.
+#: an equal-budget or wall-clock preset, instead of training its own source.
 SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big"}
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
 
@@ -84,6 +92,15 @@ EXPERIMENTS: dict[str, Experiment] = {
         Row("ptl, priority", "ptl", "priority", 50, ("-7.456 ± 2.035", "-0.010 ± 0.001", 99.2, 92.8, 4.7, 189797)),  # noqa: E501
     )),
 }  # fmt: skip
+
+
+def wall_clock(config: dict) -> dict | None:
+    """The wall-clock protocol of a resolved config (its own minutes first), or None."""
+    protocol = WALL_CLOCK_PROTOCOL.get(config.get("preset", ""))
+    if protocol is None:
+        return None
+    own = {k: config[k] for k in ("minutes", "snapshot_minutes") if config.get(k)}
+    return {**protocol, **own}
 
 
 def scaled(iterations: int, preset: str, every_row: int | None = None) -> int:

@@ -258,6 +258,9 @@ FLAT_CHANGES = {
 }
 
 
+FLAT_CHANGES["cpu_competence"] = FLAT_CHANGES["cpu_float32"]  # a copy of it, added since
+
+
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_every_preset_is_the_flat_preset_of_before_the_groups(name):
     """Each preset gives the same settings as the flat preset it replaced (2026-12-23),

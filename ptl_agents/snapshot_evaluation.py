@@ -1,0 +1,174 @@
+"""A wall-clock table's snapshots scored afterwards, and each row's time to competence.
+
+Under a wall-clock preset (:data:`~ptl_agents.tables.WALL_CLOCK_PROTOCOL`) every cell
+trains for its minutes and keeps a copy of its agent every ``snapshot_minutes``
+(``snapshots/min<M>.zip``). Here each copy is evaluated on held-out episodes with the
+agent's evaluation planner, beside the hold pose on the same episodes, so the
+evaluation's time is not in the run's minutes; a finished evaluation is kept beside
+its snapshot (``min<M>.eval-<seed>x<episodes>.json``) and never repeated. A row's
+time to competence is the first snapshot that is competent while the next is too
+(:func:`~ptl_agents.competence.lasting_competence`).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+from ptl_agents.cells import write_json
+from ptl_agents.competence import HELD_OUT_COMPETENCE, is_competent, lasting_competence, task_of
+from ptl_agents.run_callbacks import snapshot_files
+
+
+def evaluation_file(snapshot: pathlib.Path, eval_seed: int, episodes: int) -> pathlib.Path:
+    """Where a snapshot's evaluation on ``episodes`` episodes of ``eval_seed`` is kept."""
+    return snapshot.with_name(f"{snapshot.stem}.eval-{eval_seed}x{episodes}.json")
+
+
+def evaluate_snapshot(snapshot: str, env_id: str, episodes: int, eval_seed: int) -> dict[str, Any]:
+    """One snapshot's evaluation row (read back if done before). Runs in a worker."""
+    import ptl_gym  # noqa: F401  (a fresh worker process must register the env ids)
+    from ptl_agents.evaluation import evaluate_agents
+    from ptl_agents.side_by_side import pin_one_thread
+
+    path = pathlib.Path(snapshot)
+    done = evaluation_file(path, eval_seed, episodes)
+    if done.exists():
+        return json.loads(done.read_text())
+    pin_one_thread()
+    row = evaluate_agents([path], env_id, episodes, eval_seed, label=path.stem,
+                          include_hold_pose=False)[0]  # fmt: skip
+    write_json(done, row)
+    return row
+
+
+def evaluate_cells(
+    cells: Sequence[tuple[str, int, pathlib.Path]],
+    env_id: str,
+    episodes: int,
+    eval_seed: int,
+    workers: int | None = None,
+) -> dict[str, Any]:
+    """Every snapshot of every ``(row label, seed, cell folder)``, side by side.
+
+    :return: ``{"hold": the hold pose's row, "points": [{"row", "seed", "minutes",
+        "competent", **evaluation row}, ...]}`` in order of row, seed and minutes.
+    """
+    from ptl_agents.evaluation import hold_pose_row
+    from ptl_agents.side_by_side import run_side_by_side
+
+    snapshots = [(label, seed, minutes, path) for label, seed, folder in cells
+                 for minutes, path in snapshot_files(folder)]  # fmt: skip
+    todo = [(str(path), env_id, episodes, eval_seed) for *_, path in snapshots
+            if not evaluation_file(path, eval_seed, episodes).exists()]  # fmt: skip
+    if todo:
+        run_side_by_side(evaluate_snapshot, todo, workers)
+    hold = hold_pose_row(env_id, episodes, eval_seed)
+    points = []
+    for label, seed, minutes, path in snapshots:
+        row = json.loads(evaluation_file(path, eval_seed, episodes).read_text())
+        points.append({**row, "row": label, "seed": seed, "minutes": minutes,
+                       "competent": is_competent(row, hold, env_id)})  # fmt: skip
+    return {"hold": hold, "points": points}
+
+
+def competence_summary(evaluated: dict[str, Any], rows: Sequence[str]) -> list[dict[str, Any]]:
+    """Per row: each seed's time to competence (minutes, target steps) and the mean."""
+    summary = []
+    for label in rows:
+        mine = [p for p in evaluated["points"] if p["row"] == label]
+        seeds = sorted({p["seed"] for p in mine})
+        reached = []
+        for seed in seeds:
+            points = sorted((p for p in mine if p["seed"] == seed), key=lambda p: p["minutes"])
+            minutes = lasting_competence([(p["minutes"], p["competent"]) for p in points])
+            steps = next((p["datapoints"] for p in points if p["minutes"] == minutes), None)
+            reached.append({"seed": seed, "minutes": minutes, "steps": steps})
+        done = [r for r in reached if r["minutes"] is not None]
+        summary.append({
+            "row": label,
+            "seeds": len(seeds),
+            "competent_seeds": len(done),
+            "per_seed": reached,
+            "minutes": sum(r["minutes"] for r in done) / len(done) if done else None,
+            "steps": sum(r["steps"] for r in done) / len(done) if done else None,
+        })  # fmt: skip
+    return summary
+
+
+def competence_report(
+    title: str, env_id: str, evaluated: dict[str, Any], summary: list[dict[str, Any]],
+    episodes: int, eval_seed: int,
+) -> str:  # fmt: skip
+    """The Markdown of a wall-clock table: time to competence per row, then every point."""
+    bar = HELD_OUT_COMPETENCE[task_of(env_id)]
+    bar_text = ", ".join(f"{k} >= {v}" for k, v in bar.items())
+    lines = [f"# {title}", "",
+             f"Snapshots evaluated afterwards on {episodes} held-out episodes of {env_id} "
+             f"(evaluation seed {eval_seed}) with each agent's evaluation planner. Competent: "
+             f"{bar_text} and a mean reward above the hold pose's; time to competence: the "
+             "first competent snapshot whose next one is competent too.", "",
+             "| row | seeds competent | minutes (mean) | target steps (mean) | per seed |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for entry in summary:
+        per_seed = "; ".join(
+            f"seed {r['seed']}: " + ("not reached" if r["minutes"] is None else
+                                     f"{r['minutes']:g} min, {r['steps']:,.0f} steps")
+            for r in entry["per_seed"])  # fmt: skip
+        minutes = "n/a" if entry["minutes"] is None else f"{entry['minutes']:g}"
+        steps = "n/a" if entry["steps"] is None else f"{entry['steps']:,.0f}"
+        lines.append(f"| {entry['row']} | {entry['competent_seeds']}/{entry['seeds']} | "
+                     f"{minutes} | {steps} | {per_seed} |")  # fmt: skip
+    by_row = {e["row"]: e for e in summary}
+    ptl, scratch = by_row.get("ptl"), by_row.get("scratch")
+    if ptl and scratch and ptl["minutes"] and scratch["minutes"]:
+        lines += ["", f"PTL needs {ptl['minutes'] / scratch['minutes']:.2f} times the wall "
+                      f"minutes of scratch to competence and {ptl['steps'] / scratch['steps']:.2f} "
+                      "times its target steps."]  # fmt: skip
+    hold = evaluated["hold"]
+    lines += ["", "| row | seed | minutes | target steps | reward | mean final score | "
+              "SR(score) | drop-free | rotation | competent |",
+              "|---|---|---|---|---|---|---|---|---|---|",
+              f"| hold pose | | 0 | 0 | {hold['reward']:.1f} | {hold['mean_final_score']:.3f} | "
+              f"{hold['success_rate_score']:.2f} | {hold['drop_free_fraction']:.2f} | "
+              f"{hold['rotation_progress']:.2f} | |"]  # fmt: skip
+    for p in evaluated["points"]:
+        lines.append(f"| {p['row']} | {p['seed']} | {p['minutes']:g} | {p['datapoints']:,.0f} | "
+                     f"{p['reward']:.1f} | {p['mean_final_score']:.3f} | "
+                     f"{p['success_rate_score']:.2f} | {p['drop_free_fraction']:.2f} | "
+                     f"{p['rotation_progress']:.2f} | {p['competent']} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot_points(evaluated: dict[str, Any], env_id: str, path: pathlib.Path) -> None:
+    """Drop-free, the task's progress measure and reward against wall minutes (top) and
+    target steps (bottom), one line per (row, seed), the hold pose dashed (Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    progress = "success_rate_score" if task_of(env_id) == "cube" else "rotation_progress"
+    panels = (("drop_free_fraction", "drop-free fraction"), (progress, progress.replace("_", " ")),
+              ("reward", "mean reward"))  # fmt: skip
+    fig, axes = plt.subplots(2, len(panels), figsize=(4.6 * len(panels), 7.2), squeeze=False)
+    lines: dict[tuple[str, int], list[dict]] = {}
+    for point in evaluated["points"]:
+        lines.setdefault((point["row"], point["seed"]), []).append(point)
+    for (label, seed), points in sorted(lines.items()):
+        for axis_row, x_key in enumerate(("minutes", "datapoints")):
+            for axis, (key, title) in zip(axes[axis_row], panels, strict=True):
+                axis.plot([p[x_key] for p in points], [p[key] for p in points], marker="o",
+                          markersize=3, label=f"{label} seed {seed}")  # fmt: skip
+                axis.set_xlabel("wall minutes of the run" if x_key == "minutes" else "target steps")
+                axis.set_ylabel(title)
+    for axis_row in axes:
+        for axis, (key, _) in zip(axis_row, panels, strict=True):
+            axis.axhline(evaluated["hold"][key], color="grey", linestyle="--", label="hold pose")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{env_id}: snapshots on held-out episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

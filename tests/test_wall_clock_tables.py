@@ -1,0 +1,91 @@
+"""A table under a wall-clock preset: rows train for minutes, keep snapshots, and are
+judged afterwards by the snapshots on held-out episodes (time to competence)."""
+
+from __future__ import annotations
+
+import json
+
+import yaml
+
+from ptl_agents import PTLAgent, tables
+from ptl_agents import config as cfg
+from ptl_agents import experiments as ex
+from ptl_agents.competence import lasting_competence
+from ptl_agents.presets import TINY
+from ptl_agents.snapshot_evaluation import competence_summary
+
+
+def test_competence_lasts_only_when_the_next_snapshot_is_competent_too():
+    assert lasting_competence([(10, False), (20, True), (30, True), (40, False)]) == 20
+    assert lasting_competence([(30, True), (10, True), (20, False)]) is None  # order by minutes
+    assert lasting_competence([(10, True), (20, False), (30, True)]) is None  # last only
+    assert lasting_competence([]) is None
+
+
+def test_the_summary_gives_each_seeds_minutes_and_steps_and_the_mean():
+    def point(row, seed, minutes, competent, steps):
+        return {"row": row, "seed": seed, "minutes": minutes, "competent": competent,
+                "datapoints": steps}  # fmt: skip
+
+    evaluated = {"points": [
+        point("ptl", 0, 10, True, 100), point("ptl", 0, 20, True, 200),
+        point("ptl", 1, 10, False, 100), point("ptl", 1, 20, True, 200),
+        point("ptl", 1, 30, True, 300), point("scratch", 0, 10, True, 100),
+    ]}  # fmt: skip
+    ptl, scratch = competence_summary(evaluated, ["ptl", "scratch"])
+    assert [r["minutes"] for r in ptl["per_seed"]] == [10, 20]
+    assert (ptl["competent_seeds"], ptl["minutes"], ptl["steps"]) == (2, 15, 150)
+    assert (scratch["competent_seeds"], scratch["minutes"]) == (0, None)
+
+
+def test_a_wall_clock_table_scores_every_snapshot_and_resumes_without_rescoring(tmp_path):
+    source = tmp_path / "source_run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
+    agent.learn(total_timesteps=30)
+    agent.save(source / "agent.zip")
+    agent.save_replay_buffer(source / "replay_buffer.npz")
+    # the competence preset with tiny networks and planners: 3 s a row, a snapshot
+    # every 0.6 s, each scored on the protocol's 20 held-out episodes
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text(yaml.safe_dump({**TINY, "evaluation_planner": None,
+                                    "collection": {**TINY["collection"], "action_noise": 0.0,
+                                                   "pre_drop_restarts": 0}}))  # fmt: skip
+    config = cfg.resolve("cpu_competence", tiny, ["eval_episodes=1", "minutes=0.05",
+                                                  "snapshot_minutes=0.01"])  # fmt: skip
+    out = tmp_path / "tables"
+    ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[0, 5], use_ray=False,
+                      source=source, log=lambda _: None)  # fmt: skip
+    cells = out / "cells" / "PTL-Baoding-Small-v0"
+    assert sorted(p.name for p in cells.iterdir()) == ["ptl-priority-wallclock",
+                                                       "scratch-none-wallclock"]  # fmt: skip
+    scored = sorted(cells.glob("*/seed0/snapshots/min*.eval-2000x20.json"))
+    snapshots = sorted(cells.glob("*/seed0/snapshots/min*.zip"))
+    assert len(scored) == len(snapshots) >= 4  # every snapshot of both rows
+    for cell in cells.iterdir():  # the run stopped by its minutes, not its steps
+        trained = PTLAgent.load(cell / "seed0" / "agent.zip")
+        assert 0.05 * 60 <= trained.training_seconds < 0.05 * 60 + 30
+    result = json.loads((out / "table1-competence.json").read_text())
+    assert [e["row"] for e in result["summary"]] == ["scratch", "ptl"]
+    assert len(result["points"]) == len(snapshots)
+    assert all(isinstance(p["competent"], bool) for p in result["points"])
+    report = (out / "table1-competence.md").read_text()
+    assert "| hold pose |" in report and "| ptl | 0 |" in report
+    assert (out / "table1-competence.png").stat().st_size > 0
+    # a resumed table reads the kept evaluations back: nothing is scored again
+    stamps = {p: p.stat().st_mtime_ns for p in scored}
+    ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[0, 5], use_ray=False,
+                      source=source, log=lambda _: None)  # fmt: skip
+    assert {p: p.stat().st_mtime_ns for p in scored} == stamps
+
+
+def test_the_competence_preset_is_the_float32_source_recipe_from_the_shipped_source():
+    resolved = cfg.resolve("cpu_competence")
+    assert {k: v for k, v in resolved.items() if k != "preset"} == {
+        k: v for k, v in cfg.resolve("cpu_float32").items() if k != "preset"
+    } | {"total_timesteps": resolved["total_timesteps"]}
+    assert tables.wall_clock(resolved)["minutes"] == 120
+    assert tables.wall_clock({**resolved, "minutes": 30})["minutes"] == 30  # a config's own
+    assert tables.wall_clock(cfg.resolve("cpu_float32")) is None
+    from ptl_agents.cells import source_for
+
+    assert source_for(tables.EXPERIMENTS["table1"], resolved) == "baoding-big"
