@@ -44,6 +44,10 @@ _RUN_ATTRIBUTES = ("env", "_last_obs", "_last_episode_starts", "_last_original_o
                    "ep_success_buffer", "_episode_num")  # fmt: skip
 
 
+class RunStateError(TypeError):
+    """The run state cannot be saved: a part of it (usually the envs) does not pickle."""
+
+
 class CheckpointIO:
     """Checkpoints (mixed into :class:`~ptl_agents.PTLAgent`)."""
 
@@ -110,6 +114,9 @@ class CheckpointIO:
         point exactly as the run would have gone on: the same rollouts and the same
         model from the same seed. It is a pickle of the envs and the generators, for
         this run on this machine only; load only run states you wrote.
+
+        :raises RunStateError: a part of the state does not pickle (e.g. the envs of a
+            ``SubprocVecEnv``); the previous file at ``path`` is left as it was.
         """
         state = {name: getattr(self, name, None) for name in _RUN_ATTRIBUTES}
         state.update(
@@ -119,8 +126,16 @@ class CheckpointIO:
             numpy_rng=np.random.get_state(),
             python_rng=random.getstate(),
         )
-        with _atomic_file(path, ".pkl") as handle:
-            pickle.dump(state, handle, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            with _atomic_file(path, ".pkl") as handle:
+                pickle.dump(state, handle, protocol=pickle.HIGHEST_PROTOCOL)
+        except (pickle.PicklingError, TypeError, AttributeError) as error:
+            culprit = next((name for name, value in state.items() if not _pickles(value)), "?")
+            raise RunStateError(
+                f"the run state does not pickle: {culprit} ({type(error).__name__}: {error}); "
+                f"it needs envs that pickle with their state, as a DummyVecEnv of the ptl_gym "
+                f"envs does (a SubprocVecEnv's envs live in other processes)"
+            ) from error
 
     def restore_run_state(self, path: str | pathlib.Path) -> str | None:
         """Continue from the run state :meth:`save_run_state` wrote beside this checkpoint.
@@ -270,6 +285,20 @@ def _atomic_file(path: str | pathlib.Path, suffix: str) -> Iterator[io.BufferedW
         os.replace(temporary, final)
     finally:
         temporary.unlink(missing_ok=True)
+
+
+def _pickles(value: Any) -> bool:
+    """Whether ``value`` pickles (written nowhere: only to find what does not)."""
+
+    class _Discard:
+        def write(self, data: bytes) -> int:
+            return len(data)
+
+    try:
+        pickle.Pickler(_Discard(), protocol=pickle.HIGHEST_PROTOCOL).dump(value)
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return False
+    return True
 
 
 def _warn_pickle(path: Any) -> None:

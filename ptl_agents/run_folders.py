@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -49,10 +50,19 @@ def save_run(agent: PTLAgent, folder: pathlib.Path) -> None:
 
     The run state is written last and stamped with the step: after a kill between two
     of the writes it does not fit the others, and the run resumes from fresh resets.
+    Where it cannot be saved (envs that do not pickle, as a ``SubprocVecEnv``'s), the
+    run goes on without it, with a warning, and a resume starts from fresh resets.
     """
+    from ptl_agents.checkpoints import RunStateError  # here: reading a folder needs no torch
+
     agent.save(folder / AGENT_FILE)
     agent.save_replay_buffer(folder / BUFFER_FILE)
-    agent.save_run_state(folder / RUN_STATE_FILE)
+    try:
+        agent.save_run_state(folder / RUN_STATE_FILE)
+    except RunStateError as error:
+        (folder / RUN_STATE_FILE).unlink(missing_ok=True)  # an older one fits no checkpoint
+        warnings.warn(f"{folder}/ gets no {RUN_STATE_FILE}, so a resumed run starts from "
+                      f"fresh env resets: {error}", UserWarning, stacklevel=2)  # fmt: skip
 
 
 def _flat_paths(config: dict[str, Any]) -> dict[str, Any]:

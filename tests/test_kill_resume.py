@@ -13,13 +13,18 @@ import pathlib
 import subprocess
 import sys
 import textwrap
+import threading
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
+from ptl_agents.presets import TINY
+from ptl_agents.run_callbacks import IterationCheckpoint
 from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE, RUN_STATE_FILE
 from ptl_agents.runs import train_run
 
@@ -125,3 +130,22 @@ def test_restore_run_state_names_a_missing_or_foreign_file(tmp_path):
     assert agent.restore_run_state(tmp_path / "run" / RUN_STATE_FILE) is None
     assert agent.num_timesteps == before
     assert (tmp_path / "run" / BUFFER_FILE).exists()
+
+
+class Unpicklable(gym.Wrapper):
+    """The env with a lock, which does not pickle (as a SubprocVecEnv's pipes do not)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.lock = threading.Lock()
+
+
+def test_a_run_whose_envs_do_not_pickle_goes_on_without_a_run_state(tmp_path):
+    env = DummyVecEnv([lambda: Unpicklable(gym.make(ENV))])
+    agent = PTLAgent("MPCPolicy", env, seed=3, device="cpu", **TINY)
+    (tmp_path / RUN_STATE_FILE).write_bytes(b"an older run state")
+    with pytest.warns(UserWarning, match=f"gets no {RUN_STATE_FILE}.*lock"):
+        agent.learn(30, callback=IterationCheckpoint(tmp_path))
+    assert agent.num_timesteps == 30  # not stopped by the checkpoint after the training
+    assert (tmp_path / AGENT_FILE).exists() and (tmp_path / BUFFER_FILE).exists()
+    assert not (tmp_path / RUN_STATE_FILE).exists()  # the older one fits no checkpoint
