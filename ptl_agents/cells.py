@@ -5,7 +5,8 @@ iterations, so tables that share a row under one folder share its cells. It hold
 cell's run (see :mod:`ptl_agents.runs`) and, once finished, ``cell.json``
 (:data:`DONE_FILE`): a finished cell is read, never re-run, and refuses a run that asks
 for another source, evaluation episode count or evaluation planner; an unfinished one
-continues from its last per-iteration checkpoint. :func:`source_for` and
+continues from its last per-iteration checkpoint, and so does a wall-clock cell asked
+for more minutes than it trained (:func:`cell_finished`). :func:`source_for` and
 :func:`run_source` give the source agent the cells transfer from.
 """
 
@@ -16,9 +17,11 @@ import os
 import pathlib
 from typing import Any
 
+import yaml
+
 from ptl_agents.competence import time_to_competence
 from ptl_agents.pretrained import is_pretrained_name, read_registry
-from ptl_agents.run_folders import BUFFER_FILE, buffer_file, read_progress
+from ptl_agents.run_folders import BUFFER_FILE, CONFIG_FILE, buffer_file, read_progress
 from ptl_agents.settings import TRANSFER_RESETS, regroup
 from ptl_agents.tables import (
     EQUAL_ITERATIONS,
@@ -95,6 +98,22 @@ def _evaluation_overlay(result: dict[str, Any]) -> dict[str, Any] | None:
     )
 
 
+def cell_finished(folder: pathlib.Path, config: dict[str, Any]) -> bool:
+    """Whether the cell in ``folder`` is finished for ``config``: it has ``cell.json``
+    and, under a wall-clock protocol, trained for the protocol's minutes (a cell of
+    fewer minutes is continued to the new ones)."""
+    done = folder / DONE_FILE
+    if not done.exists():
+        return False
+    protocol = wall_clock(config)
+    if protocol is None:
+        return True
+    minutes = json.loads(done.read_text()).get("minutes")
+    if minutes is None:  # finished before cell.json recorded them: the run's own
+        minutes = (yaml.safe_load((folder / CONFIG_FILE).read_text()) or {}).get("minutes")
+    return minutes is not None and float(minutes) >= float(protocol["minutes"])
+
+
 def write_json(path: pathlib.Path, data: Any) -> None:
     """``data`` as indented JSON at ``path``, through a temporary file replaced into place,
     so that a reader never finds half a ``cell.json`` or table."""
@@ -136,7 +155,8 @@ def run_cell(
     row = experiment.rows[row_index]
     folder = cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
     source_label = source or str(pathlib.Path(root) / "source")
-    if (folder / DONE_FILE).exists():
+    protocol = wall_clock(config)
+    if cell_finished(folder, config):
         result = json.loads((folder / DONE_FILE).read_text())
         finished = (result.get("source", source_label), result.get("episodes"))
         if finished != (source_label, config["eval_episodes"]):
@@ -160,7 +180,6 @@ def run_cell(
         from ptl_agents.side_by_side import pin_one_thread
 
         pin_one_thread()
-        protocol = wall_clock(config)
         if protocol is None:
             iterations: int | None = scaled(row.iterations, config["preset"], every_row)
             run_config = {**config, "seed": seed, "total_timesteps": _budget(config, iterations)}
@@ -191,6 +210,8 @@ def run_cell(
             "source": source_label,
             "evaluation_planner": config.get("evaluation_planner") or None,
         }
+        if protocol is not None:
+            result["minutes"] = protocol["minutes"]
         write_json(folder / DONE_FILE, result)
     # a shared cell is labelled by the table that reads it
     result["row"] = row.label

@@ -24,7 +24,15 @@ from typing import Any
 import numpy as np
 
 from ptl_agents import config as cfg
-from ptl_agents.cells import DONE_FILE, cell_folder, run_cell, run_source, source_for, write_json
+from ptl_agents.cells import (
+    DONE_FILE,
+    cell_finished,
+    cell_folder,
+    run_cell,
+    run_source,
+    source_for,
+    write_json,
+)
 from ptl_agents.competence import competence_lines
 from ptl_agents.evaluation import COLUMNS, format_table
 from ptl_agents.run_folders import read_progress
@@ -137,7 +145,7 @@ def run_experiment(
         run_source(experiment, config, root / "source")
     tasks = [(name, r, s, config, str(root), chosen, iterations)
              for r in row_ids for s in range(seeds)]  # fmt: skip
-    finished = [t for t in tasks if (_task_folder(root, t) / DONE_FILE).exists()]
+    finished = [t for t in tasks if cell_finished(_task_folder(root, t), config)]
     log(f"{len(finished)} of {len(tasks)} cells already finished; running the rest")
 
     # rows that map to one cell (table3's two scratch rows at equal budgets) run it once

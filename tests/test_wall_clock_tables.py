@@ -89,3 +89,32 @@ def test_the_competence_preset_is_the_float32_source_recipe_from_the_shipped_sou
     from ptl_agents.cells import source_for
 
     assert source_for(tables.EXPERIMENTS["table1"], resolved) == "baoding-big"
+
+
+def test_a_finished_wall_clock_cell_asked_for_more_minutes_trains_on(tmp_path):
+    from ptl_agents.cells import DONE_FILE, cell_finished, cell_folder, run_cell
+
+    source = tmp_path / "source_run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
+    agent.learn(total_timesteps=30)
+    agent.save(source / "agent.zip")
+    agent.save_replay_buffer(source / "replay_buffer.npz")
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text(yaml.safe_dump({**TINY, "evaluation_planner": None,
+                                    "collection": {**TINY["collection"], "action_noise": 0.0,
+                                                   "pre_drop_restarts": 0}}))  # fmt: skip
+
+    def config(minutes: float) -> dict:
+        return cfg.resolve("cpu_competence", tiny, ["eval_episodes=1", f"minutes={minutes}",
+                                                    "snapshot_minutes=0.01"])  # fmt: skip
+
+    experiment = tables.EXPERIMENTS["table1"]
+    folder = cell_folder(tmp_path, experiment, experiment.rows[0], 0, "cpu_competence")
+    run_cell("table1", 0, 0, config(0.02), str(tmp_path), str(source))
+    first = PTLAgent.load(folder / "agent.zip").training_seconds
+    assert cell_finished(folder, config(0.02)) and not cell_finished(folder, config(0.04))
+    run_cell("table1", 0, 0, config(0.04), str(tmp_path), str(source))
+    trained = PTLAgent.load(folder / "agent.zip").training_seconds
+    assert first < 0.04 * 60 <= trained  # continued to the new minutes, not read back
+    assert json.loads((folder / DONE_FILE).read_text())["minutes"] == 0.04
+    assert cell_finished(folder, config(0.04))
