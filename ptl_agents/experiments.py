@@ -125,6 +125,12 @@ def run_experiment(
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     if iterations is not None and iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if iterations is not None and wall_clock(config) is not None:
+        raise ValueError(
+            f"iterations={iterations} (--iterations) gives every row that many MPC "
+            f"iterations, but preset {config['preset']} trains every row for wall minutes: "
+            f"change them with minutes=M (and snapshot_minutes=S), or use another preset"
+        )
     experiment = EXPERIMENTS[name]
     chosen = source_for(experiment, config, source)  # before anything is written
     root = pathlib.Path(output)
@@ -306,7 +312,11 @@ def write_experiment(
     """Write ``NAME.md`` (ours, time to competence, then the paper's), ``NAME.csv``,
     ``NAME.json`` and ``NAME_curves.png`` (per table: tables share an output folder)."""
     preset = config["preset"]
-    if every_row is not None or preset in EQUAL_ITERATIONS:
+    protocol = wall_clock(config)
+    if protocol is not None:
+        budget = (f"every row {protocol['minutes']:g} wall minutes; its snapshots are "
+                  f"scored in {experiment.name}-competence.md")  # fmt: skip
+    elif every_row is not None or preset in EQUAL_ITERATIONS:
         budget = (f"every row {scaled(1, preset, every_row)} MPC iterations (the same target "
                   "budget)")  # fmt: skip
     else:

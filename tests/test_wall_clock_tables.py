@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import yaml
 
 from ptl_agents import PTLAgent, tables
@@ -68,6 +69,7 @@ def test_a_wall_clock_table_scores_every_snapshot_and_resumes_without_rescoring(
     assert [e["row"] for e in result["summary"]] == ["scratch", "ptl"]
     assert len(result["points"]) == len(snapshots)
     assert all(isinstance(p["competent"], bool) for p in result["points"])
+    assert "every row 0.05 wall minutes" in (out / "table1.md").read_text()
     report = (out / "table1-competence.md").read_text()
     assert "| hold pose |" in report and "| ptl | 0 |" in report
     assert (out / "table1-competence.png").stat().st_size > 0
@@ -118,3 +120,10 @@ def test_a_finished_wall_clock_cell_asked_for_more_minutes_trains_on(tmp_path):
     assert first < 0.04 * 60 <= trained  # continued to the new minutes, not read back
     assert json.loads((folder / DONE_FILE).read_text())["minutes"] == 0.04
     assert cell_finished(folder, config(0.04))
+
+
+def test_iterations_are_refused_under_the_wall_clock_preset(tmp_path):
+    config = cfg.resolve("cpu_competence")
+    with pytest.raises(ValueError, match="trains every row for wall minutes"):
+        ex.run_experiment("table1", config, tmp_path / "out", iterations=3, log=lambda _: None)
+    assert not (tmp_path / "out").exists()  # refused before anything is written
