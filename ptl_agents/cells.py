@@ -116,8 +116,10 @@ def cell_finished(folder: pathlib.Path, config: dict[str, Any]) -> bool:
 
 def write_json(path: pathlib.Path, data: Any) -> None:
     """``data`` as indented JSON at ``path``, through a temporary file replaced into place,
-    so that a reader never finds half a ``cell.json`` or table."""
-    temporary = path.with_name(f".{path.name}.tmp")
+    so that a reader never finds half a ``cell.json`` or table; the temporary file is
+    this process's, so two processes writing one file (tables sharing a cell) do not
+    move each other's half-written one into place."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     temporary.write_text(json.dumps(data, indent=2))
     os.replace(temporary, path)
 
