@@ -14,10 +14,7 @@ import time
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from ptl_agents.run_folders import save_run
-
-#: Where :class:`Snapshots` keeps the copies of a run's agent, beside the checkpoint.
-SNAPSHOT_FOLDER = "snapshots"
+from ptl_agents.run_folders import SNAPSHOT_FOLDER, save_run
 
 
 class WallClockLimit(BaseCallback):

@@ -9,6 +9,7 @@ replay buffer and per-iteration metrics are found. The runs themselves are
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import pathlib
 import warnings
@@ -29,6 +30,9 @@ CONFIG_FILE = "config.yaml"
 #: What the checkpoint leaves out of the running ``learn()`` (envs, generators), so a
 #: killed run resumes as if it had never stopped (:meth:`PTLAgent.save_run_state`).
 RUN_STATE_FILE = "run_state.pkl"
+#: Where :class:`~ptl_agents.run_callbacks.Snapshots` keeps copies of a run's agent
+#: (``min<M>.zip``) and the snapshot evaluations keep their rows (``min<M>.eval-*.json``).
+SNAPSHOT_FOLDER = "snapshots"
 #: The files a run writes into its folder (besides TensorBoard's events.out.tfevents.*),
 #: the only ones ``overwrite=True`` removes: a run folder may hold the user's own files.
 RUN_FILES = (AGENT_FILE, BUFFER_FILE, LEGACY_BUFFER_FILE, RUN_STATE_FILE, PROGRESS_FILE,
@@ -98,11 +102,17 @@ def config_differences(saved: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
 
 def clear_run(folder: pathlib.Path) -> None:
-    """Remove the files a run writes (:data:`RUN_FILES`, its events), nothing else."""
+    """Remove the files a run writes (:data:`RUN_FILES`, its events, its snapshots and
+    their evaluations), nothing else: a new run's snapshots are not kept where an old
+    run's stand."""
     for name in RUN_FILES:
         (folder / name).unlink(missing_ok=True)
-    for events in folder.glob("events.out.tfevents.*"):
-        events.unlink()
+    snapshots = folder / SNAPSHOT_FOLDER
+    for path in (*folder.glob("events.out.tfevents.*"), *snapshots.glob("min*.zip"),
+                 *snapshots.glob("min*.eval-*.json")):  # fmt: skip
+        path.unlink()
+    with contextlib.suppress(OSError):  # absent, or holding files of the user's
+        snapshots.rmdir()
 
 
 def prepare_folder(

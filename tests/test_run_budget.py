@@ -5,7 +5,7 @@ import pytest
 from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
 from ptl_agents.run_callbacks import Snapshots, snapshot_files
-from ptl_agents.run_folders import AGENT_FILE
+from ptl_agents.run_folders import AGENT_FILE, prepare_folder
 from ptl_agents.runs import train_run
 
 
@@ -42,3 +42,18 @@ def test_snapshots_are_kept_at_each_multiple_of_their_minutes(tmp_path):
     assert last.num_timesteps <= PTLAgent.load(folder / AGENT_FILE).num_timesteps
     with pytest.raises(ValueError, match="snapshot minutes must be > 0"):
         Snapshots(folder, 0)
+
+
+def test_overwrite_removes_the_old_runs_snapshots_and_their_evaluations(tmp_path):
+    folder = tmp_path / "run"
+    snapshots = folder / "snapshots"
+    snapshots.mkdir(parents=True)
+    for name in ("min10.zip", "min10.eval-2000x20.json", "notes.txt"):
+        (snapshots / name).write_text("of the old run" if name != "notes.txt" else "mine")
+    prepare_folder(folder, {"command": "train", **_config()}, overwrite=True)
+    # else the new run would keep no snapshot where the old one has its own
+    assert snapshot_files(folder) == []
+    assert sorted(p.name for p in snapshots.iterdir()) == ["notes.txt"]  # the user's stays
+    (snapshots / "notes.txt").unlink()
+    prepare_folder(folder, {"command": "train", **_config()}, overwrite=True)
+    assert not snapshots.exists()
