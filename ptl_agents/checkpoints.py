@@ -37,11 +37,13 @@ RUN_STATE_FORMAT = "ptl_agents.run_state/1"
 
 #: What a checkpoint leaves out (it must load on any env) but the next step of a
 #: running ``learn()`` reads: the envs mid-episode, the rollout's planner warm start,
-#: the episode bookkeeping, the recorded pre-drop states and every random generator.
+#: the episode bookkeeping, the recorded pre-drop states and every random generator;
+#: and what is sized by the envs' number (the random exploration), which a load on
+#: another number of envs would have made anew.
 _RUN_ATTRIBUTES = ("env", "_last_obs", "_last_episode_starts", "_last_original_obs",
                    "_mpc_state", "_tracker", "_iteration_episodes", "_pre_drop_states",
                    "_restart_noise_rng", "action_noise", "ep_info_buffer",
-                   "ep_success_buffer", "_episode_num")  # fmt: skip
+                   "ep_success_buffer", "_episode_num", "_exploration")  # fmt: skip
 
 
 class RunStateError(TypeError):

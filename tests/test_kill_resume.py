@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from ptl_agents import PTLAgent
@@ -149,3 +150,19 @@ def test_a_run_whose_envs_do_not_pickle_goes_on_without_a_run_state(tmp_path):
     assert agent.num_timesteps == 30  # not stopped by the checkpoint after the training
     assert (tmp_path / AGENT_FILE).exists() and (tmp_path / BUFFER_FILE).exists()
     assert not (tmp_path / RUN_STATE_FILE).exists()  # the older one fits no checkpoint
+
+
+def test_a_run_state_of_two_envs_continues_on_an_agent_loaded_with_one(tmp_path):
+    # random steps in every iteration: the exploration, sized by the envs, is used again
+    collection = {**TINY["collection"], "random_steps_per_iteration": 4}
+    agent = PTLAgent("MPCPolicy", make_vec_env(ENV, n_envs=2, seed=0), seed=3, device="cpu",
+                     **{**TINY, "collection": collection})  # fmt: skip
+    agent.learn(4)
+    agent.save(tmp_path / AGENT_FILE)
+    agent.save_replay_buffer(tmp_path / BUFFER_FILE)
+    agent.save_run_state(tmp_path / RUN_STATE_FILE)
+    loaded = PTLAgent.load(tmp_path / AGENT_FILE, env=gym.make(ENV))
+    loaded.load_replay_buffer(tmp_path / BUFFER_FILE)
+    assert loaded.restore_run_state(tmp_path / RUN_STATE_FILE) is None
+    loaded.learn(30, reset_num_timesteps=False)
+    assert (loaded.n_envs, loaded.num_timesteps) == (2, 34)
