@@ -123,11 +123,15 @@ def prepare_folder(
     Returns True when there is a checkpoint to continue. A checkpoint whose saved
     config differs from ``record`` in anything but :data:`CONTINUABLE_KEYS` raises
     :class:`RunConflict` before anything is written, so ``config.yaml`` always
-    describes the agent beside it; ``overwrite`` removes the old run first.
+    describes the agent beside it; ``overwrite`` removes the old run first. A run
+    not continued loses any run state in the folder: it is another run's, which a
+    kill between the new run's first writes would leave beside the new checkpoint.
     """
     if overwrite:
         clear_run(folder)
     continuing = resume and (folder / AGENT_FILE).exists()
+    if not continuing:
+        (folder / RUN_STATE_FILE).unlink(missing_ok=True)
     if continuing:
         config_path = folder / CONFIG_FILE
         if not config_path.exists():

@@ -26,7 +26,7 @@ from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
 from ptl_agents.presets import TINY
 from ptl_agents.run_callbacks import IterationCheckpoint
-from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE, RUN_STATE_FILE
+from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE, RUN_STATE_FILE, prepare_folder
 from ptl_agents.runs import train_run
 
 ENV = "PTL-Baoding-Big-v0"
@@ -166,3 +166,15 @@ def test_a_run_state_of_two_envs_continues_on_an_agent_loaded_with_one(tmp_path)
     assert loaded.restore_run_state(tmp_path / RUN_STATE_FILE) is None
     loaded.learn(30, reset_num_timesteps=False)
     assert (loaded.n_envs, loaded.num_timesteps) == (2, 34)
+
+
+def test_a_run_started_afresh_drops_the_run_state_of_the_one_before(tmp_path):
+    # no checkpoint to continue (removed, or not resumed): the run state is another run's
+    config = {"command": "train", **cfg.resolve("tiny")}
+    (tmp_path / RUN_STATE_FILE).write_bytes(b"of the run before")
+    assert not prepare_folder(tmp_path, config)
+    assert not (tmp_path / RUN_STATE_FILE).exists()
+    (tmp_path / AGENT_FILE).write_bytes(b"a checkpoint")
+    (tmp_path / RUN_STATE_FILE).write_bytes(b"of the run before")
+    assert not prepare_folder(tmp_path, config, resume=False)
+    assert not (tmp_path / RUN_STATE_FILE).exists()
