@@ -25,9 +25,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from ptl_agents import PTLAgent
 from ptl_agents import config as cfg
 from ptl_agents.presets import TINY
-from ptl_agents.run_callbacks import IterationCheckpoint
-from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE, RUN_STATE_FILE, prepare_folder
-from ptl_agents.runs import train_run
+from ptl_agents.run_callbacks import IterationCheckpoint, StepLimit
+from ptl_agents.run_folders import AGENT_FILE, BUFFER_FILE, RUN_STATE_FILE, prepare_folder, save_run
+from ptl_agents.runs import _resume, train_run
 
 ENV = "PTL-Baoding-Big-v0"
 TOTAL, KILL_AT = 260, 150
@@ -178,3 +178,21 @@ def test_a_run_started_afresh_drops_the_run_state_of_the_one_before(tmp_path):
     (tmp_path / RUN_STATE_FILE).write_bytes(b"of the run before")
     assert not prepare_folder(tmp_path, config, resume=False)
     assert not (tmp_path / RUN_STATE_FILE).exists()
+
+
+def test_a_run_stopped_mid_episode_resumes_with_its_noise_process_where_it_was(tmp_path):
+    # correlated (Ornstein-Uhlenbeck) noise has a state, which SB3 resets at every learn()
+    overrides = ["seed=3", "collection.action_noise=0.1",
+                 "experimental.action_noise_correlation=0.9"]  # fmt: skip
+    config = cfg.resolve("tiny", None, overrides)
+    kwargs = cfg.agent_kwargs(config)
+    whole = PTLAgent("MPCPolicy", ENV, seed=3, **kwargs).learn(60)
+    stopped = PTLAgent("MPCPolicy", ENV, seed=3, **kwargs)
+    stopped.learn(60, callback=StepLimit(35))  # mid-way through the first MPC episode
+    assert not stopped._last_episode_starts.any()
+    save_run(stopped, tmp_path)
+    resumed = _resume(tmp_path, ENV, config)
+    resumed.learn(60 - resumed.num_timesteps, reset_num_timesteps=False)
+    ours, theirs = whole.replay_buffer.transitions(), resumed.replay_buffer.transitions()
+    for key in ours:
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
