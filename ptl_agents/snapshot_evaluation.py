@@ -61,8 +61,10 @@ def evaluate_cells(
 
     snapshots = [(label, seed, minutes, path) for label, seed, folder in cells
                  for minutes, path in snapshot_files(folder)]  # fmt: skip
-    todo = [(str(path), env_id, episodes, eval_seed) for *_, path in snapshots
-            if not evaluation_file(path, eval_seed, episodes).exists()]  # fmt: skip
+    # once each: rows that share a cell (table3's scratch rows) share its snapshots
+    paths = dict.fromkeys(path for *_, path in snapshots
+                          if not evaluation_file(path, eval_seed, episodes).exists())  # fmt: skip
+    todo = [(str(path), env_id, episodes, eval_seed) for path in paths]
     if todo:
         run_side_by_side(evaluate_snapshot, todo, workers)
     hold = hold_pose_row(env_id, episodes, eval_seed)

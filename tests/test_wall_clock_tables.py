@@ -4,6 +4,7 @@ judged afterwards by the snapshots on held-out episodes (time to competence)."""
 from __future__ import annotations
 
 import json
+import pathlib
 
 import pytest
 import yaml
@@ -127,3 +128,27 @@ def test_iterations_are_refused_under_the_wall_clock_preset(tmp_path):
     with pytest.raises(ValueError, match="trains every row for wall minutes"):
         ex.run_experiment("table1", config, tmp_path / "out", iterations=3, log=lambda _: None)
     assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_rows_that_share_a_cell_score_its_snapshots_once(tmp_path, monkeypatch):
+    from ptl_agents import evaluation, side_by_side
+    from ptl_agents.snapshot_evaluation import evaluate_cells, evaluation_file
+
+    cell = tmp_path / "scratch-none-wallclock" / "seed0"
+    (cell / "snapshots").mkdir(parents=True)
+    (cell / "snapshots" / "min10.zip").write_bytes(b"")
+    row = {"reward": 0.0, "drop_free_fraction": 1.0, "success_rate_score": 1.0}
+    scored = []
+
+    def score(function, tasks, workers=None):
+        for path, _, episodes, seed in tasks:
+            scored.append(path)
+            evaluation_file(pathlib.Path(path), seed, episodes).write_text(json.dumps(row))
+
+    monkeypatch.setattr(side_by_side, "run_side_by_side", score)
+    monkeypatch.setattr(evaluation, "hold_pose_row", lambda *args: {"reward": -1.0})
+    # table3's two scratch rows are one cell under a wall-clock preset
+    cells = [("scratch 300", 0, cell), ("scratch 600", 0, cell)]
+    evaluated = evaluate_cells(cells, "PTL-Cube-Small-v0", 20, 2000)
+    assert scored == [str(cell / "snapshots" / "min10.zip")]
+    assert [p["row"] for p in evaluated["points"]] == ["scratch 300", "scratch 600"]
