@@ -42,7 +42,13 @@ def test_run_baoding_collects_random_then_mpc_rollouts():
     assert (s["length"][:2] <= 5).all() and s["complete"][:2].all()
     assert agent.random_rollouts_done >= 2
     assert agent.n_trainings >= 2  # after the random phase and after MPC rollouts
-    assert np.isfinite(s["mean_final_score"]).all()  # the Baoding env reports a score
+    # the Baoding env reports a score (the balls' distance to their targets after each
+    # step): a trajectory's final score is that of its last 5 stored next states
+    score_fn, data = gym.make(BAODING).unwrapped.score_fn, buffer.transitions()
+    for tid, final in zip(s["id"], s["mean_final_score"], strict=True):
+        mine = data["trajectory"] == tid
+        last = data["next_obs"][mine][np.argsort(data["step"][mine])][-5:]
+        assert final == pytest.approx(np.mean(score_fn(last.astype(np.float64))), rel=1e-4)
 
 
 def test_run_any_box_env_with_its_reward_fn_and_no_score():
@@ -224,11 +230,26 @@ def test_works_with_evaluate_policy_and_eval_callback(tmp_path):
     env = gym.wrappers.TimeLimit(PointMassEnv(), 30)
     agent = tiny_agent(env)
     eval_env = gym.wrappers.TimeLimit(PointMassEnv(), 30)
+    eval_env.reset(seed=5)  # SB3's resets draw on from here
     mean, std = evaluate_policy(agent, eval_env, n_eval_episodes=2)
-    assert np.isfinite(mean) and std >= 0
+    # the same two episodes by hand: deterministic plans, the state carried, reset at starts
+    replay = gym.wrappers.TimeLimit(PointMassEnv(), 30)
+    replay.reset(seed=5)
+    returns = []
+    for _ in range(2):
+        (obs, _), state, start, total, done = replay.reset(), None, True, 0.0, False
+        while not done:
+            action, state = agent.predict(obs, state=state, episode_start=np.array([start]),
+                                          deterministic=True)  # fmt: skip
+            obs, reward, terminated, truncated, _ = replay.step(action)
+            total, start, done = total + reward, False, terminated or truncated
+        returns.append(total)
+    assert returns[0] != returns[1]  # two start states
+    assert mean == pytest.approx(np.mean(returns), rel=1e-5)  # SB3 sums float32 rewards
+    assert std == pytest.approx(np.std(returns), rel=1e-3, abs=1e-4)
     callback = EvalCallback(eval_env, n_eval_episodes=1, eval_freq=40, log_path=str(tmp_path))
     agent.learn(total_timesteps=80, callback=callback)
-    assert (tmp_path / "evaluations.npz").exists()
+    assert np.load(tmp_path / "evaluations.npz")["timesteps"].tolist() == [40, 80]
 
 
 def test_bad_settings_raise():

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import zipfile
 
+import imageio.v3 as iio
 import pytest
 import yaml
 
@@ -171,19 +172,26 @@ def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys, monkeypatch):
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
     printed = capsys.readouterr().out
-    for name in ("ptl", "scratch"):  # the summary gives the hold-pose verdict
-        assert f"{name}: beats the hold pose" in printed or f"{name}: does not beat" in printed
     for name in ("results.md", "results.csv", "curves.png"):
         assert (out / name).exists(), name
-    # the video says in its name when the episode ended early
+    # each verdict is the one the table's rewards give: above the hold pose's or not
+    rows = json.loads((out / "results.json").read_text())
+    rewards = {row["label"]: row["reward"] for row in rows}
+    hold = rewards["hold pose (zero action)"]
+    verdicts = {name: "beats" if rewards[name] > hold else "does not beat"
+                for name in ("ptl", "scratch")}  # fmt: skip
+    # the video says in its name when the episode ended early: 101 frames (the start
+    # and 100 steps) unless the balls dropped at the step the name gives
     (video,) = [p for p in out.glob("ptl*.mp4")]
-    assert video.name == "ptl.mp4" or video.name.startswith("ptl-dropped-at-step-")
+    frames = sum(1 for _ in iio.imiter(video))
+    assert video.name == ("ptl.mp4" if frames == 101 else f"ptl-dropped-at-step-{frames - 1}.mp4")
     table = (out / "results.md").read_text()
     assert "| ptl |" in table and "| scratch |" in table and "hold pose" in table
     # the caption says what was evaluated and whether each agent beats the hold pose
     assert table.startswith("Evaluation on PTL-Baoding-Small-v0: 1 deterministic episodes")
-    for name in ("ptl", "scratch"):
-        assert f"- {name}: beats the hold pose" in table or f"- {name}: does not beat" in table
+    for name, verdict in verdicts.items():  # in the summary printed and in the caption
+        assert f"{name}: {verdict} the hold pose" in printed
+        assert f"- {name}: {verdict} the hold pose" in table
     assert "one seed: no spread over seeds" in table and "higher is better" in table
     for run in ("source", "ptl", "scratch"):
         assert list((out / run).glob("events.out.tfevents.*")), run

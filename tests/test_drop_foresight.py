@@ -13,6 +13,7 @@ from test_refit_probe import load_script
 
 from ptl_agents import PTLAgent
 from ptl_agents.drop_risk import drop_labels, steps_to_drop
+from ptl_agents.evaluation import policy_episodes
 from ptl_agents.fitting import successor_index
 
 
@@ -28,8 +29,9 @@ def test_steps_to_drop_counts_down_to_a_termination_only():
     left = steps_to_drop(done, trajectory)
     np.testing.assert_array_equal(left[trajectory == 0], [3, 2, 1, 0])
     np.testing.assert_array_equal(left[trajectory == 1], [-1, -1, -1])
-    # the classifier's labels are the steps within the lookahead of a termination
-    np.testing.assert_array_equal(drop_labels(done, trajectory, 2), (left >= 0) & (left < 2))
+    # the classifier's labels are the steps within the lookahead of a termination: the
+    # last two of trajectory 0 (its 3rd and 4th steps), none of the truncated one
+    np.testing.assert_array_equal(drop_labels(done, trajectory, 2), [0, 0, 0, 0, 1, 0, 1])
 
 
 def test_auc_is_a_rank_probability_with_ties_counted_half(probe):
@@ -77,6 +79,31 @@ def test_the_probe_fits_a_classifier_for_an_agent_without_one(probe, tmp_path):
             probe.main([str(tmp_path), *bad])
 
 
+class _StateRecorder:
+    """The agent as a policy that keeps every real state it was asked to act in."""
+
+    def __init__(self, agent: PTLAgent) -> None:
+        self.agent, self.policy, self.states = agent, agent.policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        self.states.append(np.asarray(obs, dtype=np.float32).reshape(-1))
+        return self.agent.predict(obs, state=state, episode_start=episode_start,
+                                  deterministic=deterministic)  # fmt: skip
+
+
+def _replayed_states(agent: PTLAgent, n_episodes: int) -> tuple[list, list[np.ndarray]]:
+    """The agent's evaluation episodes (seed 0) again, with each one's real states."""
+    recorder = _StateRecorder(agent)
+    episodes, _, _ = policy_episodes(recorder, "PTL-Baoding-Big-v0", n_episodes, 0)
+    ends = np.cumsum([e.length for e in episodes])
+    return episodes, np.split(np.stack(recorder.states), ends[:-1])
+
+
+def _risk(agent: PTLAgent, states: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        return agent.policy.drop_risk(torch.as_tensor(states)).numpy()
+
+
 def test_evaluation_episodes_record_the_risk_of_every_real_state(probe):
     env = gym.make("PTL-Baoding-Big-v0")
     agent = PTLAgent("MPCPolicy", env, seed=0, **tiny(collection={"n_random_rollouts": 6}))
@@ -84,10 +111,16 @@ def test_evaluation_episodes_record_the_risk_of_every_real_state(probe):
     agent.fit_drop_risk(20, lookahead=2)
     rows = probe.episode_foresight(agent, "PTL-Baoding-Big-v0", 2, 0, threshold=0.5)
     assert [r["episode"] for r in rows] == [0, 1]
-    for row in rows:
-        assert 1 <= row["length"] <= 100 and row["dropped"] == (row["length"] < 100)
-        assert 0 <= row["flagged_steps"] <= row["length"] and 0 <= row["max_risk"] <= 1
-        assert (row["first_flagged_step"] == -1) == (row["flagged_steps"] == 0)
+    # the same two episodes replayed: the rows are theirs, the risk that of their states
+    episodes, states = _replayed_states(agent, 2)
+    for row, episode, seen in zip(rows, episodes, states, strict=True):
+        assert (row["length"], row["dropped"]) == (episode.length, episode.dropped)
+        assert row["reward"] == episode.total_reward and row["dropped"] == (row["length"] < 100)
+        risk = _risk(agent, seen)  # all the states at once, not one a step
+        flagged = np.flatnonzero(risk > 0.5)
+        assert row["max_risk"] == pytest.approx(float(risk.max()), abs=1e-6)
+        assert row["flagged_steps"] == flagged.size
+        assert row["first_flagged_step"] == (int(flagged[0]) if flagged.size else -1)
     summary = probe.episode_summary(rows)
     assert summary["episodes"] == 2 and summary["drops"] == sum(r["dropped"] for r in rows)
     assert summary["drop_free_fraction"] == 1 - summary["drops"] / 2
@@ -174,11 +207,23 @@ def test_replayed_drops_score_the_candidates_of_their_last_states(probe, tmp_pat
                                  n_candidates=8, threads=1)  # fmt: skip
     # every dropped episode replayed to the same length (else it raises), its last 3 states
     assert len(rows) == sum(min(3, e["length"]) for e in dropped)
+    _, states = _replayed_states(agent, 2)
+    for episode in dropped:
+        mine = [r for r in rows if r["episode"] == episode["episode"]]
+        length = episode["length"]
+        assert sorted(r["steps_before_drop"] for r in mine) == list(range(1, min(3, length) + 1))
+        for row in mine:  # the classifier's risk of the state k steps before the drop
+            state = states[episode["episode"]][length - row["steps_before_drop"]]
+            assert row["risk"] == pytest.approx(float(_risk(agent, state[None])[0]), abs=1e-6)
     for row in rows:
-        assert 1 <= row["steps_before_drop"] <= 3
-        for share in ("true_safe", "model_safe", "model_top_tenth_drops",
-                      "model_plan_drops", "true_plan_drops"):  # fmt: skip
-            assert 0.0 <= row[share] <= 1.0
+        # shares of the 8 candidates; the best tenth (one candidate) and each plan drop or not
+        for share in ("true_safe", "model_safe"):
+            assert (8 * row[share]).is_integer() and 0 <= 8 * row[share] <= 8, row
+        for outcome in ("model_top_tenth_drops", "model_plan_drops", "true_plan_drops"):
+            assert row[outcome] in (0.0, 1.0), row  # a guard: one outcome, not a share
+        # the model's best candidate is one of the 8 the simulator drops or keeps
+        if row["true_safe"] in (0.0, 1.0):
+            assert row["model_top_tenth_drops"] == 1.0 - row["true_safe"], row
     summary = probe.recovery_summary(rows)
     assert [r["steps_before_drop"] for r in summary] == sorted({r["steps_before_drop"]
                                                                  for r in rows})  # fmt: skip

@@ -150,7 +150,14 @@ def test_a_trained_agent_gets_a_drop_risk_afterwards_and_its_model_is_untouched(
         torch.testing.assert_close(value, model_before[key])
     torch.testing.assert_close(agent.policy.predicted_returns(obs, actions), without)
     risk = agent.policy.drop_risk(torch.zeros(4))
-    assert 0 < risk < 1
+    # fitted to the buffer's real drops, the classes balanced: the states its terminating
+    # steps (lookahead 1) led to rate above even odds on average, the others below
+    data = agent.replay_buffer.transitions()
+    labels = drop_labels(data["done"], data["trajectory"], 1).astype(bool)
+    with torch.no_grad():
+        seen = agent.policy.drop_risk(torch.as_tensor(data["next_obs"], dtype=torch.float32))
+    assert labels.any() and not labels.all()
+    assert seen[labels].mean() > 0.5 > seen[~labels].mean(), (seen, labels)
     assert torch.all(agent.policy.predicted_returns(obs, actions, drop_risk_weight=0.5) < without)
 
     assert agent.experimental.drop_risk_classifier is True  # saved with the agent now

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from ptl_agents import PTLAgent
@@ -25,7 +26,10 @@ def test_rows_aggregate_over_seeds_and_include_the_hold_pose(tmp_path):
                            n_episodes=1, label="tiny")  # fmt: skip
     assert [r["label"] for r in rows] == ["tiny", "hold pose (zero action)"]
     assert rows[0]["seeds"] == 2 and rows[1]["seeds"] == 1
-    assert rows[0]["datapoints"] == 12 and rows[0]["training_time_min"] > 0
+    assert rows[0]["datapoints"] == 12
+    # the seeds' mean training time, the saved one's read back from its file
+    minutes = [agent.training_seconds / 60 for agent in agents]
+    assert min(minutes) > 0 and rows[0]["training_time_min"] == pytest.approx(np.mean(minutes))
     hold = rows[1]
     # the hold pose never drops the balls and does not rotate them
     assert hold["drop_free_fraction"] == 1.0 and abs(hold["rotation_progress"]) < 0.05

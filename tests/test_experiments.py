@@ -13,7 +13,7 @@ from ptl_agents import pretrained as pre
 from ptl_agents.cells import source_for
 from ptl_agents.competence import _competence_sentence, time_to_competence
 from ptl_agents.presets import TINY, evaluation_planner, get_preset, with_settings
-from ptl_agents.run_folders import _flat_paths
+from ptl_agents.run_folders import _flat_paths, read_progress
 
 
 def progress(drop_free, rotation, episodes=6, steps_per_iteration=600, minutes=0.5):
@@ -131,8 +131,15 @@ def test_tables_under_one_folder_share_cells_and_train_no_source(source_run, tmp
     with pytest.raises(ValueError, match="was evaluated with evaluation_planner=None"):
         ex.run_experiment("table1", safer, out, seeds=1, workers=2, rows=[5], use_ray=False,
                           source=source_run, log=lambda _: None)  # fmt: skip
-    assert table1[0]["end_steps"] > 0 and np.isfinite(table1[0]["end_minutes"])
-    assert table1[0]["episodes"] == 1 and np.isfinite(table1[0]["reward_episode_std"])
+    # the budget the cell used: its training log's last row, which its agent ended just
+    # after (the step that stopped it)
+    logged = read_progress(cell)
+    assert table1[0]["end_steps"] == logged["time/total_timesteps"][-1] > 0
+    assert table1[0]["end_minutes"] == logged["time/training_minutes"][-1] > 0
+    agent = PTLAgent.load(cell / "agent.zip", device="cpu")
+    assert 0 <= agent.num_timesteps - table1[0]["end_steps"] <= 1
+    # one seed of one episode: no spread over the episodes
+    assert table1[0]["episodes"] == 1 and table1[0]["reward_episode_std"] == 0.0
 
 
 def test_an_unknown_source_stops_before_anything_is_written(tmp_path):

@@ -70,10 +70,6 @@ def test_predicted_returns_are_the_rewards_the_env_pays():
 
 
 def test_a_target_lead_scores_the_simulated_balls_against_the_led_targets():
-    import functools
-
-    from ptl_agents.planners import rollout_returns
-
     # under small random actions the balls fall behind the targets, which go on
     env, rng = _advanced_env("PTL-Baoding-Big-v0", steps=16)
     task = env.unwrapped.task
@@ -84,9 +80,19 @@ def test_a_target_lead_scores_the_simulated_balls_against_the_led_targets():
     candidates = torch.as_tensor(rng.uniform(-0.2, 0.2, (1, 4, 3, 24)), dtype=torch.float64)
     exact = GroundTruthPolicy(env, horizon=3, n_samples=4, n_threads=1)
     led = GroundTruthPolicy(env, horizon=3, n_samples=4, n_threads=1, target_lead=0.5)
-    expected = rollout_returns(exact.dynamics, task.reward_fn, obs, candidates, 1,
-                               task.drop_penalty,
-                               functools.partial(task.known_target_states, lead=0.5))  # fmt: skip
+    # by hand: the simulator's states along each candidate with their targets put 0.5 rad
+    # ahead of where the balls had turned at the start, moving on at the task's pace and
+    # placed with each state's wrist; eq. 8 of those states summed, each step after a
+    # drop charged the drop penalty instead (one candidate drops a ball)
+    states = env.unwrapped.simulate(candidates[0].numpy(), n_threads=1)  # (4, 3, 40)
+    phase = float(task.ball_pair_phase(obs[0])) + task.sign * 0.5
+    states[..., 36:40] = task.targets_xy(phase + task.phase_step(np.arange(1, 4)),
+                                         states[..., 0:2])  # fmt: skip
+    rewards, dropped = task.reward_fn(None, None, states)
+    after_a_drop = np.cumsum(dropped, axis=-1) - dropped > 0
+    assert after_a_drop.any() and not after_a_drop.all()
+    per_step = np.where(after_a_drop, -task.drop_penalty, rewards)
+    expected = torch.as_tensor(per_step.sum(axis=-1))[None]
     torch.testing.assert_close(led.predicted_returns(obs, candidates), expected)
     led_returns, _ = led.returns_and_drops(obs, candidates)  # the noisy oracle's path too
     torch.testing.assert_close(led_returns, expected)
@@ -118,7 +124,8 @@ def test_return_noise_degrades_the_ranking_reproducibly():
     again, _ = noisy(0.3)
     assert torch.equal(small, again)  # seeded
     assert not torch.equal(noisy(0.3, seed=1)[0], small)  # another seed, other noise
-    assert torch.isfinite(noisy(0.3, seed=2**32 - 1)[0]).all()  # any seed SB3 may pass
+    largest, _ = noisy(0.3, seed=2**32 - 1)  # any seed SB3 may pass: its own noise, repeatable
+    assert torch.equal(largest, noisy(0.3, seed=2**32 - 1)[0]) and not torch.equal(largest, small)
     second_call, ranks = noisy(0.3, calls=2)
     assert not torch.equal(second_call, small) and len(ranks) == 2  # fresh noise each call
     large, large_ranks = noisy(3.0)
@@ -335,15 +342,25 @@ def test_noisy_oracle_example_records_and_resumes_its_rank_correlations(
                "--return-noise", "1.5", "--output", str(output)]  # fmt: skip
     monkeypatch.setattr(sys, "argv", [*command, "--episodes", "1"])
     example.main()
+    first = output.read_text().splitlines()
     monkeypatch.setattr(sys, "argv", [*command, "--episodes", "2"])
     example.main()  # resumes: runs episode 1 only, keeps episode 0's line as it was
-    lines = [json.loads(text) for text in output.read_text().splitlines()]
+    text = output.read_text().splitlines()
+    assert text[:2] == first
+    lines = [json.loads(line) for line in text]
     assert lines[0]["settings"]["return_noise"] == 1.5
     assert len(lines) == 3 and all(0.0 < line["rank_correlation"] < 1.0 for line in lines[1:])
-    assert all(0.0 <= line["top_tenth_overlap"] <= 1.0 for line in lines[1:])
+    for line in lines[1:]:  # of 8 candidates the top tenth is one: the share of the
+        # episode's steps at which the noisy oracle's best was the true best
+        hits = line["top_tenth_overlap"] * line["length"]
+        assert hits == pytest.approx(round(hits), abs=1e-9) and 0 <= round(hits) <= line["length"]
     out = capsys.readouterr().out
     assert out.count("episode 0:") == 1 and "episode 1:" in out
-    assert "ground truth, return noise 1.5 (rank correlation" in out
+    # the table's label averages both episodes' lines, the kept one too
+    means = {key: np.mean([line[key] for line in lines[1:]])
+             for key in ("rank_correlation", "top_tenth_overlap")}  # fmt: skip
+    assert (f"ground truth, return noise 1.5 (rank correlation {means['rank_correlation']:.2f}"
+            in out and f"top tenth {means['top_tenth_overlap']:.2f}" in out)  # fmt: skip
     monkeypatch.setattr(sys, "argv", [*command[:-4], "--return-noise", "-1", "--episodes", "1"])
     with pytest.raises(SystemExit):
         example.main()

@@ -56,8 +56,24 @@ def check_points(rows: list[dict[str, str]], row: str, minutes: float, every: fl
                                                                  abs=0.02)  # fmt: skip
             assert float(p["eval_seconds"]) > 0
             assert int(p["episodes"]) == 2
-            assert np.isfinite(float(p["reward"]))
-            assert 0.0 <= float(p["drop_free_fraction"]) <= 1.0
+            # the share of the point's 2 episodes that kept the balls
+            drop_free = float(p["drop_free_fraction"])
+            assert (2 * drop_free).is_integer() and 0.0 <= drop_free <= 1.0, drop_free
+
+
+def check_final_point(bench: types.ModuleType, rows: list[dict[str, str]], row: str,
+                      run: pathlib.Path) -> None:  # fmt: skip
+    """A row's final point is the evaluation of the agent its run saved at the end: the
+    same deterministic episodes again give the same numbers."""
+    from ptl_agents.evaluation import EVAL_RESET_NOISE
+    from ptl_agents.ptl import PTLAgent
+
+    final = [r for r in rows if r["row"] == row][-1]
+    agent = PTLAgent.load(run / "agent.zip")
+    assert int(final["env_steps"]) == agent.num_timesteps
+    again = bench.evaluate(agent, "PTL-Baoding-Big-v0", int(final["episodes"]), EVAL_RESET_NOISE)
+    for metric in ("reward", "mean_final_score", "drop_free_fraction", "rotation_progress"):
+        assert float(final[metric]) == pytest.approx(again[metric], rel=1e-9), metric
 
 
 def test_targets(bench: types.ModuleType) -> None:
@@ -73,6 +89,7 @@ def test_curve_table_plot_and_rerun(bench: types.ModuleType, tmp_path: pathlib.P
     columns, rows = read_csv(tmp_path / "points.csv")
     assert all(c in columns for c in EXPECTED_COLUMNS), columns
     check_points(rows, "preset", 0.1, 0.05)
+    check_final_point(bench, rows, "preset", tmp_path / "preset" / "seed0")
     assert [r["label"] for r in table] == ["preset (tiny)", "hold pose (zero action)"]
     markdown = (tmp_path / "results.md").read_text()
     assert "| hold pose (zero action) | 1 |" in markdown
@@ -110,6 +127,7 @@ def test_ablation_rows(bench: types.ModuleType, tmp_path: pathlib.Path,
     _, points = read_csv(tmp_path / "points.csv")
     for row in ("preset", "fewer_samples"):
         check_points(points, row, 0.06, 0.03)
+        check_final_point(bench, points, row, tmp_path / row / "seed0")
     labels = [r["label"] for r in table]
     assert labels == ["preset (tiny)", "fewer_samples", "hold pose (zero action)",
                       "ground truth (simulator as model)"]  # fmt: skip
@@ -216,18 +234,24 @@ def test_a_budget_in_env_steps(bench: types.ModuleType, tmp_path: pathlib.Path) 
     # Each point counts the training rollouts that ended since the one before; the
     # counts survive the checkpoint between segments: together they are the buffer's
     # trajectories that ended in a drop or the time limit (the tiny preset restarts
-    # none; the rollout that the resume cut short is no finished rollout).
+    # none; a resumed segment goes on with the rollout the checkpoint stopped in, so
+    # no stored rollout was cut short).
     run = tmp_path / "preset" / "seed0"
     arrays = np.load(run / "replay_buffer.npz")
     last = arrays["traj/start"] + arrays["traj/length"] - 1
     done = (arrays["array/dones"][last, 0] > 0) | (arrays["array/timeouts"][last, 0] > 0)
     ended = arrays["array/_traj_complete"] & arrays["array/_traj_valid"] & done
-    assert (arrays["array/_traj_complete"] & ~done).sum() == 1  # the cut one
+    assert (arrays["array/_traj_complete"] & ~done).sum() == 0  # none cut by a resume
     counts = [int(p["train_rollouts"]) for p in longer]
     assert all(n > 0 for n in counts) and sum(counts) == int(ended.sum())
     lengths = [float(p["train_length_mean"]) * n for p, n in zip(longer, counts, strict=True)]
     assert sum(lengths) == pytest.approx(float(arrays["traj/length"][ended].sum()))
-    assert all(0.0 <= float(p["train_drop_free_fraction"]) <= 1.0 for p in longer)
+    # and the drop-free ones among them those that ended in no termination (SB3's dones
+    # mark the time-limit ends too, its timeouts those alone)
+    kept = [float(p["train_drop_free_fraction"]) * n for p, n in zip(longer, counts, strict=True)]
+    dropped = (arrays["array/dones"][last, 0] > 0) & ~(arrays["array/timeouts"][last, 0] > 0)
+    assert dropped[ended].any() and not dropped[ended].all()  # the case has both kinds
+    assert sum(kept) == pytest.approx(float((ended & ~dropped).sum()))
     assert bench.parse_args(["--steps", "50000"]).eval_every_steps == 10_000
     for bad in (["--steps", "0"], ["--steps", "2.5"], ["--steps", "10", "--minutes", "1"],
                 ["--eval-every-steps", "5"]):  # fmt: skip
@@ -240,8 +264,8 @@ def test_points_kept_without_their_checkpoint_report_but_do_not_train_on(
     args = [*TINY, "--steps", "350", "--eval-every-steps", "350", "--output", str(tmp_path)]
     bench.main(args)
     run = tmp_path / "preset" / "seed0"
-    # as kept in benchmarks/results/: the points without the checkpoint and buffer
-    for name in ("agent.zip", "replay_buffer.npz"):
+    # as kept in benchmarks/results/: the points without the checkpoint, buffer and run state
+    for name in ("agent.zip", "replay_buffer.npz", "run_state.pkl"):
         (run / name).unlink()
     kept = (run / "points.json").read_text()
     bench.main(args)  # the same budget: the report is rebuilt from the points

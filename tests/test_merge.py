@@ -82,8 +82,16 @@ def test_a_merged_agent_plans_with_every_member_and_saves_as_a_checkpoint(two_ag
     loaded = PTLAgent.load(tmp_path / "merged.zip", device="cpu")
     torch.testing.assert_close(loaded.policy.dynamics(obs, actions), expected, rtol=1e-5,
                                atol=1e-5)  # fmt: skip
+    # it plans with every member: a candidate's return is the mean over the 4 members,
+    # so the mean of the two agents' own (2 members each)
+    candidates = torch.rand(1, 6, 2, 24) * 2 - 1
+    each = [a.policy.predicted_returns(obs, candidates) for a in agents]
+    torch.testing.assert_close(loaded.policy.predicted_returns(obs, candidates),
+                               (each[0] + each[1]) / 2, rtol=1e-4, atol=1e-3)  # fmt: skip
+    assert not torch.allclose(each[0], each[1], rtol=1e-4, atol=1e-3)  # the members differ
     action, _ = loaded.predict(obs.numpy(), deterministic=True)
     assert action.shape == (1, 24) and np.isfinite(action).all()
+    np.testing.assert_array_equal(action, merged.predict(obs.numpy(), deterministic=True)[0])
     # the caller's agent keeps its own model
     assert agents[0].policy.dynamics.ensemble_size == 2
     merge_agents(agents)

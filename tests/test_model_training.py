@@ -51,6 +51,19 @@ def test_windows_are_cut_at_the_trajectory_end():
             torch.testing.assert_close(obs[rows[t, b]], nxt[rows[t - 1, b]])
 
 
+def _rolled_open_loop_loss(model, start_obs, actions, next_obs, valid):
+    """The multi-step loss by another route: the states the planner's rollout predicts
+    along each window (every member from the true first state, on its own predictions).
+    A step's normalized state-change error is the gap between its predicted and its true
+    next state in units of the state changes' std; each member's mean over the steps
+    inside the windows, summed over the members."""
+    with torch.no_grad():
+        states = model.rollout(start_obs, actions.permute(1, 0, 2)[:, None])  # (H+1, E, B, 1, .)
+    gap = (states[1:, :, :, 0] - next_obs[:, None]) / model.normalizer.delta_std
+    per_step = torch.where(valid[:, None], (gap**2).mean(dim=-1), 0.0)  # (H, E, B)
+    return (per_step.sum(dim=(0, 2)) / valid.sum()).sum()
+
+
 def test_multistep_loss_rolls_each_member_on_its_own_predictions():
     torch.manual_seed(0)
     model = EnsembleDynamics(OBS, ACT, 3, [16])
@@ -59,21 +72,16 @@ def test_multistep_loss_rolls_each_member_on_its_own_predictions():
     succ = torch.as_tensor(successor_index(tid, step))
     start = torch.arange(obs.shape[0])
     rows, valid = transition_windows(succ, start, 4)
+    assert not valid.all() and valid[1:].any()  # windows of several steps, some cut short
     loss = model.multistep_loss(obs[start], act[rows], nxt[rows], valid)
-    # by hand: member by member, window by window
-    norm, total = model.normalizer, torch.zeros(3)
-    with torch.no_grad():
-        for e in range(3):
-            for b in range(obs.shape[0]):
-                state = obs[b]
-                for t in range(4):
-                    if not valid[t, b]:
-                        break
-                    pred = model.normalized_delta(state[None], act[rows[t, b]][None])[e, 0]
-                    target = norm.normalize_delta(nxt[rows[t, b]] - state)
-                    total[e] += ((pred - target) ** 2).mean()
-                    state = state + norm.denormalize_delta(pred)
-    torch.testing.assert_close(loss, (total / valid.sum()).sum(), rtol=1e-5, atol=1e-6)
+    expected = _rolled_open_loop_loss(model, obs[start], act[rows], nxt[rows], valid)
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    # not the loss of one step from each true state, which the later steps would be
+    # if the members were not rolled on their own predictions
+    restarted = sum(model.loss(obs[rows[t][valid[t]]], act[rows[t][valid[t]]],
+                               nxt[rows[t][valid[t]]]) * valid[t].sum()
+                    for t in range(4)) / valid.sum()  # fmt: skip
+    assert not torch.allclose(loss, restarted, rtol=1e-3)
     # one step is eq. 7's loss
     one = model.multistep_loss(obs, act[None], nxt[None], torch.ones(1, obs.shape[0], dtype=bool))
     torch.testing.assert_close(one, model.loss(obs, act, nxt))
@@ -85,11 +93,16 @@ def test_multistep_loss_works_for_progressive_models():
     obs, act, nxt, tid, step = _trajectories([5, 4])
     source.normalizer.fit(obs, act, nxt)
     model = ProgressiveDynamics(source, "ptl")
+    model.normalizer.fit(obs, act, nxt)
     succ = torch.as_tensor(successor_index(tid, step))
     rows, valid = transition_windows(succ, torch.arange(obs.shape[0]), 3)
     loss = model.multistep_loss(obs, act[rows], nxt[rows], valid)
-    loss.backward()
-    assert torch.isfinite(loss) and loss > 0
+    # the progressive model's own open-loop predictions, source column and links included
+    expected = _rolled_open_loop_loss(model, obs, act[rows], nxt[rows], valid)
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    loss.backward()  # the gradient trains the target column, never the frozen source
+    assert all(p.grad is None for p in model.source.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.trainable_parameters())
 
 
 def _fit(horizon, noise=0.01, seed=0):

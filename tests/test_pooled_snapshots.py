@@ -9,7 +9,7 @@ import pathlib
 import pytest
 
 from ptl_agents import config as cfg
-from ptl_agents.competence import is_competent, task_of
+from ptl_agents.competence import HELD_OUT_COMPETENCE, is_competent, task_of
 from ptl_agents.runs import train_run
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -39,7 +39,7 @@ def test_the_cube_bar_needs_the_goal_and_the_balls_bar_the_rotation():
         task_of("CartPole-v1")
 
 
-def test_pooled_snapshots_are_merged_scored_and_reported(bench, tmp_path):
+def test_pooled_snapshots_are_merged_scored_and_reported(bench, tmp_path, monkeypatch):
     folder = tmp_path / "run"
     # snapshots at multiples of 0.6 s of each run's training time, for 3 s
     overrides = ["total_timesteps=100000", "minutes=0.05", "snapshot_minutes=0.01"]
@@ -52,8 +52,26 @@ def test_pooled_snapshots_are_merged_scored_and_reported(bench, tmp_path):
     bench.main(["evaluate", str(folder), "--env", CUBE, "--episodes", "1", "--single"])
     done = json.loads((folder / "pooled-evaluations-2000-part0of1.json").read_text())
     assert {f"pooled/{first}/2000/1", f"seed0/{first}/2000/1", "hold pose/2000/1"} <= set(done)
-    assert all(isinstance(row.get("competent", False), bool) for row in done.values())
+    hold = done.pop("hold pose/2000/1")
+    assert "competent" not in hold and len(done) == 3 * len(minutes)  # pooled and each seed
+    for key, row in done.items():  # the cube's bar: drop-free, the goal, above the hold pose
+        expected = (row["drop_free_fraction"] >= 0.8 and row["success_rate_score"] >= 0.5
+                    and row["reward"] > hold["reward"])  # fmt: skip
+        assert row["competent"] is expected, (key, row, hold)
+    # a bar every point clears (any drop-free fraction, and a hold pose below any
+    # reward): each point is competent then, so the verdict is seen both ways
+    monkeypatch.setitem(HELD_OUT_COMPETENCE, "cube", {"drop_free_fraction": 0.0})
+    (folder / "pooled-evaluations-2001-part0of1.json").write_text(
+        json.dumps({"hold pose/2001/1": {**hold, "reward": -1e12}})
+    )  # fmt: skip
+    bench.main(["evaluate", str(folder), "--env", CUBE, "--episodes", "1", "--eval-seed", "2001"])
+    lenient = json.loads((folder / "pooled-evaluations-2001-part0of1.json").read_text())
+    assert [row["competent"] for key, row in lenient.items() if not key.startswith("hold")] == [
+        True
+    ] * len(minutes)  # fmt: skip
     bench.main(["report", str(folder), "--env", CUBE])
     table = (folder / "pooled-results.md").read_text()
     assert f"| pooled | 2000 (1) | {first} |" in table and "| hold pose |" in table
+    pooled = done[f"pooled/{first}/2000/1"]
+    assert f"{pooled['drop_free_fraction']:.2f} | {pooled['competent']} |" in table
     assert (folder / "pooled-curves.png").stat().st_size > 0

@@ -8,7 +8,6 @@ from test_pddm_fidelity import _DropsAfter, tiny
 
 from ptl_agents import PTLAgent
 from ptl_agents.config import ConfigError, agent_kwargs, resolve
-from ptl_agents.drop_risk import drop_labels
 from ptl_agents.fitting import fit_dynamics, successor_index
 from ptl_agents.models import EnsembleDynamics
 
@@ -32,12 +31,14 @@ def _fitted_normalizer_model(obs, act, nxt, members: int = 2) -> EnsembleDynamic
 def test_weighted_loss_is_each_members_weighted_mean_over_rows():
     obs, act, nxt = _batch(12)
     model = _fitted_normalizer_model(obs, act, nxt, members=3)
-    weight = torch.linspace(0.5, 4.0, 12)
-    target = model.normalizer.normalize_delta(nxt - obs)
+    weight = torch.tensor([1.0, 3.0, 2.0, 1.0, 4.0, 1.0, 2.0, 1.0, 3.0, 1.0, 1.0, 2.0])
     with torch.no_grad():
-        per_row = ((model.normalized_delta(obs, act) - target) ** 2).mean(dim=-1)  # (E, B)
-        expected = ((per_row * weight).sum(dim=1) / weight.sum()).sum()
+        # a whole-number weight counts its row that many times: eq. 7 of the rows repeated
+        repeated = [x.repeat_interleave(weight.long(), dim=0) for x in (obs, act, nxt)]
+        expected = model.loss(*repeated)
         torch.testing.assert_close(model.loss(obs, act, nxt, weight), expected)
+        # a weighted mean: only the weights' ratios count
+        torch.testing.assert_close(model.loss(obs, act, nxt, 0.25 * weight), expected)
         # all alike is eq. 7, whatever the common weight
         torch.testing.assert_close(model.loss(obs, act, nxt, torch.full((12,), 3.0)),
                                    model.loss(obs, act, nxt))  # fmt: skip
@@ -131,12 +132,18 @@ def test_agent_weighs_the_steps_before_its_real_drops(tmp_path):
     agent.learn(total_timesteps=40)
     data = agent.replay_buffer.transitions()
     mask = np.ones(data["done"].shape[0], dtype=bool)
-    mask[::2] = False
-    soon = drop_labels(data["done"], data["trajectory"], 3)[mask]
-    assert 0 < soon.mean() < 1
+    mask[::3] = False  # rows left out, at every phase of the trajectories
+    # by the trajectories' ends: a step is among the last 3 of a trajectory that dropped
+    ids, trajectory, step = np.unique(data["trajectory"]), data["trajectory"], data["step"]
+    length = {t: int((trajectory == t).sum()) for t in ids}
+    dropped = {t for t in ids if data["done"][(trajectory == t) & (step == length[t] - 1)].any()}
+    soon = np.array(
+        [t in dropped and s >= length[t] - 3 for t, s in zip(trajectory, step, strict=True)]
+    )[mask]
+    assert 0 < soon.mean() < 1  # the case has both kinds
     weight = agent._pre_drop_weights(data, mask, 2 * int(mask.sum())).numpy()
     # one weight per row, repeated for a symmetry image in the same order
-    np.testing.assert_array_equal(weight, np.tile(np.where(soon == 1, 5.0, 1.0), 2))
+    np.testing.assert_array_equal(weight, np.tile(np.where(soon, 5.0, 1.0), 2))
     agent.save(tmp_path / "agent.zip")
     assert PTLAgent.load(tmp_path / "agent.zip").experimental.pre_drop_weight == 5.0
 

@@ -5,6 +5,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from ptl_agents import PTLAgent
 from ptl_agents import pretrained as pre
@@ -155,6 +156,23 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
 
 
+def _plans_with_its_model(agent: PTLAgent, obs: np.ndarray) -> np.ndarray:
+    """The deterministic action is the first step of the plan MPPI settled on, and its
+    model (with the evaluation scoring) rates that plan above holding still and above
+    each of 20 random sequences."""
+    action, plan = agent.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, plan[0, 0])
+    policy = agent.policy
+    generator = torch.Generator().manual_seed(0)
+    random = torch.rand(1, 20, *plan.shape[1:], generator=generator) * 2 - 1
+    candidates = torch.cat([torch.as_tensor(plan)[:, None], torch.zeros_like(random[:, :1]),
+                            random], dim=1)  # fmt: skip
+    obs_t = torch.as_tensor(obs, dtype=torch.float32)[None]
+    returns = policy.predicted_returns(obs_t, candidates, **policy.evaluation_scoring())[0]
+    assert returns[0] > returns[1:].max(), returns
+    return action
+
+
 def test_the_shipped_baoding_agent_loads_plans_and_is_hash_checked(tmp_path):
     import shutil
 
@@ -163,7 +181,7 @@ def test_the_shipped_baoding_agent_loads_plans_and_is_hash_checked(tmp_path):
     agent = pre.load_pretrained("baoding-big", env=env)
     assert agent.model_settings.net_arch == (250, 250)
     obs, _ = env.reset(seed=0)
-    action, _ = agent.predict(obs, deterministic=True)
+    action = _plans_with_its_model(agent, obs)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
     # a copy with one byte changed in its buffer is refused, naming the file
     copy = tmp_path / "copy"
@@ -211,7 +229,13 @@ def test_the_shipped_source_is_the_pooled_agent_and_transfers_with_its_data():
     selected = target.transfer_config["selected_source_trajectories"]
     assert selected == round(0.1 * entry.training["buffer"]["trajectories"])
     target.learn(total_timesteps=10)
+    # its frozen source column is the shipped model, all 6 members, after training too
+    source = pre.load_pretrained("baoding-big").policy.dynamics
     obs, _ = env.reset(seed=0)
+    obs_t = torch.as_tensor(obs, dtype=torch.float32)[None]
+    actions = torch.rand(1, 24) * 2 - 1
+    torch.testing.assert_close(target.policy.dynamics.source(obs_t, actions),
+                               source(obs_t, actions))  # fmt: skip
     action, _ = target.predict(obs, deterministic=True)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
 
@@ -225,5 +249,5 @@ def test_the_shipped_transferred_agent_loads_as_a_progressive_model_and_plans():
     assert dynamics.source.ensemble_size == dynamics.ensemble_size == 3
     assert not any(p.requires_grad for p in dynamics.source.parameters())  # frozen column
     obs, _ = env.reset(seed=0)
-    action, _ = agent.predict(obs, deterministic=True)
+    action = _plans_with_its_model(agent, obs)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()

@@ -40,11 +40,6 @@ def add_trajectory(buffer, reward, score=0.0, step=0.0, length=2, tag=0.0, state
         )  # fmt: skip
 
 
-def paper_pv(reward, score, state_td, lambda1=0.4):
-    reward, score, state_td = map(np.asarray, (reward, score, state_td))
-    return (lambda1 * reward + (1 - lambda1) * score) * np.exp(-state_td)
-
-
 # --- StateTD and priority values ---------------------------------------------------------
 def test_state_td_is_mean_squared_hand_change_over_steps():
     obs4 = spaces.Box(-np.inf, np.inf, (4,), np.float32)
@@ -111,22 +106,25 @@ def test_paper_priority_values_follow_eq1_and_missing_scores_count_as_zero():
         add_trajectory(buffer, r, sc, st, length=4)
     add_trajectory(buffer, -6.0, score=None, step=0.5, length=2)  # no score in the infos
     assert np.isnan(buffer.trajectory_summaries()["mean_final_score"][3])
-    expected = paper_pv(rewards + [-6.0], scores + [0.0], [0.25, 1.0, 0.0, 0.25], lambda1=0.7)
+    # by hand: (0.7 R + 0.3 S) exp(-StateTD), StateTD the square of the per-step move
+    expected = [(-8.4 + 0.075) * np.exp(-0.25), (21.0 + 0.0375) * np.exp(-1.0),
+                -0.35 + 0.225, -4.2 * np.exp(-0.25)]  # fmt: skip
     np.testing.assert_allclose(buffer.priority_values(), expected, rtol=1e-12)
 
 
 def test_standardized_priority_values_follow_the_documented_formula():
     buffer = make(priority_formula="standardized", lambda1=0.3)
-    rewards = np.array([-10.0, -20.0, -30.0, -15.0])
-    scores = np.array([0.125, 0.375, 0.25, np.nan])  # the last env gave no score
+    rewards = np.array([-10.0, -30.0, -10.0, -30.0])  # z-scores 1, -1, 1, -1
+    scores = np.array([0.375, 0.125, 0.25, np.nan])  # z-scores sqrt(1.5), -sqrt(1.5), 0
     tds = np.array([0.0, 0.25, 4.0, 1.0])
     for r, sc, td in zip(rewards, scores, tds, strict=True):
         add_trajectory(buffer, r, None if np.isnan(sc) else sc, np.sqrt(td), length=3)
-    z_r = (rewards - rewards.mean()) / rewards.std()
-    known = scores[:3]
-    z_s = np.append((known - known.mean()) / known.std(), 0.0)  # a missing score is average
-    c = 0.3 * z_r + 0.7 * z_s
-    expected = (c - c.min() + 1e-6) * np.exp(-tds)
+    # by hand: C = 0.3 z(R) + 0.7 z(S), a missing score counting as average (z = 0), is
+    # 0.3 + a, -(0.3 + a), 0.3, -0.3 with a = 0.7 sqrt(1.5); shifted so that the least
+    # is 1e-6, times exp(-StateTD)
+    a = 0.7 * np.sqrt(1.5)
+    expected = [0.6 + 2 * a + 1e-6, 1e-6 * np.exp(-0.25), (0.6 + a + 1e-6) * np.exp(-4.0),
+                (a + 1e-6) * np.exp(-1.0)]  # fmt: skip
     np.testing.assert_allclose(buffer.priority_values(), expected, rtol=1e-9)
     assert (buffer.priority_values() > 0).all()
 

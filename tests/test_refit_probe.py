@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from ptl_agents import PTLAgent
+from ptl_agents.evaluation import EVAL_RESET_NOISE, EVAL_SEED, evaluate_policy_row
 from ptl_agents.ground_truth import rank_correlation, top_overlap
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -61,19 +62,44 @@ def test_rows_members_and_files(
                       "hold pose (zero action)"]  # fmt: skip
     run_agent = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
     assert rows[0]["members"] == run_agent.policy.dynamics.ensemble_size
+    models = [run_agent]
     for row, members in zip(rows[1:3], (2, 3), strict=True):
         saved = PTLAgent.load(tmp_path / f"members{members}" / "agent.zip", env=gym.make(ENV_ID))
         assert saved.policy.dynamics.ensemble_size == members == row["members"]
         assert saved.num_timesteps == run_agent.num_timesteps  # the same data, not more
         assert row["fit_seconds"] > 0
-        assert 0.0 <= row["drop_free_fraction"] <= 1.0
+        # the row's evaluation is the saved fit's: its 2 deterministic episodes again
+        again = evaluate_policy_row(saved, ENV_ID, 2, EVAL_SEED, "", EVAL_RESET_NOISE)
+        for metric in ("reward", "drop_free_fraction", "rotation_progress"):
+            assert row[metric] == pytest.approx(again[metric], rel=1e-9), metric
+        models.append(saved)
+    # each model's eq. 7 on the run buffer's held-out trajectories (every tenth), here
+    # from its predicted next states: the gap to the true ones in units of the state
+    # changes' std, averaged over members, rows and coordinates
+    run_agent.load_replay_buffer(run_folder / "replay_buffer.npz")
+    data = run_agent.replay_buffer.transitions()
+    held_out = data["trajectory"] % 10 == 9
+    assert held_out.any() and not held_out.all()
+    obs, action, next_obs = (torch.as_tensor(data[k][held_out], dtype=torch.float32)
+                             for k in ("obs", "action", "next_obs"))  # fmt: skip
+    for row, model in zip(rows[:3], models, strict=True):
+        dynamics = model.policy.dynamics
+        with torch.no_grad():
+            gap = (dynamics(obs, action) - next_obs) / dynamics.normalizer.delta_std
+        assert row["validation_loss"] == pytest.approx(float((gap**2).mean()), rel=1e-4)
     # a fresh fit is another model of the same data, so its held-out loss differs
     losses = [r["validation_loss"] for r in rows[:3]]
-    assert all(np.isfinite(losses)) and min(losses) >= 0, losses
     assert losses[1] != losses[0]
-    for row in rows[:3]:
-        assert -1.0 <= row["rank_correlation"] <= 1.0
-        assert 0.0 <= row["top_tenth_overlap"] <= 1.0
+    # each row ranks with its own model, whatever is ranked beside it: the models ranked
+    # in the other order give each the same measures; a top tenth of 20 candidates is 2,
+    # so its overlap over 3 states is a whole number of sixths
+    env = gym.make(ENV_ID, reset_noise_scale=EVAL_RESET_NOISE)
+    reordered = probe.ranking_scores(run_agent, models[::-1], env, 3, 20, EVAL_SEED, 1, 5)
+    for row, score in zip(rows[:3], reordered[::-1], strict=True):
+        assert score and all(row[key] == pytest.approx(v, rel=1e-9) for key, v in score.items())
+        sixths = 6 * row["top_tenth_overlap"]
+        assert sixths == pytest.approx(round(sixths)) and 0 <= round(sixths) <= 6, row
+        assert -1.0 <= row["rank_correlation"] <= 1.0  # a guard: a correlation
     assert "rank_correlation" not in rows[3]  # the hold pose ranks nothing
     with open(tmp_path / "results.csv", newline="") as f:
         table = list(csv.DictReader(f))
@@ -182,21 +208,42 @@ class ExactScorer:
         return self._oracle.predicted_returns(obs, actions)
 
 
+class NegatedScorer(ExactScorer):
+    """An 'agent' that ranks the simulator's returns the other way round."""
+
+    def predicted_returns(self, obs: torch.Tensor, actions: torch.Tensor, **_: object):
+        return -super().predicted_returns(obs, actions)
+
+
 def test_ranking_scores(probe: types.ModuleType, run_folder: pathlib.Path) -> None:
     driver = PTLAgent.load(run_folder / "agent.zip", env=gym.make(ENV_ID))
     env = gym.make(ENV_ID, reset_noise_scale=0.02)
     exact = ExactScorer(env, driver.policy.horizon)
-    scores = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1, every=2)
+    negated = NegatedScorer(env, driver.policy.horizon)
+    scores = probe.ranking_scores(driver, [exact, driver, negated], env, 4, 20, seed=3,
+                                  threads=1, every=2)  # fmt: skip
     assert scores[0]["rank_correlation"] == pytest.approx(1.0)
     assert scores[0]["top_tenth_overlap"] == 1.0
     assert scores[0]["step_error"] == pytest.approx(0.0, abs=1e-9)  # MPPI acts as on the truth
     assert scores[1]["step_error"] > 0.0  # the model's scores move the plan elsewhere
-    assert -1.0 <= scores[1]["step_error_persistence"] <= 1.0
     assert "step_error_persistence" not in scores[0]  # no error, nothing to persist
-    assert all(0.0 <= score["top_tenth_drops"] <= 1.0 for score in scores)
-    # the tiny model knows little: it ranks worse than the truth, within the measures' range
-    assert -1.0 <= scores[1]["rank_correlation"] < 1.0
-    assert 0.0 <= scores[1]["top_tenth_overlap"] <= 1.0
+    # the truth the other way round: the opposite order, its best tenth the truth's worst
+    assert scores[2]["rank_correlation"] == pytest.approx(-1.0)
+    assert scores[2]["top_tenth_overlap"] == 0.0 and scores[2]["step_error"] > 0.0
+    # a drop costs more than any step's reward, so the truth's best tenth (2 of 20)
+    # drops only where its worst does; each is a whole number of eighths over 4 states
+    eighths = [8 * score["top_tenth_drops"] for score in scores]
+    assert all(n == pytest.approx(round(n)) and 0 <= round(n) <= 8 for n in eighths), eighths
+    assert scores[0]["top_tenth_drops"] <= scores[2]["top_tenth_drops"]
+    # the model's measures are its own, whatever is ranked beside it
+    alone = probe.ranking_scores(driver, [driver], env, 4, 20, seed=3, threads=1, every=2)[0]
+    assert alone and all(scores[1][key] == pytest.approx(v, rel=1e-9) for key, v in alone.items())
+    assert -1.0 <= scores[1]["step_error_persistence"] <= 1.0  # a guard: a mean cosine
+    # the tiny model knows little: it ranks worse than the truth, better than its opposite
+    assert scores[2]["rank_correlation"] < scores[1]["rank_correlation"] < 1.0
+    assert (8 * scores[1]["top_tenth_overlap"]) == pytest.approx(
+        round(8 * scores[1]["top_tenth_overlap"])
+    )  # fmt: skip
     # other candidates (narrower than the tiny preset's sigma 0.9) at the same states:
     # the truth still ranks exactly, the model's measures change
     narrow = probe.ranking_scores(driver, [exact, driver], env, 4, 20, seed=3, threads=1,

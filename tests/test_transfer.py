@@ -52,7 +52,11 @@ def test_source_column_is_frozen_and_alphas_learn(method):
     if alphas is not None:
         assert isinstance(model.alphas, torch.nn.Parameter)
         assert not torch.allclose(model.alphas.detach(), alphas)  # the alphas train
-        assert ((alphas >= 0) & (alphas <= 1)).all()  # drawn from U(0, 1)
+        assert ((alphas >= 0) & (alphas <= 1)).all()  # drawn from U(0, 1):
+        torch.manual_seed(5)
+        draws = torch.cat([ProgressiveDynamics(source, method).alphas.detach() for _ in range(100)])
+        assert draws.min() < 0.05 and draws.max() > 0.95  # spread over the unit interval
+        assert abs(float(draws.mean()) - 0.5) < 0.06 and abs(float(draws.var()) - 1 / 12) < 0.02
     # the source copy is independent of the original
     pairs = zip(model.source.parameters(), source.parameters(), strict=True)
     assert not any(p is q for p, q in pairs)
