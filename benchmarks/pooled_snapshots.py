@@ -35,16 +35,17 @@ GROUND_TRUTH = {
 }  # fmt: skip
 
 
-def _minutes(folder: pathlib.Path) -> dict[float, list[pathlib.Path]]:
-    """Each minute that every seed has a snapshot of, with the seeds' snapshots."""
+def _minutes(folder: pathlib.Path) -> dict[float, dict[str, pathlib.Path]]:
+    """Each minute that every seed has a snapshot of, with the seeds' snapshots by the
+    name of the seed's folder (``seed6``)."""
     from ptl_agents.run_callbacks import snapshot_files
 
     seeds = sorted(p for p in folder.glob("seed*") if (p / "snapshots").is_dir())
     if not seeds:
         raise SystemExit(f"{folder} holds no seed*/snapshots/: train with snapshot_minutes")
-    per_seed = [dict(snapshot_files(seed)) for seed in seeds]
-    common = set.intersection(*(set(s) for s in per_seed))
-    return {m: [s[m] for s in per_seed] for m in sorted(common)}
+    per_seed = {seed.name: dict(snapshot_files(seed)) for seed in seeds}
+    common = set.intersection(*(set(s) for s in per_seed.values()))
+    return {m: {name: s[m] for name, s in per_seed.items()} for m in sorted(common)}
 
 
 def _line(key: str, row: dict[str, Any]) -> str:
@@ -73,14 +74,13 @@ def evaluate(args: argparse.Namespace) -> None:
     chosen = [(m, s) for m, s in _minutes(args.folder).items()
               if not (args.every and round(m) % args.every)]  # fmt: skip
     for minutes, snapshots in chosen[index::count]:
-        agents = {"pooled": None, **({f"seed{k}": s for k, s in enumerate(snapshots)}
-                                     if args.single else {})}  # fmt: skip
+        agents = {"pooled": None, **(snapshots if args.single else {})}
         for label, agent in agents.items():
             key = f"{label}/{minutes:g}/{args.eval_seed}/{args.episodes}"
             if key in done:
                 continue
             if agent is None:
-                agent = merge_agents(snapshots)
+                agent = merge_agents(list(snapshots.values()))
             row = evaluate_agents([agent], args.env, args.episodes, args.eval_seed,
                                   label=f"{label} {minutes:g} min",
                                   include_hold_pose=False)[0]  # fmt: skip
