@@ -57,6 +57,7 @@ def _line(key: str, row: dict[str, Any]) -> str:
 def evaluate(args: argparse.Namespace) -> None:
     import torch
 
+    import ptl_gym  # noqa: F401  (registers the env ids)
     from ptl_agents.checkpoints import merge_agents
     from ptl_agents.competence import is_competent
     from ptl_agents.evaluation import evaluate_agents, hold_pose_row
