@@ -251,3 +251,33 @@ def test_the_shipped_transferred_agent_loads_as_a_progressive_model_and_plans():
     obs, _ = env.reset(seed=0)
     action = _plans_with_its_model(agent, obs)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
+
+
+def test_the_shipped_cube_agent_loads_and_plans_with_the_cubes_narrow_noise():
+    entry = pre.read_registry()["cube-big"]
+    assert entry.env_id == "PTL-Cube-Big-v0"
+    env = gym.make("PTL-Cube-Big-v0")
+    agent = pre.load_pretrained("cube-big", env=env)
+    assert agent.model_settings.ensemble_size == 6  # two runs pooled
+    assert agent.evaluation_planner.kwargs["sigma"] == 0.15
+    assert agent.evaluation_planner.target_lead is None
+    obs, _ = env.reset(seed=0)
+    action, plan = agent.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, plan[0, 0])
+    # its model rates the first plan (no warm start yet) above holding still
+    candidates = torch.stack([torch.as_tensor(plan), torch.zeros(plan.shape)], dim=1)
+    obs_t = torch.as_tensor(obs, dtype=torch.float32)[None]
+    scoring = agent.policy.evaluation_scoring()
+    planned, held = agent.policy.predicted_returns(obs_t, candidates, **scoring)[0]
+    assert planned > held
+    kept = entry.training["buffer"]
+    assert 0 < kept["steps"] <= kept["of_steps"] and set(pre.pretrained_files("cube-big")) == {
+        "agent",
+        "buffer",
+    }
+
+
+def test_the_shipped_agents_fit_the_package_data_budget():
+    """Every shipped file together stays under 40 MB (10**6 bytes each)."""
+    total = sum(p.stat().st_size for p in pre.PRETRAINED_DIR.rglob("*") if p.is_file())
+    assert total < 40 * 10**6, f"{total:,} bytes"
