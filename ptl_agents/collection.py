@@ -26,6 +26,28 @@ from ptl_agents.metrics import (
 )
 
 
+def describe_action_noise(noise: Any) -> tuple[float, float] | None:
+    """``(std, correlation)`` of a noise that ``collection.action_noise`` and
+    ``experimental.action_noise_correlation`` build (zero-mean Gaussian, or the
+    Ornstein-Uhlenbeck process with dt 1), else None (an ActionNoise of one's own)."""
+    if isinstance(noise, VectorizedActionNoise):
+        noise = noise.base_noise
+    if isinstance(noise, OrnsteinUhlenbeckActionNoise):
+        sigma = np.asarray(noise._sigma, dtype=float)
+        if noise._dt != 1.0 or np.any(noise._mu != 0) or sigma.size == 0:
+            return None
+        rho = 1.0 - float(noise._theta)
+        if not 0 < rho < 1 or np.any(sigma != sigma.flat[0]):
+            return None
+        std = float(sigma.flat[0]) / math.sqrt(1.0 - rho**2)
+        return float(f"{std:.12g}"), float(f"{rho:.12g}")
+    if type(noise) is NormalActionNoise:
+        sigma = np.asarray(noise._sigma, dtype=float)
+        if sigma.size and not np.any(noise._mu != 0) and np.all(sigma == sigma.flat[0]):
+            return float(sigma.flat[0]), 0.0
+    return None
+
+
 class RolloutCollection:
     """Collecting rollouts (mixed into :class:`~ptl_agents.PTLAgent`)."""
 

@@ -15,6 +15,28 @@ from typing import Any
 
 from ptl_agents.settings_checks import SettingsError
 
+#: :class:`~ptl_agents.PTLAgent`'s attributes of the flat settings of before the groups,
+#: read from an old checkpoint (the agent's own copies of the policy's ``planner``, ``horizon``,
+#: ``n_samples`` and ``ensemble_size`` are dropped: the policy's are the settings).
+FLAT_AGENT_ATTRIBUTES = (
+    "planner", "horizon", "n_samples", "ensemble_size", "n_epochs", "n_initial_epochs",
+    "max_gradient_steps", "reinitialize_model", "refit_every", "refit_epochs",
+    "shrink_perturb_every", "shrink_perturb_mix", "n_random_rollouts",
+    "random_rollout_length", "rollouts_per_iteration", "random_phase_in_steps",
+    "random_steps_per_iteration", "pre_drop_restarts", "pre_drop_lookback",
+    "pre_drop_restart_steps", "pre_drop_restart_noise", "symmetry_augmentation",
+    "train_noise", "loss_horizon", "member_batches", "pre_drop_weight", "normalizer_update",
+    "known_targets", "exploration_kwargs",
+)  # fmt: skip
+FLAT_POLICY_COPIES = ("planner", "horizon", "n_samples", "ensemble_size")
+#: The policy keywords of the flat settings, and MPCPolicy's defaults of then where
+#: they differed from the agent's (a checkpoint without the key was built with it).
+FLAT_POLICY_KEYS = (
+    "ensemble_size", "net_arch", "planner", "horizon", "n_samples", "planner_kwargs",
+    "weight_init", "risk_aversion", "drop_risk_weight", "drop_risk_lookahead",
+    "drop_risk_classifier", "drop_margin", "target_lead", "deterministic_planning",
+)  # fmt: skip
+FLAT_POLICY_DEFAULTS = {"weight_init": "torch"}
 #: Each flat :class:`~ptl_agents.PTLAgent` keyword (and CLI key) of before the groups ->
 #: its dotted path now. :func:`regroup` reads old checkpoints, registry entries and
 #: saved configs through it; the CLI names the new path for an old key.
@@ -146,6 +168,10 @@ def flat_key_error(key: str) -> str | None:
 
 
 __all__ = [
+    "FLAT_AGENT_ATTRIBUTES",
+    "FLAT_POLICY_COPIES",
+    "FLAT_POLICY_DEFAULTS",
+    "FLAT_POLICY_KEYS",
     "FLAT_EVALUATION_KEYS",
     "FLAT_KEYS",
     "REMOVED",

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import time
 from typing import Any
 
@@ -21,9 +20,6 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.noise import (
     ActionNoise,
-    NormalActionNoise,
-    OrnsteinUhlenbeckActionNoise,
-    VectorizedActionNoise,
 )
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -36,10 +32,16 @@ from ptl_agents.checkpoints import (
     check_checkpoint,
     merge_agents,
 )
-from ptl_agents.collection import RolloutCollection
+from ptl_agents.collection import RolloutCollection, describe_action_noise
 from ptl_agents.experimental import PLANNING_FIELDS, ExperimentalSettings
 from ptl_agents.exploration import VelocityExploration
 from ptl_agents.fitting import ModelFitting
+from ptl_agents.legacy_settings import (
+    FLAT_AGENT_ATTRIBUTES,
+    FLAT_POLICY_COPIES,
+    FLAT_POLICY_DEFAULTS,
+    FLAT_POLICY_KEYS,
+)
 from ptl_agents.metrics import (
     EpisodeMetrics,
     EpisodeTotals,
@@ -64,54 +66,10 @@ from ptl_agents.settings import (
 )
 from ptl_agents.transfer import ProgressiveTransfer
 
-#: The agent's attributes of the flat settings of before the groups, read from an old
-#: checkpoint (the agent's own copies of the policy's ``planner``, ``horizon``,
-#: ``n_samples`` and ``ensemble_size`` are dropped: the policy's are the settings).
-_FLAT_ATTRIBUTES = (
-    "planner", "horizon", "n_samples", "ensemble_size", "n_epochs", "n_initial_epochs",
-    "max_gradient_steps", "reinitialize_model", "refit_every", "refit_epochs",
-    "shrink_perturb_every", "shrink_perturb_mix", "n_random_rollouts",
-    "random_rollout_length", "rollouts_per_iteration", "random_phase_in_steps",
-    "random_steps_per_iteration", "pre_drop_restarts", "pre_drop_lookback",
-    "pre_drop_restart_steps", "pre_drop_restart_noise", "symmetry_augmentation",
-    "train_noise", "loss_horizon", "member_batches", "pre_drop_weight", "normalizer_update",
-    "known_targets", "exploration_kwargs",
-)  # fmt: skip
-_POLICY_COPIES = ("planner", "horizon", "n_samples", "ensemble_size")
-#: The policy keywords of the flat settings, and MPCPolicy's defaults of then where
-#: they differed from the agent's (a checkpoint without the key was built with it).
-_FLAT_POLICY_KEYS = (
-    "ensemble_size", "net_arch", "planner", "horizon", "n_samples", "planner_kwargs",
-    "weight_init", "risk_aversion", "drop_risk_weight", "drop_risk_lookahead",
-    "drop_risk_classifier", "drop_margin", "target_lead", "deterministic_planning",
-)  # fmt: skip
-_FLAT_POLICY_DEFAULTS = {"weight_init": "torch"}
 #: The agent's attributes that hold its settings; a checkpoint saves them as plain
 #: values under ``grouped_settings`` instead (see :meth:`PTLAgent.save`).
 _SETTINGS_ATTRIBUTES = ("model_settings", "fitting", "planner_settings", "evaluation_planner",
                         "collection", "experimental", "termination_penalty")  # fmt: skip
-
-
-def describe_action_noise(noise: Any) -> tuple[float, float] | None:
-    """``(std, correlation)`` of a noise that ``collection.action_noise`` and
-    ``experimental.action_noise_correlation`` build (zero-mean Gaussian, or the
-    Ornstein-Uhlenbeck process with dt 1), else None (an ActionNoise of one's own)."""
-    if isinstance(noise, VectorizedActionNoise):
-        noise = noise.base_noise
-    if isinstance(noise, OrnsteinUhlenbeckActionNoise):
-        sigma = np.asarray(noise._sigma, dtype=float)
-        if noise._dt != 1.0 or np.any(noise._mu != 0) or sigma.size == 0:
-            return None
-        rho = 1.0 - float(noise._theta)
-        if not 0 < rho < 1 or np.any(sigma != sigma.flat[0]):
-            return None
-        std = float(sigma.flat[0]) / math.sqrt(1.0 - rho**2)
-        return float(f"{std:.12g}"), float(f"{rho:.12g}")
-    if type(noise) is NormalActionNoise:
-        sigma = np.asarray(noise._sigma, dtype=float)
-        if sigma.size and not np.any(noise._mu != 0) and np.all(sigma == sigma.flat[0]):
-            return float(sigma.flat[0]), 0.0
-    return None
 
 
 class PTLAgent(  # the concepts' parts, each in its module, then SB3's algorithm
@@ -308,12 +266,12 @@ class PTLAgent(  # the concepts' parts, each in its module, then SB3's algorithm
             return  # built here (the policy's planner is a group's dict), not loaded
         # a checkpoint of the flat settings: the policy's planner was its kind's name
         removed = tuple(REMOVED)  # read too: set to another value than theirs, refused
-        flat = {k: self.__dict__.pop(k) for k in (*_FLAT_ATTRIBUTES, *removed)
+        flat = {k: self.__dict__.pop(k) for k in (*FLAT_AGENT_ATTRIBUTES, *removed)
                 if k in self.__dict__}  # fmt: skip
-        flat_policy = {k: pk.pop(k) for k in (*_FLAT_POLICY_KEYS, *removed) if k in pk}
-        for key in _POLICY_COPIES:
+        flat_policy = {k: pk.pop(k) for k in (*FLAT_POLICY_KEYS, *removed) if k in pk}
+        for key in FLAT_POLICY_COPIES:
             flat.pop(key, None)
-        flat_policy = {**_FLAT_POLICY_DEFAULTS, **flat_policy}
+        flat_policy = {**FLAT_POLICY_DEFAULTS, **flat_policy}
         grouped = regroup({**flat, **flat_policy})
         described = describe_action_noise(self.action_noise)
         if described is not None:  # the noise object stays as loaded (its state too)
