@@ -17,6 +17,27 @@ from ptl_agents.presets import TINY
 from ptl_agents.snapshot_evaluation import competence_summary
 
 
+def tiny_source(folder: pathlib.Path) -> pathlib.Path:
+    """A run folder of a tiny Baoding-Big agent and its buffer, to transfer from."""
+    source = folder / "source_run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
+    agent.learn(total_timesteps=30)
+    agent.save(source / "agent.zip")
+    agent.save_replay_buffer(source / "replay_buffer.npz")
+    return source
+
+
+def tiny_competence_config(folder: pathlib.Path, minutes: float) -> dict:
+    """The competence preset with tiny networks and planners, ``minutes`` a row and a
+    snapshot every 0.6 s (its YAML written into ``folder``)."""
+    tiny = folder / "tiny.yaml"
+    tiny.write_text(yaml.safe_dump({**TINY, "evaluation_planner": None,
+                                    "collection": {**TINY["collection"], "action_noise": 0.0,
+                                                   "pre_drop_restarts": 0}}))  # fmt: skip
+    return cfg.resolve("cpu_competence", tiny, ["eval_episodes=1", f"minutes={minutes}",
+                                                "snapshot_minutes=0.01"])  # fmt: skip
+
+
 def test_competence_lasts_only_when_the_next_snapshot_is_competent_too():
     assert lasting_competence([(10, False), (20, True), (30, True), (40, False)]) == 20
     assert lasting_competence([(30, True), (10, True), (20, False)]) is None  # order by minutes
@@ -41,19 +62,9 @@ def test_the_summary_gives_each_seeds_minutes_and_steps_and_the_mean():
 
 
 def test_a_wall_clock_table_scores_every_snapshot_and_resumes_without_rescoring(tmp_path):
-    source = tmp_path / "source_run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
-    agent.learn(total_timesteps=30)
-    agent.save(source / "agent.zip")
-    agent.save_replay_buffer(source / "replay_buffer.npz")
-    # the competence preset with tiny networks and planners: 3 s a row, a snapshot
-    # every 0.6 s, each scored on the protocol's 20 held-out episodes
-    tiny = tmp_path / "tiny.yaml"
-    tiny.write_text(yaml.safe_dump({**TINY, "evaluation_planner": None,
-                                    "collection": {**TINY["collection"], "action_noise": 0.0,
-                                                   "pre_drop_restarts": 0}}))  # fmt: skip
-    config = cfg.resolve("cpu_competence", tiny, ["eval_episodes=1", "minutes=0.05",
-                                                  "snapshot_minutes=0.01"])  # fmt: skip
+    source = tiny_source(tmp_path)
+    # 3 s a row, a snapshot every 0.6 s, each scored on the protocol's 20 held-out episodes
+    config = tiny_competence_config(tmp_path, 0.05)
     out = tmp_path / "tables"
     ex.run_experiment("table1", config, out, seeds=1, workers=2, rows=[0, 5], use_ray=False,
                       source=source, log=lambda _: None)  # fmt: skip
@@ -97,19 +108,10 @@ def test_the_competence_preset_is_the_float32_source_recipe_from_the_shipped_sou
 def test_a_finished_wall_clock_cell_asked_for_more_minutes_trains_on(tmp_path):
     from ptl_agents.cells import DONE_FILE, cell_finished, cell_folder, run_cell
 
-    source = tmp_path / "source_run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
-    agent.learn(total_timesteps=30)
-    agent.save(source / "agent.zip")
-    agent.save_replay_buffer(source / "replay_buffer.npz")
-    tiny = tmp_path / "tiny.yaml"
-    tiny.write_text(yaml.safe_dump({**TINY, "evaluation_planner": None,
-                                    "collection": {**TINY["collection"], "action_noise": 0.0,
-                                                   "pre_drop_restarts": 0}}))  # fmt: skip
+    source = tiny_source(tmp_path)
 
     def config(minutes: float) -> dict:
-        return cfg.resolve("cpu_competence", tiny, ["eval_episodes=1", f"minutes={minutes}",
-                                                    "snapshot_minutes=0.01"])  # fmt: skip
+        return tiny_competence_config(tmp_path, minutes)
 
     experiment = tables.EXPERIMENTS["table1"]
     folder = cell_folder(tmp_path, experiment, experiment.rows[0], 0, "cpu_competence")
