@@ -33,7 +33,7 @@ from ptl_agents.cells import (
     source_for,
     write_json,
 )
-from ptl_agents.competence import competence_lines
+from ptl_agents.competence import competence_lines, task_of
 from ptl_agents.evaluation import COLUMNS, format_table
 from ptl_agents.run_folders import read_progress
 from ptl_agents.tables import (
@@ -41,6 +41,7 @@ from ptl_agents.tables import (
     EXPERIMENTS,
     ITERATION_SCALE,
     PAPER_COLUMNS,
+    WALL_CLOCK_TASK,
     Experiment,
     Row,
     scaled,
@@ -132,6 +133,13 @@ def run_experiment(
             f"change them with minutes=M (and snapshot_minutes=S), or use another preset"
         )
     experiment = EXPERIMENTS[name]
+    recipe_task = WALL_CLOCK_TASK.get(config["preset"])
+    if recipe_task is not None and recipe_task != task_of(experiment.source_env):
+        fitting = [p for p, task in WALL_CLOCK_TASK.items() if task != recipe_task]
+        raise ValueError(
+            f"preset {config['preset']} is the {recipe_task} recipe; {name} is a "
+            f"{task_of(experiment.source_env)} table: use --preset {' or '.join(fitting)}"
+        )
     chosen = source_for(experiment, config, source)  # before anything is written
     root = pathlib.Path(output)
     root.mkdir(parents=True, exist_ok=True)

@@ -168,6 +168,11 @@ CPU_TRANSFER: dict[str, Any] = copy.deepcopy(CPU)
 #: :data:`ptl_agents.tables.WALL_CLOCK_PROTOCOL`).
 CPU_COMPETENCE: dict[str, Any] = copy.deepcopy(CPU_FLOAT32)
 
+#: The ``cpu_cube`` agent under the same wall-clock protocol, for the cube's table:
+#: ``ptl experiment table3 --preset cpu_cube_competence`` transfers from the shipped
+#: ``cube-big`` (trained with ``cpu_cube``) to Cube-Small.
+CPU_CUBE_COMPETENCE: dict[str, Any] = copy.deepcopy(CPU_CUBE)
+
 #: For tests and CI: tiny networks and few samples; runs in seconds, learns nothing.
 TINY: dict[str, Any] = with_settings(
     PAPER,
@@ -184,6 +189,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": CPU,
     "cpu_transfer": CPU_TRANSFER,
     "cpu_competence": CPU_COMPETENCE,
+    "cpu_cube_competence": CPU_CUBE_COMPETENCE,
     "cpu_cube": CPU_CUBE,
     "cpu_float32": CPU_FLOAT32,
     "tiny": TINY,
@@ -196,6 +202,7 @@ TOTAL_TIMESTEPS: dict[str, int] = {
     "cpu_transfer": 30 * 30 + 5 * 6 * 100,
     # an upper bound: the protocol's wall-clock minutes end the run
     "cpu_competence": 10**8,
+    "cpu_cube_competence": 10**8,
     "cpu_cube": 30 * 30 + 150 * 6 * 100,
     "cpu_float32": 30 * 30 + 150 * 6 * 100,
     "paper": 100 * 30 + 300 * 30 * 100,

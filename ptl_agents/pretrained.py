@@ -169,6 +169,34 @@ def _as_json(agent: PTLAgent) -> dict[str, Any]:
     return json.loads(json.dumps(settings))
 
 
+def without_optimizer_state(agent_zip: str | pathlib.Path,
+                            destination: str | pathlib.Path) -> None:  # fmt: skip
+    """Write a copy of an SB3 agent zip whose optimizer holds no per-parameter state.
+
+    The optimizer's hyperparameters and parameter groups stay, so the copy loads as
+    the original does; ``learn()`` on it starts Adam's moments afresh. Every other
+    member of the zip is copied byte for byte.
+    """
+    import io
+    import zipfile
+
+    import torch
+
+    with (
+        zipfile.ZipFile(agent_zip) as source,
+        zipfile.ZipFile(destination, "w", compression=zipfile.ZIP_DEFLATED) as copy,
+    ):
+        for item in source.infolist():
+            content = source.read(item)
+            if item.filename == "policy.optimizer.pth":
+                state = torch.load(io.BytesIO(content), map_location="cpu", weights_only=True)
+                state["state"] = {}
+                stream = io.BytesIO()
+                torch.save(state, stream)
+                content = stream.getvalue()
+            copy.writestr(item, content)
+
+
 def register(
     name: str,
     run_folder: str | pathlib.Path,
@@ -178,8 +206,13 @@ def register(
     notes: str = "",
     directory: str | pathlib.Path | None = None,
     max_buffer_steps: int | None = None,
+    keep_optimizer: bool = False,
 ) -> PretrainedAgent:
     """Copy a run folder's ``agent.zip`` and its replay buffer in and record them.
+
+    The agent is copied without its optimizer's moments unless ``keep_optimizer``
+    (:func:`without_optimizer_state`): they are most of a progressive agent's zip, and
+    neither planning nor a transfer (which builds its own optimizer) reads them.
 
     The buffer is written compact (float16 observations and actions, compressed; see
     :meth:`~ptl_agents.buffers.TrajectoryReplayBuffer.save_arrays`) and, with
@@ -215,14 +248,18 @@ def register(
     new_buffer = target / f".replay_buffer.{os.getpid()}.npz"
     new_agent = target / f".agent.{os.getpid()}.zip"
     buffer.save_arrays(new_buffer, compact=True)
-    shutil.copyfile(run_folder / "agent.zip", new_agent)
+    if keep_optimizer:
+        shutil.copyfile(run_folder / "agent.zip", new_agent)
+    else:
+        without_optimizer_state(run_folder / "agent.zip", new_agent)
     os.replace(new_buffer, target / "replay_buffer.npz")
     os.replace(new_agent, target / "agent.zip")
     training = {**training, "buffer": {
         "steps": int(buffer.size()), "trajectories": len(buffer.valid_trajectory_ids()),
         "of_steps": int(all_steps), "of_trajectories": int(all_trajectories),
         "kept": "the most recent whole trajectories" if max_buffer_steps else "all",
-        "storage": "float16 observations and actions, compressed npz"}}  # fmt: skip
+        "storage": "float16 observations and actions, compressed npz"},
+        "optimizer": "kept" if keep_optimizer else "not shipped"}  # fmt: skip
     files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
     digests = {role: _digest(root / relative) for role, relative in files.items()}
     entry = PretrainedAgent(name, env_id, files, digests, training, evaluation, notes,
@@ -248,6 +285,8 @@ def main(argv: list[str] | None = None) -> None:
     add.add_argument("--notes", default="")
     add.add_argument("--max-buffer-steps", type=int, default=None,
                      help="keep only the most recent whole trajectories that fit")  # fmt: skip
+    add.add_argument("--keep-optimizer", action="store_true",
+                     help="ship the optimizer's moments too (the zip is then larger)")  # fmt: skip
     args = parser.parse_args(argv)
     from ptl_agents.ptl import PTLAgent
 
@@ -263,6 +302,7 @@ def main(argv: list[str] | None = None) -> None:
         rows,
         args.notes,
         max_buffer_steps=args.max_buffer_steps,
+        keep_optimizer=args.keep_optimizer,
     )
     print(f"registered {entry.name}: {entry.files}")
 

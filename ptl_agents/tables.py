@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 #: Iterations of the paper's rows are multiplied by this per preset (at least 1).
 #: The cpu variants scale as cpu does.
 ITERATION_SCALE = {"paper": 1.0, "cpu": 0.1, "cpu_cube": 0.1, "cpu_float32": 0.1,
-                   "cpu_competence": 0.1, "quick": 0.02, "tiny": 0.01}  # fmt: skip
+                   "cpu_competence": 0.1, "cpu_cube_competence": 0.1, "quick": 0.02,
+                   "tiny": 0.01}  # fmt: skip
 #: Presets under which every row gets the same MPC iterations, so the same target
 #: budget of steps (the paper gives scratch 6x the transfer rows' iterations).
 EQUAL_ITERATIONS = {"cpu_transfer": 5}
@@ -23,13 +24,14 @@ EQUAL_ITERATIONS = {"cpu_transfer": 5}
 #: snapshot every ``snapshot_minutes`` and is judged afterwards by its snapshots on
 #: ``episodes`` held-out episodes (``eval_seed``): time to competence, the paper's
 #: headline. A config's own ``minutes`` or ``snapshot_minutes`` replace these.
-WALL_CLOCK_PROTOCOL = {
-    "cpu_competence": {"minutes": 120.0, "snapshot_minutes": 10.0, "episodes": 20,
-                       "eval_seed": 2000},
-}  # fmt: skip
+_TO_COMPETENCE = {"minutes": 120.0, "snapshot_minutes": 10.0, "episodes": 20, "eval_seed": 2000}
+WALL_CLOCK_PROTOCOL = {"cpu_competence": _TO_COMPETENCE, "cpu_cube_competence": _TO_COMPETENCE}
+#: The task (:func:`ptl_agents.competence.task_of`) each wall-clock preset's recipe was
+#: made for: a table of the other task is refused under it.
+WALL_CLOCK_TASK = {"cpu_competence": "baoding", "cpu_cube_competence": "cube"}
 #: The shipped source agent (:mod:`ptl_agents.pretrained`) a table starts from under
 #: an equal-budget or wall-clock preset, instead of training its own source.
-SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big"}
+SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big", "PTL-Cube-Big-v0": "cube-big"}
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
 
 

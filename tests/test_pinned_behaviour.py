@@ -259,6 +259,7 @@ FLAT_CHANGES = {
 
 
 FLAT_CHANGES["cpu_competence"] = FLAT_CHANGES["cpu_float32"]  # a copy of it, added since
+FLAT_CHANGES["cpu_cube_competence"] = FLAT_CHANGES["cpu_cube"]  # a copy of it, added since
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -128,6 +128,45 @@ def test_register_can_keep_only_the_latest_trajectories(tmp_path):
         assert data["array/observations"].dtype == np.float16
 
 
+def _optimizer_state(agent_zip):
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(agent_zip) as archive:
+        optimizer = torch.load(io.BytesIO(archive.read("policy.optimizer.pth")),
+                               weights_only=True)  # fmt: skip
+        return optimizer, archive.read("policy.pth")
+
+
+def test_register_ships_the_agent_without_its_optimizer_moments_and_it_plans_the_same(tmp_path):
+    run = tmp_path / "run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    agent.save(run / "agent.zip")
+    agent.save_replay_buffer(run / "replay_buffer.npz")
+    trained, weights = _optimizer_state(run / "agent.zip")
+    assert len(trained["state"]) > 0  # Adam's moments, which a trained agent has
+    entry = pre.register("lean", run, "PTL-Baoding-Big-v0", {"command": "test"}, [],
+                         directory=tmp_path / "shipped")  # fmt: skip
+    assert entry.training["optimizer"] == "not shipped"
+    shipped_zip = pre.pretrained_files("lean", tmp_path / "shipped")["agent"]
+    shipped, shipped_weights = _optimizer_state(shipped_zip)
+    assert shipped["state"] == {} and shipped["param_groups"] == trained["param_groups"]
+    assert shipped_weights == weights
+    assert shipped_zip.stat().st_size < (run / "agent.zip").stat().st_size
+    observation, _ = gym.make("PTL-Baoding-Big-v0").reset(seed=3)
+    actions = []
+    for path in (run / "agent.zip", shipped_zip):
+        loaded = PTLAgent.load(path, device="cpu")
+        loaded.set_random_seed(5)
+        actions.append(loaded.predict(observation, deterministic=True)[0])
+    np.testing.assert_array_equal(actions[0], actions[1])
+    kept = pre.register("full", run, "PTL-Baoding-Big-v0", {"command": "test"}, [],
+                        directory=tmp_path / "shipped", keep_optimizer=True)  # fmt: skip
+    assert kept.training["optimizer"] == "kept"
+    full_zip = pre.pretrained_files("full", tmp_path / "shipped")["agent"]
+    assert full_zip.read_bytes() == (run / "agent.zip").read_bytes()
+
+
 def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     registry, tmp_path, monkeypatch, capsys
 ):

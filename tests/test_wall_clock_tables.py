@@ -105,6 +105,28 @@ def test_the_competence_preset_is_the_float32_source_recipe_from_the_shipped_sou
     assert source_for(tables.EXPERIMENTS["table1"], resolved) == "baoding-big"
 
 
+def test_the_cube_competence_preset_is_the_cube_recipe_from_the_shipped_cube_source():
+    resolved = cfg.resolve("cpu_cube_competence")
+    assert {k: v for k, v in resolved.items() if k != "preset"} == {
+        k: v for k, v in cfg.resolve("cpu_cube").items() if k != "preset"
+    } | {"total_timesteps": resolved["total_timesteps"]}
+    assert resolved["planner"]["kwargs"]["sigma"] == 0.15
+    assert tables.wall_clock(resolved) == tables.wall_clock(cfg.resolve("cpu_competence"))
+    from ptl_agents.cells import source_for
+
+    assert source_for(tables.EXPERIMENTS["table3"], resolved) == "cube-big"
+
+
+@pytest.mark.parametrize(("preset", "table", "advice"), [
+    ("cpu_competence", "table3", "cpu_cube_competence"),
+    ("cpu_cube_competence", "table1", "cpu_competence"),
+])  # fmt: skip
+def test_a_wall_clock_recipe_is_refused_on_the_other_tasks_table(tmp_path, preset, table, advice):
+    with pytest.raises(ValueError, match=f"use --preset {advice}"):
+        ex.run_experiment(table, cfg.resolve(preset), tmp_path / "out", log=lambda _: None)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_finished_wall_clock_cell_asked_for_more_minutes_trains_on(tmp_path):
     from ptl_agents.cells import DONE_FILE, cell_finished, cell_folder, run_cell
 
