@@ -27,13 +27,6 @@ import os
 import pathlib
 from typing import Any
 
-#: The simulator as the model with the ``cpu`` evaluation planner, by env (the oracle
-#: rows of docs/experiments/cube.md and docs/results.md): the ceiling's level.
-GROUND_TRUTH = {
-    "PTL-Cube-Big-v0": {"reward": -59.8, "drop_free_fraction": 1.0, "success_rate_score": 1.0,
-                        "rotation_progress": float("nan")},
-}  # fmt: skip
-
 
 def _minutes(folder: pathlib.Path) -> dict[float, dict[str, pathlib.Path]]:
     """Each minute that every seed has a snapshot of, with the seeds' snapshots by the
@@ -110,6 +103,8 @@ def report(args: argparse.Namespace) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ptl_agents.competence import GROUND_TRUTH_LEVELS
+
     done: dict[str, Any] = {}
     for part in sorted(args.folder.glob("pooled-evaluations-*.json")):
         done.update(json.loads(part.read_text()))
@@ -150,8 +145,8 @@ def report(args: argparse.Namespace) -> None:
     for axis, (metric, _) in zip(axes[0], METRICS, strict=True):
         for hold in holds.values():
             axis.axhline(hold[metric], color="grey", linestyle="--", label="hold pose")
-        if args.env in GROUND_TRUTH:
-            axis.axhline(GROUND_TRUTH[args.env][metric], color="black", linestyle=":",
+        if args.env in GROUND_TRUTH_LEVELS:
+            axis.axhline(GROUND_TRUTH_LEVELS[args.env][metric], color="black", linestyle=":",
                          label="simulator as the model")  # fmt: skip
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{args.env}: pooled snapshots on held-out episodes")

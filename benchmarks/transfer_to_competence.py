@@ -15,17 +15,22 @@ first competent snapshot whose next one is competent too.
     python benchmarks/transfer_to_competence.py train --rows ptl,scratch --seeds 1
         [--first-seed 1] [--minutes 120] [--snapshot-minutes 10] [--preset cpu_float32]
         [--source baoding-big] [--target PTL-Baoding-Small-v0] [--output DIR]
-    python benchmarks/transfer_to_competence.py evaluate [--every 30] [--episodes 20]
-        [--eval-seed 2000] [--output DIR] [--extra LABEL=AGENT.zip ...] [--rows a,b]
+    python benchmarks/transfer_to_competence.py evaluate [--episodes 20] [--eval-seed 2000]
+        [--workers 2] [--output DIR] [--extra LABEL=AGENT.zip ...] [--rows a,b]
     python benchmarks/transfer_to_competence.py report [--output DIR]
 
 ``--extra`` evaluates agents that train nowhere here (the source zero-shot) on the
-same episodes; ``report`` writes ``results.md`` (every snapshot, each row's time to
-competence) and ``curves.png`` (drop-free, rotation and reward against wall minutes
-and target steps, the hold pose and the ground-truth planner as levels).
+same episodes; ``report`` writes ``results.md`` (each row's time to competence, every
+snapshot) and ``curves.png`` (drop-free, the task's progress measure and reward
+against wall minutes and target steps, the hold pose, the extras and, where measured,
+the ground-truth planner as levels). The cube is judged by its own bar (the goal
+reached in half the episodes instead of the rotation; :mod:`ptl_agents.competence`).
 
 Both steps resume: a killed run continues from its last checkpoint with what is left
-of its minutes, and finished evaluations are kept in ``evaluations.json``.
+of its minutes; each snapshot's score is kept beside it
+(:mod:`ptl_agents.snapshot_evaluation`) and the extras' in
+``evaluations-<seed>x<episodes>.json``. Results recorded before 2026-12-24 were
+scored by an earlier form of this step (``evaluations*.json`` keyed by row/seed/minute).
 """
 
 from __future__ import annotations
@@ -106,56 +111,52 @@ def train(args: argparse.Namespace) -> None:
         print(json.dumps(result))
 
 
+def _cells(output: pathlib.Path, rows: str) -> list[tuple[str, int, pathlib.Path]]:
+    """Every ``(row, seed, run folder)`` under ``output`` with snapshots (``rows``: only
+    these, comma-separated)."""
+    chosen = rows.split(",") if rows else None
+    cells = []
+    for snapshots in sorted(output.glob("*/seed*/snapshots")):
+        folder = snapshots.parent
+        if chosen is None or folder.parent.name in chosen:
+            cells.append((folder.parent.name, int(folder.name.removeprefix("seed")), folder))
+    return cells
+
+
+def _evaluations_file(args: argparse.Namespace) -> pathlib.Path:
+    return args.output / f"evaluations-{args.eval_seed}x{args.episodes}.json"
+
+
 def evaluate(args: argparse.Namespace) -> None:
+    """Every snapshot, side by side (``--workers``), each score kept beside its snapshot
+    (:mod:`ptl_agents.snapshot_evaluation`), then the ``--extra`` agents; all of it,
+    with the hold pose, in ``evaluations-<seed>x<episodes>.json``."""
     import torch
 
     from ptl_agents.competence import is_competent
-    from ptl_agents.evaluation import evaluate_agents, hold_pose_row
-    from ptl_agents.run_callbacks import snapshot_files
+    from ptl_agents.evaluation import evaluate_agents
+    from ptl_agents.snapshot_evaluation import evaluate_cells
 
     torch.set_num_threads(1)
-    # one file per evaluating process, so that two can run side by side (--rows)
-    part = f"-{args.rows.replace(',', '-')}" if args.rows else ""
-    part += f"-from{args.from_minutes:g}" if args.from_minutes else ""
-    path = args.output / EVALUATIONS_FILE.replace(".json", f"{part}.json")
-    done: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
-    key = f"hold pose/{args.eval_seed}/{args.episodes}"
-    if key not in done:
-        done[key] = hold_pose_row(args.target, args.episodes, args.eval_seed)
-    hold = done[key]
-    folders = sorted(p.parent.parent for p in args.output.glob("*/seed*/snapshots/min*.zip"))
-    for folder in dict.fromkeys(folders):
-        row, seed = folder.parent.name, folder.name
-        if args.rows and row not in args.rows.split(","):
-            continue
-        for minutes, snapshot in snapshot_files(folder):
-            if (args.every and round(minutes) % args.every) or minutes < args.from_minutes:
-                continue
-            key = f"{row}/{seed}/{minutes:g}/{args.eval_seed}/{args.episodes}"
-            if key in done:
-                continue
-            result = evaluate_agents([snapshot], args.target, args.episodes, args.eval_seed,
-                                     label=f"{row} {seed} {minutes:g} min",
-                                     include_hold_pose=False)[0]  # fmt: skip
-            result["competent"] = is_competent(result, hold, args.target)
-            done[key] = result
-            _write(path, done)  # a killed evaluation keeps what it finished
-            print(f"{key}: reward {result['reward']:.1f} drop-free "
-                  f"{result['drop_free_fraction']:.2f} rotation "
-                  f"{result['rotation_progress']:.2f} steps {result['datapoints']:.0f}",
-                  flush=True)  # fmt: skip
+    cells = _cells(args.output, args.rows)
+    if not cells:
+        raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/: run the train step")
+    evaluated = evaluate_cells(cells, args.target, args.episodes, args.eval_seed, args.workers)
+    path = _evaluations_file(args)
+    extras = json.loads(path.read_text()).get("extras", {}) if path.exists() else {}
     for text in args.extra:
         label, _, agent = text.partition("=")
-        key = f"{label}/-/0/{args.eval_seed}/{args.episodes}"
-        if key not in done:
-            result = evaluate_agents([agent], args.target, args.episodes, args.eval_seed,
-                                     label=label, include_hold_pose=False)[0]  # fmt: skip
-            result["competent"] = is_competent(result, hold, args.target)
-            done[key] = result
-            print(f"{key}: reward {result['reward']:.1f} drop-free "
-                  f"{result['drop_free_fraction']:.2f} rotation "
-                  f"{result['rotation_progress']:.2f}", flush=True)  # fmt: skip
-    _write(path, done)
+        if label not in extras:
+            row = evaluate_agents([agent], args.target, args.episodes, args.eval_seed,
+                                  label=label, include_hold_pose=False)[0]  # fmt: skip
+            extras[label] = {**row, "competent": is_competent(row, evaluated["hold"],
+                                                              args.target)}  # fmt: skip
+    _write(path, {**evaluated, "extras": extras})
+    for point in evaluated["points"]:
+        print(f"{point['row']} seed {point['seed']} {point['minutes']:g} min: reward "
+              f"{point['reward']:.1f} drop-free {point['drop_free_fraction']:.2f} rotation "
+              f"{point['rotation_progress']:.2f} SR(score) {point['success_rate_score']:.2f} "
+              f"competent {point['competent']}")  # fmt: skip
 
 
 def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
@@ -164,81 +165,35 @@ def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-#: The simulator as the model on PTL-Baoding-Small-v0 (docs/results.md: MPPI N=200,
-#: H=7, PDDM's kappa 20 / sigma 0.9 / beta 0.6, 3 episodes): the ceiling's level.
-GROUND_TRUTH_SMALL = {"reward": -9.0, "drop_free_fraction": 1.0, "rotation_progress": 0.95}
-METRICS = (("drop_free_fraction", "drop-free fraction"), ("rotation_progress", "rotation progress"),
-           ("reward", "mean reward"))  # fmt: skip
-
-
 def report(args: argparse.Namespace) -> None:
-    """``results.md`` and ``curves.png`` from ``evaluations.json``."""
-    import matplotlib
+    """``results.md`` (each row's time to competence, every point, the extra agents)
+    and ``curves.png`` (with the hold pose, the extras and the ground-truth planner)."""
+    from ptl_agents.competence import GROUND_TRUTH_LEVELS
+    from ptl_agents.snapshot_evaluation import competence_report, competence_summary, plot_points
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ptl_agents.competence import lasting_competence
-
-    done: dict[str, Any] = {}
-    for part in sorted(args.output.glob(EVALUATIONS_FILE.replace(".json", "*.json"))):
-        done.update(json.loads(part.read_text()))
-    holds = {k: v for k, v in done.items() if k.startswith("hold pose/")}
-    curves: dict[tuple[str, str], list[tuple[float, dict]]] = {}
-    extras = []
-    for key, row in done.items():
-        if key.startswith("hold pose/"):
-            continue
-        name, seed, minutes, *_ = key.split("/")
-        if seed == "-":
-            extras.append((name, row))
-        else:
-            curves.setdefault((name, seed), []).append((float(minutes), row))
-    lines = ["| row | seed | minutes | target steps | reward | score | drop-free | rotation | "
-             "competent |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for label, row in [*((h["label"], h) for h in holds.values()), *extras]:
-        lines.append(f"| {label} | | 0 | 0 | {row['reward']:.1f} | "
-                     f"{row['mean_final_score']:.3f} | {row['drop_free_fraction']:.2f} | "
-                     f"{row['rotation_progress']:.2f} | {row.get('competent', '')} |")  # fmt: skip
-    summary = [
-        "| row | seed | time to competence (min) | snapshots evaluated |",
-        "|---|---|---|---|",
-    ]
-    for (name, seed), points in sorted(curves.items()):
-        points.sort(key=lambda p: p[0])
-        for minutes, row in points:
-            lines.append(f"| {name} | {seed} | {minutes:g} | {row['datapoints']:.0f} | "
-                         f"{row['reward']:.1f} | {row['mean_final_score']:.3f} | "
-                         f"{row['drop_free_fraction']:.2f} | {row['rotation_progress']:.2f} | "
-                         f"{row['competent']} |")  # fmt: skip
-        reached = lasting_competence([(m, r["competent"]) for m, r in points])
-        summary.append(f"| {name} | {seed} | {'not reached' if reached is None else reached} | "
-                       f"{len(points)} |")  # fmt: skip
-    text = "\n".join(["# Transfer to competence", "", *summary, "", *lines, ""])
+    path = _evaluations_file(args)
+    if not path.exists():
+        raise SystemExit(f"{path} is missing: run the evaluate step first")
+    evaluated = json.loads(path.read_text())
+    extras = evaluated.pop("extras")
+    rows = list(dict.fromkeys(p["row"] for p in evaluated["points"]))
+    summary = competence_summary(evaluated, rows)
+    text = competence_report(f"Transfer to competence on {args.target}", args.target, evaluated,
+                             summary, args.episodes, args.eval_seed)  # fmt: skip
+    text += (
+        "\n| agent, not trained here | reward | mean final score | SR(score) | drop-free "
+        "| rotation | competent |\n|---|---|---|---|---|---|---|\n"
+    )
+    for label, row in extras.items():
+        text += (f"| {label} | {row['reward']:.1f} | {row['mean_final_score']:.3f} | "
+                 f"{row['success_rate_score']:.2f} | {row['drop_free_fraction']:.2f} | "
+                 f"{row['rotation_progress']:.2f} | {row['competent']} |\n")  # fmt: skip
     (args.output / "results.md").write_text(text)
     print(text)
-    fig, axes = plt.subplots(2, len(METRICS), figsize=(5 * len(METRICS), 7.5), squeeze=False)
-    for (name, seed), points in sorted(curves.items()):
-        for column, (x_key, x_label) in enumerate((("minutes", "wall minutes of the run"),
-                                                   ("steps", "target env steps"))):  # fmt: skip
-            for axis, (metric, title) in zip(axes[column], METRICS, strict=True):
-                xs = [m if x_key == "minutes" else r["datapoints"] for m, r in points]
-                axis.plot(xs, [r[metric] for _, r in points], marker="o",
-                          label=f"{name} {seed}")  # fmt: skip
-                axis.set_xlabel(x_label)
-                axis.set_ylabel(title)
-    for axis_row in axes:
-        for axis, (metric, _) in zip(axis_row, METRICS, strict=True):
-            for hold in holds.values():
-                axis.axhline(hold[metric], color="grey", linestyle="--", label="hold pose")
-            axis.axhline(GROUND_TRUTH_SMALL[metric], color="black", linestyle=":",
-                         label="simulator as the model")  # fmt: skip
-            for label, row in extras:
-                axis.axhline(row[metric], color="tab:purple", linestyle="-.", label=label)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"{args.target}: snapshots evaluated on held-out episodes")
-    fig.tight_layout()
-    fig.savefig(args.output / "curves.png", dpi=110)
+    levels = dict(extras)
+    if args.target in GROUND_TRUTH_LEVELS:
+        levels["simulator as the model"] = GROUND_TRUTH_LEVELS[args.target]
+    plot_points(evaluated, args.target, args.output / "curves.png", levels)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -260,16 +215,14 @@ def main(argv: list[str] | None = None) -> None:
     trainer.add_argument("--source-buffer", default=None)
     trainer.add_argument("--workers", type=int, default=None)
     trainer.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    for name in ("evaluate", "report"):
+        step = sub.choices[name]
+        step.add_argument("--episodes", type=int, default=20)
+        step.add_argument("--eval-seed", type=int, default=2000)
     evaluator = sub.choices["evaluate"]
-    evaluator.add_argument("--episodes", type=int, default=20)
     evaluator.add_argument("--rows", default="", help="evaluate only these rows' snapshots")
-    evaluator.add_argument("--from-minutes", type=float, default=0.0,
-                           help="evaluate only snapshots from these minutes on (a second "
-                                "evaluator beside a first)")  # fmt: skip
-    evaluator.add_argument("--eval-seed", type=int, default=2000)
-    evaluator.add_argument(
-        "--every", type=int, default=0, help="evaluate only snapshots at multiples of these minutes"
-    )
+    evaluator.add_argument("--workers", type=int, default=None,
+                           help="evaluators side by side (default: the usable cores)")  # fmt: skip
     evaluator.add_argument("--extra", action="append", default=[], metavar="LABEL=AGENT",
                            help="also evaluate this agent (e.g. the source zero-shot)")  # fmt: skip
     args = parser.parse_args(argv)

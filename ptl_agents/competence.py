@@ -27,6 +27,15 @@ HELD_OUT_COMPETENCE: dict[str, dict[str, float]] = {
     "cube": {"drop_free_fraction": 0.8, "success_rate_score": 0.5},
 }  # fmt: skip
 
+#: The simulator as the model (the ground-truth planner, docs/results.md), the ceiling
+#: drawn beside learning curves, where measured: Baoding-Small with MPPI N=200, H=7 and
+#: PDDM's kappa 20 / sigma 0.9 / beta 0.6 (3 episodes); Cube-Big with the evaluation
+#: planner (8 episodes, every one past ST, 2026-12-18).
+GROUND_TRUTH_LEVELS: dict[str, dict[str, float]] = {
+    "PTL-Baoding-Small-v0": {"reward": -9.0, "drop_free_fraction": 1.0, "rotation_progress": 0.95},
+    "PTL-Cube-Big-v0": {"reward": -59.8, "drop_free_fraction": 1.0, "success_rate_score": 1.0},
+}
+
 
 def task_of(env_id: str) -> str:
     """``"baoding"`` or ``"cube"``: the task of a registered env id."""

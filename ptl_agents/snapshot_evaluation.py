@@ -12,14 +12,18 @@ time to competence is the first snapshot that is competent while the next is too
 
 from __future__ import annotations
 
+import itertools
 import json
 import pathlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ptl_agents.cells import write_json
 from ptl_agents.competence import HELD_OUT_COMPETENCE, is_competent, lasting_competence, task_of
 from ptl_agents.run_callbacks import snapshot_files
+
+#: Colour and line style of each extra level in :func:`plot_points`, in order.
+LEVEL_STYLES = (("black", ":"), ("tab:purple", "-."), ("tab:brown", "-."), ("tab:olive", ":"))
 
 
 def evaluation_file(snapshot: pathlib.Path, eval_seed: int, episodes: int) -> pathlib.Path:
@@ -144,9 +148,16 @@ def competence_report(
     return "\n".join(lines) + "\n"
 
 
-def plot_points(evaluated: dict[str, Any], env_id: str, path: pathlib.Path) -> None:
+def plot_points(
+    evaluated: dict[str, Any], env_id: str, path: pathlib.Path,
+    levels: Mapping[str, Mapping[str, float]] | None = None,
+) -> None:  # fmt: skip
     """Drop-free, the task's progress measure and reward against wall minutes (top) and
-    target steps (bottom), one line per (row, seed), the hold pose dashed (Fig. 4)."""
+    target steps (bottom), one line per (row, seed), the hold pose dashed (Fig. 4).
+
+    :param levels: more agents drawn as levels, by label (the source zero-shot, the
+        simulator as the model): each a row with the panels' keys.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,6 +180,9 @@ def plot_points(evaluated: dict[str, Any], env_id: str, path: pathlib.Path) -> N
     for axis_row in axes:
         for axis, (key, _) in zip(axis_row, panels, strict=True):
             axis.axhline(evaluated["hold"][key], color="grey", linestyle="--", label="hold pose")
+            for (label, row), style in zip((levels or {}).items(), itertools.cycle(LEVEL_STYLES)):
+                if key in row:
+                    axis.axhline(row[key], color=style[0], linestyle=style[1], label=label)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{env_id}: snapshots on held-out episodes")
     fig.tight_layout()

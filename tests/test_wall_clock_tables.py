@@ -176,3 +176,28 @@ def test_rows_that_share_a_cell_score_its_snapshots_once(tmp_path, monkeypatch):
     evaluated = evaluate_cells(cells, "PTL-Cube-Small-v0", 20, 2000)
     assert scored == [str(cell / "snapshots" / "min10.zip")]
     assert [p["row"] for p in evaluated["points"]] == ["scratch 300", "scratch 600"]
+
+
+def test_the_curves_draw_each_level_on_the_panels_it_has(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from ptl_agents.snapshot_evaluation import plot_points
+
+    drawn = {}
+
+    def keep(figure, *args, **kwargs):
+        drawn["figure"] = figure
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    point = {"row": "ptl", "seed": 1, "minutes": 10.0, "datapoints": 500.0, "reward": -300.0,
+             "drop_free_fraction": 0.9, "success_rate_score": 0.5}  # fmt: skip
+    hold = {"reward": -1000.0, "drop_free_fraction": 1.0, "success_rate_score": 0.0}
+    levels = {"oracle": {"reward": -60.0, "drop_free_fraction": 1.0, "success_rate_score": 1.0},
+              "zero-shot": {"reward": -2000.0}}  # fmt: skip
+    plot_points({"hold": hold, "points": [point]}, "PTL-Cube-Small-v0", tmp_path / "c.png", levels)
+    top = drawn["figure"].axes[:3]  # drop-free, SR(score), reward against minutes
+    for axis, key in zip(top, ("drop_free_fraction", "success_rate_score", "reward"), strict=True):
+        lines = {line.get_label(): line.get_ydata()[0] for line in axis.get_lines()}
+        assert lines["oracle"] == levels["oracle"][key]
+        assert lines["hold pose"] == hold[key]
+        assert ("zero-shot" in lines) == (key == "reward")
