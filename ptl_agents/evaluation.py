@@ -9,10 +9,11 @@ the paper lacks and without which holding cannot be told from rotating.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import pathlib
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -61,6 +62,7 @@ def evaluate_policy_row(
     label: str,
     reset_noise: float = EVAL_RESET_NOISE,
     first_episode: int = 0,
+    on_episode: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Metrics of one policy (anything with SB3's ``predict``) over ``n_episodes``.
 
@@ -70,7 +72,7 @@ def evaluate_policy_row(
     ``reward_episode_std`` is the spread of the rollout rewards over episodes.
     """
     episodes, thresholds, policy = policy_episodes(
-        policy, env_id, n_episodes, seed, reset_noise, first_episode
+        policy, env_id, n_episodes, seed, reset_noise, first_episode, on_episode
     )
     return row_from_episodes(episodes, label, *thresholds, policy=policy)
 
@@ -82,6 +84,7 @@ def policy_episodes(
     seed: int,
     reset_noise: float = EVAL_RESET_NOISE,
     first_episode: int = 0,
+    on_episode: Callable[[], None] | None = None,
 ) -> tuple[list[EpisodeMetrics], tuple[float | None, float | None], Any]:
     """The episodes of :func:`evaluate_policy_row`, the env's (RT, ST) and the policy.
 
@@ -94,8 +97,9 @@ def policy_episodes(
     try:
         if not hasattr(policy, "predict") and callable(policy):
             policy = policy(env)
-        episodes = evaluate_episodes(policy, env, n_episodes, deterministic=True,
-                                     first_episode=first_episode)  # fmt: skip
+        episodes = evaluate_episodes(
+            policy, env, n_episodes, True, first_episode=first_episode, on_episode=on_episode
+        )
         return episodes, success_thresholds(env), policy
     finally:
         env.close()
@@ -132,6 +136,7 @@ def evaluate_agents(
     include_hold_pose: bool = True,
     reset_noise: float = EVAL_RESET_NOISE,
     planning: dict[str, Any] | None = None,
+    progress_bar: bool = False,
 ) -> list[dict[str, Any]]:
     """Table rows: the agents (one per training seed) aggregated, and the hold pose.
 
@@ -144,20 +149,48 @@ def evaluate_agents(
     :param reset_noise: the evaluation envs' ``reset_noise_scale``.
     :param planning: evaluate with these settings instead of the agents' own (see
         :func:`apply_planning`; agent objects passed in keep them afterwards).
+    :param progress_bar: show a progress bar over the episodes (rich), as
+        ``learn(progress_bar=True)`` does over the steps.
     :return: rows with ``<column>`` (mean) and ``<column>_std`` (over agents) entries.
     """
     from ptl_agents.ptl import PTLAgent
 
     per_agent = []
-    for agent in agents:
-        if not hasattr(agent, "predict"):
-            agent = PTLAgent.load(agent, env=gym.make(env_id))
-        apply_planning(agent, planning)
-        per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label, reset_noise))
-    rows = [aggregate_rows(per_agent, label)]
-    if include_hold_pose:
-        rows.append(hold_pose_row(env_id, n_episodes, seed, reset_noise))
+    total = n_episodes * (len(agents) + include_hold_pose)
+    with episode_progress(total, f"evaluating {label} on {env_id}", progress_bar) as advance:
+        for agent in agents:
+            if not hasattr(agent, "predict"):
+                agent = PTLAgent.load(agent, env=gym.make(env_id))
+            apply_planning(agent, planning)
+            per_agent.append(evaluate_policy_row(agent, env_id, n_episodes, seed, label,
+                                                 reset_noise, on_episode=advance))  # fmt: skip
+        rows = [aggregate_rows(per_agent, label)]
+        if include_hold_pose:
+            rows.append(hold_pose_row(env_id, n_episodes, seed, reset_noise, on_episode=advance))
     return rows
+
+
+@contextlib.contextmanager
+def episode_progress(total: int, description: str, show: bool) -> Iterator[Callable[[], None]]:
+    """A rich progress bar of ``total`` steps while the block runs (nothing unless
+    ``show``); yields the function that advances it by one."""
+    if not show:
+        yield lambda: None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn(), TimeRemainingColumn())  # fmt: skip
+    with Progress(*columns, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        yield lambda: progress.advance(task)
 
 
 def apply_planning(agent: Any, planning: dict[str, Any] | None) -> None:
@@ -178,14 +211,18 @@ def apply_planning(agent: Any, planning: dict[str, Any] | None) -> None:
 
 
 def hold_pose_row(
-    env_id: str, n_episodes: int = 10, seed: int = EVAL_SEED, reset_noise: float = EVAL_RESET_NOISE
+    env_id: str,
+    n_episodes: int = 10,
+    seed: int = EVAL_SEED,
+    reset_noise: float = EVAL_RESET_NOISE,
+    on_episode: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """The reference row of the zero action (the hand holds its rest pose)."""
     action_dim = gym.make(env_id).action_space.shape[0]
     hold = HoldPosePolicy(action_dim)
-    return aggregate_rows(
-        [evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise)], HOLD_POSE_LABEL
-    )
+    row = evaluate_policy_row(hold, env_id, n_episodes, seed, "", reset_noise,
+                              on_episode=on_episode)  # fmt: skip
+    return aggregate_rows([row], HOLD_POSE_LABEL)
 
 
 def ground_truth_row(

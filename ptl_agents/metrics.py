@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -188,6 +189,7 @@ def evaluate_episodes(
     n_episodes: int = 10,
     deterministic: bool = True,
     first_episode: int = 0,
+    on_episode: Callable[[], None] | None = None,
 ) -> list[EpisodeMetrics]:
     """Run ``model.predict`` (an SB3 model or policy) on a VecEnv for ``n_episodes`` rollouts.
 
@@ -204,6 +206,7 @@ def evaluate_episodes(
         ``deterministic=True``: stochastic planning draws from a running generator). Needs an
         env whose start states depend only on the reset count (the ptl_gym envs: the
         steps draw no randomness) and a single env.
+    :param on_episode: called once per finished episode (a progress bar's advance).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -227,7 +230,11 @@ def evaluate_episodes(
                 obs, state=state, episode_start=starts, deterministic=deterministic
             )
             obs, rewards, dones, infos = env.step(actions)
+            before = len(episodes)
             episodes.extend(tracker.update(rewards, dones, infos))
+            if on_episode is not None:
+                for _ in range(min(len(episodes), n_episodes) - before):
+                    on_episode()
             starts = dones
     finally:
         if planner is not None:

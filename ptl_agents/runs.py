@@ -307,22 +307,30 @@ def render_video(
     steps: int = 100,
     seed: int = 0,
     fps: int = 10,
+    progress_bar: bool = False,
 ) -> int:
-    """An MP4 of one deterministic rollout; returns the number of frames."""
+    """An MP4 of one deterministic rollout; returns the number of frames.
+
+    :param progress_bar: show a progress bar over the steps (rich).
+    """
     import imageio.v2 as imageio
+
+    from ptl_agents.evaluation import episode_progress
 
     env = gym.make(env_id, render_mode="rgb_array")
     if not isinstance(agent, PTLAgent):
         agent = PTLAgent.load(agent, env=env)
     obs, _ = env.reset(seed=seed)
     frames, state = [env.render()], None
-    for t in range(steps):
-        action, state = agent.predict(obs, state=state, episode_start=[t == 0],
-                                      deterministic=True)  # fmt: skip
-        obs, _, terminated, truncated, _ = env.step(action)
-        frames.append(env.render())
-        if terminated or truncated:
-            break
+    with episode_progress(steps, f"rendering {env_id}", progress_bar) as advance:
+        for t in range(steps):
+            action, state = agent.predict(obs, state=state, episode_start=[t == 0],
+                                          deterministic=True)  # fmt: skip
+            obs, _, terminated, truncated, _ = env.step(action)
+            frames.append(env.render())
+            advance()
+            if terminated or truncated:
+                break
     env.close()
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
     imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)

@@ -251,3 +251,37 @@ def test_the_evaluation_planner_changes_evaluation_not_training(tmp_path):
         resolve("cpu", overrides=["evaluation_planner.horizon=3"])
     with pytest.raises(ConfigError, match="deterministic_planning is now evaluation_planner"):
         resolve("cpu", overrides=["deterministic_planning.planner_kwargs.kappa=7"])
+
+
+def test_the_progress_bar_counts_every_episode_and_changes_no_row(monkeypatch):
+    from ptl_agents import evaluation
+
+    advanced = []
+
+    class Recorder:
+        """rich.progress.Progress as the bar sees it, counting the advances."""
+
+        def __init__(self, *columns, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def add_task(self, description, total):
+            advanced.append((description, total))
+            return 0
+
+        def advance(self, task):
+            advanced.append(task)
+
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, **TINY).learn(total_timesteps=12)
+    quiet = evaluate_agents([agent], "PTL-Baoding-Big-v0", n_episodes=2, label="tiny")
+    monkeypatch.setattr("rich.progress.Progress", Recorder)
+    shown = evaluation.evaluate_agents([agent], "PTL-Baoding-Big-v0", n_episodes=2,
+                                       label="tiny", progress_bar=True)  # fmt: skip
+    assert advanced[0] == ("evaluating tiny on PTL-Baoding-Big-v0", 4)  # 2 agent + 2 hold pose
+    assert advanced[1:] == [0, 0, 0, 0]
+    assert shown == quiet

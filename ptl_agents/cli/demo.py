@@ -84,13 +84,13 @@ def cmd_demo(args: argparse.Namespace) -> None:
     rows = []
     for name, agent in runs.items():
         rows += evaluate_agents([agent], target_env, args.eval_episodes, label=name,
-                                include_hold_pose=name == "scratch")  # fmt: skip
+                                include_hold_pose=name == "scratch", progress_bar=True)  # fmt: skip
     shown = {"source zero-shot": pretrained_files(shipped)["agent"] if shipped else source_agent}
     if DEMO_TARGET in read_registry():
         shown[f"shipped {DEMO_TARGET}"] = pretrained_files(DEMO_TARGET)["agent"]
     for label, path in shown.items():
         rows += evaluate_agents([path], target_env, args.eval_episodes, label=label,
-                                include_hold_pose=False)  # fmt: skip
+                                include_hold_pose=False, progress_bar=True)  # fmt: skip
     origin = f"the shipped agent {shipped!r}" if shipped else f"trained here on {source_env}"
     details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
                f"{config['seed']}; source: {origin}.")  # fmt: skip
@@ -100,7 +100,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
                 references={"hold pose": hold})  # fmt: skip
     print("[5/5] rendering the transferred agent")
     video = out / "ptl.mp4"
-    frames = render_video(runs["ptl"], target_env, video, steps=100)
+    frames = render_video(runs["ptl"], target_env, video, steps=100, progress_bar=True)
     if frames < 101:  # the episode ended early: the balls dropped
         early = out / f"ptl-dropped-at-step-{frames - 1}.mp4"
         video.replace(early)

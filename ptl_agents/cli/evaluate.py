@@ -84,7 +84,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     if args.eval_seed != EVAL_SEED:
         name += f"-seed{args.eval_seed}"
     rows = evaluate_agents(args.agents, args.env_id, args.episodes, seed=args.eval_seed,
-                           label=label, planning=planning)  # fmt: skip
+                           label=label, planning=planning, progress_bar=True)  # fmt: skip
     output = args.output or default_evaluate_output(args.agents[0])
     write_results(rows, output, name)
     _print_table(rows)

@@ -26,5 +26,6 @@ def cmd_render(args: argparse.Namespace) -> None:
 
     _at_least(args, "steps")
     _check_agent_on(args.agent, args.env_id)
-    frames = render_video(args.agent, args.env_id, args.output, args.steps, args.seed)
+    frames = render_video(args.agent, args.env_id, args.output, args.steps, args.seed,
+                          progress_bar=True)  # fmt: skip
     print(f"wrote {frames} frames to {args.output}")

@@ -87,7 +87,8 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
     print(f"training seeds {seeds} side by side: {workers} at a time, one torch thread each")
     runs = train_seeds(args.env_id, config, output, seeds, workers, overwrite=args.overwrite)
     agents = [pathlib.Path(r["folder"]) / "agent.zip" for r in runs]
-    rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained")
+    rows = evaluate_agents(agents, args.env_id, config["eval_episodes"], label="trained",
+                           progress_bar=True)  # fmt: skip
     if args.merge:
         from ptl_agents.runs import merge_runs
 
@@ -95,7 +96,7 @@ def _train_seeds(args: argparse.Namespace, config: dict, output: pathlib.Path) -
         merge_runs(agents, merged, log=print)
         pooled = evaluate_agents([merged], args.env_id, config["eval_episodes"],
                                  label=f"merged ({len(agents)} seeds' members)",
-                                 include_hold_pose=False)  # fmt: skip
+                                 include_hold_pose=False, progress_bar=True)  # fmt: skip
         rows = [rows[0], *pooled, *rows[1:]]
     write_results(rows, output, "results")
     _print_table(rows)
