@@ -28,8 +28,8 @@ reached in half the episodes instead of the rotation; :mod:`ptl_agents.competenc
 
 Both steps resume: a killed run continues from its last checkpoint with what is left
 of its minutes; each snapshot's score is kept beside it
-(:mod:`ptl_agents.snapshot_evaluation`) and the extras' in
-``evaluations-<seed>x<episodes>.json``. Results recorded before 2026-12-24 were
+(:mod:`ptl_agents.snapshot_evaluation`), and each extra agent's beside its copy in
+``extras/``. Results recorded before 2026-12-24 were
 scored by an earlier form of this step (``evaluations*.json`` keyed by row/seed/minute).
 """
 
@@ -51,7 +51,6 @@ ROWS: dict[str, tuple[str, str]] = {
     "ptl_uniform": ("ptl", "uniform"),
     "ptl_no_selection": ("ptl", "none"),
 }
-EVALUATIONS_FILE = "evaluations.json"
 
 
 def _commit() -> str:
@@ -123,40 +122,57 @@ def _cells(output: pathlib.Path, rows: str) -> list[tuple[str, int, pathlib.Path
     return cells
 
 
-def _evaluations_file(args: argparse.Namespace) -> pathlib.Path:
-    return args.output / f"evaluations-{args.eval_seed}x{args.episodes}.json"
+EXTRAS_FOLDER = "extras"
+
+
+def _extras(output: pathlib.Path) -> dict[str, pathlib.Path]:
+    """The extra agents kept under ``output/extras`` (copies), by label."""
+    labels = output / EXTRAS_FOLDER / "labels.json"
+    names = json.loads(labels.read_text()) if labels.exists() else {}
+    return {label: output / EXTRAS_FOLDER / name for label, name in names.items()}
+
+
+def _add_extras(output: pathlib.Path, extras: list[str]) -> dict[str, pathlib.Path]:
+    """Copy each ``LABEL=AGENT`` into ``output/extras``, so that it is scored as a
+    snapshot is (its score beside the copy) and never inside a shipped package."""
+    import shutil
+
+    known = _extras(output)
+    folder = output / EXTRAS_FOLDER
+    for text in extras:
+        label, _, agent = text.partition("=")
+        if not label or not agent:
+            raise SystemExit(f"--extra wants LABEL=AGENT.zip, got {text!r}")
+        if label not in known:
+            folder.mkdir(parents=True, exist_ok=True)
+            known[label] = folder / f"extra{len(known)}.zip"
+            shutil.copyfile(agent, known[label])
+    if known:
+        _write(folder / "labels.json", {label: path.name for label, path in known.items()})
+    return known
 
 
 def evaluate(args: argparse.Namespace) -> None:
-    """Every snapshot, side by side (``--workers``), each score kept beside its snapshot
-    (:mod:`ptl_agents.snapshot_evaluation`), then the ``--extra`` agents; all of it,
-    with the hold pose, in ``evaluations-<seed>x<episodes>.json``."""
-    import torch
+    """Every snapshot and every ``--extra`` agent, side by side (``--workers``), each
+    score kept beside its file (:mod:`ptl_agents.snapshot_evaluation`)."""
+    from ptl_agents.run_callbacks import snapshot_files
+    from ptl_agents.side_by_side import run_side_by_side
+    from ptl_agents.snapshot_evaluation import evaluate_snapshot, evaluation_file
 
-    from ptl_agents.competence import is_competent
-    from ptl_agents.evaluation import evaluate_agents
-    from ptl_agents.snapshot_evaluation import evaluate_cells
-
-    torch.set_num_threads(1)
     cells = _cells(args.output, args.rows)
-    if not cells:
-        raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/: run the train step")
-    evaluated = evaluate_cells(cells, args.target, args.episodes, args.eval_seed, args.workers)
-    path = _evaluations_file(args)
-    extras = json.loads(path.read_text()).get("extras", {}) if path.exists() else {}
-    for text in args.extra:
-        label, _, agent = text.partition("=")
-        if label not in extras:
-            row = evaluate_agents([agent], args.target, args.episodes, args.eval_seed,
-                                  label=label, include_hold_pose=False)[0]  # fmt: skip
-            extras[label] = {**row, "competent": is_competent(row, evaluated["hold"],
-                                                              args.target)}  # fmt: skip
-    _write(path, {**evaluated, "extras": extras})
-    for point in evaluated["points"]:
-        print(f"{point['row']} seed {point['seed']} {point['minutes']:g} min: reward "
-              f"{point['reward']:.1f} drop-free {point['drop_free_fraction']:.2f} rotation "
-              f"{point['rotation_progress']:.2f} SR(score) {point['success_rate_score']:.2f} "
-              f"competent {point['competent']}")  # fmt: skip
+    extras = _add_extras(args.output, args.extra)
+    files = [
+        *extras.values(),
+        *(path for *_, folder in cells for _, path in snapshot_files(folder)),
+    ]
+    if not files:
+        raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/ and no --extra: "
+                         "run the train step")  # fmt: skip
+    todo = [(str(path), args.target, args.episodes, args.eval_seed) for path in files
+            if not evaluation_file(path, args.eval_seed, args.episodes).exists()]  # fmt: skip
+    if todo:
+        run_side_by_side(evaluate_snapshot, todo, args.workers)
+    print(f"scored {len(todo)} agents ({len(files) - len(todo)} were scored before)")
 
 
 def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
@@ -167,27 +183,32 @@ def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
 
 def report(args: argparse.Namespace) -> None:
     """``results.md`` (each row's time to competence, every point, the extra agents)
-    and ``curves.png`` (with the hold pose, the extras and the ground-truth planner)."""
-    from ptl_agents.competence import GROUND_TRUTH_LEVELS
-    from ptl_agents.snapshot_evaluation import competence_report, competence_summary, plot_points
+    and ``curves.png`` (with the hold pose, the extras and the ground-truth planner);
+    a snapshot not scored yet is scored first."""
+    from ptl_agents.competence import GROUND_TRUTH_LEVELS, is_competent
+    from ptl_agents.snapshot_evaluation import (
+        competence_report,
+        competence_summary,
+        evaluate_cells,
+        evaluate_snapshot,
+        plot_points,
+    )
 
-    path = _evaluations_file(args)
-    if not path.exists():
-        raise SystemExit(f"{path} is missing: run the evaluate step first")
-    evaluated = json.loads(path.read_text())
-    extras = evaluated.pop("extras")
+    cells = _cells(args.output, "")
+    evaluated = evaluate_cells(cells, args.target, args.episodes, args.eval_seed, workers=1)
+    extras = {label: evaluate_snapshot(str(path), args.target, args.episodes, args.eval_seed)
+              for label, path in _extras(args.output).items()}  # fmt: skip
     rows = list(dict.fromkeys(p["row"] for p in evaluated["points"]))
     summary = competence_summary(evaluated, rows)
     text = competence_report(f"Transfer to competence on {args.target}", args.target, evaluated,
                              summary, args.episodes, args.eval_seed)  # fmt: skip
-    text += (
-        "\n| agent, not trained here | reward | mean final score | SR(score) | drop-free "
-        "| rotation | competent |\n|---|---|---|---|---|---|---|\n"
-    )
+    text += ("\n| agent, not trained here | reward | mean final score | SR(score) | drop-free "
+             "| rotation | competent |\n|---|---|---|---|---|---|---|\n")  # fmt: skip
     for label, row in extras.items():
+        competent = is_competent(row, evaluated["hold"], args.target)
         text += (f"| {label} | {row['reward']:.1f} | {row['mean_final_score']:.3f} | "
                  f"{row['success_rate_score']:.2f} | {row['drop_free_fraction']:.2f} | "
-                 f"{row['rotation_progress']:.2f} | {row['competent']} |\n")  # fmt: skip
+                 f"{row['rotation_progress']:.2f} | {competent} |\n")  # fmt: skip
     (args.output / "results.md").write_text(text)
     print(text)
     levels = dict(extras)
