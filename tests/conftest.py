@@ -1,4 +1,8 @@
+import importlib.util
 import os
+import pathlib
+import sys
+import types
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -10,6 +14,19 @@ import ptl_gym  # noqa: E402,F401
 
 ALL_IDS = list(ptl_gym.ENV_IDS)
 SIZED_IDS = list(ptl_gym.SIZED_ENV_IDS)
+
+
+BENCHMARKS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> types.ModuleType:
+    """A script of benchmarks/ as a module (benchmarks/ is no package), registered in
+    ``sys.modules`` under its name, where its dataclasses look their module up."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def random_actions(n: int, seed: int = 0, scale: float = 1.0) -> np.ndarray:

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import pathlib
-import sys
 import types
 
 import pytest
+from conftest import load_benchmark
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 HEADER = ("| row | seeds | episodes | reward | mean_final_score | drop_free_fraction | "
           "rotation_progress | datapoints |\n|---|---|---|---|---|---|---|---|\n")  # fmt: skip
 HOLD_POSE = "| hold pose (zero action) | 1 | 20 | -58.5 | -0.139 | 1.000 | 0.00 | 0.0 |\n"
@@ -20,11 +18,7 @@ HOLD_POSE = "| hold pose (zero action) | 1 | 20 | -58.5 | -0.139 | 1.000 | 0.00 
 @pytest.fixture(scope="module")
 def frontier() -> types.ModuleType:
     """The script as a module (benchmarks/ is no package)."""
-    spec = importlib.util.spec_from_file_location("frontier", ROOT / "benchmarks" / "frontier.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["frontier"] = module  # its dataclass looks its module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("frontier")
 
 
 def write_run(folder: pathlib.Path, row: str, seed: int, finals: list[tuple[float, int, float]]):

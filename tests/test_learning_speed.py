@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import pathlib
 import types
@@ -11,10 +10,10 @@ import types
 import numpy as np
 import pytest
 import yaml
+from conftest import load_benchmark
 
 from ptl_agents.presets import evaluation_planner, get_preset, with_settings
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--episodes", "2", "--seeds", "1", "--workers", "1"]
 EXPECTED_COLUMNS = ["row", "seed", "target_minutes", "training_minutes", "env_steps",
                     "n_trainings", "eval_seconds", "episodes", "reward", "mean_final_score",
@@ -25,11 +24,7 @@ EXPECTED_COLUMNS = ["row", "seed", "target_minutes", "training_minutes", "env_st
 @pytest.fixture(scope="module")
 def bench() -> types.ModuleType:
     """The benchmark script as a module (benchmarks/ is no package)."""
-    spec = importlib.util.spec_from_file_location("learning_speed", ROOT / "benchmarks" /
-                                                  "learning_speed.py")  # fmt: skip
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("learning_speed")
 
 
 def read_csv(path: pathlib.Path) -> tuple[list[str], list[dict[str, str]]]:

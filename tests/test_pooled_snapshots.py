@@ -2,28 +2,21 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import pathlib
 
 import pytest
+from conftest import load_benchmark
 
 from ptl_agents import config as cfg
 from ptl_agents.competence import HELD_OUT_COMPETENCE, is_competent, task_of
 from ptl_agents.runs import train_run
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 CUBE = "PTL-Cube-Big-v0"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location(
-        "pooled_snapshots", ROOT / "benchmarks" / "pooled_snapshots.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("pooled_snapshots")
 
 
 def test_the_cube_bar_needs_the_goal_and_the_balls_bar_the_rotation():

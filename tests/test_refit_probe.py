@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import pathlib
 import types
 
@@ -11,26 +10,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark
 
 from ptl_agents import PTLAgent
 from ptl_agents.evaluation import EVAL_RESET_NOISE, EVAL_SEED, evaluate_policy_row
 from ptl_agents.ground_truth import rank_correlation, top_overlap
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV_ID = "PTL-Baoding-Big-v0"
-
-
-def load_script(name: str) -> types.ModuleType:
-    """A benchmark script as a module (benchmarks/ is no package)."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
 def probe() -> types.ModuleType:
-    return load_script("refit_probe")
+    return load_benchmark("refit_probe")
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +29,7 @@ def run_folder(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     """A finished tiny learning_speed run: agent.zip, replay_buffer.npz, config.yaml; its 12
     random rollouts give the buffer held-out trajectories (every tenth)."""
     output = tmp_path_factory.mktemp("speed")
-    bench = load_script("learning_speed")
+    bench = load_benchmark("learning_speed")
     bench.main(["--preset", "tiny", "--episodes", "1", "--seeds", "1", "--workers", "1",
                 "--steps", "120", "--eval-every-steps", "120",
                 "--set", "collection.n_random_rollouts=12", "--output", str(output)])  # fmt: skip

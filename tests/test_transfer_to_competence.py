@@ -3,15 +3,13 @@ scored side by side, each score kept beside a file of the output, the table and 
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import pathlib
 
 import pytest
+from conftest import load_benchmark
 
 from ptl_agents import PTLAgent
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 CUBE_SMALL = "PTL-Cube-Small-v0"
 TINY = dict(batch_size=16, model={"ensemble_size": 2, "net_arch": [8]}, fitting={"n_epochs": 1},
             planner={"horizon": 2, "n_samples": 8},
@@ -21,12 +19,7 @@ TINY = dict(batch_size=16, model={"ensemble_size": 2, "net_arch": [8]}, fitting=
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location(
-        "transfer_to_competence", ROOT / "benchmarks" / "transfer_to_competence.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("transfer_to_competence")
 
 
 def test_snapshots_and_extras_are_scored_once_and_reported(bench, tmp_path):
