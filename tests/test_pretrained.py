@@ -320,3 +320,26 @@ def test_the_shipped_agents_fit_the_package_data_budget():
     """Every shipped file together stays under 40 MB (10**6 bytes each)."""
     total = sum(p.stat().st_size for p in pre.PRETRAINED_DIR.rglob("*") if p.is_file())
     assert total < 40 * 10**6, f"{total:,} bytes"
+
+
+def test_the_shipped_cube_transfer_loads_as_a_progressive_model_and_plans():
+    entry = pre.read_registry()["cube-small"]
+    assert entry.env_id == "PTL-Cube-Small-v0"
+    assert entry.training["optimizer"] == "not shipped"
+    env = gym.make(entry.env_id)
+    agent = pre.load_pretrained("cube-small", env=env)
+    dynamics = agent.policy.dynamics
+    assert dynamics.method == "ptl"
+    assert dynamics.source.ensemble_size == dynamics.ensemble_size == 3
+    assert not any(p.requires_grad for p in dynamics.source.parameters())  # frozen column
+    assert agent.evaluation_planner.kwargs["sigma"] == 0.15  # the cube's noise
+    obs, _ = env.reset(seed=0)
+    action, plan = agent.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, plan[0, 0])
+    # its model rates the first plan (no warm start yet) above holding still
+    candidates = torch.stack([torch.as_tensor(plan), torch.zeros(plan.shape)], dim=1)
+    obs_t = torch.as_tensor(obs, dtype=torch.float32)[None]
+    planned, held = agent.policy.predicted_returns(
+        obs_t, candidates, **agent.policy.evaluation_scoring()
+    )[0]
+    assert planned > held, (planned, held)
