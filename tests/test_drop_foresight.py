@@ -8,8 +8,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark
 from test_pddm_fidelity import _DropsAfter, tiny
-from test_refit_probe import load_script
 
 from ptl_agents import PTLAgent
 from ptl_agents.drop_risk import drop_labels, steps_to_drop
@@ -19,7 +19,7 @@ from ptl_agents.fitting import successor_index
 
 @pytest.fixture(scope="module")
 def probe():
-    return load_script("drop_foresight")
+    return load_benchmark("drop_foresight")
 
 
 def test_steps_to_drop_counts_down_to_a_termination_only():
