@@ -29,6 +29,20 @@ def load_benchmark(name: str) -> types.ModuleType:
     return module
 
 
+def tiny_source(folder: pathlib.Path) -> pathlib.Path:
+    """A run folder (``folder/source_run``) of a tiny Baoding-Big agent and its buffer,
+    to transfer from."""
+    from ptl_agents import PTLAgent
+    from ptl_agents.presets import TINY
+
+    source = folder / "source_run"
+    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
+    agent.learn(total_timesteps=30)
+    agent.save(source / "agent.zip")
+    agent.save_replay_buffer(source / "replay_buffer.npz")
+    return source
+
+
 def random_actions(n: int, seed: int = 0, scale: float = 1.0) -> np.ndarray:
     """A fixed sequence of uniform actions in [-scale, scale]."""
     return np.random.default_rng(seed).uniform(-scale, scale, size=(n, 24)).astype(np.float32)

@@ -5,6 +5,7 @@ import shutil
 import numpy as np
 import pytest
 import yaml
+from conftest import tiny_source
 
 from ptl_agents import PTLAgent, tables
 from ptl_agents import config as cfg
@@ -12,7 +13,7 @@ from ptl_agents import experiments as ex
 from ptl_agents import pretrained as pre
 from ptl_agents.cells import source_for
 from ptl_agents.competence import _competence_sentence, time_to_competence
-from ptl_agents.presets import TINY, evaluation_planner, get_preset, with_settings
+from ptl_agents.presets import evaluation_planner, get_preset, with_settings
 from ptl_agents.run_folders import _flat_paths, read_progress
 
 
@@ -69,12 +70,7 @@ def test_an_equal_budget_preset_gives_every_row_the_same_iterations():
 
 @pytest.fixture
 def source_run(tmp_path):
-    run = tmp_path / "source_run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
-    agent.learn(total_timesteps=30)
-    agent.save(run / "agent.zip")
-    agent.save_replay_buffer(run / "replay_buffer.npz")
-    return run
+    return tiny_source(tmp_path)
 
 
 def test_a_source_is_a_shipped_name_or_a_run_folder(source_run, tmp_path, monkeypatch):

@@ -8,6 +8,7 @@ import pathlib
 
 import pytest
 import yaml
+from conftest import tiny_source
 
 from ptl_agents import PTLAgent, tables
 from ptl_agents import config as cfg
@@ -15,16 +16,6 @@ from ptl_agents import experiments as ex
 from ptl_agents.competence import lasting_competence
 from ptl_agents.presets import TINY
 from ptl_agents.snapshot_evaluation import competence_summary
-
-
-def tiny_source(folder: pathlib.Path) -> pathlib.Path:
-    """A run folder of a tiny Baoding-Big agent and its buffer, to transfer from."""
-    source = folder / "source_run"
-    agent = PTLAgent("MPCPolicy", "PTL-Baoding-Big-v0", seed=0, device="cpu", **TINY)
-    agent.learn(total_timesteps=30)
-    agent.save(source / "agent.zip")
-    agent.save_replay_buffer(source / "replay_buffer.npz")
-    return source
 
 
 def tiny_competence_config(folder: pathlib.Path, minutes: float) -> dict:
