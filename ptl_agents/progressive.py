@@ -213,10 +213,16 @@ class ProgressiveDynamics(EnsembleDynamics):
         return hidden
 
     def _lateral(self, i: int, h_source: torch.Tensor) -> torch.Tensor:
+        # The alphas multiply the product instead of its input, which is the same map
+        # (ReLU(a h_S) = ReLU(a) h_S for h_S >= 0; V (a h_S) = a (V h_S)): a's gradient is
+        # then a sum over the product, and autograd needs no product with the lateral's
+        # transpose, one of the three products a lateral costs a training step.
         if self.method == "ptl":
-            return self.laterals[i](torch.relu(self.alphas[i] * h_source))
+            return torch.relu(self.alphas[i]) * self.laterals[i](h_source)
         if self.method == "pnn":
-            return self.laterals[i](torch.relu(self.adapters[i](self.alphas[i] * h_source)))
+            adapter = self.adapters[i]
+            scaled = self.alphas[i] * torch.bmm(h_source, adapter.weight) + adapter.bias
+            return self.laterals[i](torch.relu(scaled))
         return self.laterals[i](h_source)
 
     def normalized_delta(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

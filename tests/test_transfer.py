@@ -104,6 +104,56 @@ def test_ptl_matches_eq5_written_out_for_one_member():
     torch.testing.assert_close(model(obs, act)[j], expected)
 
 
+def literal_normalized_delta(model, obs, act):
+    """The docstring's equations as written (alpha inside the ReLU, adapter on alpha h_S)."""
+    x_s = model.source.normalizer.normalize_inputs(obs, act).expand(E, -1, -1)
+    x_t = model.normalizer.normalize_inputs(obs, act).expand(E, -1, -1)
+    h, source_hidden = x_s, []
+    for layer in model.source.layers[:-1]:
+        h = torch.relu(layer(h))
+        source_hidden.append(h)
+    h, last = x_t, len(model.layers) - 1
+    for k, layer in enumerate(model.layers):
+        z = layer(h)
+        if k in model.lateral_into:
+            i = model.lateral_into.index(k)
+            h_s = source_hidden[model.lateral_from[i]]
+            if model.method == "ptl":
+                z = z + model.laterals[i](torch.relu(model.alphas[i] * h_s))
+            elif model.method == "pnn":
+                inner = model.adapters[i](model.alphas[i] * h_s)
+                z = z + model.laterals[i](torch.relu(inner))
+            else:
+                z = z + model.laterals[i](h_s)
+        h = z if k == last else torch.relu(z)
+    return h
+
+
+@pytest.mark.parametrize("method", PROGRESSIVE_METHODS)
+@pytest.mark.parametrize("negative_alpha", [False, True])
+def test_training_gradients_match_the_equations_as_written(method, negative_alpha):
+    # the model moves each alpha out of the lateral's input to save a product in
+    # backward; every gradient must stay that of the equations in the docstring
+    model = ProgressiveDynamics(trained_source(), method)
+    model.normalizer.fit(*data())
+    if negative_alpha and hasattr(model, "alphas"):
+        with torch.no_grad():
+            model.alphas[0] = -0.4  # a closed ReLU link: no gradient through it either way
+    obs, act, _ = data(n=16, seed=3)
+    weights = torch.randn(E, 16, OBS, generator=torch.Generator().manual_seed(4))
+    grads = []
+    for forward in (model.normalized_delta, lambda o, a: literal_normalized_delta(model, o, a)):
+        model.zero_grad(set_to_none=True)
+        (forward(obs, act) * weights).sum().backward()
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    assert {n for n in grads[0] if n.startswith("laterals")}, "the laterals get gradients"
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], msg=name)
+    if negative_alpha and method == "ptl":
+        assert float(grads[0]["alphas"][0]) == 0.0 and float(grads[0]["alphas"][1]) != 0.0
+
+
 def test_make_dynamics_builds_every_method():
     for method in TRANSFER_METHODS:
         model = make_dynamics(method, OBS, ACT, E, ARCH)
