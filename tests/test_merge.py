@@ -1,5 +1,6 @@
 """Pooling ensembles and merging agents: each member computes what it computed before."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -73,7 +74,11 @@ def test_a_merged_agent_plans_with_every_member_and_saves_as_a_checkpoint(two_ag
     assert merged.policy_kwargs["model"]["ensemble_size"] == 4
     assert merged.num_timesteps == 30 + 40  # the data behind all the members
     assert merged.evaluation_planner == agents[0].evaluation_planner
-    obs = torch.as_tensor(agents[0].observation_space.sample()[None], dtype=torch.float32)
+    # a reset pose, not a random observation: from one far outside the data every member
+    # predicts a drop, and the returns' shared penalty (about -1,500) hides the members'
+    # differences inside the tolerance
+    reset_obs, _ = gym.make("PTL-Baoding-Big-v0").reset(seed=0)
+    obs = torch.as_tensor(reset_obs[None], dtype=torch.float32)
     actions = torch.rand(1, 24) * 2 - 1
     expected = torch.cat([a.policy.dynamics(obs, actions) for a in agents])
     torch.testing.assert_close(merged.policy.dynamics(obs, actions), expected, rtol=1e-5,
