@@ -220,13 +220,18 @@ def merge_agents(
     data behind the model) and its training time the longest run's (the wall time of
     runs that trained side by side). The replay buffer is empty, as after any load.
 
+    Progressive targets (``ptl``, ``pnn``, ``pnn_v1``: two seeds of one transfer) merge
+    too: each target member keeps its link to its own source member, so the merged
+    model carries both runs' source columns (one source's members twice when both
+    runs transferred from it) and plans with about twice one target's work.
+
     :param agents: two or more :class:`PTLAgent` (or checkpoint paths) with the same
-        spaces and network layout, plain (not progressive) models and no learned drop
-        risk. The inputs are not changed.
+        spaces and network layout, models of one kind (all plain, or all progressive
+        of one method) and no learned drop risk. The inputs are not changed.
     :param device: where a loaded agent lives (as :meth:`PTLAgent.load`).
     :return: a new agent; :meth:`PTLAgent.save` writes it as a usual checkpoint.
     """
-    from ptl_agents.models import EnsembleDynamics, pool_ensembles
+    from ptl_agents.models import pool_ensembles
     from ptl_agents.ptl import PTLAgent  # the agent class mixes this module in
 
     if isinstance(agents, str | pathlib.Path) or len(agents) < 2:
@@ -242,12 +247,11 @@ def merge_agents(
                     f"{name} has the {space} shape {theirs.shape}, {names[0]} has "
                     f"{ours.shape}: only agents of one task layout can be merged"
                 )
-        if type(agent.policy.dynamics) is not EnsembleDynamics:
+        ours, theirs = _model_kind(first), _model_kind(agent)
+        if theirs != ours:
             raise ValueError(
-                f"{name} has a {agent.policy_kwargs.get('model_method')!r} model "
-                f"({type(agent.policy.dynamics).__name__}); merge_agents pools plain "
-                f"ensembles only (a progressive model's source column is shared by its "
-                f"members)"
+                f"{name} has a {theirs} model, {names[0]} a {ours} one: merge_agents pools "
+                f"models of one kind (plain ensembles, or progressive targets of one method)"
             )
         if agent.policy.drop_risk is not None:
             raise ValueError(
@@ -269,6 +273,15 @@ def merge_agents(
     merged.num_timesteps = sum(int(agent.num_timesteps) for agent in loaded)
     merged.training_seconds = max(float(agent.training_seconds) for agent in loaded)
     return merged
+
+
+def _model_kind(agent: PTLAgent) -> str:
+    from ptl_agents.progressive import ProgressiveDynamics
+
+    dynamics = agent.policy.dynamics
+    if isinstance(dynamics, ProgressiveDynamics):
+        return f"progressive {dynamics.method!r}"
+    return "plain"
 
 
 @contextlib.contextmanager

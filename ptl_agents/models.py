@@ -340,8 +340,15 @@ def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
     float rounding. Members of independent runs disagree where their data differ, which
     is what a planner's risk aversion over the members measures.
 
-    :param models: two or more plain (not progressive) ensembles with the same
-        observation and action sizes, hidden layers and weight initialization.
+    Progressive models (:class:`~ptl_agents.progressive.ProgressiveDynamics`, all of one
+    method) pool too: target member ``k`` of the result keeps its own source member,
+    so the source columns are pooled alongside (one source's members repeated when
+    every target came from that source), and each model's alphas are folded into its
+    laterals (the pooled alphas are 1), as one scalar per link cannot hold two runs'.
+
+    :param models: two or more ensembles, all plain or all progressive of one method,
+        with the same observation and action sizes, hidden layers and weight
+        initialization.
     :return: a new model with ``sum(m.ensemble_size for m in models)`` members, in the
         first model's compute dtype; the inputs are unchanged.
     """
@@ -349,12 +356,16 @@ def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
     if len(models) < 2:
         raise ValueError(f"pool_ensembles needs at least two models, got {len(models)}")
     first = models[0]
+    kinds = {type(model).__name__ for model in models}
+    if type(first) is not EnsembleDynamics and kinds == {type(first).__name__}:
+        from ptl_agents.progressive import pool_progressive  # it builds on this module
+
+        return pool_progressive(models)
     for k, model in enumerate(models):
         if type(model) is not EnsembleDynamics:
             raise ValueError(
-                f"pool_ensembles pools plain ensembles only; model {k} is a "
-                f"{type(model).__name__} (a progressive model's source column is shared "
-                f"by its members and cannot be split among them)"
+                f"pool_ensembles pools models of one kind; model {k} is a "
+                f"{type(model).__name__}, model 0 a {type(first).__name__}"
             )
         layout = (model.obs_dim, model.action_dim, model.net_arch, model.weight_init)
         expected = (first.obs_dim, first.action_dim, first.net_arch, first.weight_init)

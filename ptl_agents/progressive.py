@@ -18,8 +18,9 @@ from ptl_agents.layers import (
     _relu_,
     _roll,
     _Scratch,
+    _statistics,
 )
-from ptl_agents.models import EnsembleDynamics
+from ptl_agents.models import EnsembleDynamics, pool_ensembles
 
 #: Transfer variants of Table I: how a target model is built from a source ensemble.
 TRANSFER_METHODS = ("ptl", "pnn", "pnn_v1", "finetune", "scratch")
@@ -239,6 +240,61 @@ class ProgressiveDynamics(EnsembleDynamics):
                 z = z + self._lateral(i, source_hidden[self.lateral_from[i]])
             h = z if k == last else torch.relu(z)
         return h.reshape(self.ensemble_size, *batch, self.obs_dim)
+
+
+@torch.no_grad()
+def pool_progressive(models: Sequence[ProgressiveDynamics]) -> ProgressiveDynamics:
+    """One progressive model of all the target members of ``models`` (see
+    :func:`~ptl_agents.models.pool_ensembles`, which calls this for progressive models).
+
+    Member ``k`` of the result is member ``j`` of model ``r``, linked to a copy of
+    model ``r``'s source member ``j``; the target columns are re-expressed in the first
+    model's target normalizer, the source columns in the first source's, and each
+    model's alphas are folded into its laterals (``ReLU(a) W`` for ``"ptl"``, ``a V``
+    for ``"pnn"``'s adapters), so every member computes what it computed, up to float
+    rounding. The pooled alphas are 1: further training starts from the folded links.
+    """
+    models = list(models)
+    first = models[0]
+    for k, model in enumerate(models):
+        layout = (model.method, model.obs_dim, model.action_dim, model.net_arch,
+                  model.weight_init)  # fmt: skip
+        expected = (first.method, first.obs_dim, first.action_dim, first.net_arch,
+                    first.weight_init)  # fmt: skip
+        if layout != expected:
+            raise ValueError(
+                f"model {k} has (method, obs_dim, action_dim, net_arch, weight_init) = "
+                f"{layout}, model 0 has {expected}: only progressive models of one method "
+                f"and layout can be pooled"
+            )
+    source = pool_ensembles([model.source for model in models])
+    source.compute_dtype = first.source.compute_dtype
+    pooled = ProgressiveDynamics(source, first.method, first.weight_init)
+    pooled.normalizer.load_state_dict(first.normalizer.state_dict())
+    pooled.compute_dtype = first.compute_dtype
+    target = _statistics(first.normalizer)
+    folded = []
+    for model in models:
+        clone = copy.deepcopy(model)
+        clone._reexpress_(_statistics(model.normalizer), target)
+        for i in range(len(clone.laterals)):
+            if clone.method == "ptl":
+                clone.laterals[i].weight.mul_(torch.relu(clone.alphas[i]))
+            elif clone.method == "pnn":
+                clone.adapters[i].weight.mul_(clone.alphas[i])
+        folded.append(clone)
+    stacks = [(pooled.layers, [m.layers for m in folded]),
+              (pooled.laterals, [m.laterals for m in folded])]  # fmt: skip
+    if first.method == "pnn":
+        stacks.append((pooled.adapters, [m.adapters for m in folded]))
+    for modules, per_model in stacks:
+        for i, module in enumerate(modules):
+            module.weight.copy_(torch.cat([each[i].weight for each in per_model]))
+            if module.bias is not None:
+                module.bias.copy_(torch.cat([each[i].bias for each in per_model]))
+    if hasattr(pooled, "alphas"):
+        pooled.alphas.fill_(1.0)
+    return pooled
 
 
 def make_dynamics(

@@ -51,8 +51,53 @@ def test_pooling_refuses_what_cannot_be_pooled():
     with pytest.raises(ValueError, match="net_arch"):
         pool_ensembles([_fitted(2, 1.0, 0), wider])
     progressive = ProgressiveDynamics(EnsembleDynamics(5, 3, 2, [8, 8]), "ptl")
-    with pytest.raises(ValueError, match="plain ensembles"):
+    with pytest.raises(ValueError, match="one kind"):
         pool_ensembles([_fitted(2, 1.0, 0), progressive])
+    other_method = ProgressiveDynamics(EnsembleDynamics(5, 3, 2, [8, 8]), "pnn")
+    with pytest.raises(ValueError, match="one method"):
+        pool_ensembles([progressive, other_method])
+
+
+def _progressive(method: str, source: EnsembleDynamics, scale: float, seed: int,
+                 alphas: list[float]) -> ProgressiveDynamics:  # fmt: skip
+    """A target over ``source`` with its own normalizer, random links and set alphas."""
+    torch.manual_seed(seed)
+    model = ProgressiveDynamics(source, method)
+    model.normalizer.load_state_dict(_fitted(2, scale, seed + 10).normalizer.state_dict())
+    with torch.no_grad():
+        for module in (*model.layers, *model.laterals, *getattr(model, "adapters", ())):
+            module.weight.normal_(0.0, 0.5)  # links as strong as the target's own layers
+        if hasattr(model, "alphas"):
+            model.alphas.copy_(torch.tensor(alphas))
+    return model
+
+
+@pytest.mark.parametrize("method", ["ptl", "pnn", "pnn_v1"])
+def test_pooled_progressive_members_predict_what_their_models_predicted(method):
+    sources = [_fitted(2, 1.0, 0), _fitted(2, 3.0, 1)]
+    # two targets of one source (two seeds of one transfer) and one of another source;
+    # a negative alpha closes its link in "ptl" and flips its adapter in "pnn"
+    models = [_progressive(method, sources[0], 2.0, 2, [0.3, 0.8]),
+              _progressive(method, sources[0], 0.5, 3, [-0.4, 1.7]),
+              _progressive(method, sources[1], 4.0, 4, [0.9, 0.2])]  # fmt: skip
+    pooled = pool_ensembles(models)
+    assert type(pooled) is ProgressiveDynamics and pooled.method == method
+    assert pooled.ensemble_size == pooled.source.ensemble_size == 6
+    obs, actions = torch.randn(7, 5) * 2, torch.rand(7, 3) * 2 - 1
+    expected = torch.cat([m(obs, actions) for m in models])
+    torch.testing.assert_close(pooled(obs, actions), expected, rtol=1e-4, atol=1e-4)
+    assert (expected[:2] - expected[2:4]).abs().max() > 0.1  # the runs' members differ
+    sequences = torch.rand(2, 4, 3, 3) * 2 - 1
+    planned = torch.cat([m.rollout(obs[:2], sequences) for m in models], dim=1)
+    torch.testing.assert_close(pooled.rollout(obs[:2], sequences), planned, rtol=1e-4,
+                               atol=1e-4)  # fmt: skip
+    # the source columns pooled beside them: each target member keeps its own
+    torch.testing.assert_close(
+        pooled.source(obs, actions),
+        torch.cat([sources[0](obs, actions)] * 2 + [sources[1](obs, actions)]),
+        rtol=1e-4, atol=1e-4,
+    )  # fmt: skip
+    assert not any(p.requires_grad for p in pooled.source.parameters())
 
 
 @pytest.fixture(scope="module")
@@ -206,6 +251,32 @@ def test_every_transfer_method_runs_from_a_merged_source_with_its_data(two_runs,
         torch.testing.assert_close(dynamics.source(obs, actions), expected)
     target.learn(total_timesteps=40)
     assert target.num_timesteps >= 40
+
+
+def test_two_ptl_targets_merge_into_one_agent_that_plans_with_both(two_runs, tmp_path):
+    targets = []
+    for seed in (0, 1):
+        target = PTLAgent.transfer(two_runs[0], "PTL-Baoding-Small-v0", {"method": "ptl"},
+                                   seed=seed, **TINY)  # fmt: skip
+        target.learn(total_timesteps=30)
+        target.save(tmp_path / f"target{seed}.zip")
+        targets.append(target)
+    merged = merge_agents([tmp_path / "target0.zip", tmp_path / "target1.zip"], device="cpu")
+    merged.save(tmp_path / "merged.zip")
+    loaded = PTLAgent.load(tmp_path / "merged.zip", device="cpu")
+    dynamics = loaded.policy.dynamics
+    assert type(dynamics) is ProgressiveDynamics and dynamics.method == "ptl"
+    assert dynamics.ensemble_size == dynamics.source.ensemble_size == 4
+    reset_obs, _ = gym.make("PTL-Baoding-Small-v0").reset(seed=0)
+    obs = torch.as_tensor(reset_obs[None], dtype=torch.float32)
+    actions = torch.rand(1, 24) * 2 - 1
+    expected = torch.cat([t.policy.dynamics(obs, actions) for t in targets])
+    torch.testing.assert_close(dynamics(obs, actions), expected, rtol=1e-4, atol=1e-4)
+    action, _ = loaded.predict(obs.numpy(), deterministic=True)
+    assert action.shape == (1, 24) and np.isfinite(action).all()
+    scratch = PTLAgent("MPCPolicy", "PTL-Baoding-Small-v0", seed=0, **TINY)
+    with pytest.raises(ValueError, match="one kind"):
+        merge_agents([tmp_path / "target0.zip", scratch])
 
 
 def test_ptl_transfer_takes_the_network_shape_from_a_merged_source(two_runs, tmp_path, capsys):
