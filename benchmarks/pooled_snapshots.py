@@ -90,11 +90,13 @@ def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
     os.replace(temporary, path)
 
 
-METRICS = (
-    ("drop_free_fraction", "drop-free fraction"),
-    ("success_rate_score", "SR(score): goal reached"),
-    ("reward", "mean reward"),
-)
+#: What each task's curves show: the terms of its competence bar and the reward.
+METRICS = {
+    "cube": (("drop_free_fraction", "drop-free fraction"),
+             ("success_rate_score", "SR(score): goal reached"), ("reward", "mean reward")),
+    "baoding": (("drop_free_fraction", "drop-free fraction"),
+                ("rotation_progress", "rotation progress"), ("reward", "mean reward")),
+}  # fmt: skip
 
 
 def report(args: argparse.Namespace) -> None:
@@ -103,8 +105,9 @@ def report(args: argparse.Namespace) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ptl_agents.competence import GROUND_TRUTH_LEVELS
+    from ptl_agents.competence import GROUND_TRUTH_LEVELS, task_of
 
+    metrics = METRICS[task_of(args.env)]
     done: dict[str, Any] = {}
     for part in sorted(args.folder.glob("pooled-evaluations-*.json")):
         done.update(json.loads(part.read_text()))
@@ -114,35 +117,38 @@ def report(args: argparse.Namespace) -> None:
         if not key.startswith("hold pose/"):
             label, minutes, seed, episodes = key.split("/")
             curves.setdefault((label, seed, episodes), []).append((float(minutes), row))
+    shares = [(m, t.split(":")[0], ".2f") for m, t in metrics if m != "reward"]
+    shares.sort(key=lambda column: column[0] == "drop_free_fraction")  # the last, as before
+    columns = [("reward", "reward", ".1f"), ("mean_final_score", "mean final score", ".3f"),
+               *shares]  # fmt: skip
     lines = [
-        "| agent | eval seed (episodes) | minutes | env steps | reward | mean final score "
-        "| SR(score) | drop-free | competent |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| agent | eval seed (episodes) | minutes | env steps | "
+        + " | ".join(title for _, title, _ in columns)
+        + " | competent |",
+        "|---|---|---|---|" + "---|" * len(columns) + "---|",
     ]
     for key, hold in holds.items():
         _, seed, episodes = key.split("/")
-        lines.append(f"| hold pose | {seed} ({episodes}) | 0 | 0 | {hold['reward']:.1f} | "
-                     f"{hold['mean_final_score']:.3f} | {hold['success_rate_score']:.2f} | "
-                     f"{hold['drop_free_fraction']:.2f} | |")  # fmt: skip
+        cells = " | ".join(f"{hold[m]:{f}}" for m, _, f in columns)
+        lines.append(f"| hold pose | {seed} ({episodes}) | 0 | 0 | {cells} | |")
     for (label, seed, episodes), points in sorted(curves.items()):
         for minutes, row in sorted(points, key=lambda p: p[0]):
+            cells = " | ".join(f"{row[m]:{f}}" for m, _, f in columns)
             lines.append(f"| {label} | {seed} ({episodes}) | {minutes:g} | "
-                         f"{row['datapoints']:.0f} | {row['reward']:.1f} | "
-                         f"{row['mean_final_score']:.3f} | {row['success_rate_score']:.2f} | "
-                         f"{row['drop_free_fraction']:.2f} | {row['competent']} |")  # fmt: skip
+                         f"{row['datapoints']:.0f} | {cells} | {row['competent']} |")  # fmt: skip
     text = "\n".join([f"# {args.env}: snapshots of {args.folder.name}", "", *lines, ""])
     (args.folder / "pooled-results.md").write_text(text)
     print(text)
-    fig, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4), squeeze=False)
     for (label, seed, _), points in sorted(curves.items()):
         points.sort(key=lambda p: p[0])
-        for axis, (metric, title) in zip(axes[0], METRICS, strict=True):
+        for axis, (metric, title) in zip(axes[0], metrics, strict=True):
             axis.plot([m for m, _ in points], [r[metric] for _, r in points], marker="o",
                       label=f"{label}, eval seed {seed}",
                       linewidth=2 if label == "pooled" else 1)  # fmt: skip
             axis.set_xlabel("wall minutes of the run")
             axis.set_ylabel(title)
-    for axis, (metric, _) in zip(axes[0], METRICS, strict=True):
+    for axis, (metric, _) in zip(axes[0], metrics, strict=True):
         for hold in holds.values():
             axis.axhline(hold[metric], color="grey", linestyle="--", label="hold pose")
         if args.env in GROUND_TRUTH_LEVELS:

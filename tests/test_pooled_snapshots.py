@@ -6,10 +6,10 @@ import json
 
 import pytest
 from conftest import load_benchmark
+from test_agent import TINY
 
-from ptl_agents import config as cfg
+from ptl_agents import PTLAgent
 from ptl_agents.competence import HELD_OUT_COMPETENCE, is_competent, task_of
-from ptl_agents.runs import train_run
 
 CUBE = "PTL-Cube-Big-v0"
 
@@ -34,12 +34,17 @@ def test_the_cube_bar_needs_the_goal_and_the_balls_bar_the_rotation():
 
 def test_pooled_snapshots_are_merged_scored_and_reported(bench, tmp_path, monkeypatch):
     folder = tmp_path / "run"
-    # snapshots at multiples of 0.6 s of each run's training time, for 3 s
-    overrides = ["total_timesteps=100000", "minutes=0.05", "snapshot_minutes=0.01"]
-    config = cfg.resolve("tiny", None, overrides)
+    # each seed's snapshots as the Snapshots callback names them, written after a fixed
+    # number of steps rather than at wall-clock marks (which two loaded runs reach at
+    # different minutes), so both seeds have every minute
     for seed in (0, 1):
-        train_run(CUBE, {**config, "seed": seed}, folder / f"seed{seed}")
+        agent = PTLAgent("MPCPolicy", CUBE, seed=seed, **TINY)
+        for minute in (1, 2):
+            agent.learn(total_timesteps=20, reset_num_timesteps=False)
+            agent.save(folder / f"seed{seed}" / "snapshots" / f"min{minute}.zip")
+    (folder / "seed2").mkdir()  # a folder without snapshots is no seed
     minutes = bench._minutes(folder)
+    assert sorted(minutes) == [1.0, 2.0]
     assert minutes and all(len(paths) == 2 for paths in minutes.values())
     first = f"{min(minutes):g}"
     bench.main(["evaluate", str(folder), "--env", CUBE, "--episodes", "1", "--single"])
