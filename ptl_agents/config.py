@@ -55,15 +55,17 @@ RUN_SCHEMA: dict[str, tuple[Callable[[Any], bool], str]] = {
         lambda v: v is None or _positive_number(v),
         "null (no snapshots) or minutes > 0 between kept copies of the agent",
     ),
+    "n_envs": (_whole(1), "a whole number >= 1 of envs collecting together (SB3's n_envs)"),
     "device": (lambda v: isinstance(v, str), "a torch device name"),
 }
-RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes", "snapshot_minutes")
+RUN_KEYS = ("total_timesteps", "seed", "eval_episodes", "minutes", "snapshot_minutes", "n_envs")
 RUN_DEFAULTS: dict[str, Any] = {
     "total_timesteps": None,
     "seed": 0,
     "eval_episodes": 10,
     "minutes": None,
     "snapshot_minutes": None,
+    "n_envs": 1,
 }
 #: The agent's groups, each a mapping of its fields in a config.
 GROUP_KEYS = tuple(group_classes())

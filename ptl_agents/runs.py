@@ -21,7 +21,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import CSVOutputFormat, configure
+from stable_baselines3.common.type_aliases import GymEnv
 
 from ptl_agents import config as cfg
 from ptl_agents.evaluation import evaluate_agents, write_results
@@ -93,6 +95,14 @@ def _logger(agent: PTLAgent, folder: pathlib.Path, verbose: bool, resumed: bool 
     agent.set_logger(logger)
 
 
+def run_env(env_id: str, config: dict[str, Any]) -> GymEnv | str:
+    """What a run's agent steps: the env id, or with ``n_envs`` > 1 a vectorized env of
+    that many copies, stepped together so that one plan serves all of them (the agent
+    seeds them from its seed, as SB3 does)."""
+    n_envs = int(config.get("n_envs") or 1)
+    return env_id if n_envs == 1 else make_vec_env(env_id, n_envs=n_envs)
+
+
 def train_run(
     env_id: str,
     config: dict[str, Any],
@@ -118,7 +128,8 @@ def train_run(
     if resumed:
         agent = _resume(folder, env_id, config, log)
     else:
-        agent = PTLAgent("MPCPolicy", env_id, seed=config["seed"], **cfg.agent_kwargs(config))
+        agent = PTLAgent("MPCPolicy", run_env(env_id, config), seed=config["seed"],
+                         **cfg.agent_kwargs(config))  # fmt: skip
     _logger(agent, folder, verbose, resumed)
     _learn(agent, folder, config, progress_bar, iterations)
     return agent
@@ -156,7 +167,8 @@ def transfer_run(
             # the source's networks are reused: their shape is the source's, not the preset's
             kwargs["model"] = {k: v for k, v in kwargs.get("model", {}).items()
                                if k not in SOURCE_NETWORK_KEYS}  # fmt: skip
-        agent = PTLAgent.transfer(source, env_id, {"method": method, "selection": selection},
+        agent = PTLAgent.transfer(source, run_env(env_id, config),
+                                  {"method": method, "selection": selection},
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
     _logger(agent, folder, verbose, resumed)
@@ -204,7 +216,8 @@ def _resume(
     config: dict[str, Any],
     log: Callable[[str], None] | None = None,
 ) -> PTLAgent:
-    agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env_id))
+    env = run_env(env_id, config)
+    agent = PTLAgent.load(folder / AGENT_FILE, env=gym.make(env) if isinstance(env, str) else env)
     # the evaluation settings may change between a run and its continuation
     overlay = config.get("evaluation_planner")
     evaluation = None if not overlay else agent.planner_settings.overlay(overlay)

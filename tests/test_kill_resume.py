@@ -168,6 +168,20 @@ def test_a_run_state_of_two_envs_continues_on_an_agent_loaded_with_one(tmp_path)
     assert (loaded.n_envs, loaded.num_timesteps) == (2, 34)
 
 
+def test_a_run_of_two_envs_collects_with_both_and_resumes_with_both(tmp_path):
+    config = cfg.resolve("tiny", None, ["seed=3", "total_timesteps=40", "n_envs=2"])
+    agent = train_run(ENV, config, tmp_path)
+    assert agent.n_envs == 2 and agent.num_timesteps >= 40
+    assert agent.replay_buffer.n_envs == 2
+    # both envs' steps are in the buffer, and they differ (each env seeded on its own)
+    steps = agent.replay_buffer.observations[: agent.replay_buffer.pos]
+    assert steps.shape[1] == 2 and not np.allclose(steps[:, 0], steps[:, 1])
+    resumed = train_run(ENV, {**config, "total_timesteps": 80}, tmp_path)
+    assert resumed.n_envs == 2 and resumed.num_timesteps >= 80
+    with pytest.raises(ValueError, match="n_envs"):
+        cfg.resolve("tiny", None, ["n_envs=0"])
+
+
 def test_a_run_started_afresh_drops_the_run_state_of_the_one_before(tmp_path):
     # no checkpoint to continue (removed, or not resumed): the run state is another run's
     config = {"command": "train", **cfg.resolve("tiny")}
