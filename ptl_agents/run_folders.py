@@ -92,6 +92,8 @@ def config_differences(saved: dict[str, Any], new: dict[str, Any]) -> list[str]:
             config = cfg.normalized(config)
         except cfg.ConfigError:
             pass  # compared as it is: whatever differs is listed
+        # a run key added since the run was saved (n_envs) had its default then
+        config = {**config, **{k: v for k, v in cfg.RUN_DEFAULTS.items() if k not in config}}
         sides.append(_flat_paths(config))
     saved, new = sides
     missing = object()

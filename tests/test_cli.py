@@ -399,7 +399,10 @@ def test_config_differences_ignore_only_the_run_length():
             "total_timesteps": 99, "minutes": 5}  # fmt: skip
     assert config_differences(saved, same) == []
     assert config_differences(saved, {**same, "env": "B", "seed": 1}) == [
-        "env: 'A' -> 'B'", "seed: '(unset)' -> 1"]  # fmt: skip
+        "env: 'A' -> 'B'", "seed: 0 -> 1"]  # fmt: skip
+    # a run key added since (n_envs) had its default in a config.yaml without it
+    assert config_differences(saved, {**same, "n_envs": 1}) == []
+    assert config_differences(saved, {**same, "n_envs": 2}) == ["n_envs: 1 -> 2"]
     other = {**same, "planner": {"horizon": 3}}
     assert config_differences(saved, other) == ["planner.horizon: 2 -> 3"]
     # a config.yaml of before the settings groups is read grouped
