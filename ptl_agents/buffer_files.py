@@ -21,8 +21,11 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
 from stable_baselines3.common.utils import get_device
 
-#: Format tag of :meth:`TrajectoryReplayBuffer.save_arrays` files.
-BUFFER_FORMAT = "ptl_agents.TrajectoryReplayBuffer/npz-1"
+#: Format tag of :meth:`TrajectoryReplayBuffer.save_arrays` files. Version 2 may store
+#: the next observations as only the rows that are not the following row's observation.
+BUFFER_FORMAT = "ptl_agents.TrajectoryReplayBuffer/npz-2"
+#: Versions :func:`read_arrays` reads (version 1 always stores every next observation).
+_READABLE_FORMATS = ("ptl_agents.TrajectoryReplayBuffer/npz-1", BUFFER_FORMAT)
 #: Attributes not stored in an array file: the loading agent supplies them.
 _SUPPLIED_AT_LOAD = ("observation_space", "action_space", "device", "obs_shape")
 _HEADER_ONLY = ("format", "observation_shape")
@@ -50,7 +53,9 @@ def write_arrays(
     arrays and a JSON header naming its class.
 
     ``compact`` stores observations and actions as float16 (:func:`read_arrays` widens
-    them again) and compresses the file.
+    them again), keeps of the next observations only those that are not the next row's
+    observation (within a trajectory each is; about 45 % of a file), and compresses
+    the file.
 
     :raises TypeError: an attribute that is neither an array nor a JSON scalar.
     """
@@ -74,6 +79,9 @@ def write_arrays(
                 f"cannot store buffer attribute {key!r} of type {type(value).__name__} "
                 "as a plain array or JSON value"
             )
+    if compact and "array/next_observations" in arrays and "array/observations" in arrays:
+        arrays.update(_next_observations_as_exceptions(
+            arrays.pop("array/next_observations"), arrays["array/observations"]))  # fmt: skip
     header["observation_shape"] = list(buffer.obs_shape)
     header["action_dim"] = int(buffer.action_dim)
     arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
@@ -99,10 +107,10 @@ def read_arrays(
         if "__header__" not in data.files:
             raise ValueError(f"{file} is not a replay buffer written by save_arrays")
         header = json.loads(bytes(data["__header__"]).decode())
-        if header.get("format") != BUFFER_FORMAT:
+        if header.get("format") not in _READABLE_FORMATS:
             raise ValueError(
                 f"{file} holds replay-buffer format {header.get('format')!r}; this "
-                f"version reads {BUFFER_FORMAT!r}"
+                f"version reads {' and '.join(map(repr, _READABLE_FORMATS))}"
             )
         buffer_class = classes.get(header.pop("class"), default)
         state: dict[str, Any] = {k: v for k, v in header.items() if k not in _HEADER_ONLY}
@@ -114,6 +122,13 @@ def read_arrays(
                     state[key] = state[key].astype(np.float32)
             elif kind == "traj":
                 state.setdefault("_traj", {})[key] = data[name].tolist()
+            elif kind == "next_observations":
+                state.setdefault("_next_observation_exceptions", {})[key] = data[name]
+    exceptions = state.pop("_next_observation_exceptions", None)
+    if exceptions is not None:
+        state["next_observations"] = _next_observations_from_exceptions(
+            state["observations"], exceptions["rows"], exceptions["envs"], exceptions["values"]
+        )
     obs_shape = tuple(get_obs_shape(observation_space))
     action_dim = int(get_action_dim(action_space))
     stored = (tuple(header["observation_shape"]), header["action_dim"])
@@ -131,6 +146,30 @@ def read_arrays(
     buffer = buffer_class.__new__(buffer_class)
     buffer.__setstate__(state)
     return buffer
+
+
+def _next_observations_as_exceptions(
+    next_observations: np.ndarray, observations: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The next observations (rows, n_envs, ...) as the (row, env) cells that differ from
+    the following row's observation of the same env, and their values: lossless, since
+    :func:`_next_observations_from_exceptions` starts from the shifted observations."""
+    follows = np.zeros(next_observations.shape[:2], dtype=bool)
+    cell_axes = tuple(range(2, next_observations.ndim))
+    follows[:-1] = np.all(next_observations[:-1] == observations[1:], axis=cell_axes)
+    rows, envs = np.nonzero(~follows)
+    return {"next_observations/rows": rows.astype(np.int64),
+            "next_observations/envs": envs.astype(np.int64),
+            "next_observations/values": next_observations[rows, envs]}  # fmt: skip
+
+
+def _next_observations_from_exceptions(
+    observations: np.ndarray, rows: np.ndarray, envs: np.ndarray, values: np.ndarray
+) -> np.ndarray:
+    next_observations = np.empty_like(observations)
+    next_observations[:-1] = observations[1:]
+    next_observations[rows, envs] = values
+    return next_observations
 
 
 __all__ = ["BUFFER_FORMAT", "read_arrays", "write_arrays"]

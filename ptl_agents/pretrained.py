@@ -197,6 +197,14 @@ def without_optimizer_state(agent_zip: str | pathlib.Path,
             copy.writestr(item, content)
 
 
+#: How :meth:`~ptl_agents.buffers.TrajectoryReplayBuffer.save_arrays` ``(compact=True)``
+#: stores a shipped buffer, as its card says.
+COMPACT_BUFFER_STORAGE = (
+    "float16 observations and actions, next observations only where "
+    "they are not the next step's observation, compressed npz"
+)
+
+
 def register(
     name: str,
     run_folder: str | pathlib.Path,
@@ -214,7 +222,8 @@ def register(
     (:func:`without_optimizer_state`): they are most of a progressive agent's zip, and
     neither planning nor a transfer (which builds its own optimizer) reads them.
 
-    The buffer is written compact (float16 observations and actions, compressed; see
+    The buffer is written compact (float16 observations and actions, the next
+    observations only where a trajectory ends, compressed; see
     :meth:`~ptl_agents.buffers.TrajectoryReplayBuffer.save_arrays`) and, with
     ``max_buffer_steps``, holds only the most recent whole trajectories that fit: a
     transfer selects 10 % of the source trajectories by priority, and the late ones
@@ -258,7 +267,7 @@ def register(
         "steps": int(buffer.size()), "trajectories": len(buffer.valid_trajectory_ids()),
         "of_steps": int(all_steps), "of_trajectories": int(all_trajectories),
         "kept": "the most recent whole trajectories" if max_buffer_steps else "all",
-        "storage": "float16 observations and actions, compressed npz"},
+        "storage": COMPACT_BUFFER_STORAGE},
         "optimizer": "kept" if keep_optimizer else "not shipped"}  # fmt: skip
     files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
     digests = {role: _digest(root / relative) for role, relative in files.items()}

@@ -1,5 +1,7 @@
 """TrajectoryReplayBuffer: boundaries, summaries, removal, overwriting, save/load."""
 
+import json
+
 import numpy as np
 import pytest
 from gymnasium import spaces
@@ -264,3 +266,62 @@ def test_a_compact_file_is_smaller_and_loads_within_float16_precision(tmp_path):
     assert not np.array_equal(loaded.observations, buffer.observations)  # it was float16
     np.testing.assert_array_equal(loaded.rewards, buffer.rewards)  # rewards stay exact
     assert loaded.trajectory_summaries()["length"].tolist() == [100] * 4
+
+
+def _chained_trajectories(n_envs, lengths, rows=None, seed=0):
+    """A buffer of ``rows`` steps per env (default: all, unwrapped) whose steps chain as
+    an env's do: each next observation is the next step's, except at a trajectory's end."""
+    rng = np.random.default_rng(seed)
+    rows = sum(lengths) + 1 if rows is None else rows
+    buffer = TrajectoryReplayBuffer(rows * n_envs, OBS, ACT, device="cpu", n_envs=n_envs)
+    obs = rng.normal(size=(n_envs, 3)).astype(np.float32)
+    for length in lengths:
+        for t in range(length):
+            next_obs = rng.normal(size=(n_envs, 3)).astype(np.float32)
+            last = t == length - 1
+            buffer.add(obs, next_obs, rng.uniform(-1, 1, (n_envs, 2)), np.ones(n_envs),
+                       np.full(n_envs, last), [{"score": 0.0}] * n_envs)  # fmt: skip
+            obs = rng.normal(size=(n_envs, 3)).astype(np.float32) if last else next_obs
+    return buffer
+
+
+@pytest.mark.parametrize(("n_envs", "wrapped"), [(1, False), (2, False), (2, True)])
+def test_a_compact_file_keeps_only_the_next_observations_no_later_row_repeats(
+    tmp_path, n_envs, wrapped
+):
+    lengths = (30, 25, 45)
+    # wrapped: 100 steps in 80 rows, so rows 0-19 hold steps 80-99 and the last row
+    # (step 79) is followed in storage by nothing, in time by row 0
+    buffer = _chained_trajectories(n_envs, lengths, rows=80 if wrapped else None)
+    assert buffer.full == wrapped
+    buffer.save_arrays(tmp_path / "compact.npz", compact=True)
+    with np.load(tmp_path / "compact.npz") as data:
+        assert "array/next_observations" not in data.files
+        # per env: each trajectory's end, and the last row if it is not one
+        n_kept = len(data["next_observations/rows"])
+    assert n_kept == n_envs * (len(lengths) + (1 if wrapped else 0))
+    loaded = TrajectoryReplayBuffer.load_arrays(tmp_path / "compact.npz", OBS, ACT, "cpu")
+    expected = buffer.next_observations.astype(np.float16).astype(np.float32)
+    np.testing.assert_array_equal(loaded.next_observations, expected)
+    assert loaded.next_observations.dtype == np.float32
+    np.testing.assert_array_equal(
+        loaded.observations, buffer.observations.astype(np.float16).astype(np.float32)
+    )
+
+
+def test_a_file_of_the_first_format_still_loads(tmp_path):
+    buffer = _chained_trajectories(1, (10, 12))
+    buffer.save_arrays(tmp_path / "buffer.npz")
+    with np.load(tmp_path / "buffer.npz") as data:
+        arrays = {name: data[name] for name in data.files}
+    header = json.loads(bytes(arrays["__header__"]).decode())
+    header["format"] = "ptl_agents.TrajectoryReplayBuffer/npz-1"
+    arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "first.npz", **arrays)
+    loaded = TrajectoryReplayBuffer.load_arrays(tmp_path / "first.npz", OBS, ACT, "cpu")
+    np.testing.assert_array_equal(loaded.next_observations, buffer.next_observations)
+    header["format"] = "ptl_agents.TrajectoryReplayBuffer/npz-0"
+    arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "unknown.npz", **arrays)
+    with pytest.raises(ValueError, match="npz-0.*this version reads.*npz-1.*npz-2"):
+        TrajectoryReplayBuffer.load_arrays(tmp_path / "unknown.npz", OBS, ACT, "cpu")
