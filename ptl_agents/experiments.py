@@ -213,6 +213,7 @@ def write_time_to_competence(
         competence_summary,
         evaluate_cells,
         plot_points,
+        pooled_cells,
     )
 
     protocol = wall_clock(config)
@@ -222,9 +223,12 @@ def write_time_to_competence(
         if row.label not in labels:
             labels.append(row.label)
         cells.append((row.label, task[2], _task_folder(root, task)))
-    evaluated = evaluate_cells(cells, experiment.target_env, protocol["episodes"],
+    row_labels = [experiment.rows[i].label for i in row_ids]
+    pooled = pooled_cells(cells, root, protocol["pooled_every"])
+    evaluated = evaluate_cells(cells + pooled, experiment.target_env, protocol["episodes"],
                                protocol["eval_seed"], workers)  # fmt: skip
-    summary = competence_summary(evaluated, [experiment.rows[i].label for i in row_ids])
+    pooled_labels = list(dict.fromkeys(label for label, *_ in pooled))
+    summary = competence_summary(evaluated, row_labels + pooled_labels)
     title = (f"{experiment.name}: {experiment.title}; preset {config['preset']}, up to "
              f"{protocol['minutes']:g} wall minutes a run")  # fmt: skip
     text = competence_report(title, experiment.target_env, evaluated, summary,

@@ -7,7 +7,9 @@ agent's evaluation planner, beside the hold pose on the same episodes, so the
 evaluation's time is not in the run's minutes; a finished evaluation is kept beside
 its snapshot (``min<M>.eval-<seed>x<episodes>.json``) and never repeated. A row's
 time to competence is the first snapshot that is competent while the next is too
-(:func:`~ptl_agents.competence.lasting_competence`).
+(:func:`~ptl_agents.competence.lasting_competence`). With two or more seeds a row's
+seeds are also pooled in pairs (:func:`pooled_cells`), each pair's agents merged as
+``ptl train --seeds 2 --merge`` merges them, and scored as a row of their own.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import itertools
 import json
 import pathlib
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -80,6 +83,43 @@ def evaluate_cells(
     return {"hold": hold, "points": points}
 
 
+#: The label of a row's pooled pairs of seeds (:func:`pooled_cells`).
+POOLED_SUFFIX = ", pooled"
+
+
+def pooled_cells(
+    cells: Sequence[tuple[str, int, pathlib.Path]], root: pathlib.Path, every: int
+) -> list[tuple[str, str, pathlib.Path]]:
+    """Each row's seeds in pairs (in seed order: the first two, the next two, ...) as
+    cells of their own: at every ``every``-th snapshot minute that both seeds have, the
+    two snapshots merged (:func:`~ptl_agents.checkpoints.merge_agents`) into
+    ``root/pooled/<row>/seed<a>+<b>/snapshots/`` (written once; a resumed table keeps
+    them). Two runs of N minutes on one core each are N wall minutes of both cores.
+
+    :return: ``(row label + ", pooled", "<a>+<b>", folder)`` per pair, in row order.
+    """
+    from ptl_agents.checkpoints import merge_agents
+
+    if every < 1:
+        raise ValueError(f"every must be >= 1 (a snapshot minute in every), got {every}")
+    seeds_of: dict[str, list[tuple[int, pathlib.Path]]] = {}
+    for label, seed, folder in cells:
+        if (seed, folder) not in seeds_of.setdefault(label, []):
+            seeds_of[label].append((seed, folder))
+    pooled = []
+    for label, seeds in seeds_of.items():
+        seeds.sort()
+        for (a, first), (b, second) in zip(seeds[::2], seeds[1::2], strict=False):
+            mine, theirs = dict(snapshot_files(first)), dict(snapshot_files(second))
+            folder = root / "pooled" / re.sub(r"\W+", "_", label).strip("_") / f"seed{a}+{b}"
+            for minutes in sorted(set(mine) & set(theirs))[every - 1 :: every]:
+                merged = folder / "snapshots" / mine[minutes].name
+                if not merged.exists():
+                    merge_agents([mine[minutes], theirs[minutes]], device="cpu").save(merged)
+            pooled.append((label + POOLED_SUFFIX, f"{a}+{b}", folder))
+    return pooled
+
+
 def competence_summary(evaluated: dict[str, Any], rows: Sequence[str]) -> list[dict[str, Any]]:
     """Per row: each seed's time to competence (minutes, target steps) and the mean."""
     summary = []
@@ -128,11 +168,12 @@ def competence_report(
         lines.append(f"| {entry['row']} | {entry['competent_seeds']}/{entry['seeds']} | "
                      f"{minutes} | {steps} | {per_seed} |")  # fmt: skip
     by_row = {e["row"]: e for e in summary}
-    ptl, scratch = by_row.get("ptl"), by_row.get("scratch")
-    if ptl and scratch and ptl["minutes"] and scratch["minutes"]:
-        lines += ["", f"PTL needs {ptl['minutes'] / scratch['minutes']:.2f} times the wall "
-                      f"minutes of scratch to competence and {ptl['steps'] / scratch['steps']:.2f} "
-                      "times its target steps."]  # fmt: skip
+    for suffix, which in (("", ""), (POOLED_SUFFIX, "Pooled, ")):
+        ptl, scratch = by_row.get("ptl" + suffix), by_row.get("scratch" + suffix)
+        if ptl and scratch and ptl["minutes"] and scratch["minutes"]:
+            time, data = ptl["minutes"] / scratch["minutes"], ptl["steps"] / scratch["steps"]
+            lines += ["", f"{which}PTL needs {time:.2f} times the wall minutes of scratch to "
+                          f"competence and {data:.2f} times its target steps."]  # fmt: skip
     hold = evaluated["hold"]
     lines += ["", "| row | seed | minutes | target steps | reward | mean final score | "
               "SR(score) | drop-free | rotation | competent |",

@@ -169,6 +169,8 @@ def test_demo_writes_table_plots_video_and_logs(tmp_path, capsys, monkeypatch):
 
     # without a shipped source the demo trains its own (the shipped one: test_pretrained.py)
     monkeypatch.setattr(demo, "DEMO_SOURCE", "not-shipped")
+    # nor a shipped transferred agent: the video is then of the live PTL run
+    monkeypatch.setattr(demo, "DEMO_TARGET", "not-shipped")
     out = tmp_path / "demo"
     assert main(["demo", "--preset", "tiny", "--eval-episodes", "1", "--output", str(out)]) == 0
     printed = capsys.readouterr().out

@@ -188,6 +188,10 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     assert "source: the shipped agent 'tiny-big'" in table
     for row in ("| ptl ", "| scratch ", "| source zero-shot ", "| shipped tiny-big "):
         assert row in table
+    # the video is of the shipped transferred agent, not of the live run's few iterations
+    assert "[5/5] rendering the transferred agent (tiny-big)" in printed
+    (video,) = out.glob("*.mp4")
+    assert video.name.startswith("tiny-big")
     ptl = PTLAgent.load(out / "ptl" / "agent.zip", device="cpu")
     scratch = PTLAgent.load(out / "scratch" / "agent.zip", device="cpu")
     assert ptl.policy.dynamics.net_arch == [8] and scratch.policy.dynamics.net_arch == [16, 16]

@@ -145,6 +145,40 @@ def test_iterations_are_refused_under_the_wall_clock_preset(tmp_path):
     assert not (tmp_path / "out").exists()  # refused before anything is written
 
 
+def test_two_seeds_of_a_row_are_also_merged_in_pairs_and_scored_as_a_pooled_row(tmp_path):
+    source = tiny_source(tmp_path)
+    config = tiny_competence_config(tmp_path, 0.05)
+    out = tmp_path / "tables"
+    ex.run_experiment("table1", config, out, seeds=2, workers=2, rows=[0], use_ray=False,
+                      source=source, log=lambda _: None)  # fmt: skip
+    cell = out / "cells" / "PTL-Baoding-Small-v0" / "scratch-none-wallclock"
+    common = sorted({p.name for p in (cell / "seed0" / "snapshots").glob("min*.zip")}
+                    & {p.name for p in (cell / "seed1" / "snapshots").glob("min*.zip")},
+                    key=lambda name: float(name[3:-4]))  # fmt: skip
+    pooled = out / "pooled" / "scratch" / "seed0+1" / "snapshots"
+    merged = sorted(pooled.glob("min*.zip"), key=lambda p: float(p.name[3:-4]))
+    assert len(common) >= 2
+    assert [p.name for p in merged] == common[1::2]  # every second shared minute
+    for path in merged:  # both seeds' members, and the data behind both
+        agent = PTLAgent.load(path, device="cpu")
+        seeds = [PTLAgent.load(cell / f"seed{s}" / "snapshots" / path.name, device="cpu")
+                 for s in (0, 1)]  # fmt: skip
+        assert agent.policy.dynamics.ensemble_size == sum(
+            s.policy.dynamics.ensemble_size for s in seeds
+        )
+        assert agent.num_timesteps == sum(s.num_timesteps for s in seeds)
+    result = json.loads((out / "table1-competence.json").read_text())
+    assert [e["row"] for e in result["summary"]] == ["scratch", "scratch, pooled"]
+    assert result["summary"][1]["seeds"] == 1  # one pair
+    points = [p for p in result["points"] if p["row"] == "scratch, pooled"]
+    assert [p["seed"] for p in points] == ["0+1"] * len(merged)
+    assert "| scratch, pooled | 0+1 |" in (out / "table1-competence.md").read_text()
+    stamps = {p: p.stat().st_mtime_ns for p in merged}  # resumed: merged once, kept
+    ex.run_experiment("table1", config, out, seeds=2, workers=2, rows=[0], use_ray=False,
+                      source=source, log=lambda _: None)  # fmt: skip
+    assert {p: p.stat().st_mtime_ns for p in merged} == stamps
+
+
 def test_rows_that_share_a_cell_score_its_snapshots_once(tmp_path, monkeypatch):
     from ptl_agents import evaluation, side_by_side
     from ptl_agents.snapshot_evaluation import evaluate_cells, evaluation_file

@@ -98,11 +98,16 @@ def cmd_demo(args: argparse.Namespace) -> None:
     hold = next(r for r in rows if r["label"] == HOLD_POSE_LABEL)
     plot_curves({name: out / name for name in runs}, out / "curves.png",
                 references={"hold pose": hold})  # fmt: skip
-    print("[5/5] rendering the transferred agent")
-    video = out / "ptl.mp4"
-    frames = render_video(runs["ptl"], target_env, video, steps=100, progress_bar=True)
+    # The shipped transferred agent is the one that learned the task; the live run's few
+    # iterations show the pipeline, and mostly drop the balls.
+    filmed, filmed_name = runs["ptl"], "ptl"
+    if f"shipped {DEMO_TARGET}" in shown:
+        filmed, filmed_name = shown[f"shipped {DEMO_TARGET}"], DEMO_TARGET
+    print(f"[5/5] rendering the transferred agent ({filmed_name})")
+    video = out / f"{filmed_name}.mp4"
+    frames = render_video(filmed, target_env, video, steps=100, progress_bar=True)
     if frames < 101:  # the episode ended early: the balls dropped
-        early = out / f"ptl-dropped-at-step-{frames - 1}.mp4"
+        early = out / f"{filmed_name}-dropped-at-step-{frames - 1}.mp4"
         video.replace(early)
         video = early
     _print_table(rows)
@@ -114,7 +119,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"  results.md, results.csv   the table (reward, score, success rates, drop-free, "
           f"rotation) with its caption\n  curves.png                training-rollout reward, "
           f"score and drop-free fraction per iteration, hold pose dashed\n"
-          f"  {video.name:<25} the transferred agent on {target_env}\n"
+          f"  {video.name:<25} the transferred agent ({filmed_name}) on {target_env}\n"
           f"  {'' if shipped else 'source/, '}ptl/, scratch/   runs (agent.zip, config.yaml, "
           f"progress.csv, "
           f"TensorBoard: tensorboard --logdir {out})")  # fmt: skip
