@@ -289,7 +289,12 @@ def test_the_shipped_transferred_agent_loads_as_a_progressive_model_and_plans():
     env = gym.make(entry.env_id)
     agent = pre.load_pretrained("baoding-small", env=env)
     dynamics = agent.policy.dynamics
-    assert dynamics.source.ensemble_size == dynamics.ensemble_size == 3
+    # two PTL runs pooled: 6 target members, each beside its own source column, and both
+    # runs came from one 3-member source, so the source columns are it twice
+    assert dynamics.source.ensemble_size == dynamics.ensemble_size == 6
+    for layer in dynamics.source.layers:
+        torch.testing.assert_close(layer.weight[:3], layer.weight[3:], rtol=0, atol=0)
+    assert not torch.equal(dynamics.layers[0].weight[:3], dynamics.layers[0].weight[3:])
     assert not any(p.requires_grad for p in dynamics.source.parameters())  # frozen column
     obs, _ = env.reset(seed=0)
     action = _plans_with_its_model(agent, obs)
