@@ -54,7 +54,7 @@ def write_arrays(
 
     ``compact`` stores observations and actions as float16 (:func:`read_arrays` widens
     them again), keeps of the next observations only those that are not the next row's
-    observation (within a trajectory each is; about 45 % of a file), and compresses
+    observation (within a trajectory each is; a third of a shipped file), and compresses
     the file.
 
     :raises TypeError: an attribute that is neither an array nor a JSON scalar.
