@@ -114,6 +114,7 @@ def read_arrays(
             )
         buffer_class = classes.get(header.pop("class"), default)
         state: dict[str, Any] = {k: v for k, v in header.items() if k not in _HEADER_ONLY}
+        exceptions: dict[str, np.ndarray] = {}  # a compact file's kept next observations
         for name in data.files:
             kind, _, key = name.partition("/")
             if kind == "array":
@@ -123,9 +124,8 @@ def read_arrays(
             elif kind == "traj":
                 state.setdefault("_traj", {})[key] = data[name].tolist()
             elif kind == "next_observations":
-                state.setdefault("_next_observation_exceptions", {})[key] = data[name]
-    exceptions = state.pop("_next_observation_exceptions", None)
-    if exceptions is not None:
+                exceptions[key] = data[name]
+    if exceptions:
         state["next_observations"] = _next_observations_from_exceptions(
             state["observations"], exceptions["rows"], exceptions["envs"], exceptions["values"]
         )
