@@ -227,8 +227,11 @@ def register(
     :meth:`~ptl_agents.buffers.TrajectoryReplayBuffer.save_arrays`) and, with
     ``max_buffer_steps``, holds only the most recent whole trajectories that fit: a
     transfer selects 10 % of the source trajectories by priority, and the late ones
-    are the competent agent's. What was kept goes into ``training["buffer"]``. The
-    registry file is rewritten atomically; an entry of the same name is replaced.
+    are the competent agent's. What was kept goes into ``training["buffer"]``; a
+    ``training["buffer"]`` given by the caller says what the run folder's buffer was
+    taken from (``of_steps``, ``of_trajectories``, ``kept``: several runs' latest
+    trajectories joined) and replaces those keys. The registry file is rewritten
+    atomically; an entry of the same name is replaced.
     """
     import gymnasium as gym
 
@@ -267,7 +270,7 @@ def register(
         "steps": int(buffer.size()), "trajectories": len(buffer.valid_trajectory_ids()),
         "of_steps": int(all_steps), "of_trajectories": int(all_trajectories),
         "kept": "the most recent whole trajectories" if max_buffer_steps else "all",
-        "storage": COMPACT_BUFFER_STORAGE},
+        "storage": COMPACT_BUFFER_STORAGE, **training.get("buffer", {})},
         "optimizer": "kept" if keep_optimizer else "not shipped"}  # fmt: skip
     files = {"agent": f"{name}/agent.zip", "buffer": f"{name}/replay_buffer.npz"}
     digests = {role: _digest(root / relative) for role, relative in files.items()}

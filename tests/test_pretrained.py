@@ -126,6 +126,13 @@ def test_register_can_keep_only_the_latest_trajectories(tmp_path):
     assert shipped.training["buffer"] == kept
     with np.load(files["buffer"]) as data:
         assert data["array/observations"].dtype == np.float16
+    # a buffer assembled from several runs says so: the caller's account of its origin
+    origin = {"of_steps": 1000, "of_trajectories": 40, "kept": "each run's latest"}
+    joined = pre.register("joined", run, "PTL-Baoding-Big-v0",
+                          {"command": "test", "buffer": origin}, [],
+                          directory=shipped_dir)  # fmt: skip
+    assert joined.training["buffer"] == {**joined.training["buffer"], **origin}
+    assert joined.training["buffer"]["steps"] == int(summaries["length"].sum())  # still counted
 
 
 def _optimizer_state(agent_zip):
