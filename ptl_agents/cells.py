@@ -26,6 +26,7 @@ from ptl_agents.settings import TRANSFER_RESETS, regroup
 from ptl_agents.tables import (
     EQUAL_ITERATIONS,
     EXPERIMENTS,
+    SHIPPED_SOURCE_MEMBERS,
     SHIPPED_SOURCES,
     WALL_CLOCK_PROTOCOL,
     Experiment,
@@ -156,7 +157,10 @@ def run_cell(
     experiment = EXPERIMENTS[experiment_name]
     row = experiment.rows[row_index]
     folder = cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
+    members = SHIPPED_SOURCE_MEMBERS.get(source) if source is not None else None
     source_label = source or str(pathlib.Path(root) / "source")
+    if members is not None:
+        source_label = f"{source} members {','.join(str(k) for k in members)}"
     protocol = wall_clock(config)
     if cell_finished(folder, config):
         result = json.loads((folder / DONE_FILE).read_text())
@@ -202,7 +206,7 @@ def run_cell(
             buffer = buffer_file(source_folder) if row.selection != "none" else None
         agent = transfer_run(agent_file, experiment.target_env, run_config, folder,
                              method=row.method, selection=row.selection, source_buffer=buffer,
-                             iterations=iterations)  # fmt: skip
+                             iterations=iterations, source_members=members)  # fmt: skip
         rows = evaluate_run(agent, experiment.target_env, folder, config["eval_episodes"],
                             row.label)  # fmt: skip
         result = {

@@ -30,6 +30,7 @@ from ptl_agents.buffers import TrajectoryReplayBuffer
 from ptl_agents.precision import check_precision
 
 if TYPE_CHECKING:
+    from ptl_agents.models import EnsembleDynamics
     from ptl_agents.ptl import PTLAgent
 
 CHECKPOINT_FORMAT = "ptl_agents.PTLAgent/1"
@@ -259,20 +260,29 @@ def merge_agents(
                 f"pool; merge agents trained with drop_risk_weight=0"
             )
     pooled = pool_ensembles([agent.policy.dynamics for agent in loaded])
-    merged = first
-    if isinstance(agents[0], PTLAgent):  # a copy, so the caller's agent keeps its model
-        buffer = io.BytesIO()
-        first.save(buffer)
-        buffer.seek(0)
-        merged = PTLAgent.load(buffer, device=first.device)
-    size = pooled.ensemble_size
-    merged.policy.dynamics = pooled.to(merged.device)
-    merged.policy.set_ensemble_size(size)
-    merged._use_settings(dataclasses.replace(merged.settings(), model=merged.policy.model_settings))
-    merged.policy.reset_optimizer(merged.lr_schedule(1.0))
+    # a copy of a caller's agent, so that it keeps its model
+    merged = with_dynamics(first, pooled, copy=isinstance(agents[0], PTLAgent))
     merged.num_timesteps = sum(int(agent.num_timesteps) for agent in loaded)
     merged.training_seconds = max(float(agent.training_seconds) for agent in loaded)
     return merged
+
+
+def with_dynamics(agent: PTLAgent, dynamics: EnsembleDynamics, copy: bool) -> PTLAgent:
+    """``agent`` (``copy``: a copy of it, the original untouched) planning with
+    ``dynamics``, its recorded ensemble size and optimizer made to match; everything
+    else (settings, counters, buffer) is the agent's."""
+    from ptl_agents.ptl import PTLAgent  # the agent class mixes this module in
+
+    if copy:
+        buffer = io.BytesIO()
+        agent.save(buffer)
+        buffer.seek(0)
+        agent = PTLAgent.load(buffer, device=agent.device)
+    agent.policy.dynamics = dynamics.to(agent.device)
+    agent.policy.set_ensemble_size(dynamics.ensemble_size)
+    agent._use_settings(dataclasses.replace(agent.settings(), model=agent.policy.model_settings))
+    agent.policy.reset_optimizer(agent.lr_schedule(1.0))
+    return agent
 
 
 def _model_kind(agent: PTLAgent) -> str:

@@ -390,3 +390,38 @@ def pool_ensembles(models: Sequence[EnsembleDynamics]) -> EnsembleDynamics:
         layer.weight.copy_(torch.cat([m.layers[i].weight for m in [first, *renormalized]]))
         layer.bias.copy_(torch.cat([m.layers[i].bias for m in [first, *renormalized]]))
     return pooled
+
+
+@torch.no_grad()
+def ensemble_members(model: EnsembleDynamics, members: Sequence[int]) -> EnsembleDynamics:
+    """A new ensemble of ``model``'s members ``members``, in that order, each computing
+    exactly what it computed (the normalizer is shared by all members, so it is kept).
+
+    The inverse of pooling for the first run of a pooled agent: members ``0..E-1`` of
+    :func:`pool_ensembles`'s result are the first model's, bit for bit.
+
+    :param model: a plain ensemble (a progressive target's members are tied to its
+        source columns and are not split).
+    :param members: distinct member indices in ``[0, model.ensemble_size)``.
+    :raises ValueError: a progressive model, no members, a repeated or out-of-range index.
+    """
+    if type(model) is not EnsembleDynamics:
+        raise ValueError(
+            f"members can be taken from a plain ensemble only, not a {type(model).__name__}"
+        )
+    chosen = [int(k) for k in members]
+    size = model.ensemble_size
+    if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= k < size for k in chosen):
+        raise ValueError(
+            f"members must be distinct indices in 0..{size - 1} of this {size}-member "
+            f"ensemble, got {list(members)}"
+        )
+    picked = EnsembleDynamics(model.obs_dim, model.action_dim, len(chosen), model.net_arch,
+                              model.weight_init)  # fmt: skip
+    picked.normalizer.load_state_dict(model.normalizer.state_dict())
+    picked.compute_dtype = model.compute_dtype
+    index = torch.tensor(chosen, device=model.layers[0].weight.device)
+    for mine, theirs in zip(picked.layers, model.layers, strict=True):
+        mine.weight.copy_(theirs.weight.index_select(0, index))
+        mine.bias.copy_(theirs.bias.index_select(0, index))
+    return picked.to(model.layers[0].weight.device)

@@ -149,15 +149,21 @@ def transfer_run(
     iterations: int | None = None,
     overwrite: bool = False,
     log: Callable[[str], None] | None = None,
+    source_members: Sequence[int] | None = None,
 ) -> PTLAgent:
     """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any).
 
-    Resuming, ``overwrite`` and ``log`` work as in :func:`train_run`.
+    ``source_members``: the source's members the target is built on
+    (:class:`~ptl_agents.settings.TransferSettings`), None for all. Resuming,
+    ``overwrite`` and ``log`` work as in :func:`train_run`.
     """
     folder = pathlib.Path(folder)
     buffer = None if source_buffer is None else str(source_buffer)
     record = {"command": "transfer", "env": env_id, "source": str(source), "method": method,
               "selection": selection, "source_buffer": buffer, **config}  # fmt: skip
+    transfer: dict[str, Any] = {"method": method, "selection": selection}
+    if source_members is not None:  # absent otherwise, so older run folders still resume
+        record["source_members"] = transfer["source_members"] = [int(k) for k in source_members]
     resumed = prepare_folder(folder, record, resume, overwrite)
     if resumed:
         agent = _resume(folder, env_id, config, log)
@@ -167,8 +173,7 @@ def transfer_run(
             # the source's networks are reused: their shape is the source's, not the preset's
             kwargs["model"] = {k: v for k, v in kwargs.get("model", {}).items()
                                if k not in SOURCE_NETWORK_KEYS}  # fmt: skip
-        agent = PTLAgent.transfer(source, run_env(env_id, config),
-                                  {"method": method, "selection": selection},
+        agent = PTLAgent.transfer(source, run_env(env_id, config), transfer,
                                   source_replay_buffer=source_buffer, seed=config["seed"],
                                   **kwargs)  # fmt: skip
     _logger(agent, folder, verbose, resumed)

@@ -39,7 +39,7 @@ allow are looked up when a group is built.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -279,6 +279,11 @@ class TransferSettings(Settings):
     :param priority_formula: ``"paper"`` (eq. 1) or ``"standardized"``.
     :param lambda1: reward weight of eq. 1 (paper: 0.4).
     :param rho: probability spread of eq. 3 (paper: 0.1).
+    :param source_members: the source ensemble's members the target is built on, in
+        this order (None: all of them). Of a pooled source (``ptl merge``), ``(0, 1,
+        2)`` is its first run: a progressive target over the whole 6-member
+        ``baoding-big`` plans and trains with 12 columns, about five times slower per
+        env step (docs/transfer.md). The source data is unaffected.
     """
 
     group: ClassVar[str] = "transfer"
@@ -289,6 +294,7 @@ class TransferSettings(Settings):
     priority_formula: str = "paper"
     lambda1: float = 0.4
     rho: float = 0.1
+    source_members: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         from ptl_agents.priority_buffer import PRIORITY_FORMULAS, SELECTIONS
@@ -307,6 +313,21 @@ class TransferSettings(Settings):
         choice("priority_formula", self.priority_formula, PRIORITY_FORMULAS)
         self._set("lambda1", number("lambda1", self.lambda1, 0.0, 1.0))
         self._set("rho", number("rho", self.rho, 0.0, 1.0, high_open=True))
+        members = self.source_members
+        if members is not None:
+            if isinstance(members, (str, bytes)) or not isinstance(members, Sequence | np.ndarray):
+                raise SettingsError(
+                    f"source_members must be a list of member indices or None, got {members!r}",
+                    "source_members",
+                )
+            members = tuple(whole("source_members", k, minimum=0) for k in members)
+            if not members or len(set(members)) != len(members):
+                raise SettingsError(
+                    f"source_members must be distinct member indices, at least one, got "
+                    f"{list(members)}",
+                    "source_members",
+                )
+            self._set("source_members", members)
 
 
 #: What a transfer sets in the source's settings unless the call gives them: a

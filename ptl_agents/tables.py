@@ -35,6 +35,11 @@ WALL_CLOCK_TASK = {"cpu_competence": "baoding", "cpu_cube_competence": "cube"}
 #: The shipped source agent (:mod:`ptl_agents.pretrained`) a table starts from under
 #: an equal-budget or wall-clock preset, instead of training its own source.
 SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big", "PTL-Cube-Big-v0": "cube-big"}
+#: The members of a shipped source a table's target is built on: each pools two runs of
+#: 3 members, and a progressive target over all 6 plans and trains with 12 columns,
+#: about five times slower per env step on Baoding-Small; members 0-2 are the first
+#: run's, bit for bit, the source the transfer tables to competence measured.
+SHIPPED_SOURCE_MEMBERS = {"baoding-big": (0, 1, 2), "cube-big": (0, 1, 2)}
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
 
 

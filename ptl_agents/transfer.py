@@ -16,7 +16,8 @@ import numpy as np
 from stable_baselines3.common.type_aliases import GymEnv
 
 from ptl_agents.buffers import PriorityTrajectoryReplayBuffer, TrajectoryReplayBuffer
-from ptl_agents.checkpoints import _check_same_spaces, read_replay_buffer
+from ptl_agents.checkpoints import _check_same_spaces, read_replay_buffer, with_dynamics
+from ptl_agents.models import ensemble_members
 from ptl_agents.policies import KEEP
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
 from ptl_agents.progressive import PROGRESSIVE_METHODS
@@ -74,7 +75,9 @@ class ProgressiveTransfer:
             whose replay buffer is then the default ``source_replay_buffer``.
         :param env: the target env (or its id).
         :param transfer: :class:`~ptl_agents.settings.TransferSettings` (or its dict):
-            method, selection, sample ratio, removal, priorities.
+            method, selection, sample ratio, removal, priorities, and the source members
+            the target is built on (``source_members``: of a pooled source, ``[0, 1, 2]``
+            is its first run; the target's ensemble size is then 3).
         :param source_replay_buffer: the source's buffer or the path of its file (``.npz``
             arrays, or a pickle, read with a warning); None uses no source data.
         :param agent_kwargs: other :class:`PTLAgent` keywords. Every setting not given
@@ -105,6 +108,13 @@ class ProgressiveTransfer:
                 source_replay_buffer = files["buffer"]
             source = files["agent"]
         src = source if isinstance(source, cls) else cls.load(source, device=device)
+        if config.source_members is not None:
+            try:
+                members = ensemble_members(src.policy.dynamics, config.source_members)
+            except ValueError as error:
+                raise ValueError(f"transfer.source_members: {error}") from None
+            # a caller's agent keeps its model
+            src = with_dynamics(src, members, copy=src is source)
         kwargs = src._transfer_kwargs(agent_kwargs)
         if method in (*PROGRESSIVE_METHODS, "finetune"):
             for key in SOURCE_NETWORK_KEYS:

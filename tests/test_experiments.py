@@ -4,6 +4,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from conftest import tiny_source
 
@@ -11,7 +12,7 @@ from ptl_agents import PTLAgent, tables
 from ptl_agents import config as cfg
 from ptl_agents import experiments as ex
 from ptl_agents import pretrained as pre
-from ptl_agents.cells import source_for
+from ptl_agents.cells import run_cell, source_for
 from ptl_agents.competence import _competence_sentence, time_to_competence
 from ptl_agents.presets import evaluation_planner, get_preset, with_settings
 from ptl_agents.run_folders import _flat_paths, read_progress
@@ -236,3 +237,27 @@ def test_cpu_float32_trains_leaner_and_noisier_and_evaluates_sharper_at_cpus_n()
     assert agent.policy.target_lead is None
     assert agent.policy.evaluation_scoring()["target_lead"] == 0.5
     assert get_preset("cpu")["evaluation_planner"].get("n_samples") is None
+
+
+def test_a_table_builds_its_targets_on_the_shipped_sources_first_run(source_run, tmp_path,
+                                                                      monkeypatch):  # fmt: skip
+    # the shipped sources pool two runs; a table transfers from the first run's members
+    assert set(tables.SHIPPED_SOURCE_MEMBERS) == set(tables.SHIPPED_SOURCES.values())
+    for name, members in tables.SHIPPED_SOURCE_MEMBERS.items():
+        size = pre.pretrained_agent_kwargs(name)["model"]["ensemble_size"]
+        assert size == 2 * len(members) and members == tuple(range(len(members)))
+    root = tmp_path / "shipped"
+    pre.register("big", source_run, "PTL-Baoding-Big-v0", {}, [], directory=root)
+    monkeypatch.setattr(pre, "PRETRAINED_DIR", root)
+    monkeypatch.setitem(tables.SHIPPED_SOURCE_MEMBERS, "big", (1,))
+    config = cfg.resolve("tiny", None, ["eval_episodes=1"])
+    # in this process, where the registry is patched (a table's workers are spawned)
+    result = run_cell("table1", 5, 0, config, str(tmp_path / "tables"), source="big")
+    assert result["row"] == "ptl" and result["source"] == "big members 1"
+    cell = tmp_path / "tables" / "cells" / "PTL-Baoding-Small-v0" / "ptl-priority-1it" / "seed0"
+    target = PTLAgent.load(cell / "agent.zip", device="cpu").policy.dynamics
+    source = PTLAgent.load(source_run / "agent.zip", device="cpu").policy.dynamics
+    assert target.ensemble_size == target.source.ensemble_size == 1
+    for layer, theirs in zip(target.source.layers, source.layers, strict=True):
+        assert torch.equal(layer.weight, theirs.weight[1:2])
+    assert yaml.safe_load((cell / "config.yaml").read_text())["source_members"] == [1]

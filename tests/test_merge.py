@@ -291,3 +291,82 @@ def test_ptl_transfer_takes_the_network_shape_from_a_merged_source(two_runs, tmp
     target = PTLAgent.load(tmp_path / "target" / "agent.zip", device="cpu")
     assert target.policy.dynamics.ensemble_size == 4
     assert target.transfer_config["selected_source_trajectories"] >= 1
+
+
+def test_members_taken_from_a_pooled_ensemble_are_the_first_model_bit_for_bit():
+    from ptl_agents.models import ensemble_members
+
+    models = [_fitted(2, 1.0, 0), _fitted(3, 4.0, 1)]
+    pooled = pool_ensembles(models)
+    first = ensemble_members(pooled, [0, 1])
+    for name, value in models[0].state_dict().items():
+        assert torch.equal(first.state_dict()[name], value), name
+    # another subset, in the order asked: each member still predicts what it predicted
+    obs, actions = torch.randn(7, 5) * 2, torch.rand(7, 3) * 2 - 1
+    picked = ensemble_members(pooled, [4, 1])
+    torch.testing.assert_close(picked(obs, actions), pooled(obs, actions)[[4, 1]])
+    for members in ([], [0, 0], [5], [-1]):
+        with pytest.raises(ValueError, match="distinct indices in 0..4"):
+            ensemble_members(pooled, members)
+    progressive = ProgressiveDynamics(EnsembleDynamics(5, 3, 2, [8, 8]), "ptl")
+    with pytest.raises(ValueError, match="plain ensemble only"):
+        ensemble_members(progressive, [0])
+
+
+def test_source_members_are_checked_where_the_transfer_settings_are_made():
+    from ptl_agents.settings import SettingsError, TransferSettings
+
+    assert TransferSettings(source_members=[0, 1, 2]).source_members == (0, 1, 2)
+    assert TransferSettings().source_members is None
+    for bad in ("012", [0, 0], [], [-1], [0.5]):
+        with pytest.raises(SettingsError, match="source_members"):
+            TransferSettings(source_members=bad)
+
+
+@pytest.mark.parametrize("method", ["ptl", "finetune"])
+def test_a_transfer_from_a_pooled_sources_first_members_is_the_transfer_from_its_first_run(
+    two_runs, tmp_path, method
+):
+    from ptl_agents.merging import merge_runs
+    from ptl_agents.run_folders import agent_buffer_file
+
+    out = tmp_path / "pooled.zip"
+    pooled = merge_runs(two_runs, out)
+    data = agent_buffer_file(out)
+    kwargs = {"source_replay_buffer": data, "seed": 3, **TINY}
+    from_members = PTLAgent.transfer(pooled, "PTL-Baoding-Small-v0",
+                                     {"method": method, "source_members": [0, 1]},
+                                     **kwargs)  # fmt: skip
+    from_run = PTLAgent.transfer(two_runs[0], "PTL-Baoding-Small-v0", {"method": method},
+                                 **kwargs)  # fmt: skip
+    assert pooled.policy.dynamics.ensemble_size == 4  # the caller's agent keeps its model
+    assert from_members.policy.dynamics.ensemble_size == 2
+    assert from_members.transfer_config["source_members"] == [0, 1]
+    ours, theirs = from_members.policy.dynamics.state_dict(), from_run.policy.dynamics.state_dict()
+    assert ours.keys() == theirs.keys()
+    for name, value in theirs.items():
+        assert torch.equal(ours[name], value), name
+    # the same source data selected from
+    picked = [from_members.replay_buffer, from_run.replay_buffer]
+    assert _trajectories(picked[0]) == _trajectories(picked[1])
+    with pytest.raises(ValueError, match="transfer.source_members: .*0..3 of this 4-member"):
+        PTLAgent.transfer(pooled, "PTL-Baoding-Small-v0",
+                          {"method": method, "source_members": [4]}, **kwargs)  # fmt: skip
+
+
+def test_ptl_transfer_builds_the_target_on_the_source_members_it_is_given(two_runs, tmp_path):
+    from ptl_agents.merging import merge_runs
+
+    out = tmp_path / "pooled.zip"
+    merge_runs(two_runs, out)
+    args = ["transfer", str(out), "PTL-Baoding-Small-v0", "--preset", "tiny",
+            "--set", "total_timesteps=30", "--set", "eval_episodes=1",
+            "--output", str(tmp_path / "target")]  # fmt: skip
+    assert main([*args, "--source-members", "2,3"]) == 0
+    target = PTLAgent.load(tmp_path / "target" / "agent.zip", device="cpu")
+    assert target.policy.dynamics.ensemble_size == 2
+    assert target.transfer_config["source_members"] == [2, 3]
+    # the run folder records them: resuming with other members is refused
+    assert main([*args, "--source-members", "0,1"]) != 0
+    with pytest.raises(SystemExit):
+        main([*args, "--source-members", "0,x"])

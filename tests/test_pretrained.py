@@ -359,3 +359,20 @@ def test_the_shipped_cube_transfer_loads_as_a_progressive_model_and_plans():
         obs_t, candidates, **agent.policy.evaluation_scoring()
     )[0]
     assert planned > held, (planned, held)
+
+
+@pytest.mark.parametrize(("small", "big"), [("baoding-small", "baoding-big"),
+                                            ("cube-small", "cube-big")])  # fmt: skip
+def test_each_shipped_target_was_transferred_from_its_shipped_sources_first_run(small, big):
+    from ptl_agents.models import ensemble_members
+    from ptl_agents.tables import SHIPPED_SOURCE_MEMBERS
+
+    # so that `ptl transfer BIG ... --source-members 0,1,2` reproduces its source column
+    first_run = ensemble_members(pre.load_pretrained(big).policy.dynamics,
+                                 SHIPPED_SOURCE_MEMBERS[big])  # fmt: skip
+    source = pre.load_pretrained(small).policy.dynamics.source
+    for name, value in first_run.state_dict().items():
+        theirs = source.state_dict()[name]
+        if theirs.ndim and theirs.shape[0] == 2 * first_run.ensemble_size:  # a pooled target
+            theirs = theirs[: first_run.ensemble_size]
+        assert torch.equal(theirs, value), name

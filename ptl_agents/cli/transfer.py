@@ -31,6 +31,10 @@ def add_command(sub: argparse._SubParsersAction, common: argparse.ArgumentParser
     transfer.add_argument("--source-buffer", type=pathlib.Path, default=None,
                           help="the source's replay buffer (default: replay_buffer.npz, or a "
                                "legacy replay_buffer.pkl, beside SOURCE)")  # fmt: skip
+    transfer.add_argument("--source-members", type=_member_list, default=None, metavar="K,K,...",
+                          help="build the target on these members of the source ensemble "
+                               "(of a pooled source such as baoding-big, 0,1,2 is its first "
+                               "run); default: all")  # fmt: skip
     transfer.add_argument(
         "--output",
         type=pathlib.Path,
@@ -39,6 +43,15 @@ def add_command(sub: argparse._SubParsersAction, common: argparse.ArgumentParser
     )
     _run_options(transfer)
     _config_options(transfer)
+
+
+def _member_list(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected member indices separated by commas (0,1,2), got {text!r}"
+        ) from None
 
 
 def cmd_transfer(args: argparse.Namespace) -> None:
@@ -70,7 +83,8 @@ def cmd_transfer(args: argparse.Namespace) -> None:
     output = args.output or pathlib.Path(f"outputs/transfer-{args.env_id}-{args.method}")
     agent = transfer_run(args.source, args.env_id, config, output, method=args.method,
                          selection=args.selection, source_buffer=buffer, progress_bar=True,
-                         overwrite=args.overwrite, log=print)  # fmt: skip
+                         overwrite=args.overwrite, log=print,
+                         source_members=args.source_members)  # fmt: skip
     label = f"{args.method}, {args.selection}"
     _print_table(evaluate_run(agent, args.env_id, output, config["eval_episodes"], label))
     print(f"run folder: {output}")
