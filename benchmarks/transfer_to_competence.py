@@ -14,16 +14,20 @@ first competent snapshot whose next one is competent too.
 
     python benchmarks/transfer_to_competence.py train --rows ptl,scratch --seeds 1
         [--first-seed 1] [--minutes 120] [--snapshot-minutes 10] [--preset cpu_float32]
-        [--source baoding-big] [--target PTL-Baoding-Small-v0] [--output DIR]
+        [--source baoding-big] [--source-members 0,1,2|all] [--target PTL-Baoding-Small-v0]
+        [--output DIR]
     python benchmarks/transfer_to_competence.py evaluate [--episodes 20] [--eval-seed 2000]
         [--workers 2] [--output DIR] [--extra LABEL=AGENT.zip ...] [--rows a,b]
     python benchmarks/transfer_to_competence.py report [--output DIR]
 
-``--extra`` evaluates agents that train nowhere here (the source zero-shot) on the
-same episodes; ``report`` writes ``results.md`` (each row's time to competence, every
-snapshot) and ``curves.png`` (drop-free, the task's progress measure and reward
-against wall minutes and target steps, the hold pose, the extras and, where measured,
-the ground-truth planner as levels). The cube is judged by its own bar (the goal
+From a shipped source the transfer rows are built on its first run's members
+(``--source-members``, default :data:`~ptl_agents.tables.SHIPPED_SOURCE_MEMBERS`), as
+the measured rows were (from that run's own file). ``--extra`` evaluates agents that
+train nowhere here (the source zero-shot) on the same episodes; ``report`` writes
+``results.md`` (each row's time to competence, every snapshot) and ``curves.png``
+(drop-free, the task's progress measure and reward against wall minutes and target
+steps, the hold pose, the extras and, where measured, the ground-truth planner as
+levels). The cube is judged by its own bar (the goal
 reached in half the episodes instead of the rotation; :mod:`ptl_agents.competence`).
 
 Both steps resume: a killed run continues from its last checkpoint with what is left
@@ -63,6 +67,20 @@ def _commit() -> str:
         return "unknown"
 
 
+def source_members(source: str, given: str) -> list[int] | None:
+    """The members the targets are built on: ``given`` ("K,K,..." or "all"), or by
+    default a shipped source's first run (:data:`~ptl_agents.tables.SHIPPED_SOURCE_MEMBERS`)
+    and all members of a source given by path."""
+    from ptl_agents.tables import SHIPPED_SOURCE_MEMBERS
+
+    if given == "all":
+        return None
+    if given:
+        return [int(k) for k in given.split(",")]
+    members = SHIPPED_SOURCE_MEMBERS.get(source)
+    return None if members is None else list(members)
+
+
 def _train_cell(row: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
     import ptl_gym  # noqa: F401  (a fresh worker process registers the env ids)
     from ptl_agents import config as cfg
@@ -80,11 +98,13 @@ def _train_cell(row: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
         agent = train_run(args["target"], config, folder, log=print)
     else:
         source, buffer = args["source"], args["source_buffer"]
+        members = source_members(source, args["source_members"])
         if is_pretrained_name(source):
             files = pretrained_files(source)
             source, buffer = str(files["agent"]), buffer or str(files.get("buffer"))
         agent = transfer_run(source, args["target"], config, folder, method=method,
-                             selection=selection, source_buffer=buffer, log=print)  # fmt: skip
+                             selection=selection, source_buffer=buffer, log=print,
+                             source_members=members)  # fmt: skip
     return {"row": row, "seed": seed, "steps": agent.num_timesteps,
             "minutes": agent.training_seconds / 60.0}  # fmt: skip
 
@@ -103,7 +123,8 @@ def train(args: argparse.Namespace) -> None:
     settings = {"preset": args.preset, "overrides": args.set, "minutes": args.minutes,
                 "snapshot_minutes": args.snapshot_minutes, "output": str(args.output),
                 "target": args.target, "source": args.source,
-                "source_buffer": args.source_buffer}  # fmt: skip
+                "source_buffer": args.source_buffer,
+                "source_members": args.source_members}  # fmt: skip
     tasks = [(row, seed, settings) for row in rows
              for seed in range(args.first_seed, args.first_seed + args.seeds)]  # fmt: skip
     for result in run_side_by_side(_train_cell, tasks, args.workers):
@@ -234,6 +255,10 @@ def main(argv: list[str] | None = None) -> None:
     trainer.add_argument("--preset", default="cpu_float32")
     trainer.add_argument("--source", default="baoding-big")
     trainer.add_argument("--source-buffer", default=None)
+    trainer.add_argument("--source-members", default="", metavar="K,K,...|all",
+                         help="the source members the targets are built on (default: a "
+                              "shipped source's first run, SHIPPED_SOURCE_MEMBERS; a path's "
+                              "all members)")  # fmt: skip
     trainer.add_argument("--workers", type=int, default=None)
     trainer.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     for name in ("evaluate", "report"):

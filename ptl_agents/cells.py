@@ -157,7 +157,9 @@ def run_cell(
     experiment = EXPERIMENTS[experiment_name]
     row = experiment.rows[row_index]
     folder = cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
-    members = SHIPPED_SOURCE_MEMBERS.get(source) if source is not None else None
+    # scratch builds its own network: its cells stay those of the whole source
+    members = (SHIPPED_SOURCE_MEMBERS.get(source)
+               if source is not None and row.method != "scratch" else None)  # fmt: skip
     source_label = source or str(pathlib.Path(root) / "source")
     if members is not None:
         source_label = f"{source} members {','.join(str(k) for k in members)}"

@@ -41,6 +41,7 @@ from ptl_agents.tables import (
     EXPERIMENTS,
     ITERATION_SCALE,
     PAPER_COLUMNS,
+    SHIPPED_SOURCE_MEMBERS,
     WALL_CLOCK_TASK,
     Experiment,
     Row,
@@ -153,7 +154,9 @@ def run_experiment(
     log(f"{name}: {experiment.title}; {len(row_ids)} rows x {seeds} seeds, preset "
         f"{config['preset']}; output {root}")  # fmt: skip
     if chosen is not None:
-        log(f"transferring from {chosen} (no source training)")
+        members = SHIPPED_SOURCE_MEMBERS.get(chosen)
+        first_run = "" if members is None else f" members {','.join(map(str, members))}"
+        log(f"transferring from {chosen}{first_run} (no source training)")
     elif not (root / "source" / DONE_FILE).exists():
         log(f"training the shared source agent on {experiment.source_env}")
         run_source(experiment, config, root / "source")

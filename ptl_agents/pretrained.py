@@ -8,7 +8,7 @@ against its recorded hash first and refuses a missing or changed file with a
 message that says which and how to get it back:
 
     from ptl_agents import PTLAgent
-    target = PTLAgent.transfer("baoding-big", "PTL-Baoding-Small-v0", method="ptl")
+    target = PTLAgent.transfer("baoding-big", "PTL-Baoding-Small-v0", {"method": "ptl"})
 
 ``ptl pretrained`` lists them; :func:`register` adds a run folder's agent to a
 registry (for maintainers, with ``python -m ptl_agents.pretrained add ...``).

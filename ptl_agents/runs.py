@@ -46,6 +46,7 @@ from ptl_agents.run_folders import (  # noqa: F401  (re-exported, see below)
     read_progress,
     save_run,
 )
+from ptl_agents.settings import TransferSettings
 from ptl_agents.side_by_side import pin_one_thread, run_side_by_side
 from ptl_agents.transfer import SOURCE_NETWORK_KEYS
 from ptl_gym.envs.base import usable_cores  # noqa: F401  (re-exported, see below)
@@ -163,7 +164,8 @@ def transfer_run(
               "selection": selection, "source_buffer": buffer, **config}  # fmt: skip
     transfer: dict[str, Any] = {"method": method, "selection": selection}
     if source_members is not None:  # absent otherwise, so older run folders still resume
-        record["source_members"] = transfer["source_members"] = [int(k) for k in source_members]
+        checked = TransferSettings(source_members=source_members).source_members
+        record["source_members"] = transfer["source_members"] = list(checked)
     resumed = prepare_folder(folder, record, resume, overwrite)
     if resumed:
         agent = _resume(folder, env_id, config, log)

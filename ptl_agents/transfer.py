@@ -95,8 +95,7 @@ class ProgressiveTransfer:
         if old:
             raise TypeError(f"PTLAgent.transfer got the flat keyword {old[0]!r}: "
                             f"{flat_key_error(old[0])}")  # fmt: skip
-        for key in ("method", "selection", "sample_ratio", "source_removal_fraction",
-                    "priority_formula", "lambda1", "rho"):  # fmt: skip
+        for key in TransferSettings.field_names():
             if key in agent_kwargs:
                 raise TypeError(f"PTLAgent.transfer got {key!r}: it is a field of the "
                                 f"transfer settings now, transfer={{{key!r}: ...}}")  # fmt: skip
@@ -109,6 +108,11 @@ class ProgressiveTransfer:
             source = files["agent"]
         src = source if isinstance(source, cls) else cls.load(source, device=device)
         if config.source_members is not None:
+            if type(src.policy.dynamics).__name__ == "ProgressiveDynamics":
+                raise ValueError(
+                    "transfer.source_members takes members of a plain source ensemble; this "
+                    "source is itself a transferred (progressive) agent"
+                )
             try:
                 members = ensemble_members(src.policy.dynamics, config.source_members)
             except ValueError as error:

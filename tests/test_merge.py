@@ -314,13 +314,19 @@ def test_members_taken_from_a_pooled_ensemble_are_the_first_model_bit_for_bit():
 
 
 def test_source_members_are_checked_where_the_transfer_settings_are_made():
+    from ptl_agents.runs import transfer_run
     from ptl_agents.settings import SettingsError, TransferSettings
 
-    assert TransferSettings(source_members=[0, 1, 2]).source_members == (0, 1, 2)
+    settings = TransferSettings(source_members=[0, 1, 2])
+    assert settings.source_members == (0, 1, 2)
+    assert TransferSettings.coerce(settings.to_dict()) == settings  # as a checkpoint keeps it
     assert TransferSettings().source_members is None
-    for bad in ("012", [0, 0], [], [-1], [0.5]):
+    for bad in ("012", [0, 0], [], [-1], [0.5], 2):
         with pytest.raises(SettingsError, match="source_members"):
             TransferSettings(source_members=bad)
+        # a run is refused before its folder is touched
+        with pytest.raises(SettingsError, match="source_members"):
+            transfer_run("nowhere.zip", "PTL-Baoding-Small-v0", {}, "unused", source_members=bad)
 
 
 @pytest.mark.parametrize("method", ["ptl", "finetune"])
@@ -354,7 +360,8 @@ def test_a_transfer_from_a_pooled_sources_first_members_is_the_transfer_from_its
                           {"method": method, "source_members": [4]}, **kwargs)  # fmt: skip
 
 
-def test_ptl_transfer_builds_the_target_on_the_source_members_it_is_given(two_runs, tmp_path):
+def test_ptl_transfer_builds_the_target_on_the_source_members_it_is_given(two_runs, tmp_path,
+                                                                          capsys):  # fmt: skip
     from ptl_agents.merging import merge_runs
 
     out = tmp_path / "pooled.zip"
@@ -367,6 +374,8 @@ def test_ptl_transfer_builds_the_target_on_the_source_members_it_is_given(two_ru
     assert target.policy.dynamics.ensemble_size == 2
     assert target.transfer_config["source_members"] == [2, 3]
     # the run folder records them: resuming with other members is refused
-    assert main([*args, "--source-members", "0,1"]) != 0
+    capsys.readouterr()
+    assert main([*args, "--source-members", "0,1"]) == 2
+    assert "source_members: [2, 3] -> [0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([*args, "--source-members", "0,x"])

@@ -373,6 +373,8 @@ def test_each_shipped_target_was_transferred_from_its_shipped_sources_first_run(
     source = pre.load_pretrained(small).policy.dynamics.source
     for name, value in first_run.state_dict().items():
         theirs = source.state_dict()[name]
-        if theirs.ndim and theirs.shape[0] == 2 * first_run.ensemble_size:  # a pooled target
-            theirs = theirs[: first_run.ensemble_size]
+        size = first_run.ensemble_size
+        if theirs.ndim and theirs.shape[0] == 2 * size:  # a pooled target: both halves
+            assert torch.equal(theirs[size:], value), name
+            theirs = theirs[:size]
         assert torch.equal(theirs, value), name

@@ -48,3 +48,11 @@ def test_snapshots_and_extras_are_scored_once_and_reported(bench, tmp_path):
     assert (out / "curves.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="LABEL=AGENT"):
         bench.main(["evaluate", *common, "--extra", "no-agent"])
+
+
+def test_the_rows_are_built_on_a_shipped_sources_first_run_unless_told_otherwise(bench):
+    assert bench.source_members("baoding-big", "") == [0, 1, 2]
+    assert bench.source_members("cube-big", "") == [0, 1, 2]
+    assert bench.source_members("runs/seed6.zip", "") is None  # a path: all its members
+    assert bench.source_members("baoding-big", "all") is None
+    assert bench.source_members("baoding-big", "3,4,5") == [3, 4, 5]
