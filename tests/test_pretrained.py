@@ -177,12 +177,14 @@ def test_register_ships_the_agent_without_its_optimizer_moments_and_it_plans_the
 def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     registry, tmp_path, monkeypatch, capsys
 ):
-    from ptl_agents import cli
+    from ptl_agents import cli, tables
     from ptl_agents import config as cfg
     from ptl_agents.cli import demo
 
     monkeypatch.setattr(demo, "DEMO_SOURCE", "tiny-big")
     monkeypatch.setattr(demo, "DEMO_TARGET", "tiny-big")  # a shipped agent to show as well
+    # PTL is built on the shipped source's first run, as the tables are
+    monkeypatch.setitem(tables.SHIPPED_SOURCE_MEMBERS, "tiny-big", (1,))
     # the preset's network is [16, 16]; the shipped source's [8], which the transfer takes
     assert cli.demo_source(cfg.resolve("tiny")) == ("tiny-big", "")
     out = tmp_path / "demo"
@@ -192,7 +194,7 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     assert "[1/5] the shipped source agent 'tiny-big'" in printed
     assert not (out / "source").exists()
     table = (out / "results.md").read_text()
-    assert "source: the shipped agent 'tiny-big'" in table
+    assert "source: the shipped agent 'tiny-big' (PTL on its first run's members 1;" in table
     for row in ("| ptl ", "| scratch ", "| source zero-shot ", "| shipped tiny-big "):
         assert row in table
     # the video is of the shipped transferred agent, not of the live run's few iterations
@@ -202,6 +204,9 @@ def test_the_demo_transfers_from_the_shipped_agent_whatever_the_presets_network(
     ptl = PTLAgent.load(out / "ptl" / "agent.zip", device="cpu")
     scratch = PTLAgent.load(out / "scratch" / "agent.zip", device="cpu")
     assert ptl.policy.dynamics.net_arch == [8] and scratch.policy.dynamics.net_arch == [16, 16]
+    source = pre.load_pretrained("tiny-big").policy.dynamics
+    assert ptl.policy.dynamics.ensemble_size == 1 < source.ensemble_size
+    assert torch.equal(ptl.policy.dynamics.source.layers[0].weight, source.layers[0].weight[1:2])
     monkeypatch.setattr(demo, "DEMO_SOURCE", "not-shipped")
     assert cli.demo_source(cfg.resolve("tiny")) == (None, "no shipped 'not-shipped' agent")
 
