@@ -71,13 +71,13 @@ def source_members(source: str, given: str) -> list[int] | None:
     """The members the targets are built on: ``given`` ("K,K,..." or "all"), or by
     default a shipped source's first run (:data:`~ptl_agents.tables.SHIPPED_SOURCE_MEMBERS`)
     and all members of a source given by path."""
-    from ptl_agents.tables import SHIPPED_SOURCE_MEMBERS
+    from ptl_agents.tables import shipped_source_members
 
     if given == "all":
         return None
     if given:
         return [int(k) for k in given.split(",")]
-    members = SHIPPED_SOURCE_MEMBERS.get(source)
+    members = shipped_source_members(source, "ptl")
     return None if members is None else list(members)
 
 

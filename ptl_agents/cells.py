@@ -26,12 +26,13 @@ from ptl_agents.settings import TRANSFER_RESETS, regroup
 from ptl_agents.tables import (
     EQUAL_ITERATIONS,
     EXPERIMENTS,
-    SHIPPED_SOURCE_MEMBERS,
     SHIPPED_SOURCES,
     WALL_CLOCK_PROTOCOL,
     Experiment,
     Row,
     scaled,
+    shipped_source_members,
+    source_label,
     wall_clock,
 )
 
@@ -158,19 +159,16 @@ def run_cell(
     row = experiment.rows[row_index]
     folder = cell_folder(pathlib.Path(root), experiment, row, seed, config["preset"], every_row)
     # scratch builds its own network: its cells stay those of the whole source
-    members = (SHIPPED_SOURCE_MEMBERS.get(source)
-               if source is not None and row.method != "scratch" else None)  # fmt: skip
-    source_label = source or str(pathlib.Path(root) / "source")
-    if members is not None:
-        source_label = f"{source} members {','.join(str(k) for k in members)}"
+    members = shipped_source_members(source, row.method)
+    label = source_label(source or str(pathlib.Path(root) / "source"), members)
     protocol = wall_clock(config)
     if cell_finished(folder, config):
         result = json.loads((folder / DONE_FILE).read_text())
-        finished = (result.get("source", source_label), result.get("episodes"))
-        if finished != (source_label, config["eval_episodes"]):
+        finished = (result.get("source", label), result.get("episodes"))
+        if finished != (label, config["eval_episodes"]):
             raise ValueError(
                 f"cell {folder} was finished from source {finished[0]} with "
-                f"{finished[1]} evaluation episodes; this run asks for {source_label} with "
+                f"{finished[1]} evaluation episodes; this run asks for {label} with "
                 f"{config['eval_episodes']}: use another output folder"
             )
         # cells finished before evaluation planning existed were evaluated without it;
@@ -215,7 +213,7 @@ def run_cell(
             "seed": seed,
             **rows[0],
             "hold_pose": rows[1],
-            "source": source_label,
+            "source": label,
             "evaluation_planner": config.get("evaluation_planner") or None,
         }
         if protocol is not None:

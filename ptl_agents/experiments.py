@@ -41,11 +41,12 @@ from ptl_agents.tables import (
     EXPERIMENTS,
     ITERATION_SCALE,
     PAPER_COLUMNS,
-    SHIPPED_SOURCE_MEMBERS,
     WALL_CLOCK_TASK,
     Experiment,
     Row,
     scaled,
+    shipped_source_members,
+    source_label,
     wall_clock,
 )
 
@@ -154,9 +155,8 @@ def run_experiment(
     log(f"{name}: {experiment.title}; {len(row_ids)} rows x {seeds} seeds, preset "
         f"{config['preset']}; output {root}")  # fmt: skip
     if chosen is not None:
-        members = SHIPPED_SOURCE_MEMBERS.get(chosen)
-        first_run = "" if members is None else f" members {','.join(map(str, members))}"
-        log(f"transferring from {chosen}{first_run} (no source training)")
+        shown = source_label(chosen, shipped_source_members(chosen, "ptl"))
+        log(f"transferring from {shown} (no source training)")
     elif not (root / "source" / DONE_FILE).exists():
         log(f"training the shared source agent on {experiment.source_env}")
         run_source(experiment, config, root / "source")

@@ -10,6 +10,7 @@ shipped agent :data:`SHIPPED_SOURCES` names. Running a table is
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 #: Iterations of the paper's rows are multiplied by this per preset (at least 1).
@@ -40,6 +41,23 @@ SHIPPED_SOURCES = {"PTL-Baoding-Big-v0": "baoding-big", "PTL-Cube-Big-v0": "cube
 #: about five times slower per env step on Baoding-Small; members 0-2 are the first
 #: run's, bit for bit, the source the transfer tables to competence measured.
 SHIPPED_SOURCE_MEMBERS = {"baoding-big": (0, 1, 2), "cube-big": (0, 1, 2)}
+
+
+def shipped_source_members(source: str | None, method: str) -> tuple[int, ...] | None:
+    """The members of ``source`` a ``method`` target is built on: a shipped pooled
+    source's first run (:data:`SHIPPED_SOURCE_MEMBERS`), all members (None) of any other
+    source, and None for scratch, which builds its own network."""
+    if source is None or method == "scratch":
+        return None
+    return SHIPPED_SOURCE_MEMBERS.get(source)
+
+
+def source_label(source: str, members: Sequence[int] | None) -> str:
+    """How a source and the members a target is built on read in labels and logs:
+    ``"baoding-big members 0,1,2"``, or the source alone for all its members."""
+    return source if members is None else f"{source} members {','.join(map(str, members))}"
+
+
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")
 
 

@@ -20,7 +20,7 @@ from ptl_agents.checkpoints import _check_same_spaces, read_replay_buffer, with_
 from ptl_agents.models import ensemble_members
 from ptl_agents.policies import KEEP
 from ptl_agents.pretrained import is_pretrained_name, pretrained_files
-from ptl_agents.progressive import PROGRESSIVE_METHODS
+from ptl_agents.progressive import PROGRESSIVE_METHODS, ProgressiveDynamics
 from ptl_agents.settings import (
     FLAT_KEYS,
     TOP_LEVEL_KEYS,
@@ -108,7 +108,7 @@ class ProgressiveTransfer:
             source = files["agent"]
         src = source if isinstance(source, cls) else cls.load(source, device=device)
         if config.source_members is not None:
-            if type(src.policy.dynamics).__name__ == "ProgressiveDynamics":
+            if isinstance(src.policy.dynamics, ProgressiveDynamics):
                 raise ValueError(
                     "transfer.source_members takes members of a plain source ensemble; this "
                     "source is itself a transferred (progressive) agent"

@@ -261,3 +261,15 @@ def test_a_table_builds_its_targets_on_the_shipped_sources_first_run(source_run,
     for layer, theirs in zip(target.source.layers, source.layers, strict=True):
         assert torch.equal(layer.weight, theirs.weight[1:2])
     assert yaml.safe_load((cell / "config.yaml").read_text())["source_members"] == [1]
+
+
+def test_only_transfer_rows_from_a_shipped_pooled_source_take_its_first_run():
+    first_run = tables.SHIPPED_SOURCE_MEMBERS["baoding-big"]
+    assert tables.shipped_source_members("baoding-big", "ptl") == first_run
+    assert tables.shipped_source_members("baoding-big", "finetune") == first_run
+    # scratch builds its own network; a path or the table's own source keeps all members
+    assert tables.shipped_source_members("baoding-big", "scratch") is None
+    assert tables.shipped_source_members("runs/source", "ptl") is None
+    assert tables.shipped_source_members(None, "ptl") is None
+    assert tables.source_label("baoding-big", (0, 2)) == "baoding-big members 0,2"
+    assert tables.source_label("runs/source", None) == "runs/source"

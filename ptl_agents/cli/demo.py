@@ -46,7 +46,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         write_results,
     )
     from ptl_agents.runs import buffer_file, plot_curves, render_video, train_run, transfer_run
-    from ptl_agents.tables import SHIPPED_SOURCE_MEMBERS
+    from ptl_agents.tables import shipped_source_members, source_label
 
     config = _resolve(args)
     _at_least(args, "eval-episodes")
@@ -75,7 +75,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         if shipped is None and selection != "none":
             buffer = buffer_file(out / "source")
         # PTL on the shipped source's first run, as the transfer tables: 6 columns, not 12
-        members = SHIPPED_SOURCE_MEMBERS.get(shipped) if method != "scratch" else None
+        members = shipped_source_members(shipped, method)
         runs[name] = transfer_run(source_agent, target_env, config, out / name,
                                   method=method, selection=selection, source_buffer=buffer,
                                   progress_bar=True, overwrite=args.overwrite,
@@ -96,10 +96,10 @@ def cmd_demo(args: argparse.Namespace) -> None:
         rows += evaluate_agents([path], target_env, args.eval_episodes, label=label,
                                 include_hold_pose=False, progress_bar=True)  # fmt: skip
     origin = f"the shipped agent {shipped!r}" if shipped else f"trained here on {source_env}"
-    first_run = SHIPPED_SOURCE_MEMBERS.get(shipped)
+    first_run = shipped_source_members(shipped, "ptl")
     if first_run is not None:
-        origin += (f" (PTL on its first run's members {','.join(map(str, first_run))}; "
-                   f"zero-shot: all its members)")  # fmt: skip
+        origin += (f" (PTL on its first run, {source_label(shipped, first_run)}; zero-shot: "
+                   f"all its members)")  # fmt: skip
     details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
                f"{config['seed']}; source: {origin}.")  # fmt: skip
     write_results(rows, out, "results", caption(rows, target_env, details))
