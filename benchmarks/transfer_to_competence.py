@@ -18,11 +18,15 @@ first competent snapshot whose next one is competent too.
         [--output DIR]
     python benchmarks/transfer_to_competence.py evaluate [--episodes 20] [--eval-seed 2000]
         [--workers 2] [--output DIR] [--extra LABEL=AGENT.zip ...] [--rows a,b]
-    python benchmarks/transfer_to_competence.py report [--output DIR]
+        [--pooled-every 2]
+    python benchmarks/transfer_to_competence.py report [--output DIR] [--pooled-every 2]
 
 From a shipped source the transfer rows are built on its first run's members
 (``--source-members``, default :data:`~ptl_agents.tables.SHIPPED_SOURCE_MEMBERS`), as
-the measured rows were (from that run's own file). ``--extra`` evaluates agents that
+the measured rows were (from that run's own file). Each row's seeds are also pooled
+in pairs (``pooled/<row>/seed<a>+<b>/``, scored as the row ``<row>, pooled``) at every
+``--pooled-every``-th snapshot and at the snapshots between that their time to
+competence depends on, as ``ptl experiment`` does. ``--extra`` evaluates agents that
 train nowhere here (the source zero-shot) on the same episodes; ``report`` writes
 ``results.md`` (each row's time to competence, every snapshot) and ``curves.png``
 (drop-free, the task's progress measure and reward against wall minutes and target
@@ -173,27 +177,42 @@ def _add_extras(output: pathlib.Path, extras: list[str]) -> dict[str, pathlib.Pa
     return known
 
 
+def _scored(
+    output: pathlib.Path, rows: str, target: str, episodes: int, eval_seed: int,
+    pooled_every: int, workers: int | None,
+) -> dict[str, Any]:  # fmt: skip
+    """Every snapshot of ``rows`` (all if empty) scored, and each row's seeds pooled in
+    pairs at every ``pooled_every``-th snapshot and where their time to competence
+    needs it (0: not pooled), as ``ptl experiment`` scores a wall-clock table."""
+    from ptl_agents.snapshot_evaluation import evaluate_cells, pooled_cells, refine_pooled
+
+    cells = _cells(output, rows)
+    pooled = pooled_cells(cells, output, pooled_every) if pooled_every else []
+    if pooled:  # first: the pairs are the protocol's answer, the single seeds its spread
+        evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers)
+        while refine_pooled(cells, output, evaluated):
+            evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers)
+    return evaluate_cells(cells + pooled, target, episodes, eval_seed, workers)
+
+
 def evaluate(args: argparse.Namespace) -> None:
-    """Every snapshot and every ``--extra`` agent, side by side (``--workers``), each
-    score kept beside its file (:mod:`ptl_agents.snapshot_evaluation`)."""
-    from ptl_agents.run_callbacks import snapshot_files
+    """Every snapshot, the pooled pairs and every ``--extra`` agent, side by side
+    (``--workers``), each score kept beside its file
+    (:mod:`ptl_agents.snapshot_evaluation`)."""
     from ptl_agents.side_by_side import run_side_by_side
     from ptl_agents.snapshot_evaluation import evaluate_snapshot, evaluation_file
 
-    cells = _cells(args.output, args.rows)
     extras = _add_extras(args.output, args.extra)
-    files = [
-        *extras.values(),
-        *(path for *_, folder in cells for _, path in snapshot_files(folder)),
-    ]
-    if not files:
+    if not _cells(args.output, args.rows) and not extras:
         raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/ and no --extra: "
                          "run the train step")  # fmt: skip
-    todo = [(str(path), args.target, args.episodes, args.eval_seed) for path in files
+    todo = [(str(path), args.target, args.episodes, args.eval_seed) for path in extras.values()
             if not evaluation_file(path, args.eval_seed, args.episodes).exists()]  # fmt: skip
     if todo:
         run_side_by_side(evaluate_snapshot, todo, args.workers)
-    print(f"scored {len(todo)} agents ({len(files) - len(todo)} were scored before)")
+    evaluated = _scored(args.output, args.rows, args.target, args.episodes, args.eval_seed,
+                        args.pooled_every, args.workers)  # fmt: skip
+    print(f"{len(evaluated['points'])} snapshots and {len(extras)} extra agents scored")
 
 
 def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
@@ -210,13 +229,12 @@ def report(args: argparse.Namespace) -> None:
     from ptl_agents.snapshot_evaluation import (
         competence_report,
         competence_summary,
-        evaluate_cells,
         evaluate_snapshot,
         plot_points,
     )
 
-    cells = _cells(args.output, "")
-    evaluated = evaluate_cells(cells, args.target, args.episodes, args.eval_seed, workers=1)
+    evaluated = _scored(args.output, "", args.target, args.episodes, args.eval_seed,
+                        args.pooled_every, workers=1)  # fmt: skip
     extras = {label: evaluate_snapshot(str(path), args.target, args.episodes, args.eval_seed)
               for label, path in _extras(args.output).items()}  # fmt: skip
     rows = list(dict.fromkeys(p["row"] for p in evaluated["points"]))
@@ -265,6 +283,9 @@ def main(argv: list[str] | None = None) -> None:
         step = sub.choices[name]
         step.add_argument("--episodes", type=int, default=20)
         step.add_argument("--eval-seed", type=int, default=2000)
+        step.add_argument("--pooled-every", type=int, default=2, metavar="N",
+                          help="pool each row's seeds in pairs at every N-th snapshot and "
+                               "between where the time to competence needs it; 0: not")  # fmt: skip
     evaluator = sub.choices["evaluate"]
     evaluator.add_argument("--rows", default="", help="evaluate only these rows' snapshots")
     evaluator.add_argument("--workers", type=int, default=None,

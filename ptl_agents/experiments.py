@@ -217,6 +217,7 @@ def write_time_to_competence(
         evaluate_cells,
         plot_points,
         pooled_cells,
+        refine_pooled,
     )
 
     protocol = wall_clock(config)
@@ -228,8 +229,10 @@ def write_time_to_competence(
         cells.append((row.label, task[2], _task_folder(root, task)))
     row_labels = [experiment.rows[i].label for i in row_ids]
     pooled = pooled_cells(cells, root, protocol["pooled_every"])
-    evaluated = evaluate_cells(cells + pooled, experiment.target_env, protocol["episodes"],
-                               protocol["eval_seed"], workers)  # fmt: skip
+    scoring = (experiment.target_env, protocol["episodes"], protocol["eval_seed"], workers)
+    evaluated = evaluate_cells(cells + pooled, *scoring)
+    while refine_pooled(cells, root, evaluated):
+        evaluated = evaluate_cells(cells + pooled, *scoring)
     pooled_labels = list(dict.fromkeys(label for label, *_ in pooled))
     summary = competence_summary(evaluated, row_labels + pooled_labels)
     title = (f"{experiment.name}: {experiment.title}; preset {config['preset']}, up to "

@@ -9,7 +9,9 @@ its snapshot (``min<M>.eval-<seed>x<episodes>.json``) and never repeated. A row'
 time to competence is the first snapshot that is competent while the next is too
 (:func:`~ptl_agents.competence.lasting_competence`). With two or more seeds a row's
 seeds are also pooled in pairs (:func:`pooled_cells`), each pair's agents merged as
-``ptl train --seeds 2 --merge`` merges them, and scored as a row of their own.
+``ptl train --seeds 2 --merge`` merges them, and scored as a row of their own: every
+few snapshots, and the snapshots between where its time to competence depends on them
+(:func:`refine_pooled`).
 """
 
 from __future__ import annotations
@@ -87,6 +89,45 @@ def evaluate_cells(
 POOLED_SUFFIX = ", pooled"
 
 
+def _pairs(
+    cells: Sequence[tuple[str, int, pathlib.Path]], root: pathlib.Path
+) -> list[tuple[str, str, pathlib.Path, pathlib.Path, pathlib.Path]]:
+    """Each row's seeds in pairs, in seed order (the first two, the next two, ...):
+    ``(row label, "<a>+<b>", seed a's folder, seed b's folder, the pair's folder)``."""
+    seeds_of: dict[str, list[tuple[int, pathlib.Path]]] = {}
+    for label, seed, folder in cells:
+        if (seed, folder) not in seeds_of.setdefault(label, []):
+            seeds_of[label].append((seed, folder))
+    pairs = []
+    for label, seeds in seeds_of.items():
+        seeds.sort()
+        for (a, first), (b, second) in zip(seeds[::2], seeds[1::2], strict=False):
+            folder = root / "pooled" / re.sub(r"\W+", "_", label).strip("_") / f"seed{a}+{b}"
+            pairs.append((label, f"{a}+{b}", first, second, folder))
+    return pairs
+
+
+def _merge_pair(
+    first: pathlib.Path, second: pathlib.Path, folder: pathlib.Path, minutes: Sequence[float]
+) -> int:
+    """Merge the two runs' snapshots of each of ``minutes`` into ``folder/snapshots/``
+    once; returns how many were merged now."""
+    from ptl_agents.checkpoints import merge_agents
+
+    mine, theirs = dict(snapshot_files(first)), dict(snapshot_files(second))
+    merged_now = 0
+    for minutes_in in minutes:
+        merged = folder / "snapshots" / mine[minutes_in].name
+        if not merged.exists():
+            merge_agents([mine[minutes_in], theirs[minutes_in]], device="cpu").save(merged)
+            merged_now += 1
+    return merged_now
+
+
+def _shared_minutes(first: pathlib.Path, second: pathlib.Path) -> list[float]:
+    return sorted({m for m, _ in snapshot_files(first)} & {m for m, _ in snapshot_files(second)})
+
+
 def pooled_cells(
     cells: Sequence[tuple[str, int, pathlib.Path]], root: pathlib.Path, every: int
 ) -> list[tuple[str, str, pathlib.Path]]:
@@ -95,29 +136,53 @@ def pooled_cells(
     two snapshots merged (:func:`~ptl_agents.checkpoints.merge_agents`) into
     ``root/pooled/<row>/seed<a>+<b>/snapshots/`` (written once; a resumed table keeps
     them). Two runs of N minutes on one core each are N wall minutes of both cores.
+    :func:`refine_pooled` adds the minutes between that a time to competence needs.
 
     :return: ``(row label + ", pooled", "<a>+<b>", folder)`` per pair, in row order.
     """
-    from ptl_agents.checkpoints import merge_agents
-
     if every < 1:
         raise ValueError(f"every must be >= 1 (a snapshot minute in every), got {every}")
-    seeds_of: dict[str, list[tuple[int, pathlib.Path]]] = {}
-    for label, seed, folder in cells:
-        if (seed, folder) not in seeds_of.setdefault(label, []):
-            seeds_of[label].append((seed, folder))
     pooled = []
-    for label, seeds in seeds_of.items():
-        seeds.sort()
-        for (a, first), (b, second) in zip(seeds[::2], seeds[1::2], strict=False):
-            mine, theirs = dict(snapshot_files(first)), dict(snapshot_files(second))
-            folder = root / "pooled" / re.sub(r"\W+", "_", label).strip("_") / f"seed{a}+{b}"
-            for minutes in sorted(set(mine) & set(theirs))[every - 1 :: every]:
-                merged = folder / "snapshots" / mine[minutes].name
-                if not merged.exists():
-                    merge_agents([mine[minutes], theirs[minutes]], device="cpu").save(merged)
-            pooled.append((label + POOLED_SUFFIX, f"{a}+{b}", folder))
+    for label, pair, first, second, folder in _pairs(cells, root):
+        _merge_pair(first, second, folder, _shared_minutes(first, second)[every - 1 :: every])
+        pooled.append((label + POOLED_SUFFIX, pair, folder))
     return pooled
+
+
+def minutes_to_score(minutes: Sequence[float], known: Mapping[float, bool]) -> list[float]:
+    """The snapshot minutes still to score before the lasting competence over all of
+    ``minutes`` is decided (:func:`~ptl_agents.competence.lasting_competence`: the first
+    competent snapshot whose next one is competent too), given whether the ``known`` ones
+    are competent; empty once decided. A snapshot whose next is not competent cannot be
+    the answer, so a coarse scoring leaves few to score."""
+    ordered = sorted(minutes)
+    for now, then in zip(ordered, ordered[1:], strict=False):
+        competent_now, competent_then = known.get(now), known.get(then)
+        if competent_now is False or competent_then is False:
+            continue
+        if competent_now and competent_then:
+            return []
+        return [m for m, competent in ((now, competent_now), (then, competent_then))
+                if competent is None]  # fmt: skip
+    return []
+
+
+def refine_pooled(
+    cells: Sequence[tuple[str, int, pathlib.Path]], root: pathlib.Path, evaluated: dict[str, Any]
+) -> int:
+    """Merge, for each pair of :func:`pooled_cells`, the snapshots its time to
+    competence at the runs' own snapshot spacing still depends on
+    (:func:`minutes_to_score`, given the pooled points of ``evaluated``, as
+    :func:`evaluate_cells` returns them); returns how many were merged. Score and call
+    again until it returns 0: then each pooled row's time to competence is what scoring
+    every shared minute would give."""
+    merged = 0
+    for label, pair, first, second, folder in _pairs(cells, root):
+        known = {p["minutes"]: p["competent"] for p in evaluated["points"]
+                 if p["row"] == label + POOLED_SUFFIX and p["seed"] == pair}  # fmt: skip
+        needed = minutes_to_score(_shared_minutes(first, second), known)
+        merged += _merge_pair(first, second, folder, needed)
+    return merged
 
 
 def competence_summary(evaluated: dict[str, Any], rows: Sequence[str]) -> list[dict[str, Any]]:

@@ -25,8 +25,9 @@ EQUAL_ITERATIONS = {"cpu_transfer": 5}
 #: snapshot every ``snapshot_minutes`` and is judged afterwards by its snapshots on
 #: ``episodes`` held-out episodes (``eval_seed``): time to competence, the paper's
 #: headline. A config's own ``minutes`` or ``snapshot_minutes`` replace these. A row's
-#: seeds are also scored in pooled pairs at every ``pooled_every``-th snapshot (a pooled
-#: progressive agent plans with twice the columns, so its scoring costs twice as much).
+#: seeds are also scored in pooled pairs at every ``pooled_every``-th snapshot, and at
+#: the snapshots between that its time to competence depends on (a pooled progressive
+#: agent plans with twice the columns, so its scoring costs twice as much).
 _TO_COMPETENCE = {"minutes": 120.0, "snapshot_minutes": 10.0, "episodes": 20, "eval_seed": 2000,
                   "pooled_every": 2}  # fmt: skip
 WALL_CLOCK_PROTOCOL = {"cpu_competence": _TO_COMPETENCE, "cpu_cube_competence": _TO_COMPETENCE}

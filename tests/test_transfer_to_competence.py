@@ -50,6 +50,26 @@ def test_snapshots_and_extras_are_scored_once_and_reported(bench, tmp_path):
         bench.main(["evaluate", *common, "--extra", "no-agent"])
 
 
+def test_a_rows_two_seeds_are_also_scored_pooled_as_the_tables_score_them(bench, tmp_path):
+    out = tmp_path / "ttc"
+    for seed in (1, 2):
+        agent = PTLAgent("MPCPolicy", CUBE_SMALL, seed=seed, **TINY).learn(total_timesteps=12)
+        for minutes in (10, 20, 30):
+            agent.save(out / "scratch" / f"seed{seed}" / "snapshots" / f"min{minutes}.zip")
+    common = ["--output", str(out), "--target", CUBE_SMALL, "--episodes", "1"]
+    bench.main(["evaluate", *common, "--workers", "1", "--pooled-every", "0"])
+    assert not (out / "pooled").exists()
+    bench.main(["evaluate", *common, "--workers", "1"])
+    pooled = out / "pooled" / "scratch" / "seed1+2" / "snapshots"
+    assert sorted(p.name for p in pooled.glob("*.zip")) == ["min20.zip"]  # every 2nd minute
+    merged = PTLAgent.load(pooled / "min20.zip", device="cpu")
+    assert merged.policy.dynamics.ensemble_size == 4
+    bench.main(["report", *common])
+    row = json.loads((pooled / "min20.eval-2000x1.json").read_text())
+    line = f"| scratch, pooled | 1+2 | 20 | {row['datapoints']:,.0f} | {row['reward']:.1f} |"
+    assert line in (out / "results.md").read_text()
+
+
 def test_the_rows_are_built_on_a_shipped_sources_first_run_unless_told_otherwise(bench):
     assert bench.source_members("baoding-big", "") == [0, 1, 2]
     assert bench.source_members("cube-big", "") == [0, 1, 2]

@@ -15,7 +15,7 @@ from ptl_agents import config as cfg
 from ptl_agents import experiments as ex
 from ptl_agents.competence import lasting_competence
 from ptl_agents.presets import TINY
-from ptl_agents.snapshot_evaluation import competence_summary
+from ptl_agents.snapshot_evaluation import competence_summary, minutes_to_score
 
 
 def tiny_competence_config(folder: pathlib.Path, minutes: float) -> dict:
@@ -34,6 +34,34 @@ def test_competence_lasts_only_when_the_next_snapshot_is_competent_too():
     assert lasting_competence([(30, True), (10, True), (20, False)]) is None  # order by minutes
     assert lasting_competence([(10, True), (20, False), (30, True)]) is None  # last only
     assert lasting_competence([]) is None
+
+
+def _decided_by_refining(minutes, competent):
+    """What scoring every 2nd minute, then :func:`minutes_to_score`'s until it is empty,
+    finds, and how many minutes it scored."""
+    known = {m: competent[m] for m in minutes[1::2]}
+    while needed := minutes_to_score(minutes, known):
+        known.update({m: competent[m] for m in needed})
+    return lasting_competence(list(known.items())), len(known)
+
+
+def test_a_coarse_scoring_refined_where_it_matters_finds_every_minutes_answer():
+    minutes = [10.0 * k for k in range(1, 13)]
+    # the pooled seeds 1+2 of 2026-12-24 (scored at 20, 40, ... and at 50, 70, 80 by hand)
+    scratch = dict(zip(minutes, [False] * 6 + [True] * 6, strict=True))
+    ptl = dict(zip(minutes, [False] * 5 + [True] * 7, strict=True))
+    assert _decided_by_refining(minutes, scratch) == (70.0, 7)
+    assert _decided_by_refining(minutes, ptl) == (60.0, 8)
+    # every pattern of 8 snapshots: the answer of scoring all of them, at most all scored
+    eight = minutes[:8]
+    for bits in range(2**8):
+        competent = {m: bool(bits >> k & 1) for k, m in enumerate(eight)}
+        found, scored = _decided_by_refining(eight, competent)
+        assert found == lasting_competence(list(competent.items())), competent
+        assert scored <= 8
+    assert minutes_to_score(eight, {}) == [10.0, 20.0]
+    assert minutes_to_score(eight, {20.0: False, 40.0: True}) == [30.0]
+    assert minutes_to_score(eight, {m: False for m in eight[1::2]}) == []  # never: decided
 
 
 def test_the_summary_gives_each_seeds_minutes_and_steps_and_the_mean():
@@ -145,7 +173,11 @@ def test_iterations_are_refused_under_the_wall_clock_preset(tmp_path):
     assert not (tmp_path / "out").exists()  # refused before anything is written
 
 
-def test_two_seeds_of_a_row_are_also_merged_in_pairs_and_scored_as_a_pooled_row(tmp_path):
+def test_two_seeds_of_a_row_are_also_merged_in_pairs_and_scored_as_a_pooled_row(
+    tmp_path, monkeypatch
+):
+    from ptl_agents import snapshot_evaluation
+
     source = tiny_source(tmp_path)
     config = tiny_competence_config(tmp_path, 0.05)
     out = tmp_path / "tables"
@@ -177,6 +209,17 @@ def test_two_seeds_of_a_row_are_also_merged_in_pairs_and_scored_as_a_pooled_row(
     ex.run_experiment("table1", config, out, seeds=2, workers=2, rows=[0], use_ray=False,
                       source=source, log=lambda _: None)  # fmt: skip
     assert {p: p.stat().st_mtime_ns for p in merged} == stamps
+    # tiny agents learn nothing; counted competent everywhere, a pooled row's time to
+    # competence is its first shared minute, which the every-2nd scoring skipped: the
+    # resumed table merges and scores that one, and no other
+    monkeypatch.setattr(snapshot_evaluation, "is_competent", lambda row, hold, env: True)
+    ex.run_experiment("table1", config, out, seeds=2, workers=2, rows=[0], use_ray=False,
+                      source=source, log=lambda _: None)  # fmt: skip
+    refined = sorted((p.name for p in pooled.glob("min*.zip")), key=lambda n: float(n[3:-4]))
+    assert refined == [common[0], *common[1::2]]
+    summary = {e["row"]: e for e in json.loads((out / "table1-competence.json").read_text())
+               ["summary"]}  # fmt: skip
+    assert summary["scratch, pooled"]["minutes"] == float(common[0][3:-4])
 
 
 def test_rows_that_share_a_cell_score_its_snapshots_once(tmp_path, monkeypatch):
