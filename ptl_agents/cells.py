@@ -22,7 +22,7 @@ import yaml
 from ptl_agents.competence import time_to_competence
 from ptl_agents.pretrained import is_pretrained_name, read_registry
 from ptl_agents.run_folders import BUFFER_FILE, CONFIG_FILE, buffer_file, read_progress
-from ptl_agents.settings import regroup
+from ptl_agents.settings import TRANSFER_RESETS, regroup
 from ptl_agents.tables import (
     EQUAL_ITERATIONS,
     EXPERIMENTS,
@@ -193,6 +193,11 @@ def run_cell(
             iterations = None
             run_config = {**config, "seed": seed, "minutes": protocol["minutes"],
                           "snapshot_minutes": protocol["snapshot_minutes"]}  # fmt: skip
+        if row.method == "finetune":
+            # fine-tuning keeps the source's weights: the paper preset's re-initialization
+            # (and periodic fresh fits) are for the other rows' own models
+            for group, changes in TRANSFER_RESETS.items():
+                run_config[group] = {**run_config.get(group, {}), **changes}
         if source is not None and is_pretrained_name(source):
             agent_file, buffer = source, None  # the shipped buffer comes with the name
         else:

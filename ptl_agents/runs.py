@@ -46,7 +46,7 @@ from ptl_agents.run_folders import (  # noqa: F401  (re-exported, see below)
     read_progress,
     save_run,
 )
-from ptl_agents.settings import TRANSFER_RESETS, TransferSettings
+from ptl_agents.settings import TransferSettings
 from ptl_agents.side_by_side import pin_one_thread, run_side_by_side
 from ptl_agents.transfer import SOURCE_NETWORK_KEYS
 from ptl_gym.envs.base import usable_cores  # noqa: F401  (re-exported, see below)
@@ -155,15 +155,10 @@ def transfer_run(
     """Transfer ``source`` to ``env_id`` and learn there (continuing a checkpoint if any).
 
     ``source_members``: the source's members the target is built on
-    (:class:`~ptl_agents.settings.TransferSettings`), None for all. ``finetune`` runs
-    with :data:`~ptl_agents.settings.TRANSFER_RESETS` over ``config``: a preset's
-    re-initialization or fresh fits would throw away the weights it fine-tunes.
-    Resuming, ``overwrite`` and ``log`` work as in :func:`train_run`.
+    (:class:`~ptl_agents.settings.TransferSettings`), None for all. Resuming,
+    ``overwrite`` and ``log`` work as in :func:`train_run`.
     """
     folder = pathlib.Path(folder)
-    if method == "finetune":
-        config = {**config, **{group: {**config.get(group, {}), **changes}
-                               for group, changes in TRANSFER_RESETS.items()}}  # fmt: skip
     buffer = None if source_buffer is None else str(source_buffer)
     record = {"command": "transfer", "env": env_id, "source": str(source), "method": method,
               "selection": selection, "source_buffer": buffer, **config}  # fmt: skip

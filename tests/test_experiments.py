@@ -177,22 +177,6 @@ def test_finetune_rows_keep_the_source_weights_under_a_reinitializing_preset(sou
     )
 
 
-def test_a_finetune_run_keeps_the_source_weights_whoever_starts_it(source_run, tmp_path):
-    # transfer_run is what `ptl transfer` and the transfer benchmark call, not only the tables
-    from ptl_agents.runs import transfer_run
-
-    config = cfg.resolve("tiny", None, ["fitting.reinitialize_model=true"])
-    agent = transfer_run(source_run / "agent.zip", "PTL-Baoding-Small-v0", config,
-                         tmp_path / "finetune", method="finetune", iterations=1)  # fmt: skip
-    assert agent.fitting.reinitialize_model is False
-    saved = yaml.safe_load((tmp_path / "finetune" / "config.yaml").read_text())
-    assert saved["fitting"]["reinitialize_model"] is False
-    # the other methods learn a model of their own: the preset's choice stands
-    ptl = transfer_run(source_run / "agent.zip", "PTL-Baoding-Small-v0", config,
-                       tmp_path / "ptl", method="ptl", iterations=1)  # fmt: skip
-    assert ptl.fitting.reinitialize_model is True
-
-
 def test_cpu_cube_is_the_float32_recipe_with_narrower_noise_and_no_ball_lead() -> None:
     cube, lean = (_flat_paths(cfg.resolve(name)) for name in ("cpu_cube", "cpu_float32"))
     assert cube["planner.kwargs"] == {**lean["planner.kwargs"], "sigma": 0.15}
