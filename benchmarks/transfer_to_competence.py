@@ -135,6 +135,14 @@ def train(args: argparse.Namespace) -> None:
         print(json.dumps(result))
 
 
+def _at_least_zero(text: str) -> int:
+    """``--pooled-every``: a whole number >= 0 (0: the seeds are not pooled)."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0: not pooled), got {value}")
+    return value
+
+
 def _cells(output: pathlib.Path, rows: str) -> list[tuple[str, int, pathlib.Path]]:
     """Every ``(row, seed, run folder)`` under ``output`` with snapshots (``rows``: only
     these, comma-separated)."""
@@ -188,31 +196,44 @@ def _scored(
 
     cells = _cells(output, rows)
     pooled = pooled_cells(cells, output, pooled_every) if pooled_every else []
+    hold = None
     if pooled:  # first: the pairs are the protocol's answer, the single seeds its spread
         evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers)
+        hold = evaluated["hold"]
         while refine_pooled(cells, output, evaluated):
-            evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers)
-    return evaluate_cells(cells + pooled, target, episodes, eval_seed, workers)
+            evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers, hold)
+    return evaluate_cells(cells + pooled, target, episodes, eval_seed, workers, hold)
 
 
 def evaluate(args: argparse.Namespace) -> None:
     """Every snapshot, the pooled pairs and every ``--extra`` agent, side by side
     (``--workers``), each score kept beside its file
     (:mod:`ptl_agents.snapshot_evaluation`)."""
+    from ptl_agents.run_callbacks import snapshot_files
     from ptl_agents.side_by_side import run_side_by_side
     from ptl_agents.snapshot_evaluation import evaluate_snapshot, evaluation_file
 
+    def scored() -> int:
+        snapshots = [path for *_, folder in cells for _, path in snapshot_files(folder)]
+        pooled = (args.output / "pooled").glob("*/*/snapshots/min*.zip")
+        return sum(evaluation_file(path, args.eval_seed, args.episodes).exists()
+                   for path in [*extras.values(), *snapshots, *pooled])  # fmt: skip
+
     extras = _add_extras(args.output, args.extra)
-    if not _cells(args.output, args.rows) and not extras:
-        raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/ and no --extra: "
+    cells = _cells(args.output, args.rows)
+    if not any(snapshot_files(folder) for *_, folder in cells) and not extras:
+        raise SystemExit(f"{args.output} holds no ROW/seedN/snapshots/min*.zip and no --extra: "
                          "run the train step")  # fmt: skip
+    before = scored()
     todo = [(str(path), args.target, args.episodes, args.eval_seed) for path in extras.values()
             if not evaluation_file(path, args.eval_seed, args.episodes).exists()]  # fmt: skip
     if todo:
         run_side_by_side(evaluate_snapshot, todo, args.workers)
-    evaluated = _scored(args.output, args.rows, args.target, args.episodes, args.eval_seed,
-                        args.pooled_every, args.workers)  # fmt: skip
-    print(f"{len(evaluated['points'])} snapshots and {len(extras)} extra agents scored")
+    if cells:
+        _scored(args.output, args.rows, args.target, args.episodes, args.eval_seed,
+                args.pooled_every, args.workers)  # fmt: skip
+    after = scored()
+    print(f"scored {after - before} agents now ({after} in all, pooled ones included)")
 
 
 def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
@@ -224,7 +245,8 @@ def _write(path: pathlib.Path, done: dict[str, Any]) -> None:
 def report(args: argparse.Namespace) -> None:
     """``results.md`` (each row's time to competence, every point, the extra agents)
     and ``curves.png`` (with the hold pose, the extras and the ground-truth planner);
-    a snapshot not scored yet is scored first."""
+    a snapshot not scored yet is scored first, on one core, pooled pairs included
+    (``--pooled-every``, as ``evaluate``: run that first)."""
     from ptl_agents.competence import GROUND_TRUTH_LEVELS, is_competent
     from ptl_agents.snapshot_evaluation import (
         competence_report,
@@ -283,7 +305,7 @@ def main(argv: list[str] | None = None) -> None:
         step = sub.choices[name]
         step.add_argument("--episodes", type=int, default=20)
         step.add_argument("--eval-seed", type=int, default=2000)
-        step.add_argument("--pooled-every", type=int, default=2, metavar="N",
+        step.add_argument("--pooled-every", type=_at_least_zero, default=2, metavar="N",
                           help="pool each row's seeds in pairs at every N-th snapshot and "
                                "between where the time to competence needs it; 0: not")  # fmt: skip
     evaluator = sub.choices["evaluate"]

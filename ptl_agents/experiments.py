@@ -232,7 +232,7 @@ def write_time_to_competence(
     scoring = (experiment.target_env, protocol["episodes"], protocol["eval_seed"], workers)
     evaluated = evaluate_cells(cells + pooled, *scoring)
     while refine_pooled(cells, root, evaluated):
-        evaluated = evaluate_cells(cells + pooled, *scoring)
+        evaluated = evaluate_cells(cells + pooled, *scoring, hold=evaluated["hold"])
     pooled_labels = list(dict.fromkeys(label for label, *_ in pooled))
     summary = competence_summary(evaluated, row_labels + pooled_labels)
     title = (f"{experiment.name}: {experiment.title}; preset {config['preset']}, up to "

@@ -59,9 +59,12 @@ def evaluate_cells(
     episodes: int,
     eval_seed: int,
     workers: int | None = None,
+    hold: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Every snapshot of every ``(row label, seed, cell folder)``, side by side.
 
+    :param hold: the hold pose's row on these episodes, if scored before (a caller that
+        scores again and again passes the first call's ``"hold"``).
     :return: ``{"hold": the hold pose's row, "points": [{"row", "seed", "minutes",
         "competent", **evaluation row}, ...]}`` in order of row, seed and minutes.
     """
@@ -76,7 +79,7 @@ def evaluate_cells(
     todo = [(str(path), env_id, episodes, eval_seed) for path in paths]
     if todo:
         run_side_by_side(evaluate_snapshot, todo, workers)
-    hold = hold_pose_row(env_id, episodes, eval_seed)
+    hold = hold or hold_pose_row(env_id, episodes, eval_seed)
     points = []
     for label, seed, minutes, path in snapshots:
         row = json.loads(evaluation_file(path, eval_seed, episodes).read_text())
@@ -158,7 +161,7 @@ def minutes_to_score(minutes: Sequence[float], known: Mapping[float, bool]) -> l
     ordered = sorted(minutes)
     for now, then in zip(ordered, ordered[1:], strict=False):
         competent_now, competent_then = known.get(now), known.get(then)
-        if competent_now is False or competent_then is False:
+        if False in (competent_now, competent_then):  # == False: numpy's bools too
             continue
         if competent_now and competent_then:
             return []

@@ -53,10 +53,15 @@ def shipped_source_members(source: str | None, method: str) -> tuple[int, ...] |
     return SHIPPED_SOURCE_MEMBERS.get(source)
 
 
+def members_text(members: Sequence[int]) -> str:
+    """How the source members a target is built on read: ``"members 0,1,2"``."""
+    return "members " + ",".join(map(str, members))
+
+
 def source_label(source: str, members: Sequence[int] | None) -> str:
-    """How a source and the members a target is built on read in labels and logs:
+    """A source and the members a target is built on, as cells and logs name them:
     ``"baoding-big members 0,1,2"``, or the source alone for all its members."""
-    return source if members is None else f"{source} members {','.join(map(str, members))}"
+    return source if members is None else f"{source} {members_text(members)}"
 
 
 PAPER_COLUMNS = ("reward", "score", "sr_reward_pct", "sr_score_pct", "hours", "datapoints")

@@ -59,6 +59,8 @@ def test_a_rows_two_seeds_are_also_scored_pooled_as_the_tables_score_them(bench,
     common = ["--output", str(out), "--target", CUBE_SMALL, "--episodes", "1"]
     bench.main(["evaluate", *common, "--workers", "1", "--pooled-every", "0"])
     assert not (out / "pooled").exists()
+    with pytest.raises(SystemExit):  # argparse's refusal: 0 is "not pooled", no less
+        bench.main(["evaluate", *common, "--pooled-every", "-1"])
     bench.main(["evaluate", *common, "--workers", "1"])
     pooled = out / "pooled" / "scratch" / "seed1+2" / "snapshots"
     assert sorted(p.name for p in pooled.glob("*.zip")) == ["min20.zip"]  # every 2nd minute

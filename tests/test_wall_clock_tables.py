@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import pathlib
 
+import numpy as np
 import pytest
 import yaml
 from conftest import tiny_source
@@ -47,7 +48,8 @@ def _decided_by_refining(minutes, competent):
 
 def test_a_coarse_scoring_refined_where_it_matters_finds_every_minutes_answer():
     minutes = [10.0 * k for k in range(1, 13)]
-    # the pooled seeds 1+2 of 2026-12-24 (scored at 20, 40, ... and at 50, 70, 80 by hand)
+    # the pooled seeds 1+2 of 2026-12-24 (scored at 20, 40, ... and by hand at 50 and 70
+    # for PTL, 70 and 90 for scratch)
     scratch = dict(zip(minutes, [False] * 6 + [True] * 6, strict=True))
     ptl = dict(zip(minutes, [False] * 5 + [True] * 7, strict=True))
     assert _decided_by_refining(minutes, scratch) == (70.0, 7)
@@ -61,6 +63,7 @@ def test_a_coarse_scoring_refined_where_it_matters_finds_every_minutes_answer():
         assert scored <= 8
     assert minutes_to_score(eight, {}) == [10.0, 20.0]
     assert minutes_to_score(eight, {20.0: False, 40.0: True}) == [30.0]
+    assert minutes_to_score(eight, {20.0: np.False_, 40.0: np.True_}) == [30.0]
     assert minutes_to_score(eight, {m: False for m in eight[1::2]}) == []  # never: decided
 
 

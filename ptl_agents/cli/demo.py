@@ -46,7 +46,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         write_results,
     )
     from ptl_agents.runs import buffer_file, plot_curves, render_video, train_run, transfer_run
-    from ptl_agents.tables import shipped_source_members, source_label
+    from ptl_agents.tables import members_text, shipped_source_members
 
     config = _resolve(args)
     _at_least(args, "eval-episodes")
@@ -98,8 +98,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     origin = f"the shipped agent {shipped!r}" if shipped else f"trained here on {source_env}"
     first_run = shipped_source_members(shipped, "ptl")
     if first_run is not None:
-        origin += (f" (PTL on its first run, {source_label(shipped, first_run)}; zero-shot: "
-                   f"all its members)")  # fmt: skip
+        origin += f" (PTL on its first run's {members_text(first_run)}; zero-shot: all its members)"
     details = (f"Preset {config['preset']}, {iterations} iterations per run, seed "
                f"{config['seed']}; source: {origin}.")  # fmt: skip
     write_results(rows, out, "results", caption(rows, target_env, details))
