@@ -192,17 +192,10 @@ def _scored(
     """Every snapshot of ``rows`` (all if empty) scored, and each row's seeds pooled in
     pairs at every ``pooled_every``-th snapshot and where their time to competence
     needs it (0: not pooled), as ``ptl experiment`` scores a wall-clock table."""
-    from ptl_agents.snapshot_evaluation import evaluate_cells, pooled_cells, refine_pooled
+    from ptl_agents.snapshot_evaluation import evaluate_with_pairs
 
-    cells = _cells(output, rows)
-    pooled = pooled_cells(cells, output, pooled_every) if pooled_every else []
-    hold = None
-    if pooled:  # first: the pairs are the protocol's answer, the single seeds its spread
-        evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers)
-        hold = evaluated["hold"]
-        while refine_pooled(cells, output, evaluated):
-            evaluated = evaluate_cells(pooled, target, episodes, eval_seed, workers, hold)
-    return evaluate_cells(cells + pooled, target, episodes, eval_seed, workers, hold)
+    return evaluate_with_pairs(_cells(output, rows), output, pooled_every, target, episodes,
+                               eval_seed, workers)[0]  # fmt: skip
 
 
 def evaluate(args: argparse.Namespace) -> None:

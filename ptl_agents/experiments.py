@@ -214,10 +214,8 @@ def write_time_to_competence(
     from ptl_agents.snapshot_evaluation import (
         competence_report,
         competence_summary,
-        evaluate_cells,
+        evaluate_with_pairs,
         plot_points,
-        pooled_cells,
-        refine_pooled,
     )
 
     protocol = wall_clock(config)
@@ -228,11 +226,9 @@ def write_time_to_competence(
             labels.append(row.label)
         cells.append((row.label, task[2], _task_folder(root, task)))
     row_labels = [experiment.rows[i].label for i in row_ids]
-    pooled = pooled_cells(cells, root, protocol["pooled_every"])
-    scoring = (experiment.target_env, protocol["episodes"], protocol["eval_seed"], workers)
-    evaluated = evaluate_cells(cells + pooled, *scoring)
-    while refine_pooled(cells, root, evaluated):
-        evaluated = evaluate_cells(cells + pooled, *scoring, hold=evaluated["hold"])
+    evaluated, pooled = evaluate_with_pairs(cells, root, protocol["pooled_every"],
+                                            experiment.target_env, protocol["episodes"],
+                                            protocol["eval_seed"], workers)  # fmt: skip
     pooled_labels = list(dict.fromkeys(label for label, *_ in pooled))
     summary = competence_summary(evaluated, row_labels + pooled_labels)
     title = (f"{experiment.name}: {experiment.title}; preset {config['preset']}, up to "

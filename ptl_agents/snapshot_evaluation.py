@@ -188,6 +188,26 @@ def refine_pooled(
     return merged
 
 
+def evaluate_with_pairs(
+    cells: Sequence[tuple[str, int, pathlib.Path]], root: pathlib.Path, every: int,
+    env_id: str, episodes: int, eval_seed: int, workers: int | None = None,
+) -> tuple[dict[str, Any], list[tuple[str, str, pathlib.Path]]]:  # fmt: skip
+    """:func:`evaluate_cells` of ``cells`` and of their pooled pairs (:func:`pooled_cells`
+    every ``every``-th snapshot, refined by :func:`refine_pooled`; 0: no pairs), the
+    pairs first: they are the protocol's answer, the single seeds its spread.
+
+    :return: the evaluation of all of them, and the pooled cells.
+    """
+    pooled = pooled_cells(cells, root, every) if every else []
+    hold = None
+    if pooled:
+        evaluated = evaluate_cells(pooled, env_id, episodes, eval_seed, workers)
+        hold = evaluated["hold"]
+        while refine_pooled(cells, root, evaluated):
+            evaluated = evaluate_cells(pooled, env_id, episodes, eval_seed, workers, hold)
+    return evaluate_cells(cells + pooled, env_id, episodes, eval_seed, workers, hold), pooled
+
+
 def competence_summary(evaluated: dict[str, Any], rows: Sequence[str]) -> list[dict[str, Any]]:
     """Per row: each seed's time to competence (minutes, target steps) and the mean."""
     summary = []
